@@ -1,0 +1,1 @@
+"""One module per ``hjbtk`` subcommand; each defines ``register(subparsers)`` (see studies.cli)."""
