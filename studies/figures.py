@@ -1,0 +1,169 @@
+"""Figures shared by every study and CLI command (Agg backend, atomic files).
+
+- :func:`save_figure` writes a figure in several formats, each atomically, and closes it.
+- :func:`plot_value` draws one or more value functions on a box: a line per entry in 1-D, a heat
+  map per entry in 2-D (side by side, one colour scale), and three slices through the centre per
+  entry in 3-D (one row per entry, one colour scale).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never open a window (also safe on headless CI)
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from studies.io import _FILE_MODE  # noqa: E402
+
+ValueFn = Callable[[np.ndarray], np.ndarray]
+
+_AXIS_LABELS = ("$s_1$", "$s_2$", "$s_3$")
+
+
+def save_figure(fig, path_stem: str | os.PathLike, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
+    """Save ``fig`` as ``path_stem.<fmt>`` for each format, atomically, then close it.
+
+    Args:
+      fig: a matplotlib Figure.
+      path_stem: destination without extension (parent directories are created).
+      formats: e.g. ``("png", "pdf")``.
+
+    Returns:
+      The written paths, in the order of ``formats``.
+    """
+    stem = Path(path_stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    written = []
+    try:
+        for fmt in formats:
+            fmt = fmt.lstrip(".").lower()
+            dest = stem.parent / f"{stem.name}.{fmt}"
+            fd, tmp = tempfile.mkstemp(dir=stem.parent, prefix=f".{dest.name}.", suffix=".tmp")
+            os.close(fd)
+            try:
+                fig.savefig(tmp, format=fmt, dpi=150, bbox_inches="tight")
+                os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600; figures are meant to be shared
+                os.replace(tmp, dest)
+            except BaseException:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+                raise
+            written.append(dest)
+    finally:
+        plt.close(fig)
+    return written
+
+
+def _evaluate(fn: ValueFn, points: np.ndarray, label: str) -> np.ndarray:
+    values = np.asarray(fn(points), dtype=np.float64).reshape(-1)
+    if values.shape != (points.shape[0],):
+        raise ValueError(f"plot_value: {label!r} returned {values.size} values for {points.shape[0]} points "
+                         f"(expected a callable points (m, n) -> (m,))")
+    return values
+
+
+def _color_range(values: list[np.ndarray]) -> tuple[float, float]:
+    finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.array([0.0])
+    if finite.size == 0:
+        return 0.0, 1.0
+    lo, hi = float(finite.min()), float(finite.max())
+    if hi <= lo:
+        lo, hi = lo - 0.5, hi + 0.5
+    return lo, hi
+
+
+def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike, title: str = "",
+               points_per_axis: int | None = None, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
+    """Plot value functions on a box and save them (see :func:`save_figure`).
+
+    Args:
+      fns: label → callable ``points (m, n) -> (m,)``.
+      domain: the :class:`hjb_toolkit.Box` to draw on (n = 1, 2 or 3).
+      path_stem: destination without extension.
+      title: figure title.
+      points_per_axis: evaluation resolution (default 401 in 1-D, 121 in 2-D, 81 in 3-D).
+      formats: file formats.
+
+    Returns:
+      The written paths.
+    """
+    if not fns:
+        raise ValueError("plot_value: fns must contain at least one value function")
+    lower = np.asarray(getattr(domain, "lower", None), dtype=np.float64)
+    upper = np.asarray(getattr(domain, "upper", None), dtype=np.float64)
+    if lower.ndim != 1 or lower.size not in (1, 2, 3):
+        raise ValueError(f"plot_value: domain must be a Box of dimension 1, 2 or 3, got {domain!r}")
+    n = lower.size
+    k = points_per_axis or {1: 401, 2: 121, 3: 81}[n]
+    axes_1d = [np.linspace(lo, hi, k) for lo, hi in zip(lower, upper)]
+    labels = list(fns)
+
+    if n == 1:
+        fig, ax = plt.subplots(figsize=(6.0, 4.0), layout="constrained")
+        pts = axes_1d[0][:, None]
+        for label in labels:
+            ax.plot(pts[:, 0], _evaluate(fns[label], pts, label), label=label)
+        ax.set_xlabel(_AXIS_LABELS[0])
+        ax.set_ylabel("$V(s)$")
+        if len(labels) > 1:
+            ax.legend()
+        ax.grid(alpha=0.3)
+        ax.set_title(title)
+        return save_figure(fig, path_stem, formats)
+
+    if n == 2:
+        x, y = np.meshgrid(axes_1d[0], axes_1d[1], indexing="ij")
+        pts = np.stack([x.ravel(), y.ravel()], axis=-1)
+        values = [_evaluate(fns[label], pts, label) for label in labels]
+        vmin, vmax = _color_range(values)
+        fig, axs = plt.subplots(1, len(labels), figsize=(4.6 * len(labels) + 0.8, 4.0), squeeze=False, layout="constrained")
+        for ax, label, v in zip(axs[0], labels, values):
+            im = ax.pcolormesh(x, y, v.reshape(x.shape), shading="auto", vmin=vmin, vmax=vmax, cmap="viridis", rasterized=True)
+            ax.set_title(label)
+            ax.set_xlabel(_AXIS_LABELS[0])
+            ax.set_ylabel(_AXIS_LABELS[1])
+            ax.set_aspect("equal" if _similar(upper - lower) else "auto")
+        fig.colorbar(im, ax=axs[0].tolist(), label="$V(s)$")
+        fig.suptitle(title)
+        return save_figure(fig, path_stem, formats)
+
+    # 3-D: for each entry, the three coordinate planes through the centre of the box.
+    center = 0.5 * (lower + upper)
+    planes = [(1, 2), (0, 2), (0, 1)]  # the free axes of each slice (the fixed axis is the other one)
+    slices = []
+    for label in labels:
+        row = []
+        for a, b in planes:
+            u, w = np.meshgrid(axes_1d[a], axes_1d[b], indexing="ij")
+            pts = np.tile(center, (u.size, 1))
+            pts[:, a] = u.ravel()
+            pts[:, b] = w.ravel()
+            row.append((u, w, _evaluate(fns[label], pts, label).reshape(u.shape)))
+        slices.append(row)
+    vmin, vmax = _color_range([s[2].ravel() for row in slices for s in row])
+    fig, axs = plt.subplots(len(labels), 3, figsize=(13.0, 3.8 * len(labels)), squeeze=False, layout="constrained")
+    for i, (label, row) in enumerate(zip(labels, slices)):
+        for j, ((a, b), (u, w, v)) in enumerate(zip(planes, row)):
+            ax = axs[i, j]
+            fixed = 3 - a - b
+            im = ax.pcolormesh(u, w, v, shading="auto", vmin=vmin, vmax=vmax, cmap="viridis", rasterized=True)
+            ax.set_xlabel(_AXIS_LABELS[a])
+            ax.set_ylabel(_AXIS_LABELS[b])
+            ax.set_title(f"{label}: {_AXIS_LABELS[fixed]} = {center[fixed]:.3g}")
+    fig.colorbar(im, ax=axs.ravel().tolist(), label="$V(s)$")
+    fig.suptitle(title)
+    return save_figure(fig, path_stem, formats)
+
+
+def _similar(widths: np.ndarray) -> bool:
+    return float(widths.max() / widths.min()) < 3.0
+
+
+__all__ = ["save_figure", "plot_value"]
