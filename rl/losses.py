@@ -1,0 +1,306 @@
+"""Critic losses: TD(0), naive-dTD, dTD and their β-mixtures, as small pure functions.
+
+Every loss has the signature ::
+
+    loss(value_fn, params, batch, *, discount, **opts) -> (scalar, metrics dict)
+
+with ``value_fn(params, s (n,)) -> ()`` a value of ONE state (the losses vmap it) and ``batch`` a
+dict of arrays with leading dimension B:
+
+- ``obs (B, n)``, ``next_obs (B, n)``: s and s′, Δs = s′ − s;
+- ``reward (B,)``: the per-step reward r = ρΔt (discrete scaling, paper §6.1);
+- ``terminal (B,)``: 1.0 where s′ is terminal (TD does not bootstrap from it);
+- ``successor (B,)``: 1.0 where s′ is the true successor of s; 0.0 across resets, truncation and
+  termination. Such rows are masked out of every dTD term (Δs is meaningless there);
+- ``target (B,)`` (optional): a precomputed TD target (e.g. the GAE return in PPO); when present
+  TD regresses on it instead of r + γ_d(1 − terminal)V̄(s′).
+
+``discount`` is the DISCRETE factor γ_d = e^{−γΔt} (never the continuous rate γ). With the paper's
+discrete scaling (§6.1, "Modification for discrete environment compatibility") ρ = r/Δt and
+γ = −log(γ_d)/Δt, so every dTD quantity below is the paper's continuous expression multiplied by
+Δt. Targets are held fixed with ``jax.lax.stop_gradient`` (a semi-gradient, Table 1's "target").
+
+Masked means are Σ mask·err² / max(Σ mask, 1): a batch with no valid row gives loss 0.
+
+The losses are in the paper's discrete units and are NOT rescaled by Δt (they do not know Δt).
+Callers that want a Δt-independent learning rate wrap them with :func:`scaled` (see
+``rl.evaluation.fit_value``).
+
+References:
+  Table 1 (table:target) and eq. (dtd) of the paper (shared/paper/dtd_paper.tex); §6.1 for the
+  discrete scaling; §5.3 for the O(n) Hessian-vector product; DESIGN.md §4 and §6.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ValueFn = Callable[..., jax.Array]
+Batch = Mapping[str, jax.Array]
+Loss = Callable[..., tuple[jax.Array, dict]]
+
+_TARGET_STATES = ("next", "current")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _check_discount(discount) -> None:
+    """γ_d must lie in (0, 1); only checked when it is a concrete number (not a tracer)."""
+    if isinstance(discount, jax.core.Tracer):
+        return
+    try:
+        d = float(discount)
+    except (TypeError, ValueError):
+        raise TypeError(f"discount must be a real number γ_d = exp(−γΔt) in (0, 1), got {discount!r}") from None
+    if not (np.isfinite(d) and 0.0 < d < 1.0):
+        raise ValueError(f"discount must be the discrete factor γ_d = exp(−γΔt) in the open interval (0, 1), "
+                         f"got {discount!r}")
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Σ mask·x / max(Σ mask, 1); ``x`` is zeroed where mask = 0 so NaNs there cannot leak."""
+    x = jnp.where(mask > 0, x, 0.0)
+    return jnp.sum(mask * x) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def _successor_states(batch: Batch) -> jax.Array:
+    """next_obs, with s′ := s on rows that are not successors (Δs = 0 there).
+
+    Those rows are masked out anyway; replacing them keeps garbage (NaN, a reset state) out of the
+    forward pass, where a NaN times a zero cotangent would still poison the gradient.
+    """
+    successor = _row_mask(batch, "successor")
+    return jnp.where(successor[:, None] > 0, batch["next_obs"], batch["obs"])
+
+
+def _values(value_fn: ValueFn, params, states: jax.Array) -> jax.Array:
+    """(B, n) → (B,)."""
+    return jax.vmap(value_fn, in_axes=(None, 0))(params, states)
+
+
+def _row_mask(batch: Batch, key: str) -> jax.Array:
+    return jnp.asarray(batch[key], dtype=jnp.result_type(batch["reward"]))
+
+
+def _regression(prediction, target, mask, extra: dict | None = None) -> tuple[jax.Array, dict]:
+    err = jnp.where(mask > 0, prediction - jax.lax.stop_gradient(target), 0.0)
+    loss = _masked_mean(err**2, mask)
+    metrics = {
+        "loss": loss,
+        "prediction_mean": _masked_mean(prediction, mask),
+        "target_mean": _masked_mean(target, mask),
+        "valid_fraction": jnp.mean(mask),
+    }
+    if extra:
+        metrics.update(extra)
+    return loss, metrics
+
+
+# ----------------------------------------------------------------------------- dTD prediction
+
+def _dtd_row(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool):
+    """(V(s), ∇V(s)·Δs + ½ΔsᵀH(s)Δs) for one state, sharing one forward pass.
+
+    Forward-over-reverse: ``jax.jvp`` of ``value_and_grad`` along Δs gives, in ONE pass,
+    primal (V, ∇V) and tangent (∇V·Δs, HΔs) — V, the first-order term and the Hessian-vector
+    product share the network's forward activations. Δs is a constant of this computation.
+    """
+    ds = jax.lax.stop_gradient(ds)
+    if second_order:
+        vg = jax.value_and_grad(lambda x: value_fn(params, x))
+        (v, _), (dv, hds) = jax.jvp(vg, (s,), (ds,))
+        return v, dv + 0.5 * jnp.vdot(ds, hds)
+    v, dv = jax.jvp(lambda x: value_fn(params, x), (s,), (ds,))
+    return v, dv
+
+
+def _dtd_terms(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool):
+    """Batched :func:`_dtd_row`: (B, n), (B, n) → ((B,) values, (B,) predictions)."""
+    return jax.vmap(_dtd_row, in_axes=(None, None, 0, 0, None))(value_fn, params, s, ds, second_order)
+
+
+def dtd_prediction(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool = True) -> jax.Array:
+    """The dTD prediction ∇V(s)·Δs + ½ ΔsᵀH(s)Δs for a batch, H = ∇²V.
+
+    Args:
+      value_fn: ``(params, s (n,)) -> ()``.
+      params: the value parameters (differentiable).
+      s: (B, n) states.
+      ds: (B, n) increments Δs = s′ − s; a CONSTANT of the computation (``stop_gradient``), so the
+        Hessian term is ΔsᵀHΔs and not the public code's ΔsᵀHΔs − ∇V·Δs (DESIGN.md §6).
+      second_order: include ½ΔsᵀHΔs (the SDE case); ``False`` gives ∇V·Δs (the ODE case, §4.1).
+
+    Returns:
+      (B,) predictions: the paper's Table 1 dTD prediction multiplied by Δt (§6.1 scaling).
+
+    One Hessian-vector product per row, O(n) (paper §5.3), by forward-over-reverse
+    (``jax.jvp`` of ``jax.value_and_grad`` along Δs).
+    """
+    s = jnp.asarray(s)
+    ds = jnp.asarray(ds)
+    if s.ndim != 2 or ds.shape != s.shape:
+        raise ValueError(f"s and ds must both have shape (batch, n); got s {s.shape} and ds {ds.shape}")
+    return _dtd_terms(value_fn, params, s, ds, second_order)[1]
+
+
+# ----------------------------------------------------------------------------- losses
+
+def td(value_fn: ValueFn, params, batch: Batch, *, discount) -> tuple[jax.Array, dict]:
+    """TD(0): prediction V(s), target r + γ_d (1 − terminal) V̄(s′) (paper Table 1, first row).
+
+    With ``batch["target"]`` present the target is that array (e.g. a GAE return) and every row
+    counts. Otherwise a row counts where s′ is the successor of s or s′ is terminal: across an
+    auto-reset or a truncation s′ is not the next state and bootstrapping from it would be wrong.
+
+    Returns (masked mean of (V(s) − target)², metrics).
+    """
+    _check_discount(discount)
+    prediction = _values(value_fn, params, batch["obs"])
+    if "target" in batch:
+        target = jnp.asarray(batch["target"])
+        mask = jnp.ones_like(prediction)
+    else:
+        terminal = _row_mask(batch, "terminal")
+        next_v = jax.lax.stop_gradient(_values(value_fn, params, _successor_states(batch)))
+        target = batch["reward"] + discount * (1.0 - terminal) * next_v
+        mask = jnp.maximum(_row_mask(batch, "successor"), terminal)
+    return _regression(prediction, target, mask)
+
+
+def naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True) -> tuple[jax.Array, dict]:
+    """naive-dTD: prediction −log(γ_d)·V(s), target r + ∇V̄(s)·Δs + ½ΔsᵀH̄(s)Δs.
+
+    Table 1, second row (γV(s_t) against ρ + Δs/Δt·∇V + ½ΔsΔsᵀ/Δt:∇²V), times Δt by §6.1:
+    γΔt = −log γ_d, ρΔt = r. The derivative terms are held fixed (stop-gradient); rows whose s′
+    is not the successor of s are masked out.
+    """
+    _check_discount(discount)
+    s = batch["obs"]
+    v, pred_dtd = _dtd_terms(value_fn, params, s, _successor_states(batch) - s, second_order)
+    prediction = -jnp.log(discount) * v
+    target = batch["reward"] + jax.lax.stop_gradient(pred_dtd)
+    return _regression(prediction, target, _row_mask(batch, "successor"))
+
+
+def dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
+        target_state: str = "next") -> tuple[jax.Array, dict]:
+    """dTD: prediction ∇V(s)·Δs + ½ΔsᵀH(s)Δs, target −r − log(γ_d)·V̄(s′).
+
+    Table 1, third row, in the discrete scaling of §6.1 ("dTD Target: −r − log(γ_d)V(s_{t+Δt}),
+    dTD Prediction: Σ Δs^i ∂_iV + ½ Σ Δs^iΔs^j ∂_ij V"). The Hessian term is one
+    Hessian-vector product with Δs a constant (:func:`dtd_prediction`).
+
+    Args:
+      second_order: include ½ΔsᵀHΔs (``False``: the ODE variant, paper §4.1).
+      target_state: ``"next"`` bootstraps from V̄(s′) as the paper writes; ``"current"`` from
+        V̄(s), which is what the public code does (an ablation, DESIGN.md §6).
+
+    Rows whose s′ is not the successor of s are masked out.
+    """
+    _check_discount(discount)
+    if target_state not in _TARGET_STATES:
+        raise ValueError(f"target_state must be one of {list(_TARGET_STATES)}, got {target_state!r}")
+    s, s_next = batch["obs"], _successor_states(batch)
+    _, prediction = _dtd_terms(value_fn, params, s, s_next - s, second_order)
+    bootstrap = s_next if target_state == "next" else s
+    target = -batch["reward"] - jnp.log(discount) * jax.lax.stop_gradient(_values(value_fn, params, bootstrap))
+    return _regression(prediction, target, _row_mask(batch, "successor"))
+
+
+# ----------------------------------------------------------------------------- combinators
+
+def _check_beta(beta) -> float:
+    try:
+        b = float(beta)
+    except (TypeError, ValueError):
+        raise TypeError(f"beta must be a real number in [0, 1], got {beta!r}") from None
+    if not (np.isfinite(b) and 0.0 <= b <= 1.0):
+        raise ValueError(f"beta must be in [0, 1] (the dTD weight of a β-mixture), got {beta!r}")
+    return b
+
+
+def _accepted(loss: Loss, opts: dict) -> dict:
+    """The subset of ``opts`` that ``loss`` takes as keyword arguments."""
+    params = inspect.signature(loss).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return dict(opts)
+    return {k: v for k, v in opts.items() if k in params}
+
+
+def _name(loss: Loss, default: str) -> str:
+    return getattr(loss, "__name__", default) or default
+
+
+def mix(loss_a: Loss, loss_b: Loss, beta: float) -> Loss:
+    """β-mixture (1 − β)·loss_a + β·loss_b (paper §5.2, "β-dTD", with a = TD, b = dTD).
+
+    Options (e.g. ``second_order``) are passed to whichever of the two losses accepts them; an
+    option neither accepts is a ``TypeError``. Metrics of each part are prefixed with its name.
+    """
+    b = _check_beta(beta)
+    name_a, name_b = _name(loss_a, "a"), _name(loss_b, "b")
+    if name_a == name_b:
+        name_a, name_b = name_a + "_a", name_b + "_b"
+
+    def mixed(value_fn: ValueFn, params, batch: Batch, *, discount, **opts) -> tuple[jax.Array, dict]:
+        opts_a, opts_b = _accepted(loss_a, opts), _accepted(loss_b, opts)
+        unknown = set(opts) - set(opts_a) - set(opts_b)
+        if unknown:
+            raise TypeError(f"option(s) {sorted(unknown)} accepted by neither {name_a} nor {name_b}")
+        la, ma = loss_a(value_fn, params, batch, discount=discount, **opts_a)
+        lb, mb = loss_b(value_fn, params, batch, discount=discount, **opts_b)
+        loss = (1.0 - b) * la + b * lb
+        metrics = {"loss": loss, "beta": jnp.asarray(b)}
+        metrics.update({f"{name_a}/{k}": v for k, v in ma.items()})
+        metrics.update({f"{name_b}/{k}": v for k, v in mb.items()})
+        return loss, metrics
+
+    mixed.__name__ = f"mix_{name_a}_{name_b}"
+    mixed.__doc__ = f"(1 − {b})·{name_a} + {b}·{name_b}; see rl.losses.mix."
+    return mixed
+
+
+def scaled(loss: Loss, factor: float) -> Loss:
+    """``factor``·loss (metrics unchanged except ``loss``), e.g. 1/Δt² to undo the §6.1 scaling."""
+    f = float(factor)
+    if not (np.isfinite(f) and f > 0.0):
+        raise ValueError(f"factor must be finite and > 0, got {factor!r}")
+
+    def wrapped(value_fn: ValueFn, params, batch: Batch, *, discount, **opts) -> tuple[jax.Array, dict]:
+        value, metrics = loss(value_fn, params, batch, discount=discount, **opts)
+        metrics = dict(metrics, loss=f * value)
+        return f * value, metrics
+
+    wrapped.__name__ = _name(loss, "loss")
+    wrapped.__signature__ = inspect.signature(loss)
+    return wrapped
+
+
+LOSS_NAMES = ("td", "naive-dtd", "dtd", "beta-dtd", "beta-naive-dtd")
+
+
+def get(name: str, beta: float | None = None) -> Loss:
+    """A loss by name: ``td``, ``naive-dtd``, ``dtd``, ``beta-dtd`` = mix(td, dtd, β),
+    ``beta-naive-dtd`` = mix(td, naive_dtd, β).
+
+    ``beta`` is required for the ``beta-*`` names and must be left ``None`` for the others.
+    """
+    plain = {"td": td, "naive-dtd": naive_dtd, "dtd": dtd}
+    mixed = {"beta-dtd": dtd, "beta-naive-dtd": naive_dtd}
+    if name in plain:
+        if beta is not None:
+            raise ValueError(f"beta applies only to the losses {sorted(mixed)}; got beta={beta!r} for loss {name!r}")
+        return plain[name]
+    if name in mixed:
+        if beta is None:
+            raise ValueError(f"loss {name!r} needs beta in [0, 1] (the dTD weight)")
+        return mix(td, mixed[name], beta)
+    raise ValueError(f"unknown loss {name!r}; valid names: {', '.join(LOSS_NAMES)}")
+
+
+__all__ = ["LOSS_NAMES", "dtd", "dtd_prediction", "get", "mix", "naive_dtd", "scaled", "td"]
