@@ -1,0 +1,261 @@
+"""The registry of built-in problems: each a name, a one-line description and a factory.
+
+Every problem is smooth, uniformly elliptic on its box and cheap to solve there; discount rates
+are moderate (γ = 1 unless stated). Overrides: ``discount_rate`` for every problem, and ``n_std``
+(the half-width of the box in stationary standard deviations, default 4, so ≈ 8 std wide) for the
+linear-quadratic ones, whose ``spec(name).lq`` is the whole-space closed form (compare with a box
+solution only in the inner half of the box, DESIGN.md §3).
+
+Problems and where they sit with respect to the paper's coercivity condition γ > b²/α
+(see ``theory.coercivity``; tests/hjb_toolkit/test_problems.py prints the numbers):
+
+* ``ou1d``: 1-D OU, open-loop unstable (A = 0.4) stabilised by a linear-Gaussian policy
+  (K = 0.5, A_cl = −0.1), built through ControlledSDE + LinearGaussianPolicy + averaged.
+  On a ±4 std box b²/α = 8|A_cl| = 0.8 < γ = 1: the condition holds.
+* ``lq2d``: lightly damped oscillator with a PD policy; the condition fails.
+* ``lq3d``: a 3-D system with an unstable mode, two actuators; the condition fails.
+* ``doublewell1d``: drift s − s³ + a under a Gaussian policy pulling to the right well,
+  built via ControlledSDE (closed-form averaging); the condition fails.
+* ``doublewell2d``: gradient flow of (x²−1)²/4 + y²/2, given in averaged form; fails.
+* ``pendulum``: damped pendulum with saturated torque 2·tanh(a/2) (quadrature averaging) and
+  noise on angle and velocity, on θ ∈ [−π, π] with reflecting (not periodic) walls; fails.
+* ``statediff1d``: weak drift and D(s) = 0.5 + 0.25 sin 2s (div D ≠ 0); the condition holds.
+* ``statediff2d``: rotating contraction with a full, state-dependent D = ¼σ(s)σ(s)ᵀ; fails.
+"""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from hjb_toolkit.domain import Box
+from hjb_toolkit.lq import LinearQuadraticProblem
+from hjb_toolkit.problem import FixedPolicyProblem
+from hjb_toolkit.sde import ControlledSDE, GaussianPolicy, LinearGaussianPolicy
+
+
+@dataclass(frozen=True)
+class ProblemSpec:
+    """A registered problem.
+
+    Fields:
+      name, description (one line), dim.
+      make: ``**overrides -> FixedPolicyProblem``.
+      lq: the closed-form :class:`LinearQuadraticProblem` at the default parameters, or None.
+      make_lq: ``**overrides -> LinearQuadraticProblem`` (same overrides as ``make``), or None.
+      sde, policy: the controlled SDE and policy the problem was averaged from, where it was
+        built that way (for simulating with sampled actions), else None.
+      defaults: the default values of the overridable parameters.
+    """
+
+    name: str
+    description: str
+    dim: int
+    make: Callable[..., FixedPolicyProblem]
+    lq: LinearQuadraticProblem | None = None
+    make_lq: Callable[..., LinearQuadraticProblem] | None = None
+    sde: ControlledSDE | None = None
+    policy: object | None = None
+    defaults: dict = field(default_factory=dict)
+
+
+# --- linear-quadratic problems ---------------------------------------------------------------
+
+_OU1D = dict(A=[[0.4]], B=[[1.0]], K=[[0.5]], sigma=[[0.5]], action_cov=[[0.25]], Q=[[1.0]], R=[[1.0]])
+_LQ2D = dict(A=[[0.0, 1.0], [-1.0, -0.2]], B=[[0.0], [1.0]], K=[[0.5, 1.0]], sigma=[[0.3, 0.0], [0.0, 0.5]],
+             action_cov=[[0.1]], Q=np.eye(2), R=[[0.5]])
+_LQ3D = dict(A=[[0.2, 1.0, 0.0], [0.0, -0.3, 0.5], [0.1, 0.0, -0.4]], B=[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]],
+             K=[[0.5, 1.0, 0.0], [0.0, 0.3, 1.0]], sigma=0.4 * np.eye(3), action_cov=0.05 * np.eye(2),
+             Q=np.diag([1.0, 0.5, 0.5]), R=0.5 * np.eye(2))
+
+
+def _lq(params: dict, discount_rate: float) -> LinearQuadraticProblem:
+    return LinearQuadraticProblem(discount_rate=discount_rate, **params)
+
+
+def _ou1d_sde() -> tuple[ControlledSDE, LinearGaussianPolicy]:
+    a, b, sig = _OU1D["A"][0][0], _OU1D["B"][0][0], _OU1D["sigma"][0][0]
+    q, r = _OU1D["Q"][0][0], _OU1D["R"][0][0]
+    sde = ControlledSDE(drift=lambda s, u: a * s + b * u,
+                        diffusion=lambda s, u: jnp.full((1, 1), sig) + 0.0 * s[0],
+                        reward_rate=lambda s, u: -(q * s[0] ** 2 + r * u[0] ** 2))
+    return sde, LinearGaussianPolicy(_OU1D["K"], _OU1D["action_cov"])
+
+
+def _make_ou1d(discount_rate: float = 1.0, n_std: float = 4.0) -> FixedPolicyProblem:
+    sde, policy = _ou1d_sde()
+    box = _lq(_OU1D, discount_rate).box(n_std)
+    return sde.averaged(policy, discount_rate, box, method="closed_form", name="ou1d", description=_DESC["ou1d"])
+
+
+def _lq_maker(name: str, params: dict):
+    def make(discount_rate: float = 1.0, n_std: float = 4.0) -> FixedPolicyProblem:
+        lq = _lq(params, discount_rate)
+        return lq.to_fixed_policy(lq.box(n_std), name=name, description=_DESC[name])
+
+    return make
+
+
+# --- nonlinear problems ----------------------------------------------------------------------
+
+def _doublewell1d_sde() -> tuple[ControlledSDE, GaussianPolicy]:
+    sde = ControlledSDE(drift=lambda s, a: s - s ** 3 + a,
+                        diffusion=lambda s, a: jnp.full((1, 1), 0.7) + 0.0 * s[0],
+                        reward_rate=lambda s, a: -((s[0] - 1.0) ** 2 + 0.1 * a[0] ** 2))
+    policy = GaussianPolicy(mean_fn=lambda s: 0.3 * (1.0 - s), std_fn=lambda s: jnp.full((1,), 0.5) + 0.0 * s)
+    return sde, policy
+
+
+def _make_doublewell1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
+    sde, policy = _doublewell1d_sde()
+    return sde.averaged(policy, discount_rate, Box([-2.0], [2.0]), method="closed_form", name="doublewell1d",
+                        description=_DESC["doublewell1d"])
+
+
+def _make_doublewell2d(discount_rate: float = 1.0) -> FixedPolicyProblem:
+    d = 0.36 * np.eye(2)
+    return FixedPolicyProblem(
+        Box([-2.0, -1.5], [2.0, 1.5]),
+        drift=lambda s: jnp.stack([s[0] - s[0] ** 3, -s[1]]),
+        diffusion=lambda s: jnp.asarray(d) + 0.0 * s[0],
+        reward_rate=lambda s: -((s[0] - 1.0) ** 2 + s[1] ** 2),
+        discount_rate=discount_rate, name="doublewell2d", description=_DESC["doublewell2d"])
+
+
+def _pendulum_sde() -> tuple[ControlledSDE, GaussianPolicy]:
+    sig = np.diag([0.2, 0.5])
+    sde = ControlledSDE(
+        drift=lambda s, a: jnp.stack([s[1], -jnp.sin(s[0]) - 0.2 * s[1] + 2.0 * jnp.tanh(0.5 * a[0])]),
+        diffusion=lambda s, a: jnp.asarray(sig) + 0.0 * s[0],
+        reward_rate=lambda s, a: -((1.0 - jnp.cos(s[0])) + 0.1 * s[1] ** 2 + 0.05 * a[0] ** 2))
+    policy = GaussianPolicy(mean_fn=lambda s: jnp.stack([-0.5 * s[1]]),
+                            std_fn=lambda s: jnp.full((1,), 0.5) + 0.0 * s[0])
+    return sde, policy
+
+
+def _make_pendulum(discount_rate: float = 1.0) -> FixedPolicyProblem:
+    sde, policy = _pendulum_sde()
+    return sde.averaged(policy, discount_rate, Box([-np.pi, -3.0], [np.pi, 3.0]), method="auto", name="pendulum",
+                        description=_DESC["pendulum"])
+
+
+def _make_statediff1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
+    return FixedPolicyProblem(
+        Box([-1.0], [1.0]),
+        drift=lambda s: -0.1 * s,
+        diffusion=lambda s: jnp.reshape(0.5 + 0.25 * jnp.sin(2.0 * s[0]), (1, 1)),
+        reward_rate=lambda s: -s[0] ** 2 + 0.5 * jnp.cos(np.pi * s[0]),
+        discount_rate=discount_rate, name="statediff1d", description=_DESC["statediff1d"])
+
+
+def _statediff2d_sigma(s):
+    x, y = s[0], s[1]
+    return jnp.array([[1.0 + 0.3 * jnp.sin(x), 0.2],
+                      [0.2 * jnp.cos(y), 0.8 + 0.2 * x ** 2 / (1.0 + x ** 2)]])
+
+
+def _make_statediff2d(discount_rate: float = 1.0) -> FixedPolicyProblem:
+    def diffusion(s):
+        sg = _statediff2d_sigma(s)
+        return 0.25 * sg @ sg.T
+
+    return FixedPolicyProblem(
+        Box([-2.0, -2.0], [2.0, 2.0]),
+        drift=lambda s: 0.5 * jnp.stack([-s[0] + 0.5 * s[1], -0.5 * s[0] - s[1]]),
+        diffusion=diffusion,
+        reward_rate=lambda s: -(s[0] ** 2 + 0.5 * s[1] ** 2) + 0.3 * jnp.sin(s[0]) * jnp.cos(s[1]),
+        discount_rate=discount_rate, name="statediff2d", description=_DESC["statediff2d"])
+
+
+# --- the registry ----------------------------------------------------------------------------
+
+_DESC = {
+    "ou1d": "1-D Ornstein-Uhlenbeck: unstable ds = (0.4s + a)dt + 0.5dB under a = -0.5s + N(0, 0.25), "
+            "reward -(s^2 + a^2), +-4 std box",
+    "lq2d": "2-D linear-quadratic: damped oscillator, PD policy with action noise, cost s's + 0.5a^2, +-4 std box",
+    "lq3d": "3-D linear-quadratic: unstable open loop, two noisy actuators, +-4 std box",
+    "doublewell1d": "1-D double well ds = (s - s^3 + a)dt + 0.7dB, Gaussian policy to the right well, on [-2, 2]",
+    "doublewell2d": "2-D double well (x^2-1)^2/4 + y^2/2 gradient flow, D = 0.36 I, on [-2,2]x[-1.5,1.5]",
+    "pendulum": "noisy damped pendulum (theta, omega), saturated torque 2tanh(a/2), damping policy, reflecting box",
+    "statediff1d": "1-D state-dependent diffusion D = 0.5 + 0.25 sin 2s (div D != 0), weak drift, on [-1, 1]",
+    "statediff2d": "2-D rotating contraction with full state-dependent D = sigma(s)sigma(s)'/4 (div D != 0), "
+                   "on [-2, 2]^2",
+}
+
+_MAKERS: dict[str, Callable[..., FixedPolicyProblem]] = {
+    "ou1d": _make_ou1d,
+    "lq2d": _lq_maker("lq2d", _LQ2D),
+    "lq3d": _lq_maker("lq3d", _LQ3D),
+    "doublewell1d": _make_doublewell1d,
+    "doublewell2d": _make_doublewell2d,
+    "pendulum": _make_pendulum,
+    "statediff1d": _make_statediff1d,
+    "statediff2d": _make_statediff2d,
+}
+_LQ_PARAMS = {"ou1d": _OU1D, "lq2d": _LQ2D, "lq3d": _LQ3D}
+_SDES = {"ou1d": _ou1d_sde, "doublewell1d": _doublewell1d_sde, "pendulum": _pendulum_sde}
+_DIMS = {"ou1d": 1, "lq2d": 2, "lq3d": 3, "doublewell1d": 1, "doublewell2d": 2, "pendulum": 2,
+         "statediff1d": 1, "statediff2d": 2}
+
+
+def names() -> list[str]:
+    """The registered problem names."""
+    return list(_MAKERS)
+
+
+def describe() -> list[tuple[str, str]]:
+    """(name, one-line description) for every registered problem."""
+    return [(n, _DESC[n]) for n in _MAKERS]
+
+
+def _check_name(name: str) -> None:
+    if name not in _MAKERS:
+        raise ValueError(f"unknown problem {name!r}; valid names: {', '.join(_MAKERS)}")
+
+
+def _checked(name: str, fn: Callable) -> Callable:
+    """fn(**overrides) with unknown overrides reported as ValueError naming the valid ones."""
+    valid = list(inspect.signature(_MAKERS[name]).parameters)
+
+    def call(**overrides):
+        bad = [k for k in overrides if k not in valid]
+        if bad:
+            raise ValueError(f"problem {name!r} does not take override(s) {bad}; valid overrides: {valid}")
+        return fn(**overrides)
+
+    return call
+
+
+@lru_cache(maxsize=None)
+def spec(name: str) -> ProblemSpec:
+    """The :class:`ProblemSpec` of a registered problem (ValueError listing the names if unknown)."""
+    _check_name(name)
+    maker = _MAKERS[name]
+    defaults = {k: p.default for k, p in inspect.signature(maker).parameters.items()}
+    lq = make_lq = None
+    if name in _LQ_PARAMS:
+        params = _LQ_PARAMS[name]
+
+        def lq_from(discount_rate: float = 1.0, n_std: float = 4.0) -> LinearQuadraticProblem:
+            return _lq(params, discount_rate)
+
+        make_lq = _checked(name, lq_from)
+        lq = make_lq()
+    sde = policy = None
+    if name in _SDES:
+        sde, policy = _SDES[name]()
+    return ProblemSpec(name=name, description=_DESC[name], dim=_DIMS[name], make=_checked(name, maker), lq=lq,
+                       make_lq=make_lq, sde=sde, policy=policy, defaults=defaults)
+
+
+def get(name: str, **overrides) -> FixedPolicyProblem:
+    """Construct the registered problem ``name`` (overrides e.g. ``discount_rate=0.5``)."""
+    return spec(name).make(**overrides)
+
+
+__all__ = ["ProblemSpec", "describe", "get", "names", "spec"]
