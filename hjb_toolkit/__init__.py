@@ -3,10 +3,12 @@
 from hjb_toolkit.domain import Box, RealSpace
 from hjb_toolkit.problem import Coefficients, FixedPolicyProblem, check_discount_rate
 from hjb_toolkit.lq import LinearQuadraticProblem
+from hjb_toolkit.operators import generator, hjb_operator, residual
 from hjb_toolkit.sde import ActionStructure, ControlledSDE, GaussianPolicy, LinearGaussianPolicy
 from hjb_toolkit import problems, theory
 from hjb_toolkit.theory import Coercivity, coercivity, require_coercive
 
 __all__ = ["Box", "RealSpace", "Coefficients", "FixedPolicyProblem", "check_discount_rate",
-           "LinearQuadraticProblem", "ActionStructure", "ControlledSDE", "GaussianPolicy", "LinearGaussianPolicy",
+           "LinearQuadraticProblem", "generator", "hjb_operator", "residual",
+           "ActionStructure", "ControlledSDE", "GaussianPolicy", "LinearGaussianPolicy",
            "problems", "theory", "Coercivity", "coercivity", "require_coercive"]

@@ -51,6 +51,8 @@ class ProblemSpec:
       sde, policy: the controlled SDE and policy the problem was averaged from, where it was
         built that way (for simulating with sampled actions), else None.
       defaults: the default values of the overridable parameters.
+      domain: the box of the problem at the default parameters.
+      discount_rate: γ at the default parameters.
     """
 
     name: str
@@ -62,6 +64,8 @@ class ProblemSpec:
     sde: ControlledSDE | None = None
     policy: object | None = None
     defaults: dict = field(default_factory=dict)
+    domain: Box | None = None
+    discount_rate: float = 1.0
 
 
 # --- linear-quadratic problems ---------------------------------------------------------------
@@ -103,6 +107,14 @@ def _lq_maker(name: str, params: dict):
 
 # --- nonlinear problems ----------------------------------------------------------------------
 
+_BOXES = {
+    "doublewell1d": Box([-2.0], [2.0]),
+    "doublewell2d": Box([-2.0, -1.5], [2.0, 1.5]),
+    "pendulum": Box([-np.pi, -3.0], [np.pi, 3.0]),
+    "statediff1d": Box([-1.0], [1.0]),
+    "statediff2d": Box([-2.0, -2.0], [2.0, 2.0]),
+}
+
 def _doublewell1d_sde() -> tuple[ControlledSDE, GaussianPolicy]:
     sde = ControlledSDE(drift=lambda s, a: s - s ** 3 + a,
                         diffusion=lambda s, a: jnp.full((1, 1), 0.7) + 0.0 * s[0],
@@ -113,14 +125,14 @@ def _doublewell1d_sde() -> tuple[ControlledSDE, GaussianPolicy]:
 
 def _make_doublewell1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
     sde, policy = _doublewell1d_sde()
-    return sde.averaged(policy, discount_rate, Box([-2.0], [2.0]), method="closed_form", name="doublewell1d",
+    return sde.averaged(policy, discount_rate, _BOXES["doublewell1d"], method="closed_form", name="doublewell1d",
                         description=_DESC["doublewell1d"])
 
 
 def _make_doublewell2d(discount_rate: float = 1.0) -> FixedPolicyProblem:
     d = 0.36 * np.eye(2)
     return FixedPolicyProblem(
-        Box([-2.0, -1.5], [2.0, 1.5]),
+        _BOXES["doublewell2d"],
         drift=lambda s: jnp.stack([s[0] - s[0] ** 3, -s[1]]),
         diffusion=lambda s: jnp.asarray(d) + 0.0 * s[0],
         reward_rate=lambda s: -((s[0] - 1.0) ** 2 + s[1] ** 2),
@@ -140,13 +152,13 @@ def _pendulum_sde() -> tuple[ControlledSDE, GaussianPolicy]:
 
 def _make_pendulum(discount_rate: float = 1.0) -> FixedPolicyProblem:
     sde, policy = _pendulum_sde()
-    return sde.averaged(policy, discount_rate, Box([-np.pi, -3.0], [np.pi, 3.0]), method="auto", name="pendulum",
+    return sde.averaged(policy, discount_rate, _BOXES["pendulum"], method="auto", name="pendulum",
                         description=_DESC["pendulum"])
 
 
 def _make_statediff1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
     return FixedPolicyProblem(
-        Box([-1.0], [1.0]),
+        _BOXES["statediff1d"],
         drift=lambda s: -0.1 * s,
         diffusion=lambda s: jnp.reshape(0.5 + 0.25 * jnp.sin(2.0 * s[0]), (1, 1)),
         reward_rate=lambda s: -s[0] ** 2 + 0.5 * jnp.cos(np.pi * s[0]),
@@ -165,7 +177,7 @@ def _make_statediff2d(discount_rate: float = 1.0) -> FixedPolicyProblem:
         return 0.25 * sg @ sg.T
 
     return FixedPolicyProblem(
-        Box([-2.0, -2.0], [2.0, 2.0]),
+        _BOXES["statediff2d"],
         drift=lambda s: 0.5 * jnp.stack([-s[0] + 0.5 * s[1], -0.5 * s[0] - s[1]]),
         diffusion=diffusion,
         reward_rate=lambda s: -(s[0] ** 2 + 0.5 * s[1] ** 2) + 0.3 * jnp.sin(s[0]) * jnp.cos(s[1]),
@@ -199,8 +211,6 @@ _MAKERS: dict[str, Callable[..., FixedPolicyProblem]] = {
 }
 _LQ_PARAMS = {"ou1d": _OU1D, "lq2d": _LQ2D, "lq3d": _LQ3D}
 _SDES = {"ou1d": _ou1d_sde, "doublewell1d": _doublewell1d_sde, "pendulum": _pendulum_sde}
-_DIMS = {"ou1d": 1, "lq2d": 2, "lq3d": 3, "doublewell1d": 1, "doublewell2d": 2, "pendulum": 2,
-         "statediff1d": 1, "statediff2d": 2}
 
 
 def names() -> list[str]:
@@ -249,8 +259,10 @@ def spec(name: str) -> ProblemSpec:
     sde = policy = None
     if name in _SDES:
         sde, policy = _SDES[name]()
-    return ProblemSpec(name=name, description=_DESC[name], dim=_DIMS[name], make=_checked(name, maker), lq=lq,
-                       make_lq=make_lq, sde=sde, policy=policy, defaults=defaults)
+    domain = lq.box(defaults["n_std"]) if lq is not None else _BOXES[name]
+    return ProblemSpec(name=name, description=_DESC[name], dim=domain.dim, make=_checked(name, maker), lq=lq,
+                       make_lq=make_lq, sde=sde, policy=policy, defaults=defaults, domain=domain,
+                       discount_rate=float(defaults["discount_rate"]))
 
 
 def get(name: str, **overrides) -> FixedPolicyProblem:
