@@ -1,0 +1,128 @@
+"""hjb_toolkit.simulate: Euler–Maruyama with mirror reflection, weak order 1, validation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hjb_toolkit import Box, FixedPolicyProblem, RealSpace, problems
+from hjb_toolkit.simulate import Transitions, make_simulator, monte_carlo_value, reflect, simulate
+
+GAMMA, D = 1.0, 0.5
+S0 = 0.05  # near the wall, so that the reflection matters
+DTS = np.array([0.2, 0.1, 0.05])
+N_PATHS = 40_000
+HORIZON = 14.0  # e^{-14} ≈ 8e-7: truncation far below the errors measured
+
+
+def _reflected_bm(drift=0.0):
+    return FixedPolicyProblem(Box([0.0], [1.0]), drift=lambda s: drift * (0.3 - s),
+                              diffusion=lambda s: jnp.full((1, 1), D) + 0.0 * s[0],
+                              reward_rate=lambda s: jnp.cos(jnp.pi * s[0]), discount_rate=GAMMA)
+
+
+def _weak_slope(problem, exact):
+    errors, ses = [], []
+    for dt in DTS:
+        mean, se = monte_carlo_value(problem, [S0], dt, N_PATHS, HORIZON, seed=3)
+        errors.append(abs(mean - exact))
+        ses.append(se)
+    errors, ses = np.array(errors), np.array(ses)
+    # The Monte-Carlo error must be well below the bias being measured, or the slope means nothing.
+    assert np.all(ses < 0.15 * errors), (errors, ses)
+    return np.polyfit(np.log(DTS), np.log(errors), 1)[0], errors
+
+
+def test_weak_order_one_against_closed_form():
+    # Reflected Brownian motion on [0, 1] with ρ = cos πs: V = cos(πs)/(γ + Dπ²/2) solves
+    # (γ − ½D∂²)V = ρ with V′(0) = V′(1) = 0 exactly.
+    exact = np.cos(np.pi * S0) / (GAMMA + D * np.pi**2 / 2)
+    slope, errors = _weak_slope(_reflected_bm(), exact)
+    # Weak order 1: the fitted slope of log|error| against log Δt; a band of ±0.2 allows the
+    # O(Δt²) terms at Δt = 0.2 (clipping instead of reflecting would give ≈ 0.5).
+    assert 0.8 < slope < 1.2, (slope, errors)
+
+
+def test_weak_order_one_against_fem():
+    pde = pytest.importorskip("pde_solvers")
+    if not hasattr(pde, "solve_fem"):
+        pytest.skip("pde_solvers.solve_fem not available yet")
+    problem = _reflected_bm(drift=1.5)
+    exact = float(pde.solve_fem(problem, 400, order=2)(np.array([[S0]]))[0])
+    slope, errors = _weak_slope(problem, exact)
+    assert 0.8 < slope < 1.2, (slope, errors)
+
+
+def test_reflect_folds_into_the_box():
+    x = jnp.array([-0.3, 1.2, 2.5, -2.2, 0.5, 0.0, 1.0])
+    np.testing.assert_allclose(np.asarray(reflect(x, 0.0, 1.0)), [0.3, 0.8, 0.5, 0.2, 0.5, 0.0, 1.0], atol=1e-6)
+
+
+def test_transitions_shapes_chain_and_reward():
+    p = problems.get("ou1d")
+    tr = simulate(p, 0.01, 8, 5, seed=0)
+    assert isinstance(tr, Transitions)
+    assert tr.obs.shape == (8, 5, 1) and tr.action.shape == (8, 5, 0) and tr.reward.shape == (8, 5)
+    assert tr.obs.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(tr.next_obs[:, :-1]), np.asarray(tr.obs[:, 1:]))
+    rho = np.asarray(p.coefficients(np.asarray(tr.obs).reshape(-1, 1)).reward_rate)
+    np.testing.assert_allclose(np.asarray(tr.reward).ravel(), 0.01 * rho, rtol=1e-5)
+    assert np.all(p.domain.contains(np.asarray(tr.next_obs).reshape(-1, 1)))
+    batch = tr.as_batch()
+    assert batch["obs"].shape == (40, 1) and float(batch["successor"].min()) == 1.0
+
+
+def test_controlled_sde_moments_match_the_averaged_problem():
+    # One step from a fixed state: E[Δs] ≈ μ̄Δt and Var[Δs] ≈ DΔt (+O(Δt²)), where the action
+    # noise enters only through the drift's O(Δt) term: Var = DΔt + B²Σ_aΔt².
+    spec = problems.spec("ou1d")
+    p = spec.make()
+    dt, s = 0.05, np.array([1.0])
+    with jax.enable_x64(True):
+        tr = simulate(spec.sde, dt, 200_000, 1, seed=1, policy=spec.policy, domain=RealSpace(1),
+                      initial_states=s, dtype=jnp.float64)
+    ds = np.asarray(tr.next_obs - tr.obs).ravel()
+    c = p.coefficients(s[None])
+    mu, d = c.drift[0, 0], c.diffusion[0, 0, 0]
+    var = d * dt + 0.25 * dt**2  # B = 1, Σ_a = 0.25
+    se = np.sqrt(var / ds.size)
+    assert abs(ds.mean() - mu * dt) < 4 * se  # 4 standard errors: a false alarm ~ 6e-5
+    assert abs(ds.var() - var) < 4 * var * np.sqrt(2 / ds.size)
+    assert tr.action.shape == (200_000, 1, 1)
+
+
+def test_make_simulator_vmaps_over_seeds():
+    p = problems.get("ou1d")
+    run = make_simulator(p, 0.01, 4)
+    s0 = jnp.zeros((3, 1), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    out = jax.jit(jax.vmap(run, in_axes=(0, None)))(keys, s0)
+    assert out.obs.shape == (2, 3, 4, 1)
+    assert not np.allclose(np.asarray(out.obs[0]), np.asarray(out.obs[1]))
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(dt=0.0), "dt"), (dict(dt=float("nan")), "dt"), (dict(dt=-1e-3), "dt"), (dict(dt=float("inf")), "dt"),
+    (dict(n_paths=0), "n_paths"), (dict(n_steps=0), "n_steps"),
+    (dict(initial_states=np.zeros((4, 2))), "initial_states"),
+    (dict(initial_states=np.full((4, 1), 100.0)), "inside the box"),
+])
+def test_bad_inputs(kwargs, match):
+    args = dict(dt=0.01, n_paths=4, n_steps=3)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        simulate(problems.get("ou1d"), **args)
+
+
+def test_bad_domain_and_model():
+    spec = problems.spec("ou1d")
+    with pytest.raises(ValueError, match="dimension"):
+        simulate(problems.get("ou1d"), 0.01, 4, 3, domain=Box([0, 0], [1, 1]))
+    with pytest.raises(ValueError, match="domain is required"):
+        simulate(spec.sde, 0.01, 4, 3, policy=spec.policy)
+    with pytest.raises(ValueError, match="policy"):
+        simulate(spec.sde, 0.01, 4, 3, domain=spec.domain)
+    with pytest.raises(ValueError, match="initial_states is required"):
+        simulate(spec.sde, 0.01, 4, 3, policy=spec.policy, domain=RealSpace(1))
+    with pytest.raises(TypeError, match="model"):
+        make_simulator(object(), 0.01, 3, domain=RealSpace(1))
