@@ -39,7 +39,7 @@ def test_weak_order_one_against_closed_form():
     exact = np.cos(np.pi * S0) / (GAMMA + D * np.pi**2 / 2)
     slope, errors = _weak_slope(_reflected_bm(), exact)
     # Weak order 1: the fitted slope of log|error| against log Δt; a band of ±0.2 allows the
-    # O(Δt²) terms at Δt = 0.2 (clipping instead of reflecting would give ≈ 0.5).
+    # O(Δt²) terms at Δt = 0.2 (clipping instead of reflecting gives ≈ 0.6 here, measured).
     assert 0.8 < slope < 1.2, (slope, errors)
 
 

@@ -1,0 +1,291 @@
+"""Euler–Maruyama simulation of a problem's SDE, returning transitions (s, a, r = ρΔt, s′).
+
+Two kinds of model (DESIGN.md §2, §4):
+
+* a :class:`~hjb_toolkit.problem.FixedPolicyProblem` — the policy-averaged dynamics
+  s′ = s + μ̄(s)Δt + D(s)^{1/2}√Δt ξ, ξ ~ N(0, I_n), with D^{1/2} the lower Cholesky factor, and
+  r = ρ̄(s)Δt; transitions carry an empty action (shape (…, 0));
+* a :class:`~hjb_toolkit.sde.ControlledSDE` under a policy — an action a ~ π(·|s) is sampled at each
+  step and held for Δt: s′ = s + μ(s, a)Δt + σ(s, a)√Δt ξ, ξ ~ N(0, I_m), r = ρ(s, a)Δt. Its
+  increments have E[Δs] = μ̄Δt + O(Δt²), E[ΔsΔsᵀ] = DΔt + O(Δt²), so its values converge to those
+  of the averaged problem as Δt → 0.
+
+Walls: on a :class:`~hjb_toolkit.domain.Box` each step is followed by mirror reflection at the
+walls, repeated until the point is inside (closed form: fold the coordinate with period twice
+the width), which is weak order 1 for normal reflection; clipping (projection) would only be
+order ½ (DESIGN.md §4). Normal reflection realises the Neumann condition ∂V/∂n = 0, which equals
+the problem's n·(D∇V) = 0 when D is diagonal on the walls; for a D with off-diagonal entries at a
+wall the exact condition needs oblique reflection along Dn, which this simulator does not do.
+On :class:`~hjb_toolkit.domain.RealSpace` there are no walls.
+
+The work is a ``jax.lax.scan`` over steps of a ``vmap`` over paths; :func:`make_simulator` returns
+the pure function ``(key, initial_states) -> Transitions`` (jit- and vmap-able, e.g. over seeds);
+:func:`simulate` validates its arguments, draws the initial states and runs it.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hjb_toolkit.domain import Box, Domain, RealSpace
+from hjb_toolkit.problem import FixedPolicyProblem
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Transitions:
+    """Simulated transitions, arrays with leading shape (n_paths, n_steps) (a pytree).
+
+    Fields:
+      obs: (P, T, n) states s_t.
+      action: (P, T, k) actions held over [t, t + Δt) (k = 0 for a fixed-policy problem).
+      reward: (P, T) per-step rewards r = ρ(s_t, a_t)Δt (or ρ̄(s_t)Δt).
+      next_obs: (P, T, n) states s_{t+Δt} (after reflection); next_obs[:, t] = obs[:, t + 1].
+      dt: Δt (static, not a leaf).
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    next_obs: jax.Array
+    dt: float = field(default=0.0, metadata=dict(static=True))
+
+    @property
+    def n_paths(self) -> int:
+        return int(self.obs.shape[-3])
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.obs.shape[-2])
+
+    def as_batch(self) -> dict[str, jax.Array]:
+        """The flat batch rl.losses expects: obs (N, n), next_obs, reward (N,), terminal = 0 and
+        successor = 1 (every s′ is the true successor: no resets within a path), N = P·T."""
+        n = self.obs.shape[-1]
+        reward = self.reward.reshape(-1)
+        return {"obs": self.obs.reshape(-1, n), "next_obs": self.next_obs.reshape(-1, n),
+                "action": self.action.reshape(reward.shape[0], -1), "reward": reward,
+                "terminal": jnp.zeros_like(reward), "successor": jnp.ones_like(reward)}
+
+
+def reflect(x: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
+    """Mirror reflection into [lower, upper], repeated until inside: fold with period 2·width.
+
+    x (..., n) → (..., n). A point inside is unchanged; lower − d ↦ lower + d; upper + d ↦ upper − d;
+    for a step longer than the width the mirror images repeat.
+    """
+    width = upper - lower
+    y = jnp.mod(x - lower, 2.0 * width)
+    return lower + jnp.where(y > width, 2.0 * width - y, y)
+
+
+def _check_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be >= 1, got {value}")
+    return int(value)
+
+
+def check_dt(dt) -> float:
+    """Δt must be a finite number > 0: returns it as a float or raises ``ValueError``."""
+    try:
+        d = float(dt)
+    except (TypeError, ValueError):
+        raise TypeError(f"dt must be a real number > 0, got {dt!r}") from None
+    if not (math.isfinite(d) and d > 0.0):
+        raise ValueError(f"dt must be finite and > 0 (the time step Δt), got {dt!r}")
+    return d
+
+
+def _step_fn(model, policy, dt: float) -> tuple[Callable, int]:
+    """(one-path step (key, s) -> (a, r, s′ before reflection), action dimension k)."""
+    sqrt_dt = math.sqrt(dt)
+    if isinstance(model, FixedPolicyProblem):
+        def step(key, s):
+            chol = jnp.linalg.cholesky(model.diffusion(s))
+            xi = jax.random.normal(key, s.shape, dtype=s.dtype)
+            s_next = s + model.drift(s) * dt + sqrt_dt * (chol @ xi)
+            return jnp.zeros((0,), s.dtype), model.reward_rate(s) * dt, s_next
+        return step, 0
+
+    from hjb_toolkit.sde import ControlledSDE  # local: sde imports problem, not the other way round
+
+    if not isinstance(model, ControlledSDE):
+        raise TypeError(f"model must be a FixedPolicyProblem or a ControlledSDE, got {type(model).__name__}")
+    if policy is None or not hasattr(policy, "sample"):
+        raise ValueError("a ControlledSDE needs a policy with .sample(key, s) (e.g. LinearGaussianPolicy)")
+
+    def step(key, s):
+        ka, kb = jax.random.split(key)
+        a = jnp.asarray(policy.sample(ka, s), dtype=s.dtype)
+        sig = model.diffusion(s, a)
+        xi = jax.random.normal(kb, (sig.shape[1],), dtype=s.dtype)
+        s_next = s + model.drift(s, a) * dt + sqrt_dt * (sig @ xi)
+        return a, model.reward_rate(s, a) * dt, s_next
+
+    return step, None
+
+
+def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domain | None = None
+                   ) -> Callable[[jax.Array, jax.Array], Transitions]:
+    """A pure function ``(key, initial_states (P, n)) -> Transitions`` (jit/vmap-able).
+
+    Args:
+      model: a FixedPolicyProblem (domain taken from it) or a ControlledSDE (with ``policy`` and
+        ``domain``).
+      dt: Δt > 0.
+      n_steps: steps per path, ≥ 1.
+      policy: for a ControlledSDE, a policy with ``.sample(key, s)``.
+      domain: for a ControlledSDE, the Box or RealSpace (default: the problem's domain).
+    """
+    dt = check_dt(dt)
+    n_steps = _check_int("n_steps", n_steps)
+    if domain is None:
+        if not isinstance(model, FixedPolicyProblem):
+            raise ValueError("domain is required for a ControlledSDE (a Box or RealSpace)")
+        domain = model.domain
+    if not isinstance(domain, (Box, RealSpace)):
+        raise TypeError(f"domain must be a Box or RealSpace, got {type(domain).__name__}")
+    step, _ = _step_fn(model, policy, dt)
+    bounded = isinstance(domain, Box)
+    lower = np.asarray(domain.lower) if bounded else None
+    upper = np.asarray(domain.upper) if bounded else None
+
+    def run(key: jax.Array, initial_states: jax.Array) -> Transitions:
+        s0 = jnp.asarray(initial_states)
+        dtype = s0.dtype
+        lo = jnp.asarray(lower, dtype) if bounded else None
+        hi = jnp.asarray(upper, dtype) if bounded else None
+
+        def body(s, k):
+            keys = jax.random.split(k, s.shape[0])
+            a, r, s_next = jax.vmap(step)(keys, s)
+            if bounded:
+                s_next = reflect(s_next, lo, hi)
+            return s_next, (s, a, r.astype(dtype), s_next)
+
+        _, (obs, act, rew, nxt) = jax.lax.scan(body, s0, jax.random.split(key, n_steps))
+        swap = lambda x: jnp.swapaxes(x, 0, 1)  # (T, P, ...) -> (P, T, ...)
+        return Transitions(obs=swap(obs), action=swap(act.astype(dtype)), reward=swap(rew), next_obs=swap(nxt), dt=dt)
+
+    return run
+
+
+def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, policy=None,
+             domain: Domain | None = None, initial_states=None, dtype=jnp.float32) -> Transitions:
+    """Simulate ``n_paths`` Euler–Maruyama paths of ``n_steps`` steps of size ``dt``.
+
+    Args:
+      model: a FixedPolicyProblem, or a ControlledSDE with ``policy`` and ``domain``.
+      dt: Δt > 0 and finite.
+      n_paths, n_steps: ≥ 1.
+      seed: integer seed of the noise (and of the default initial states).
+      policy: for a ControlledSDE: the policy (actions sampled each step, held for Δt).
+      domain: for a ControlledSDE: Box (reflecting walls) or RealSpace.
+      initial_states: (n_paths, n) or (n,) (broadcast); default uniform in the box (required on Rⁿ).
+      dtype: ``jnp.float32`` (RL) or ``jnp.float64`` (run under ``jax.enable_x64``).
+
+    Returns:
+      :class:`Transitions` with leading shape (n_paths, n_steps).
+    """
+    dt = check_dt(dt)
+    n_paths = _check_int("n_paths", n_paths)
+    n_steps = _check_int("n_steps", n_steps)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an integer, got {seed!r}")
+    if domain is None and isinstance(model, FixedPolicyProblem):
+        domain = model.domain
+    if domain is None:
+        raise ValueError("domain is required for a ControlledSDE (a Box or RealSpace)")
+    if isinstance(model, FixedPolicyProblem) and domain.dim != model.dim:
+        raise ValueError(f"domain has dimension {domain.dim} but the problem's state has dimension {model.dim}")
+    n = domain.dim
+    if initial_states is None:
+        if not isinstance(domain, Box):
+            raise ValueError("initial_states is required on RealSpace (there is no box to sample uniformly from)")
+        s0 = domain.sample(np.random.default_rng(seed), n_paths)
+    else:
+        s0 = np.asarray(initial_states, dtype=np.float64)
+        if s0.ndim == 1:
+            s0 = np.broadcast_to(s0, (n_paths, s0.shape[0]))
+        if s0.shape != (n_paths, n):
+            raise ValueError(f"initial_states must have shape ({n_paths}, {n}) or ({n},), got {np.shape(initial_states)}")
+        if not np.all(np.isfinite(s0)):
+            raise ValueError("initial_states must be finite")
+        if isinstance(domain, Box) and not np.all(domain.contains(s0)):
+            raise ValueError("initial_states must lie inside the box")
+    x64 = jnp.dtype(dtype) == jnp.float64
+    with jax.enable_x64(x64), warnings.catch_warnings():
+        # Problem coefficients hold float64 NumPy constants; in a float32 run JAX truncates them,
+        # which is what is wanted here, and warns once per constant.
+        warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
+        run = jax.jit(make_simulator(model, dt, n_steps, policy=policy, domain=domain))
+        return run(jax.random.PRNGKey(seed), jnp.asarray(s0, dtype=dtype))
+
+
+def discounted_return(transitions: Transitions, discount_rate: float) -> jax.Array:
+    """Σ_t e^{−γ t Δt} r_t along each path: (n_paths,), a Monte-Carlo estimate of V(s_0) (left
+    Riemann sum of ∫e^{−γt}ρ dt, truncated at n_steps·Δt)."""
+    t = jnp.arange(transitions.n_steps, dtype=transitions.reward.dtype)
+    w = jnp.exp(-discount_rate * transitions.dt * t)
+    return transitions.reward @ w
+
+
+def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: float, seed: int = 0, *,
+                      policy=None, domain: Domain | None = None, dtype=jnp.float64) -> tuple[float, float]:
+    """Monte-Carlo estimate of the discrete-time value Σ_k e^{−γkΔt} r_k from one state.
+
+    Same dynamics as :func:`simulate`, but the discounted reward is accumulated inside the scan
+    (nothing is stored), so millions of path-steps are cheap. The horizon should make
+    e^{−γ·horizon} negligible. Returns (mean, standard error of the mean).
+
+    The discrete value differs from V^π by O(Δt) (weak order 1 of Euler–Maruyama with mirror
+    reflection, plus the left Riemann sum of the discounted integral).
+    """
+    dt = check_dt(dt)
+    n_paths = _check_int("n_paths", n_paths)
+    if domain is None:
+        domain = getattr(model, "domain", None)
+    if domain is None:
+        raise ValueError("domain is required for a ControlledSDE (a Box or RealSpace)")
+    gamma = float(getattr(model, "discount_rate", 0.0) or 0.0)
+    if gamma <= 0:
+        raise ValueError("monte_carlo_value needs a FixedPolicyProblem (it carries the discount rate)")
+    n_steps = _check_int("horizon/dt", max(1, int(round(float(horizon) / dt))))
+    step, _ = _step_fn(model, policy, dt)
+    s_init = np.broadcast_to(np.asarray(initial_state, np.float64), (n_paths, domain.dim))
+    bounded = isinstance(domain, Box)
+    x64 = jnp.dtype(dtype) == jnp.float64
+
+    def run(key, s0):
+        lo = jnp.asarray(domain.lower, s0.dtype) if bounded else None
+        hi = jnp.asarray(domain.upper, s0.dtype) if bounded else None
+        decay = jnp.exp(jnp.asarray(-gamma * dt, s0.dtype))
+
+        def body(carry, k):
+            s, total, weight = carry
+            _, r, s_next = jax.vmap(step)(jax.random.split(k, s.shape[0]), s)
+            if bounded:
+                s_next = reflect(s_next, lo, hi)
+            return (s_next, total + weight * r, weight * decay), None
+
+        init = (s0, jnp.zeros(s0.shape[0], s0.dtype), jnp.ones((), s0.dtype))
+        (_, total, _), _ = jax.lax.scan(body, init, jax.random.split(key, n_steps))
+        return total
+
+    with jax.enable_x64(x64), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
+        total = np.asarray(jax.jit(run)(jax.random.PRNGKey(seed), jnp.asarray(s_init, dtype)), np.float64)
+    return float(total.mean()), float(total.std(ddof=1) / np.sqrt(n_paths))
+
+
+__all__ = ["Transitions", "check_dt", "discounted_return", "make_simulator", "monte_carlo_value", "reflect",
+           "simulate"]
