@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hjb_toolkit.domain import Box, Domain, RealSpace
+from hjb_toolkit.domain import Box, Domain
 from hjb_toolkit.problem import FixedPolicyProblem, check_discount_rate
 
 

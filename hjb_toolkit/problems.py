@@ -6,21 +6,23 @@ are moderate (γ = 1 unless stated). Overrides: ``discount_rate`` for every prob
 linear-quadratic ones, whose ``spec(name).lq`` is the whole-space closed form (compare with a box
 solution only in the inner half of the box, DESIGN.md §3).
 
-Problems and where they sit with respect to the paper's coercivity condition γ > b²/α
-(see ``theory.coercivity``; tests/hjb_toolkit/test_problems.py prints the numbers):
+Problems and where they sit with respect to the paper's coercivity condition γ > b²/α at the
+defaults (``hjbtk problems --theory`` recomputes these; α and the threshold b²/α in brackets):
 
 * ``ou1d``: 1-D OU, open-loop unstable (A = 0.4) stabilised by a linear-Gaussian policy
   (K = 0.5, A_cl = −0.1), built through ControlledSDE + LinearGaussianPolicy + averaged.
-  On a ±4 std box b²/α = 8|A_cl| = 0.8 < γ = 1: the condition holds.
-* ``lq2d``: lightly damped oscillator with a PD policy; the condition fails.
-* ``lq3d``: a 3-D system with an unstable mode, two actuators; the condition fails.
-* ``doublewell1d``: drift s − s³ + a under a Gaussian policy pulling to the right well,
-  built via ControlledSDE (closed-form averaging); the condition fails.
-* ``doublewell2d``: gradient flow of (x²−1)²/4 + y²/2, given in averaged form; fails.
-* ``pendulum``: damped pendulum with saturated torque 2·tanh(a/2) (quadrature averaging) and
-  noise on angle and velocity, on θ ∈ [−π, π] with reflecting (not periodic) walls; fails.
-* ``statediff1d``: weak drift and D(s) = 0.5 + 0.25 sin 2s (div D ≠ 0); the condition holds.
-* ``statediff2d``: rotating contraction with a full, state-dependent D = ¼σ(s)σ(s)ᵀ; fails.
+  On a ±4 std box b²/α = 8|A_cl| = 0.8 < γ = 1: the condition holds (0.25, 0.8).
+* ``lq2d``: lightly damped oscillator under a PD policy with action noise; fails (0.09, 224).
+* ``lq3d``: a 3-D system with an unstable open-loop mode, two actuators; fails (0.16, 197).
+* ``doublewell1d``: drift s − s³ + a under a Gaussian policy pulling to the right well, built via
+  ControlledSDE (closed-form averaging); fails (0.49, 97).
+* ``doublewell2d``: gradient flow of (x²−1)²/4 + y²/2, given in averaged form; fails (0.36, 106).
+* ``pendulum``: damped pendulum with saturated torque 2·tanh(a/2) (Gauss–Hermite averaging of the
+  drift) and noise on angle and velocity, on θ ∈ [−π, π] with reflecting (not periodic) walls;
+  fails (0.04, 425).
+* ``statediff1d``: weak drift and D(s) = 0.5 + 0.25 sin 2s (div D ≠ 0); holds (0.25, 0.49).
+* ``statediff2d``: rotating contraction with a full, state-dependent D = ¼σ(s)σ(s)ᵀ; fails
+  (0.086, 33).
 """
 
 from __future__ import annotations
