@@ -1,1 +1,20 @@
-"""pde_solvers package."""
+"""pde_solvers — ground truth V^π by discretising the fixed-policy HJB ``(γ − L)V = ρ̄`` on a box.
+
+- :func:`solve_fem`: scikit-fem, P1/P2 (Q1/Q2 on rectangles and hexahedra), natural Neumann walls.
+- :func:`solve_fd`: second-order central finite differences with ghost-point walls (a cross-check).
+- :func:`assemble_fem`: the FEM matrices ``K``, ``M``, ``F`` (:class:`FEMSystem`) for the dynamics
+  ``M dV/dt = −(1/γ)(K V − F)``.
+
+Both solvers return a :class:`ValueSolution`, callable on points (m, n) → (m,).
+"""
+
+from pde_solvers.fd import solve_fd
+from pde_solvers.fem import FEMSystem, assemble_fem, solve_fem
+from pde_solvers.solution import ValueSolution
+
+__all__ = ["ValueSolution", "solve_fem", "solve_fd", "assemble_fem", "FEMSystem"]
+
+# --- rates (owner: helper "rates"; re-exported by the lead) ------------------------------------
+# from pde_solvers.rates import ...
+# __all__ += [...]
+# ------------------------------------------------------------------------------------------------
