@@ -1,0 +1,120 @@
+"""``hjbtk solve``: the exact value function V^π of a registered problem, by FEM, FD or closed form.
+
+Writes ``OUT/solution.json`` (problem, method, DOFs, timings, V on a coarse grid of the box) and
+``OUT/value.png`` / ``OUT/value.pdf`` (a line in 1-D, a heat map in 2-D, centre slices in 3-D),
+and prints a short summary.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+
+METHODS = ("fem", "fd", "lqr")
+
+DEFAULT_CELLS = {
+    ("fem", 1): {1: 256, 2: 128, 3: 20},
+    ("fem", 2): {1: 128, 2: 64, 3: 12},
+    ("fd", 2): {1: 512, 2: 160, 3: 24},
+}
+"""Cells per axis when ``--cells`` is not given: each solve takes a few seconds on 2 cores
+(≈ 16k–26k unknowns in 2-D, ≈ 9k–16k in 3-D), with errors well below plotting resolution."""
+
+GRID_POINTS = {1: 65, 2: 33, 3: 11}
+"""Points per axis of the coarse grid on which solution.json reports V (walls included)."""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "solve", help="exact V^pi of a built-in problem (FEM, finite differences or LQ closed form)",
+        description="Solve the fixed-policy HJB (gamma - L)V = rho on the problem's box with reflecting walls "
+                    "(fem, fd), or evaluate the whole-space linear-quadratic closed form (lqr). Writes "
+                    "OUT/solution.json and OUT/value.png/.pdf.")
+    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`)")
+    p.add_argument("--method", choices=METHODS, default="fem", help="fem (default), fd, or lqr (closed form)")
+    p.add_argument("--order", type=int, choices=(1, 2), default=1, help="FEM element order (default 1)")
+    p.add_argument("--cells", type=int, default=None,
+                   help="cells per axis (default: a few-second solve, depends on dimension and method)")
+    p.add_argument("--solver", choices=("auto", "direct", "amg"), default="auto",
+                   help="linear solver for fem/fd (default auto: direct below 150k unknowns, AMG above)")
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.set_defaults(func=run)
+
+
+def _solve(args, spec, problem):
+    from pde_solvers import solve_fd, solve_fem
+
+    order = args.order if args.method == "fem" else 2
+    cells = args.cells if args.cells is not None else DEFAULT_CELLS[args.method, order][problem.dim]
+    if args.method == "fem":
+        sol = solve_fem(problem, cells, order=args.order, solver=args.solver)
+    else:
+        sol = solve_fd(problem, cells, solver=args.solver)
+    meta = {"order": sol.order if args.method == "fem" else None, "cells": list(sol.cells), "dofs": sol.dofs,
+            "seconds": sol.seconds, "solver": sol.info}
+    return sol, meta
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from hjb_toolkit import problems
+    from studies.cli import CLIError
+    from studies.figures import plot_value
+    from studies.io import write_json
+
+    spec = problems.spec(args.problem)  # ValueError listing the valid names if unknown
+    if args.cells is not None and args.cells < 1:
+        raise CLIError(f"--cells must be >= 1 (cells per axis), got {args.cells}")
+    if args.method == "lqr" and spec.lq is None:
+        lq_names = [n for n in problems.names() if problems.spec(n).lq is not None]
+        raise CLIError(f"problem {args.problem!r} has no linear-quadratic closed form; --method lqr works for "
+                       f"{', '.join(lq_names)}")
+    problem = spec.make()
+    box = problem.domain
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if args.method == "lqr":
+            value = spec.lq.value
+            meta = {"order": None, "cells": None, "dofs": None,
+                    "seconds": {"total": time.perf_counter() - t0},
+                    "note": "whole-space closed form V = s'Ps + c; on the box it differs from the reflecting "
+                            "solution near the walls (compare in the inner half only)"}
+        else:
+            value, meta = _solve(args, spec, problem)
+    notes = [str(w.message).splitlines()[0] for w in caught if issubclass(w.category, (RuntimeWarning, UserWarning))]
+
+    k = GRID_POINTS[box.dim]
+    grid = box.grid(k)
+    values = np.asarray(value(grid), dtype=np.float64)
+    center = np.asarray(value(box.center[None]), dtype=np.float64)[0]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {
+        "problem": args.problem,
+        "description": spec.description,
+        "method": args.method,
+        **meta,
+        "discount_rate": problem.discount_rate,
+        "domain": {"lower": box.lower, "upper": box.upper},
+        "warnings": notes,
+        "value": {"points_per_axis": k, "points": grid, "values": values, "center": center,
+                  "min": float(values.min()), "max": float(values.max())},
+    }
+    json_path = write_json(out / "solution.json", record)
+    label = args.method if args.method != "fem" else f"fem P{args.order}"
+    figs = plot_value({label: value}, box, out / "value", title=f"{args.problem}: $V^\\pi$ ({label})")
+
+    for note in notes:
+        print(f"hjbtk: warning: {note}")
+    size = "closed form" if meta["dofs"] is None else \
+        f"{'x'.join(map(str, meta['cells']))} cells, {meta['dofs']} unknowns"
+    secs = meta["seconds"]
+    timing = f"{secs['total']:.2f} s" + (f" (assemble {secs['assemble']:.2f} s, solve {secs['solve']:.2f} s)"
+                                          if "solve" in secs else "")
+    print(f"{args.problem} ({box.dim}-D, gamma={problem.discount_rate:g}): {label}, {size}, {timing}")
+    print(f"  V(centre) = {center:.6g}, V on the box in [{values.min():.6g}, {values.max():.6g}]")
+    print(f"  wrote {json_path} and {', '.join(str(f) for f in figs)}")
+    return 0
