@@ -1,0 +1,227 @@
+"""Brax locomotion environments with process noise, episode limits and auto-reset.
+
+`make_env` wraps one (un-batched) Brax environment; the trainer vmaps it. The wrapper
+
+- perturbs the physical state before every step (``noise_target="state"``, the default):
+  each component of the pipeline's joint positions q and velocities qd is replaced by
+  ``x + coef·|x|·ξ``, ξ ~ N(0, 1) (paper §6, "Environment"); quaternions of free and ball joints
+  are renormalised and every derived quantity (world poses, centre-of-mass frames, mass matrix,
+  constraint Jacobians) is recomputed by the backend's own ``pipeline_init(q, qd)``. The step then
+  runs the simulator from the perturbed state, so the noise enters the dynamics (an SDE) and the
+  reward, termination test and observation of the step are all computed by the environment
+  itself from one consistent physical state;
+- or perturbs only the observation the agent sees (``noise_target="obs"``, what the paper's public
+  code does; DESIGN.md §6), leaving the simulator untouched;
+- counts steps and truncates episodes at ``episode_length``;
+- auto-resets finished episodes to the episode's initial state (as Brax's ``AutoResetWrapper``),
+  keeping the true successor observation in ``info["final_obs"]``.
+
+The RNG for the noise lives in ``state.info["rng"]``, so ``step(state, action)`` keeps Brax's
+signature. Per transition, ``state.info`` tells
+
+- ``terminated`` (1.0: s′ is terminal, do not bootstrap),
+- ``truncated`` (1.0: the time limit ended the episode; s′ = ``final_obs`` is not terminal),
+- ``autoreset`` (1.0: the returned ``obs`` starts a new episode and is not the successor of the
+  previous one; equals ``state.done``),
+- ``final_obs`` (the observation of s′ before any reset),
+- ``episode_return`` (return of the episode so far; at an auto-reset step, the finished episode's
+  return) and ``steps`` (steps taken in the current episode).
+
+At ``noise=0`` no random numbers touch the state: the wrapper is exactly the plain Brax
+environment (plus the episode bookkeeping).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax import envs as brax_envs
+from brax.envs.base import Wrapper
+
+ENV_NAMES: dict[str, str] = {
+    "hopper": "hopper",
+    "halfcheetah": "halfcheetah",
+    "ant": "ant",
+    "humanoid": "humanoid",
+}
+BACKENDS = ("generalized", "positional", "spring", "mjx")
+NOISE_TARGETS = ("state", "obs")
+
+
+def names() -> list[str]:
+    """The environment names `make_env` accepts."""
+    return list(ENV_NAMES)
+
+
+def check_env_args(name: str, noise: float = 0.0, noise_target: str = "state",
+                   backend: str = "generalized", episode_length: int = 1000) -> None:
+    """Validate `make_env`'s arguments without building anything.
+
+    Raises:
+        ValueError: naming the bad parameter and the valid values.
+    """
+    if name not in ENV_NAMES:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    if noise_target not in NOISE_TARGETS:
+        raise ValueError(f"unknown noise_target {noise_target!r}; valid: {', '.join(NOISE_TARGETS)}")
+    noise = float(noise)
+    if not np.isfinite(noise) or noise < 0:
+        raise ValueError(f"noise must be a finite number >= 0, got {noise}")
+    if int(episode_length) != episode_length or episode_length < 1:
+        raise ValueError(f"episode_length must be an integer >= 1, got {episode_length}")
+
+
+def _quaternion_indices(link_types: str) -> np.ndarray:
+    """Rows of four q indices holding a unit quaternion (free joints: q[3:7], ball joints: q[0:4]).
+
+    Returns:
+        (k, 4) int array, k = number of free and ball joints.
+    """
+    widths = {"f": 7, "1": 1, "2": 2, "3": 4}
+    rows, start = [], 0
+    for t in link_types:
+        if t == "f":
+            rows.append(range(start + 3, start + 7))
+        elif t == "3":
+            rows.append(range(start, start + 4))
+        start += widths[t]
+    return np.asarray([list(r) for r in rows], dtype=np.int32).reshape(-1, 4)
+
+
+def make_env(name: str, noise: float = 0.0, noise_target: str = "state",
+             backend: str = "generalized", episode_length: int = 1000, **env_kwargs):
+    """Build a Brax environment with process (or observation) noise, truncation and auto-reset.
+
+    Args:
+        name: one of `names()` (hopper, halfcheetah, ant, humanoid).
+        noise: coef ≥ 0 of x ← x + coef·|x|·N(0, 1) (paper §6; the paper uses 0, 0.01, 0.05).
+        noise_target: "state" (perturb q, qd of the simulator; default) or "obs" (perturb the
+            observation only).
+        backend: Brax physics backend: generalized (the paper's), positional, spring, mjx.
+        episode_length: steps after which an episode is truncated (Brax's default 1000).
+        **env_kwargs: passed to the Brax environment's constructor.
+
+    Returns:
+        A `NoisyEnv` (a `brax.envs.Wrapper`) with `reset(key)`, `step(state, action)`, `dt`
+        (float seconds per step), `action_size`, `observation_size` (read from one jitted reset).
+
+    Raises:
+        ValueError: unknown name, backend or noise target; negative noise.
+    """
+    check_env_args(name, noise, noise_target, backend, episode_length)
+    base = brax_envs.get_environment(ENV_NAMES[name], backend=backend, **env_kwargs)
+    return NoisyEnv(base, float(noise), noise_target, int(episode_length))
+
+
+class NoisyEnv(Wrapper):
+    """Process/observation noise + episode limit + auto-reset around one Brax env (see module doc)."""
+
+    def __init__(self, env, noise: float, noise_target: str, episode_length: int):
+        super().__init__(env)
+        self.noise = noise
+        self.noise_target = noise_target
+        self.episode_length = episode_length
+        self._quat_idx = _quaternion_indices(env.sys.link_types)
+        self._obs_size: int | None = None
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per environment step (Δt; γ_d = e^{−γΔt})."""
+        return float(self.env.dt)
+
+    @property
+    def observation_size(self) -> int:
+        # Brax's property runs an un-jitted reset (~20 s here); use one jitted reset, once.
+        if self._obs_size is None:
+            shape = jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape
+            self._obs_size = int(shape[-1])
+        return self._obs_size
+
+    # -- noise -------------------------------------------------------------------------------
+    def perturb(self, pipeline_state, key):
+        """x ← x + coef·|x|·ξ on q and qd, quaternions renormalised, derived quantities recomputed.
+
+        Args:
+            pipeline_state: the backend's state (one environment).
+            key: PRNG key.
+
+        Returns:
+            A new pipeline state built by the backend's `pipeline_init` from the perturbed q, qd.
+        """
+        q, qd = pipeline_state.q, pipeline_state.qd
+        kq, kqd = jax.random.split(key)
+        q = q + self.noise * jnp.abs(q) * jax.random.normal(kq, q.shape, q.dtype)
+        qd = qd + self.noise * jnp.abs(qd) * jax.random.normal(kqd, qd.shape, qd.dtype)
+        if self._quat_idx.size:
+            quats = q[self._quat_idx]
+            quats = quats / jnp.linalg.norm(quats, axis=-1, keepdims=True)
+            q = q.at[self._quat_idx].set(quats)
+        return self.env.pipeline_init(q, qd)
+
+    def _noisy_obs(self, obs, key):
+        return obs + self.noise * jnp.abs(obs) * jax.random.normal(key, obs.shape, obs.dtype)
+
+    # -- Brax API ----------------------------------------------------------------------------
+    def reset(self, rng):
+        rng, key_reset, key_obs = jax.random.split(rng, 3)
+        state = self.env.reset(key_reset)
+        zero = jnp.zeros((), jnp.float32)
+        obs = state.obs
+        info = dict(state.info)
+        info.update(
+            rng=rng,
+            first_pipeline_state=state.pipeline_state,
+            first_obs=state.obs,
+            steps=zero,
+            episode_return=zero,
+            terminated=zero,
+            truncated=zero,
+            autoreset=zero,
+            final_obs=state.obs,
+        )
+        if self.noise > 0 and self.noise_target == "obs":
+            obs = self._noisy_obs(obs, key_obs)
+            info["final_obs"] = obs
+        return state.replace(obs=obs, info=info)
+
+    def step(self, state, action):
+        info = dict(state.info)
+        rng, key_state, key_obs = jax.random.split(info["rng"], 3)
+        pipeline_state = state.pipeline_state
+        if self.noise > 0 and self.noise_target == "state":
+            pipeline_state = self.perturb(pipeline_state, key_state)
+        nstate = self.env.step(state.replace(pipeline_state=pipeline_state, done=jnp.zeros_like(state.done)), action)
+
+        obs = nstate.obs
+        first_obs = info["first_obs"]
+        if self.noise > 0 and self.noise_target == "obs":
+            obs = self._noisy_obs(obs, key_obs)
+            first_obs = self._noisy_obs(first_obs, key_obs)
+        steps = info["steps"] + 1.0
+        terminated = nstate.done
+        truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
+        done = jnp.maximum(terminated, truncated)
+        episode_return = info["episode_return"] * (1.0 - state.done) + nstate.reward
+
+        def where_done(reset_leaf, leaf):
+            return jnp.where(done > 0, reset_leaf, leaf)
+
+        next_pipeline_state = jax.tree.map(where_done, info["first_pipeline_state"], nstate.pipeline_state)
+        info.update(
+            rng=rng,
+            steps=jnp.where(done > 0, 0.0, steps),
+            episode_return=episode_return,
+            terminated=terminated,
+            truncated=truncated,
+            autoreset=done,
+            final_obs=obs,
+        )
+        return nstate.replace(
+            pipeline_state=next_pipeline_state,
+            obs=jnp.where(done > 0, first_obs, obs),
+            done=done,
+            info=info,
+        )

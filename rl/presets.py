@@ -1,0 +1,106 @@
+"""Hyperparameter presets for PPO on Brax locomotion: the paper's Table 3 per environment and critic.
+
+``paper_preset(env, critic)`` returns a dict of `rl.ppo.PPOConfig` fields. Table 3 of the paper
+(appendix, "Best hyperparameters for PPO with TD and β-dTD across environments") gives, per
+environment and for TD and β-dTD: environment steps per update, epochs per update, minibatch
+size, learning rate, advantage normalisation, GAE λ, clip range, entropy coefficient, value-loss
+weight and β. What the table does not give comes from elsewhere, and is stated here:
+
+- 64 parallel environments, 2.5M environment steps, Brax's ``generalized`` backend, episodes of
+  1000 steps: the paper's §6 (64 envs: Table 2) and its public code's final runs (DESIGN.md §6).
+- discount γ_d = 0.99, gradient clipping at global norm 0.5, linear learning-rate annealing to 0,
+  separate 256-256 actor and critic MLPs, no observation normalisation: the public code's PPO
+  configuration (PureJaxRL style), used for every environment.
+- Brax's own tuned values: the paper says it "references the official tuning results" of Brax for
+  standard PPO, but Brax publishes no PPO tuning for Hopper (its tuned Hopper agent is SAC) and
+  its PPO tunings for HalfCheetah/Ant/Humanoid assume 2048-4096 environments and reward scaling,
+  which do not transfer to 64 environments; so the preset takes nothing from them. The benchmark
+  (benchmarks/bench_ppo.py) runs Brax's trainer with OUR settings for a like-for-like comparison.
+- Activation: tanh for both networks. The public code uses ReLU, with which the critic's Hessian
+  vanishes almost everywhere and the dTD second-order term is identically zero; set
+  ``activation="relu"`` to reproduce that.
+- β-naive-dTD: the paper does not list its values. We use the β-dTD column (including its β) for
+  each environment, so that the two dTD variants differ only in the critic loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+ENVS = ("hopper", "halfcheetah", "ant", "humanoid")
+CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
+
+# Table 3 columns: (steps/update, epochs, minibatch, lr, normalize_advantage, gae_lambda,
+# clip_range, ent_coef, vf_coef, beta)
+_TABLE3 = {
+    "td": {
+        "hopper": (32, 7, 512, 1.18e-3, False, 0.886, 0.439, 0.121, 0.049, None),
+        "halfcheetah": (16, 5, 256, 5.93e-4, False, 0.833, 0.268, 0.018, 0.513, None),
+        "ant": (8, 11, 512, 3.71e-4, False, 0.935, 0.425, 0.162, 0.711, None),
+        "humanoid": (16, 15, 512, 1.40e-3, False, 0.999, 0.063, 0.021, 0.091, None),
+    },
+    "beta-dtd": {
+        "hopper": (32, 19, 256, 3.52e-4, False, 0.998, 0.075, 0.046, 0.675, 0.572),
+        "halfcheetah": (8, 9, 256, 3.29e-4, False, 0.908, 0.040, 0.011, 0.268, 0.742),
+        "ant": (32, 16, 256, 7.94e-5, False, 0.805, 0.520, 0.133, 0.274, 0.241),
+        "humanoid": (16, 10, 256, 1.08e-3, False, 0.888, 0.713, 0.002, 0.054, 0.332),
+    },
+}
+_FIELDS = ("num_steps", "num_epochs", "minibatch_size", "learning_rate", "normalize_advantage",
+           "gae_lambda", "clip_range", "ent_coef", "vf_coef", "beta")
+
+COMMON = {
+    "num_envs": 64,
+    "total_timesteps": 2_500_000,
+    "backend": "generalized",
+    "episode_length": 1000,
+    "discount": 0.99,
+    "max_grad_norm": 0.5,
+    "anneal_lr": True,
+    "hidden_sizes": (256, 256),
+    "activation": "tanh",
+    "normalize_obs": False,
+}
+
+
+def paper_preset(env: str, critic: str) -> dict:
+    """PPOConfig fields for ``env`` and ``critic`` from the paper's Table 3 (see module doc).
+
+    Raises:
+        ValueError: unknown env or critic (the message lists the valid names).
+    """
+    if env not in ENVS:
+        raise ValueError(f"unknown env {env!r}; valid: {', '.join(ENVS)}")
+    if critic not in CRITICS:
+        raise ValueError(f"unknown critic {critic!r}; valid: {', '.join(CRITICS)}")
+    column = "td" if critic == "td" else "beta-dtd"
+    values = dict(zip(_FIELDS, _TABLE3[column][env]))
+    return {"env": env, "critic": critic, **COMMON, **values}
+
+
+def load_preset(path: str | Path) -> dict:
+    """A preset from a JSON file: an object of PPOConfig field names to values.
+
+    Raises:
+        ValueError: the file is missing, not JSON, not an object, or names an unknown field.
+    """
+    from rl.ppo import PPOConfig
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"preset file {str(path)!r} does not exist") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"preset file {str(path)!r} is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"preset file {str(path)!r} must hold a JSON object of PPOConfig fields")
+    known = {f.name for f in dataclasses.fields(PPOConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"preset file {str(path)!r} has unknown field(s) {unknown}; valid: {sorted(known)}")
+    if "hidden_sizes" in data:
+        data["hidden_sizes"] = tuple(data["hidden_sizes"])
+    return data
