@@ -96,22 +96,31 @@ def check_cells(cells, dim: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def evaluate_coefficients(problem, points: np.ndarray):
-    """``problem.coefficients(points, check=True)`` with the point count padded to a power of two.
+COEFFICIENT_BLOCK = 1 << 15
+"""Points per call of the problem's jitted coefficient evaluator (see :func:`evaluate_coefficients`)."""
 
-    The problem's evaluator is jitted and recompiles for every new number of points (≈ 0.2 s
-    each); padding (with copies of the first point) to 2^k points lets solves on different meshes
-    share a few compilations, at most doubling the (cheap) evaluation itself.
+
+def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_BLOCK):
+    """``problem.coefficients(points, check=True)``, evaluated in blocks of a fixed size.
+
+    The problem's evaluator is jitted and recompiles for every new number of points (≈ 0.2–1 s
+    each). Feeding it blocks of exactly ``block`` points (the last one padded with copies of the
+    first point) means one compilation per problem, whatever the mesh, at the cost of evaluating
+    at most ``block − 1`` padding points.
     """
     from hjb_toolkit import Coefficients
 
     points = np.asarray(points, dtype=np.float64)
-    m = points.shape[0]
-    size = 1 << max(int(np.ceil(np.log2(max(m, 1)))), 12)  # ≥ 4096: small meshes share one compile
-    padded = np.concatenate([points, np.broadcast_to(points[:1], (size - m, points.shape[1]))]) if size > m else points
-    c = problem.coefficients(padded, check=True)
-    return Coefficients(points=points, drift=c.drift[:m], diffusion=c.diffusion[:m],
-                        div_diffusion=c.div_diffusion[:m], reward_rate=c.reward_rate[:m])
+    m, n = points.shape
+    parts = []
+    for start in range(0, max(m, 1), block):
+        chunk = points[start:start + block]
+        if chunk.shape[0] < block:
+            chunk = np.concatenate([chunk, np.broadcast_to(points[:1], (block - chunk.shape[0], n))])
+        parts.append(problem.coefficients(chunk, check=True))
+    cat = lambda name: np.concatenate([getattr(c, name) for c in parts])[:m]  # noqa: E731
+    return Coefficients(points=points, drift=cat("drift"), diffusion=cat("diffusion"),
+                        div_diffusion=cat("div_diffusion"), reward_rate=cat("reward_rate"))
 
 
 __all__ = ["ValueSolution", "check_box_problem", "check_cells", "evaluate_coefficients"]
