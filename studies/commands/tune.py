@@ -1,0 +1,64 @@
+"""``hjbtk tune``: DEHB over the paper's Table 2 for one environment and critic (see studies.tune).
+
+    hjbtk tune --env hopper --critic beta-dtd [--budget-min STEPS] [--budget-max STEPS]
+               [--fevals N | --brackets N] [--eta 3] [--seed S] [--seeds N] [--objective final|auc]
+               [--set FIELD=VALUE ...] [--executor local|ray] [--ray-address ADDR] --out DIR
+
+Writes DIR/incumbent.json, a preset for ``hjbtk train --env E --critic C --preset
+DIR/incumbent.json``, and DIR/trials.csv, DIR/config.json, DIR/result.json.
+"""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("tune", help="tune PPO hyperparameters with DEHB (paper Table 2 search space)")
+    p.add_argument("--env", required=True, help="environment: hopper, halfcheetah, ant, humanoid")
+    p.add_argument("--critic", required=True, help="critic loss: td, beta-naive-dtd, beta-dtd")
+    p.add_argument("--budget-min", type=int, help="smallest fidelity, environment steps per seed "
+                                                  "(default: budget-max / 27)")
+    p.add_argument("--budget-max", type=int, default=2_500_000,
+                   help="largest fidelity, environment steps per seed (default 2.5M, the paper's)")
+    stop = p.add_mutually_exclusive_group()
+    stop.add_argument("--fevals", type=int, help="number of trials (default 30)")
+    stop.add_argument("--brackets", "--iterations", dest="brackets", type=int,
+                      help="number of Hyperband brackets (DEHB 'iterations') instead of --fevals")
+    p.add_argument("--eta", type=int, default=3, help="Hyperband promotion factor (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="DEHB seed and every trial's training seed (default 0)")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per trial, vmapped (default 1)")
+    p.add_argument("--objective", default="final",
+                   help="final (default: fitness = -final return) or auc (-mean return over training)")
+    p.add_argument("--set", dest="overrides", action="append", metavar="FIELD=VALUE",
+                   help="set a PPOConfig field for every trial (JSON value); a Table-2 name is then not "
+                        "searched, e.g. --set num_steps=8 --set noise=0.01 (repeatable)")
+    p.add_argument("--executor", default="local", help="local (default: trials in sequence) or ray")
+    p.add_argument("--ray-address", help="Ray cluster address host:port, ray://host:port or auto "
+                                         "(default with --executor ray: start a local Ray instance)")
+    p.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
+    p.add_argument("--gpus-per-trial", type=float, help="GPUs each trial requests on a Ray cluster (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--out", required=True, help="output folder (new or empty)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from studies import tune
+    from studies.executor import make_executor
+
+    budget_min = args.budget_min if args.budget_min is not None else max(1, args.budget_max // 27)
+    config = tune.TuneConfig(env=args.env, critic=args.critic, budget_min=budget_min, budget_max=args.budget_max,
+                             fevals=args.fevals, brackets=args.brackets, eta=args.eta, seed=args.seed,
+                             num_seeds=args.seeds, objective=args.objective,
+                             overrides=tune.parse_overrides(args.overrides))
+    options = {}
+    if args.gpus_per_trial is not None:
+        if args.executor != "ray":
+            raise ValueError("--gpus-per-trial needs --executor ray")
+        options["gpus_per_task"] = args.gpus_per_trial
+    with make_executor(args.executor, address=args.ray_address, num_cpus=args.num_cpus, **options) as ex:
+        result = tune.tune(config, args.out, executor=ex, progress=not args.quiet)
+    inc = result.incumbent
+    print(f"incumbent: trial {inc['trial'] + 1} of {len(result.trials)}, fitness {inc['fitness']:.4g} "
+          f"({config.objective}) at {inc['fidelity']} steps -> {result.out / 'incumbent.json'} "
+          f"({result.wall_seconds:.0f} s)")
+    return 0

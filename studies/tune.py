@@ -1,0 +1,436 @@
+"""Hyperparameter tuning of PPO critics with DEHB, the paper's method (§6, appendix Table 2).
+
+DEHB (Awad, Mallik & Hutter 2021) is differential evolution inside Hyperband: configurations are
+first tried on a small *fidelity* and the best are promoted to larger ones (factor ``eta``). Here
+the fidelity is the number of **environment steps per seed** of one training run, between
+``budget_min`` and ``budget_max``.
+
+Each trial is one `rl.train_loop.run_training` call (``num_seeds`` seeds vmapped, 1 by default;
+every trial uses the same base seed, so trials differ only in their hyperparameters), run through
+a `studies.executor` backend: in sequence in this process, or ``executor.parallelism`` at a time
+on a Ray cluster. Its **fitness** (DEHB minimises) is
+
+- ``objective="final"`` (default): − the final return, the mean over seeds of the mean return in
+  the last 10 % of the run's steps;
+- ``objective="auc"``: − the area under the return curve divided by the steps it spans (the mean
+  return over training; it rewards learning fast as well as learning well).
+
+Both are the statistics the locomotion study reports (`studies.locomotion.curve_statistics`). A
+trial that diverged (non-finite numbers) or finished no episode scores ``FAILED_FITNESS``.
+
+The search space is Table 2 of the paper (64 parallel environments): environment steps per update
+∈ {8, 16, 32}, epochs per update ∈ range(5, 20), minibatch ∈ {256, 512}, learning rate
+log-uniform in [1e-6, 5e-3], normalise advantage ∈ {True, False}, GAE λ ∈ [0.8, 0.9999], clip
+range ∈ [0, 0.9], entropy coefficient ∈ [0, 0.3], value-loss weight ∈ [0, 1] and, for the β-critics
+only, β ∈ [0, 1]. Any of them can be fixed (removed from the search) through ``overrides``, which
+also set the PPOConfig fields that are not searched (e.g. ``num_envs``, ``noise``).
+
+Outputs in ``out``: ``config.json`` (the tuning settings), ``trials.csv`` (one row per finished
+trial: id, bracket, fidelity, steps run, fitness, final return, AUC, seconds, and every searched
+hyperparameter; rewritten after each trial), ``incumbent.json`` (the best trial among those run at
+the largest fidelity reached, as a preset file: every `rl.ppo.PPOConfig` field except the run
+controls ``seed``, ``num_seeds`` and ``updates_per_chunk``, with ``total_timesteps = budget_max``;
+`hjbtk train --env E --critic C --preset out/incumbent.json` and `PPOConfig.from_preset` load it),
+``result.json`` (which trial is the incumbent, its fitness and numbers), ``trials/<id>/`` (each
+trial's run folder) and ``dehb/`` (DEHB's own state). Every file is written atomically.
+
+Note: `rl.ppo` bakes every hyperparameter into the compiled program, so each trial compiles its
+own (about a minute for hopper on a 2-core CPU); the trials' (steps/update, minibatch, epochs)
+shapes do not matter for that.
+
+References:
+  Awad, Mallik, Hutter (2021), DEHB: Evolutionary Hyperband for Scalable, Robust and Efficient
+  Hyperparameter Optimization, IJCAI. The paper, appendix "Hyperparameters" (Tables 2 and 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from studies import outdir
+from studies.io import write_csv, write_json
+
+STUDY = "tune"
+OBJECTIVES = ("final", "auc")
+FAILED_FITNESS = 1e9
+"""Fitness of a trial that diverged or finished no episode (finite: DEHB mishandles inf)."""
+
+# Table 2, in PPOConfig field names: (kind, values or (low, high), log scale).
+_TABLE2: dict[str, tuple] = {
+    "num_steps": ("ordinal", (8, 16, 32), False),
+    "num_epochs": ("int", (5, 19), False),  # range(5, 20)
+    "minibatch_size": ("ordinal", (256, 512), False),
+    "learning_rate": ("float", (1e-6, 5e-3), True),
+    "normalize_advantage": ("categorical", (True, False), False),
+    "gae_lambda": ("float", (0.8, 0.9999), False),
+    "clip_range": ("float", (0.0, 0.9), False),
+    "ent_coef": ("float", (0.0, 0.3), False),
+    "vf_coef": ("float", (0.0, 1.0), False),
+    "beta": ("float", (0.0, 1.0), False),
+}
+TUNABLE = tuple(_TABLE2)
+BETA_CRITICS = ("beta-naive-dtd", "beta-dtd")
+TABLE2_NUM_ENVS = 64
+# Run controls, not hyperparameters: left out of the incumbent preset.
+_NOT_IN_PRESET = ("seed", "num_seeds", "updates_per_chunk")
+
+
+def searched(critic: str, overrides: dict | None = None) -> tuple[str, ...]:
+    """The Table-2 hyperparameters searched for ``critic``: β only for β-critics, minus overrides."""
+    overrides = overrides or {}
+    return tuple(n for n in TUNABLE
+                 if n not in overrides and (n != "beta" or critic in BETA_CRITICS))
+
+
+def search_space(critic: str, overrides: dict | None = None, seed: int | None = None):
+    """Table 2 as a ``ConfigSpace.ConfigurationSpace`` (names = PPOConfig fields).
+
+    Raises:
+        ValueError: every hyperparameter is fixed by ``overrides`` (nothing left to tune).
+    """
+    import ConfigSpace as CS
+
+    names = searched(critic, overrides)
+    if not names:
+        raise ValueError("every Table-2 hyperparameter is fixed by --set; nothing left to tune")
+    cs = CS.ConfigurationSpace(seed=seed)
+    hps = []
+    for name in names:
+        kind, values, log = _TABLE2[name]
+        if kind == "ordinal":
+            hps.append(CS.OrdinalHyperparameter(name, list(values)))
+        elif kind == "categorical":
+            hps.append(CS.CategoricalHyperparameter(name, list(values)))
+        elif kind == "int":
+            hps.append(CS.UniformIntegerHyperparameter(name, values[0], values[1], log=log))
+        else:
+            hps.append(CS.UniformFloatHyperparameter(name, values[0], values[1], log=log))
+    cs.add(hps)
+    return cs
+
+
+def _python_value(name: str, value: Any) -> Any:
+    """ConfigSpace hands back NumPy scalars; PPOConfig and JSON want Python ones."""
+    kind = _TABLE2[name][0]
+    if kind == "categorical":
+        return bool(value)
+    if kind in ("ordinal", "int"):
+        return int(value)
+    return float(value)
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """Settings of one DEHB tuning run (`hjbtk tune`)."""
+
+    env: str
+    """Brax environment (rl.presets.ENVS)."""
+    critic: str
+    """Critic loss: td, beta-naive-dtd, beta-dtd."""
+    budget_min: int = 2_500_000 // 27
+    """Smallest fidelity: environment steps per seed of the cheapest trials (> 0)."""
+    budget_max: int = 2_500_000
+    """Largest fidelity: environment steps per seed of a full trial (> budget_min; the paper: 2.5M)."""
+    fevals: int | None = None
+    """Stop after this many trials (exclusive with brackets; neither: 30 trials)."""
+    brackets: int | None = None
+    """Stop after this many Hyperband brackets ("iterations" in DEHB's terms)."""
+    eta: int = 3
+    """Hyperband's promotion factor (>= 2): fidelities budget_max·eta^-k."""
+    seed: int = 0
+    """Seed of DEHB and base seed of every trial's training."""
+    num_seeds: int = 1
+    """Seeds per trial (vmapped in one training run); the fitness averages over them."""
+    objective: str = "final"
+    """final (− final return) or auc (− mean return over training)."""
+    overrides: dict = field(default_factory=dict)
+    """PPOConfig fields set for every trial; a Table-2 name here is fixed (not searched)."""
+
+    def __post_init__(self):
+        from rl import presets
+        from rl.ppo import PPOConfig
+
+        presets.paper_preset(self.env, self.critic)  # ValueError naming the valid envs / critics
+        for name in ("budget_min", "budget_max"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value <= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be a positive integer (environment steps), "
+                                 f"got {value!r}")
+        if self.budget_min >= self.budget_max:
+            raise ValueError(f"--budget-min ({self.budget_min}) must be < --budget-max ({self.budget_max}): "
+                             f"DEHB needs at least two fidelities")
+        if self.fevals is not None and self.brackets is not None:
+            raise ValueError("give --fevals or --brackets, not both")
+        for name in ("fevals", "brackets", "num_seeds"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+                raise ValueError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value!r}")
+        if isinstance(self.eta, bool) or int(self.eta) != self.eta or self.eta < 2:
+            raise ValueError(f"--eta must be an integer >= 2, got {self.eta!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {self.objective!r}; valid: {', '.join(OBJECTIVES)}")
+        known = {f.name for f in dataclasses.fields(PPOConfig)}
+        owned = {"env", "critic", "total_timesteps", "seed", "num_seeds"}
+        bad = sorted(set(self.overrides) - (known - owned))
+        if bad:
+            raise ValueError(f"--set: {', '.join(bad)} cannot be set; settable PPOConfig fields: "
+                             f"{', '.join(sorted(known - owned))}")
+        if "beta" in self.overrides and self.critic not in BETA_CRITICS:
+            raise ValueError(f"--set beta applies only to the critics {', '.join(BETA_CRITICS)}")
+        self._check_every_shape()
+
+    def _check_every_shape(self) -> None:
+        """Build a PPOConfig for every (steps/update, minibatch) choice, so that a bad override
+        (e.g. a num_envs for which minibatches do not divide the batch) fails now, not in trial 7."""
+        shape_values = {n: (self.overrides[n],) if n in self.overrides else _TABLE2[n][1]
+                        for n in ("num_steps", "minibatch_size")}
+        for steps in shape_values["num_steps"]:
+            for mb in shape_values["minibatch_size"]:
+                beta = {"beta": 0.5} if self.critic in BETA_CRITICS and "beta" not in self.overrides else {}
+                try:
+                    self.base_config(num_steps=steps, minibatch_size=mb, total_timesteps=self.budget_min, **beta)
+                except ValueError as e:
+                    raise ValueError(f"the search space does not fit the fixed settings at num_steps={steps}, "
+                                     f"minibatch_size={mb}: {e}") from None
+
+    def base_config(self, **hyper):
+        """The PPOConfig of one trial: paper preset ← overrides ← ``hyper`` (sampled values)."""
+        from rl.ppo import PPOConfig
+
+        fields = {"num_envs": TABLE2_NUM_ENVS, **self.overrides, "seed": self.seed, "num_seeds": self.num_seeds,
+                  **hyper}
+        return PPOConfig.from_preset("paper", env=self.env, critic=self.critic, **fields)
+
+    @property
+    def budget_kind(self) -> tuple[str, int]:
+        if self.brackets is not None:
+            return "brackets", self.brackets
+        return "fevals", 30 if self.fevals is None else self.fevals
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    """What a tuning run produced: the incumbent, every trial, and the files."""
+
+    incumbent: dict
+    """The incumbent trial's row (as in trials.csv)."""
+    preset: dict
+    """The PPOConfig fields written to incumbent.json."""
+    trials: list
+    """Every finished trial's row, in finishing order."""
+    out: Path
+    wall_seconds: float
+
+
+# ----------------------------------------------------------------------------- one trial
+
+def run_trial(item: dict) -> dict:
+    """Train one configuration; the executor's cell function (module-level, picklable).
+
+    ``item``: ``config`` (PPOConfig.to_dict()), ``out_dir`` and ``objective``. Returns the
+    trial's numbers: fitness, final_return, auc, steps (per seed actually run), seconds,
+    compile_seconds, diverged.
+    """
+    from rl.ppo import PPOConfig
+    from rl.train_loop import run_training
+    from studies.locomotion import curve_statistics
+
+    t0 = time.perf_counter()
+    config = PPOConfig.from_dict(item["config"])
+    result = run_training(config, item["out_dir"], progress=False)
+    final = auc = float("nan")
+    if result.steps.size:
+        per_seed_final, per_seed_auc = curve_statistics(result.steps, result.returns)
+        final, auc = _nanmean(per_seed_final), _nanmean(per_seed_auc)
+    value = final if item["objective"] == "final" else auc
+    fitness = -value if math.isfinite(value) and result.diverged is None else FAILED_FITNESS
+    return {"fitness": fitness, "final_return": final, "auc": auc,
+            "steps": int(result.steps[-1]) if result.steps.size else 0,
+            "seconds": time.perf_counter() - t0, "compile_seconds": float(result.compile_seconds),
+            "diverged": result.diverged}
+
+
+def _nanmean(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+# ----------------------------------------------------------------------------- DEHB
+
+def _make_dehb(cs, config: TuneConfig, state_dir: Path):
+    from dehb import DEHB
+    from loguru import logger
+
+    # dehb logs every ask/tell at INFO to stdout and adds a log file per instance; our progress
+    # lines say what matters.
+    logger.disable("dehb")
+
+    class QuietDEHB(DEHB):
+        def _setup_logger(self, kwargs):
+            self.output_path = Path(kwargs["output_path"])
+            self.output_path.mkdir(parents=True, exist_ok=True)
+            self.logger = logger
+            self.log_filename = None
+
+    return QuietDEHB(cs=cs, f=None, min_fidelity=config.budget_min, max_fidelity=config.budget_max,
+                     eta=config.eta, n_workers=1, output_path=str(state_dir), seed=config.seed,
+                     save_freq="end")
+
+
+def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callable[[dict], dict] = run_trial,
+         progress: bool = True) -> TuneResult:
+    """Run DEHB over Table 2 for ``config``; write the files listed in the module docstring.
+
+    Args:
+        config: the tuning settings.
+        out: output folder; must be new, empty, or hold nothing but an unfinished claim of this
+            study (a tuning run does not resume: DEHB's state depends on every earlier answer).
+        executor: a `studies.executor.Executor` (default: a local one); trials run
+            ``executor.parallelism`` at a time, DEHB answering each batch before the next.
+        trial_fn: the cell function ``item -> {"fitness", ...}`` (default `run_trial`; tests pass a
+            cheap synthetic one). Must be module-level for Ray.
+        progress: print one line per finished trial on stderr.
+
+    Raises:
+        ValueError: ``out`` holds another study or an earlier tuning run's trials.
+    """
+    from studies.executor import LocalExecutor
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    if (out / "trials.csv").exists() or (out / "trials").exists():
+        raise ValueError(f"--out {str(out)!r} already holds a tuning run's trials; use another folder "
+                         f"(nothing was overwritten)")
+    executor = executor if executor is not None else LocalExecutor()
+    settings = {**config.to_dict(), "searched": list(searched(config.critic, config.overrides)),
+                "executor": executor.describe()}
+    out = outdir.claim(out, STUDY, settings)
+
+    cs = search_space(config.critic, config.overrides, seed=config.seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # dehb 0.1.1 calls ConfigSpace's old names
+        dehb = _make_dehb(cs, config, out / "dehb")
+    budget_name, budget = config.budget_kind
+    fevals = budget if budget_name == "fevals" else None
+    brackets = budget if budget_name == "brackets" else None
+    names = searched(config.critic, config.overrides)
+    rows: list[dict] = []
+    best: dict | None = None
+
+    def exhausted() -> bool:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return dehb._is_run_budget_exhausted(fevals, brackets, None)
+
+    while not exhausted():
+        jobs = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            while len(jobs) < executor.parallelism:
+                if fevals is not None and len(rows) + len(jobs) >= fevals:
+                    break
+                if brackets is not None and dehb._get_next_bracket(only_id=True) >= brackets:
+                    break
+                jobs.append(dehb.ask())
+        if not jobs:  # DEHB has nothing more to hand out within the budget
+            break
+        items = []
+        for job in jobs:
+            trial_id = len(rows) + len(items)
+            hyper = {n: _python_value(n, job["config"][n]) for n in names}
+            fidelity = int(round(float(job["fidelity"])))
+            ppo = config.base_config(**hyper, total_timesteps=fidelity)
+            items.append({"trial": trial_id, "bracket": int(job["bracket_id"]), "fidelity": fidelity,
+                          "hyper": hyper, "config": ppo.to_dict(), "objective": config.objective,
+                          "out_dir": str(out / "trials" / f"{trial_id:04d}")})
+
+        def finished(i: int, res: dict) -> None:
+            nonlocal best
+            item = items[i]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                dehb.tell(jobs[i], {"fitness": float(res["fitness"]), "cost": float(res.get("seconds", 0.0))})
+            row = {"trial": item["trial"], "bracket": item["bracket"], "fidelity": item["fidelity"],
+                   "steps": res.get("steps"), "fitness": float(res["fitness"]),
+                   "final_return": res.get("final_return"), "auc": res.get("auc"),
+                   "seconds": res.get("seconds"), "compile_seconds": res.get("compile_seconds"),
+                   "diverged": res.get("diverged") or "", **item["hyper"]}
+            rows.append(row)
+            write_csv(out / "trials.csv", rows)
+            if best is None or _rank(row) > _rank(best):
+                best = row
+            if progress:
+                total = f"/{fevals}" if fevals is not None else ""
+                print(f"[tune {config.env}/{config.critic}] trial {row['trial'] + 1}{total} "
+                      f"(bracket {row['bracket']}, {row['fidelity']} steps): fitness {row['fitness']:.4g} "
+                      f"in {row['seconds'] or 0:.0f} s; incumbent: trial {best['trial'] + 1}, "
+                      f"fitness {best['fitness']:.4g} at {best['fidelity']} steps",
+                      file=sys.stderr, flush=True)
+
+        executor.map(trial_fn, items, on_result=finished, names=[f"trial {it['trial']}" for it in items])
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        dehb.save()
+    if best is None:
+        raise ValueError("the tuning budget allowed no trial")
+    preset = incumbent_preset(config, best)
+    write_json(out / "incumbent.json", preset)
+    wall = time.perf_counter() - t_start
+    write_json(out / "result.json", {"incumbent": best, "objective": config.objective, "trials": len(rows),
+                                     "fidelities": sorted({r["fidelity"] for r in rows}),
+                                     "wall_seconds": wall, "preset": "incumbent.json"})
+    return TuneResult(incumbent=best, preset=preset, trials=rows, out=out, wall_seconds=wall)
+
+
+def _rank(row: dict) -> tuple:
+    """Incumbent order: a trial that worked, at the largest fidelity, with the lowest fitness."""
+    return (row["fitness"] < FAILED_FITNESS, row["fidelity"], -row["fitness"])
+
+
+def incumbent_preset(config: TuneConfig, row: dict) -> dict:
+    """The preset file's content for the trial ``row``: PPOConfig fields (see module docstring)."""
+    ppo = config.base_config(**{n: row[n] for n in searched(config.critic, config.overrides)},
+                             total_timesteps=config.budget_max)
+    fields = ppo.to_dict()
+    for name in _NOT_IN_PRESET:
+        fields.pop(name)
+    return fields
+
+
+def parse_overrides(pairs: list[str] | None) -> dict:
+    """``["FIELD=VALUE", ...]`` (the ``--set`` flags) → dict; VALUE is JSON if it parses, else a string."""
+    out: dict = {}
+    for pair in pairs or []:
+        name, sep, text = pair.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ValueError(f"--set expects FIELD=VALUE, got {pair!r}")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        if name in _TABLE2 and _TABLE2[name][0] != "categorical" and isinstance(value, str):
+            raise ValueError(f"--set {name}: expected a number, got {text!r}")
+        if isinstance(value, list):
+            value = tuple(value)
+        out[name] = value
+    return out
+
+
+__all__ = ["TuneConfig", "TuneResult", "tune", "run_trial", "search_space", "searched", "incumbent_preset",
+           "parse_overrides", "TUNABLE", "OBJECTIVES", "FAILED_FITNESS"]
