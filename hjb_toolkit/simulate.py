@@ -105,16 +105,16 @@ def check_dt(dt) -> float:
     return d
 
 
-def _step_fn(model, policy, dt: float) -> tuple[Callable, int]:
-    """(one-path step (key, s) -> (a, r, s′ before reflection), action dimension k)."""
-    sqrt_dt = math.sqrt(dt)
+def _step_fn(model, policy) -> Callable:
+    """One-path step ``(key, s, dt, noise) -> (a, r, s′ before reflection)``; ``noise`` scales the
+    diffusion factor (D → noise²·D). dt and noise may be traced."""
     if isinstance(model, FixedPolicyProblem):
-        def step(key, s):
+        def step(key, s, dt, noise):
             chol = jnp.linalg.cholesky(model.diffusion(s))
             xi = jax.random.normal(key, s.shape, dtype=s.dtype)
-            s_next = s + model.drift(s) * dt + sqrt_dt * (chol @ xi)
+            s_next = s + model.drift(s) * dt + (noise * jnp.sqrt(dt)) * (chol @ xi)
             return jnp.zeros((0,), s.dtype), model.reward_rate(s) * dt, s_next
-        return step, 0
+        return step
 
     from hjb_toolkit.sde import ControlledSDE  # local: sde imports problem, not the other way round
 
@@ -123,15 +123,60 @@ def _step_fn(model, policy, dt: float) -> tuple[Callable, int]:
     if policy is None or not hasattr(policy, "sample"):
         raise ValueError("a ControlledSDE needs a policy with .sample(key, s) (e.g. LinearGaussianPolicy)")
 
-    def step(key, s):
+    def step(key, s, dt, noise):
         ka, kb = jax.random.split(key)
         a = jnp.asarray(policy.sample(ka, s), dtype=s.dtype)
         sig = model.diffusion(s, a)
         xi = jax.random.normal(kb, (sig.shape[1],), dtype=s.dtype)
-        s_next = s + model.drift(s, a) * dt + sqrt_dt * (sig @ xi)
+        s_next = s + model.drift(s, a) * dt + (noise * jnp.sqrt(dt)) * (sig @ xi)
         return a, model.reward_rate(s, a) * dt, s_next
 
-    return step, None
+    return step
+
+
+def _resolve_domain(model, domain):
+    if domain is None:
+        if not isinstance(model, FixedPolicyProblem):
+            raise ValueError("domain is required for a ControlledSDE (a Box or RealSpace)")
+        domain = model.domain
+    if not isinstance(domain, (Box, RealSpace)):
+        raise TypeError(f"domain must be a Box or RealSpace, got {type(domain).__name__}")
+    return domain
+
+
+def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = None
+                ) -> Callable[..., Transitions]:
+    """Like :func:`make_simulator`, with Δt and the noise level as (traceable) arguments:
+    ``(key, initial_states (P, n), dt, noise=1.0) -> Transitions`` (``Transitions.dt`` is then 0:
+    the caller knows Δt). One compilation serves every Δt, e.g. under ``vmap`` over Δt."""
+    n_steps = _check_int("n_steps", n_steps)
+    domain = _resolve_domain(model, domain)
+    step = _step_fn(model, policy)
+    bounded = isinstance(domain, Box)
+    lower = np.asarray(domain.lower) if bounded else None
+    upper = np.asarray(domain.upper) if bounded else None
+
+    def run(key: jax.Array, initial_states: jax.Array, dt, noise=1.0, static_dt: float = 0.0) -> Transitions:
+        s0 = jnp.asarray(initial_states)
+        dtype = s0.dtype
+        dt = jnp.asarray(dt, dtype)
+        noise = jnp.asarray(noise, dtype)
+        lo = jnp.asarray(lower, dtype) if bounded else None
+        hi = jnp.asarray(upper, dtype) if bounded else None
+
+        def body(s, k):
+            keys = jax.random.split(k, s.shape[0])
+            a, r, s_next = jax.vmap(step, in_axes=(0, 0, None, None))(keys, s, dt, noise)
+            if bounded:
+                s_next = reflect(s_next, lo, hi)
+            return s_next, (s, a, r.astype(dtype), s_next)
+
+        _, (obs, act, rew, nxt) = jax.lax.scan(body, s0, jax.random.split(key, n_steps))
+        swap = lambda x: jnp.swapaxes(x, 0, 1)  # (T, P, ...) -> (P, T, ...)
+        return Transitions(obs=swap(obs), action=swap(act.astype(dtype)), reward=swap(rew), next_obs=swap(nxt),
+                           dt=static_dt)
+
+    return run
 
 
 def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domain | None = None
@@ -147,34 +192,10 @@ def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domai
       domain: for a ControlledSDE, the Box or RealSpace (default: the problem's domain).
     """
     dt = check_dt(dt)
-    n_steps = _check_int("n_steps", n_steps)
-    if domain is None:
-        if not isinstance(model, FixedPolicyProblem):
-            raise ValueError("domain is required for a ControlledSDE (a Box or RealSpace)")
-        domain = model.domain
-    if not isinstance(domain, (Box, RealSpace)):
-        raise TypeError(f"domain must be a Box or RealSpace, got {type(domain).__name__}")
-    step, _ = _step_fn(model, policy, dt)
-    bounded = isinstance(domain, Box)
-    lower = np.asarray(domain.lower) if bounded else None
-    upper = np.asarray(domain.upper) if bounded else None
+    kernel = make_kernel(model, n_steps, policy=policy, domain=domain)
 
     def run(key: jax.Array, initial_states: jax.Array) -> Transitions:
-        s0 = jnp.asarray(initial_states)
-        dtype = s0.dtype
-        lo = jnp.asarray(lower, dtype) if bounded else None
-        hi = jnp.asarray(upper, dtype) if bounded else None
-
-        def body(s, k):
-            keys = jax.random.split(k, s.shape[0])
-            a, r, s_next = jax.vmap(step)(keys, s)
-            if bounded:
-                s_next = reflect(s_next, lo, hi)
-            return s_next, (s, a, r.astype(dtype), s_next)
-
-        _, (obs, act, rew, nxt) = jax.lax.scan(body, s0, jax.random.split(key, n_steps))
-        swap = lambda x: jnp.swapaxes(x, 0, 1)  # (T, P, ...) -> (P, T, ...)
-        return Transitions(obs=swap(obs), action=swap(act.astype(dtype)), reward=swap(rew), next_obs=swap(nxt), dt=dt)
+        return kernel(key, initial_states, dt, 1.0, static_dt=dt)
 
     return run
 
@@ -260,7 +281,7 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
     if gamma <= 0:
         raise ValueError("monte_carlo_value needs a FixedPolicyProblem (it carries the discount rate)")
     n_steps = _check_int("horizon/dt", max(1, int(round(float(horizon) / dt))))
-    step, _ = _step_fn(model, policy, dt)
+    step = _step_fn(model, policy)
     s_init = np.broadcast_to(np.asarray(initial_state, np.float64), (n_paths, domain.dim))
     bounded = isinstance(domain, Box)
     x64 = jnp.dtype(dtype) == jnp.float64
@@ -272,7 +293,7 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
 
         def body(carry, k):
             s, total, weight = carry
-            _, r, s_next = jax.vmap(step)(jax.random.split(k, s.shape[0]), s)
+            _, r, s_next = jax.vmap(step, in_axes=(0, 0, None, None))(jax.random.split(k, s.shape[0]), s, dt, 1.0)
             if bounded:
                 s_next = reflect(s_next, lo, hi)
             return (s_next, total + weight * r, weight * decay), None
@@ -287,5 +308,5 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
     return float(total.mean()), float(total.std(ddof=1) / np.sqrt(n_paths))
 
 
-__all__ = ["Transitions", "check_dt", "discounted_return", "make_simulator", "monte_carlo_value", "reflect",
+__all__ = ["Transitions", "check_dt", "discounted_return", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
            "simulate"]

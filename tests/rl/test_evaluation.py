@@ -1,0 +1,86 @@
+"""rl.evaluation.fit_value (Algorithm 1) on ou1d against the LQ closed form, with a small budget."""
+
+import numpy as np
+import pytest
+
+from hjb_toolkit import problems
+from rl.evaluation import Cell, FitConfig, fit_grid, fit_value, make_loss
+
+# A small budget: ≈ 10 s per loss on 2 shared cores (compilation included).
+SMALL = FitConfig(n_paths=400, n_steps=50, n_updates=1500, batch_size=256, learning_rate=1e-2, hidden=(32, 32),
+                  log_every=250)
+DT = 0.05
+
+
+@pytest.fixture(scope="module")
+def ou1d():
+    spec = problems.spec("ou1d")
+    problem = spec.make()
+    points = problem.domain.shrink(0.5).grid(201)  # inner half: the box walls do not matter there
+    return problem, spec.lq.value, points
+
+
+def _errors(value, exact, points):
+    v, e = value(points), exact(points)
+    norm = np.sqrt(np.mean(e**2))
+    return np.sqrt(np.mean((v - e) ** 2)) / norm, np.sqrt(np.mean(((v - v.mean()) - (e - e.mean())) ** 2)) / norm
+
+
+def test_td_reaches_ten_percent(ou1d):
+    problem, exact, points = ou1d
+    result = fit_value(problem, "td", DT, seed=0, config=SMALL)
+    rel, _ = _errors(result.value, exact, points)
+    # Measured ≈ 0.03–0.06 over seeds with this budget; 0.10 leaves room for seed variation.
+    assert rel < 0.10, rel
+    assert result.history["loss"].shape == (6,) and np.all(np.isfinite(result.history["loss"]))
+    assert result.value(points).dtype == np.float64
+
+
+def test_dtd_learns_the_shape_but_not_the_level(ou1d):
+    problem, exact, points = ou1d
+    result = fit_value(problem, "dtd", DT, seed=0, config=SMALL)
+    rel, centred = _errors(result.value, exact, points)
+    # dTD's prediction has no V(s) term, so the constant part of V is never trained, and its
+    # semi-gradient carries the Itô-noise bias Δt·E|σᵀ∇V|² (rl.evaluation docstring). Measured
+    # at this budget: centred error ≈ 0.3–0.55, relative error > 1. The stated threshold is on
+    # the centred error: < 0.7 (a network that learned nothing, V ≡ const, scores 1.0).
+    assert centred < 0.7, (rel, centred)
+    assert np.isfinite(rel)
+
+
+def test_fit_grid_trains_cells_and_seeds_in_one_program(ou1d):
+    problem, _, points = ou1d
+    cfg = FitConfig(n_paths=50, n_steps=20, n_updates=50, batch_size=64, hidden=(8,), log_every=25)
+    grid = fit_grid(problem, "td", [Cell(DT), Cell(0.01, noise=0.5, n_paths=10)], seeds=[1, 2], config=cfg)
+    assert [[r.seed for r in row] for row in grid] == [[1, 2], [1, 2]]
+    assert grid[1][1].dt == 0.01 and grid[1][1].history["loss"].shape == (2,)
+    assert not np.allclose(grid[0][0].value(points), grid[0][1].value(points))  # seeds differ
+    with pytest.raises(ValueError, match="n_paths of a cell"):
+        fit_grid(problem, "td", [Cell(DT, n_paths=51)], config=cfg)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(loss="gae"), "valid names"), (dict(loss="beta-dtd", beta=1.5), "beta"), (dict(loss="beta-dtd"), "needs beta"),
+    (dict(dt=0.0), "dt"), (dict(dt=float("inf")), "dt"), (dict(n_paths=0), "n_paths"), (dict(n_updates=0), "n_updates"),
+])
+def test_bad_inputs(ou1d, kwargs, match):
+    problem = ou1d[0]
+    args = dict(loss="td", dt=DT)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        fit_value(problem, args.pop("loss"), args.pop("dt"), **args)
+
+
+def test_make_loss_scaling():
+    import jax.numpy as jnp
+
+    from rl import losses
+
+    batch = {"obs": jnp.ones((4, 1)), "next_obs": 1.1 * jnp.ones((4, 1)), "reward": jnp.ones(4),
+             "terminal": jnp.zeros(4), "successor": jnp.ones(4)}
+    v = lambda p, s: p * s[0] ** 2
+    d = float(np.exp(-0.1))
+    raw = float(losses.dtd(v, 2.0, batch, discount=d)[0])
+    assert float(make_loss("dtd", 0.1)(v, 2.0, batch, discount=d)[0]) == pytest.approx(raw / 0.01)
+    raw_td = float(losses.td(v, 2.0, batch, discount=d)[0])
+    assert float(make_loss("td", 0.1)(v, 2.0, batch, discount=d)[0]) == pytest.approx(raw_td / 0.1)
