@@ -1,0 +1,393 @@
+"""The paper's Figure-1 grid: environment × process noise × critic × seeds, with ablations.
+
+Every *cell* of the grid is one call of :func:`rl.train_loop.run_training` (its seeds vmapped in one
+process) writing into ``OUT/cells/<cell key>/``; a finished cell leaves ``cell.json`` and is skipped
+when the study is run again, and an unfinished one resumes from its last checkpoint, so a killed
+grid continues where it stopped. Cells run through :mod:`studies.executor` (local by default, or a
+Ray cluster).
+
+Outputs in ``OUT``: ``config.json``; per cell ``cells/<key>/returns.csv`` (``x, mean, std,
+n_seeds``, as in the paper's figure) with the trainer's files beside it; ``cells.csv`` (one tidy row
+per cell and seed: final return and area under the curve); ``figure1.png``/``.pdf`` laid out as the
+paper's Figure 1 (rows: environments, columns: noise levels, mean ± std bands, one colour per
+critic); ``ablation_<name>.png``/``.pdf`` for each ablation; ``summary.md``.
+
+Summary statistics, per cell and over seeds (95 % Student-t intervals, :mod:`studies.stats`):
+
+- *final return*: the mean episodic return over the last 10 % of the run's environment steps
+  (a single last point is too noisy to compare critics);
+- *AUC*: the area under the return curve divided by the steps it spans, i.e. the mean return over
+  training — it rewards learning fast, which is what the paper claims for β-dTD;
+- *β-dTD − TD*: the Welch interval of the difference of the two critics' per-seed values.
+
+Ablations the paper does not report (grid options): the process noise on the physical state (the
+paper) or on the observation only (the public code), and the dTD target at s′ (the paper) or at s
+(the public code). Both apply to the dTD critics' cells; the TD cells are shared.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from studies import outdir
+from studies.io import write_csv, write_json, write_text
+from studies.stats import difference_interval, mean_interval
+
+STUDY = "locomotion"
+ENVS = ("hopper", "halfcheetah", "ant", "humanoid")
+CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
+NOISE_TARGETS = ("state", "obs")
+DTD_TARGETS = ("next", "current")
+CRITIC_COLORS = {"td": "tab:blue", "beta-naive-dtd": "tab:orange", "beta-dtd": "tab:green"}
+FINAL_FRACTION = 0.1
+
+
+@dataclass(frozen=True)
+class LocomotionConfig:
+    """Settings of one locomotion grid.
+
+    Attributes:
+      envs: Brax environments (rows of Figure 1).
+      noise_levels: process-noise coefficients (columns of Figure 1), each ≥ 0.
+      critics: critic losses of PPO, one colour each.
+      seeds: seeds per cell (vmapped inside one training call).
+      timesteps: environment steps per seed at budget 1 (the paper: 2.5M).
+      budget: a factor on ``timesteps`` (e.g. 0.1 for a tenth of the paper's budget).
+      preset: "paper" (Table 3) or the path of a preset JSON file (e.g. from ``hjbtk tune``).
+      noise_targets: "state" (the paper) and/or "obs" (the public code): the noise ablation.
+      dtd_targets: "next" (the paper) and/or "current" (the public code): the dTD-target ablation.
+      overrides: extra PPOConfig fields applied to every cell (e.g. smaller ``num_envs``), as a
+        tuple of (name, value) pairs so that the config stays hashable.
+    """
+
+    envs: tuple[str, ...] = ENVS
+    noise_levels: tuple[float, ...] = (0.0, 0.01, 0.05)
+    critics: tuple[str, ...] = CRITICS
+    seeds: int = 5
+    timesteps: int = 2_500_000
+    budget: float = 1.0
+    preset: str = "paper"
+    noise_targets: tuple[str, ...] = ("state",)
+    dtd_targets: tuple[str, ...] = ("next",)
+    overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
+
+    def __post_init__(self):
+        _check_names("envs", self.envs, ENVS)
+        _check_names("critics", self.critics, CRITICS)
+        _check_names("noise_targets", self.noise_targets, NOISE_TARGETS)
+        _check_names("dtd_targets", self.dtd_targets, DTD_TARGETS)
+        if not self.noise_levels:
+            raise ValueError("noise_levels must name at least one noise coefficient (the grid would be empty)")
+        for x in self.noise_levels:
+            if not (np.isfinite(x) and x >= 0):
+                raise ValueError(f"noise_levels must be finite and >= 0, got {x!r}")
+        if int(self.seeds) < 1:
+            raise ValueError(f"seeds must be >= 1, got {self.seeds!r}")
+        if int(self.timesteps) < 1:
+            raise ValueError(f"timesteps must be >= 1, got {self.timesteps!r}")
+        if not (np.isfinite(self.budget) and self.budget > 0):
+            raise ValueError(f"budget must be a finite factor > 0, got {self.budget!r}")
+
+    @property
+    def steps(self) -> int:
+        """Environment steps per seed of every cell."""
+        return max(1, int(round(self.timesteps * self.budget)))
+
+    def cells(self) -> list["Cell"]:
+        out: list[Cell] = []
+        seen = set()
+        for env in self.envs:
+            for noise in self.noise_levels:
+                for critic in self.critics:
+                    for nt in self.noise_targets:
+                        # The dTD target does not exist for TD: one TD cell per noise target.
+                        for dt in (self.dtd_targets if critic != "td" else ("next",)):
+                            cell = Cell(env, float(noise), critic, nt, dt)
+                            if cell.key not in seen:
+                                seen.add(cell.key)
+                                out.append(cell)
+        return out
+
+    def shared(self) -> dict:
+        """Settings every cell depends on: a rerun into the same folder must keep them."""
+        return {"seeds": int(self.seeds), "steps": self.steps, "preset": str(self.preset),
+                "overrides": [list(kv) for kv in self.overrides]}
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["steps"] = self.steps
+        return d
+
+
+def _check_names(param: str, values, valid) -> None:
+    if not values:
+        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
+    for v in values:
+        if v not in valid:
+            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
+
+
+@dataclass(frozen=True)
+class Cell:
+    env: str
+    noise: float
+    critic: str
+    noise_target: str = "state"
+    dtd_target: str = "next"
+
+    @property
+    def key(self) -> str:
+        return f"{self.env}-noise{self.noise:g}-{self.critic}-{self.noise_target}-{self.dtd_target}"
+
+
+QUICK = LocomotionConfig(
+    envs=("hopper",), noise_levels=(0.0,), critics=CRITICS, seeds=2, timesteps=4096,
+    overrides=(("num_envs", 16), ("num_steps", 16), ("num_epochs", 2), ("minibatch_size", 64),
+               ("updates_per_chunk", 4)),
+)
+
+
+# ----------------------------------------------------------------------------- one cell
+
+def run_cell(task: dict) -> dict:
+    """Train one cell (all its seeds) and summarise it; a module-level function for Ray.
+
+    ``task``: the cell's fields, ``dir``, ``seeds``, ``steps``, ``preset``, ``overrides``,
+    ``progress``. Resumes from a checkpoint in ``dir`` when one exists. Writes ``dir/cell.json``
+    last, which marks the cell finished.
+    """
+    from rl.ppo import PPOConfig
+    from rl.train_loop import has_checkpoint, run_training
+
+    d = Path(task["dir"])
+    cfg = PPOConfig.from_preset(
+        task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
+        noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
+        num_seeds=task["seeds"], total_timesteps=task["steps"], **dict(task["overrides"]))
+    resume = has_checkpoint(d)
+    t0 = time.perf_counter()
+    result = run_training(cfg, d, resume=resume, progress=task.get("progress", True))
+    x, per_seed = read_seed_curves(d)
+    final, auc = curve_statistics(x, per_seed)
+    summary = {"cell": {k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
+               "seeds": task["seeds"], "steps": task["steps"], "final_return": final.tolist(),
+               "auc": auc.tolist(), "steps_per_second": float(result.steps_per_second),
+               "wall_seconds": time.perf_counter() - t0, "resumed": resume,
+               "diverged": result.diverged}
+    write_json(d / "cell.json", summary)
+    return summary
+
+
+def read_seed_curves(d: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(x (k,), returns (seeds, k)) from the trainer's ``returns_seed<i>.csv`` files."""
+    files = sorted(d.glob("returns_seed*.csv"), key=lambda p: int(p.stem.removeprefix("returns_seed")))
+    if not files:
+        raise ValueError(f"no returns_seed*.csv in {str(d)!r}")
+    columns = [_read_columns(f) for f in files]
+    x = np.asarray(columns[0]["x"], dtype=float)
+    ys = np.stack([np.asarray(c["return"], dtype=float) for c in columns])
+    return x, ys
+
+
+def _read_columns(path: Path) -> dict[str, list[float]]:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{str(path)!r} holds no rows")
+    return {k: [float(r[k]) for r in rows] for k in rows[0]}
+
+
+def curve_statistics(x: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed: (final return = mean over the last 10 % of steps, AUC = mean return over training)."""
+    x = np.asarray(x, float)
+    ys = np.asarray(ys, float)
+    if x.size == 1:
+        return ys[:, 0].copy(), ys[:, 0].copy()
+    last = x >= x[-1] - FINAL_FRACTION * (x[-1] - x[0])
+    final = np.nanmean(ys[:, last], axis=1)
+    auc = np.trapezoid(ys, x, axis=1) / (x[-1] - x[0])
+    return final, auc
+
+
+# ----------------------------------------------------------------------------- the grid
+
+def run_study(config: LocomotionConfig, out: str | Path, *, executor: str = "local",
+              ray_address: str | None = None, progress: bool = True) -> Path:
+    """Run (or resume) the grid into ``out``; returns the path of ``summary.md``."""
+    from studies.executor import make_executor
+
+    out = outdir.claim(out, STUDY, config.to_dict(), must_match=("seeds", "steps", "preset", "overrides"))
+    cells = config.cells()
+    todo, done = [], {}
+    for cell in cells:
+        d = out / "cells" / cell.key
+        marker = d / "cell.json"
+        if marker.exists():
+            done[cell.key] = json.loads(marker.read_text())
+        else:
+            todo.append(cell)
+    _log(progress, f"locomotion: {len(cells)} cells, {len(done)} already finished, {len(todo)} to run "
+                   f"({config.seeds} seeds × {config.steps} steps each, executor={executor})")
+    tasks = [{**dataclasses.asdict(c), "dir": str(out / "cells" / c.key), **config.shared(),
+              "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
+             for c in todo]
+
+    def finished(i: int, summary: dict) -> None:
+        done[todo[i].key] = summary
+        fin = mean_interval(summary["final_return"])
+        _log(progress, f"  [{len(done)}/{len(cells)}] {todo[i].key}: final return {fin.format()} "
+                       f"({summary['wall_seconds']:.0f} s)")
+
+    if tasks:
+        with make_executor(executor, address=ray_address) as ex:
+            ex.map(run_cell, tasks, on_result=finished)
+    return write_outputs(config, out, cells, done)
+
+
+def _log(on: bool, msg: str) -> None:
+    if on:
+        print(msg, flush=True)
+
+
+def write_outputs(config: LocomotionConfig, out: Path, cells: list[Cell], done: dict) -> Path:
+    rows = []
+    for cell in cells:
+        s = done[cell.key]
+        for i, (f, a) in enumerate(zip(s["final_return"], s["auc"])):
+            rows.append({**dataclasses.asdict(cell), "seed": i, "final_return": f, "auc": a})
+    write_csv(out / "cells.csv", rows)
+    main = [c for c in cells if c.noise_target == "state" and c.dtd_target == "next"] or cells
+    figure_grid(out, main, config, out / "figure1", title="PPO critics under process noise (cf. paper Figure 1)")
+    ablations = []
+    if len(config.noise_targets) > 1:
+        ablations.append(("noise_target", "noise on the state (paper) vs on the observation only (public code)"))
+    if len(config.dtd_targets) > 1:
+        ablations.append(("dtd_target", "dTD target at s′ (paper) vs at s (public code)"))
+    for attr, _ in ablations:
+        figure_ablation(out, cells, attr, out / f"ablation_{attr}")
+    path = out / "summary.md"
+    write_text(path, summary_markdown(config, cells, done, ablations))
+    return path
+
+
+def _curve(out: Path, cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    data = _read_columns(out / "cells" / cell.key / "returns.csv")
+    return tuple(np.asarray(data[k], dtype=float) for k in ("x", "mean", "std"))
+
+
+def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studies.figures import save_figure
+
+    envs = [e for e in config.envs if any(c.env == e for c in cells)]
+    noises = sorted({c.noise for c in cells})
+    fig, axes = plt.subplots(len(envs), len(noises), figsize=(3.6 * len(noises), 2.8 * len(envs)),
+                             squeeze=False, sharex=True)
+    for r, env in enumerate(envs):
+        for k, noise in enumerate(noises):
+            ax = axes[r][k]
+            for cell in cells:
+                if cell.env == env and cell.noise == noise:
+                    x, m, s = _curve(out, cell)
+                    color = CRITIC_COLORS[cell.critic]
+                    ax.plot(x, m, color=color, label=cell.critic)
+                    ax.fill_between(x, m - s, m + s, color=color, alpha=0.2, linewidth=0)
+            if r == 0:
+                ax.set_title(f"noise coef = {noise:g}")
+            if k == 0:
+                ax.set_ylabel(f"{env}\nepisodic return")
+            if r == len(envs) - 1:
+                ax.set_xlabel("environment steps")
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"{title} — mean ± std over {config.seeds} seeds")
+    fig.tight_layout()
+    save_figure(fig, stem)
+
+
+def figure_ablation(out: Path, cells: list[Cell], attr: str, stem: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from studies.figures import save_figure
+
+    groups = sorted({(c.env, c.noise, c.critic) for c in cells if c.critic != "td"})
+    fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(3.8 * max(1, len(groups)), 3), squeeze=False)
+    for ax, (env, noise, critic) in zip(axes[0], groups):
+        for cell in cells:
+            if (cell.env, cell.noise, cell.critic) == (env, noise, critic) or (
+                    cell.critic == "td" and (cell.env, cell.noise) == (env, noise) and attr == "noise_target"):
+                x, m, s = _curve(out, cell)
+                label = f"{cell.critic}, {attr}={getattr(cell, attr)}"
+                ax.plot(x, m, label=label)
+                ax.fill_between(x, m - s, m + s, alpha=0.15, linewidth=0)
+        ax.set_title(f"{env}, noise {noise:g}, {critic}", fontsize=9)
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    save_figure(fig, stem)
+
+
+def summary_markdown(config: LocomotionConfig, cells: list[Cell], done: dict, ablations) -> str:
+    lines = [f"# Locomotion study: {len(cells)} cells, {config.seeds} seeds × {config.steps} environment steps",
+             "",
+             f"Preset: `{config.preset}`. Final return = mean return over the last {FINAL_FRACTION:.0%} of the steps; "
+             "AUC = mean return over training (area under the curve / steps). Intervals: 95 % Student t over "
+             "seeds; differences: Welch.",
+             "", "![Figure 1](figure1.png)", "",
+             "| env | noise | noise target | critic | dTD target | final return | AUC |",
+             "|---|---|---|---|---|---|---|"]
+    for c in cells:
+        s = done[c.key]
+        lines.append(f"| {c.env} | {c.noise:g} | {c.noise_target} | {c.critic} | "
+                     f"{c.dtd_target if c.critic != 'td' else '—'} | {mean_interval(s['final_return']).format()} | "
+                     f"{mean_interval(s['auc']).format()} |")
+    lines += ["", "## β-dTD − TD", "",
+              "| env | noise | noise target | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
+    for c in cells:
+        if c.critic != "beta-dtd" or c.dtd_target != "next":
+            continue
+        td = Cell(c.env, c.noise, "td", c.noise_target, "next")
+        if td.key not in done:
+            continue
+        dfin = difference_interval(done[c.key]["final_return"], done[td.key]["final_return"])
+        dauc = difference_interval(done[c.key]["auc"], done[td.key]["auc"])
+        lines.append(f"| {c.env} | {c.noise:g} | {c.noise_target} | {dfin.format()} | {dauc.format()} | "
+                     f"{_verdict(dauc)} |")
+    for attr, text in ablations:
+        lines += ["", f"## Ablation: {text}", "", f"![ablation](ablation_{attr}.png)", "",
+                  "| env | noise | critic | Δ final return (paper − public code) | Δ AUC |", "|---|---|---|---|---|"]
+        for c in cells:
+            if (c.critic == "td" and attr == "dtd_target") or getattr(c, attr) != ("state" if attr == "noise_target" else "next"):
+                continue
+            other = dataclasses.replace(c, **{attr: "obs" if attr == "noise_target" else "current"})
+            if other.key not in done:
+                continue
+            dfin = difference_interval(done[c.key]["final_return"], done[other.key]["final_return"])
+            dauc = difference_interval(done[c.key]["auc"], done[other.key]["auc"])
+            lines.append(f"| {c.env} | {c.noise:g} | {c.critic} | {dfin.format()} | {dauc.format()} |")
+    return "\n".join(lines) + "\n"
+
+
+def _verdict(iv) -> str:
+    if iv.n < 2:
+        return "one seed: no interval"
+    if iv.low > 0:
+        return "β-dTD better"
+    if iv.high < 0:
+        return "TD better"
+    return "no significant difference"
