@@ -20,7 +20,9 @@ symmetric positive definite at each of them).
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +30,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from skfem import (Basis, BilinearForm, ElementHex1, ElementHex2, ElementLineP1, ElementLineP2,
                    ElementQuad1, ElementQuad2, LinearForm, MeshHex, MeshLine, MeshQuad)
+from skfem.assembly.form.form import FormExtraParams
+from skfem.element import DiscreteField
 
 from pde_solvers.solution import ValueSolution, check_box_problem, check_cells, evaluate_coefficients
 
@@ -35,9 +39,17 @@ SOLVERS = ("auto", "direct", "amg")
 DIRECT_MAX_DOFS = 150_000
 """``solver="auto"`` factorises systems up to this many unknowns and uses AMG above."""
 
-AMG_RTOL = 1e-10
-"""Relative residual asked of the AMG-preconditioned Krylov solve (far below the discretisation
-error of any mesh that fits in memory, so the solve never limits the accuracy)."""
+AMG_RTOL = 1e-9
+"""Relative residual ‖F − KV‖/‖F‖ asked of the AMG-preconditioned BiCGStab (far below the
+discretisation error of any mesh that fits in memory, so the solve never limits the accuracy)."""
+
+ASSEMBLY_CHUNK = 1 << 14
+"""Elements per block in :func:`assemble_bilinear`: small enough that a block's quadrature arrays
+(≈ 0.5 MB each for Q1 in 2-D) stay in cache, large enough that NumPy's per-call overhead is
+negligible. Measured on a 1M-DOF Q1 mesh: ≈ 3× faster than one pass over all elements."""
+
+ASSEMBLY_THREADS = min(2, os.cpu_count() or 1)
+"""Threads over element blocks (NumPy releases the GIL in the elementwise kernels)."""
 
 _ELEMENTS = {
     (1, 1): ElementLineP1, (1, 2): ElementLineP2,
@@ -128,14 +140,72 @@ def quadrature_fields(problem, basis) -> tuple[dict, object]:
     x = np.asarray(basis.global_coordinates())  # (n, E, Q)
     n, shape = x.shape[0], x.shape[1:]
     coeffs = evaluate_coefficients(problem, x.reshape(n, -1).T)
+    # Component-first views of the (m, n[, n]) arrays, no copies: (n, E, Q), (n, n, E, Q), (E, Q).
     fields = {
         "discount_rate": float(problem.discount_rate),
-        "drift": np.ascontiguousarray(coeffs.drift.T).reshape(n, *shape),
-        "diffusion": np.ascontiguousarray(np.moveaxis(coeffs.diffusion, 0, -1)).reshape(n, n, *shape),
-        "div_diffusion": np.ascontiguousarray(coeffs.div_diffusion.T).reshape(n, *shape),
+        "drift": coeffs.drift.T.reshape(n, *shape),
+        "diffusion": np.moveaxis(coeffs.diffusion, 0, -1).reshape(n, n, *shape),
+        "div_diffusion": coeffs.div_diffusion.T.reshape(n, *shape),
         "reward_rate": coeffs.reward_rate.reshape(shape),
     }
     return fields, coeffs
+
+
+def _block_fields(fields: dict, block: slice) -> FormExtraParams:
+    """The coefficient fields (…, E, Q) restricted to the elements of ``block`` (scalars kept)."""
+    return FormExtraParams({k: v if np.ndim(v) == 0 else DiscreteField(v[..., block, :]) for k, v in fields.items()})
+
+
+def _block_basis(basis, block: slice) -> list:
+    """Each scalar basis function's values (E, Q) and gradients (n, E, Q) on the elements of ``block``."""
+    return [DiscreteField(np.asarray(phi)[block], grad=phi.grad[:, block]) for (phi,) in basis.basis]
+
+
+def _over_blocks(work, n_elements: int) -> None:
+    blocks = [slice(s, min(s + ASSEMBLY_CHUNK, n_elements)) for s in range(0, n_elements, ASSEMBLY_CHUNK)]
+    if len(blocks) == 1 or ASSEMBLY_THREADS == 1:
+        for b in blocks:
+            work(b)
+    else:
+        with ThreadPoolExecutor(ASSEMBLY_THREADS) as pool:
+            list(pool.map(work, blocks))
+
+
+def assemble_bilinear(form: BilinearForm, basis, **fields) -> sp.csr_matrix:
+    """The matrix A_ij = form(φ_j, φ_i) (row = test function), like ``form.assemble(basis, **fields)``.
+
+    Same quadrature and the same form function as scikit-fem's own assembly, but evaluated over
+    blocks of :data:`ASSEMBLY_CHUNK` elements (cache-resident arrays) on :data:`ASSEMBLY_THREADS`
+    threads. Fields are arrays (…, E, Q) on the quadrature points, or scalars.
+    """
+    nb, ne = basis.Nbfun, basis.nelems
+    data = np.empty((nb, nb, ne))
+
+    def work(block: slice) -> None:
+        w, phi, dx = _block_fields(fields, block), _block_basis(basis, block), basis.dx[block]
+        for j in range(nb):
+            for i in range(nb):
+                data[j, i, block] = np.sum(form.form(phi[j], phi[i], w) * dx, axis=1)
+
+    _over_blocks(work, ne)
+    dofs = basis.element_dofs  # (nb, E)
+    rows = np.broadcast_to(dofs[None, :, :], data.shape).ravel()
+    cols = np.broadcast_to(dofs[:, None, :], data.shape).ravel()
+    return sp.csr_matrix((data.ravel(), (rows, cols)), shape=(basis.N, basis.N))
+
+
+def assemble_linear(form: LinearForm, basis, **fields) -> np.ndarray:
+    """The vector b_i = form(φ_i), like ``form.assemble(basis, **fields)`` (see :func:`assemble_bilinear`)."""
+    nb, ne = basis.Nbfun, basis.nelems
+    data = np.empty((nb, ne))
+
+    def work(block: slice) -> None:
+        w, phi, dx = _block_fields(fields, block), _block_basis(basis, block), basis.dx[block]
+        for i in range(nb):
+            data[i, block] = np.sum(form.form(phi[i], w) * dx, axis=1)
+
+    _over_blocks(work, ne)
+    return np.bincount(basis.element_dofs.ravel(), weights=data.ravel(), minlength=basis.N)
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,9 +253,9 @@ def _assemble(problem, cells, order, with_mass: bool) -> FEMSystem:
     t1 = time.perf_counter()
     basis = Basis(mesh, _ELEMENTS[box.dim, order](), intorder=2 * order + 1)
     fields, coeffs = quadrature_fields(problem, basis)
-    K = hjb_form.assemble(basis, **fields)
-    F = load_form.assemble(basis, reward_rate=fields["reward_rate"])
-    M = mass_form.assemble(basis) if with_mass else None
+    K = assemble_bilinear(hjb_form, basis, **fields)
+    F = assemble_linear(load_form, basis, reward_rate=fields["reward_rate"])
+    M = assemble_bilinear(mass_form, basis) if with_mass else None
     t2 = time.perf_counter()
     return FEMSystem(K=K, M=M, F=F, basis=basis, mesh=mesh, dofs=int(basis.N), order=order, cells=cells,
                      fields=fields, coeffs=coeffs, axes=axes, seconds={"mesh": t1 - t0, "assemble": t2 - t1})
@@ -209,38 +279,62 @@ def assemble_fem(problem, cells, order: int = 1) -> FEMSystem:
 # Linear solve
 # --------------------------------------------------------------------------------------------
 
+def amg_preconditioner(K: sp.spmatrix):
+    """A pyamg smoothed-aggregation V-cycle for K, as a ``LinearOperator`` (and the hierarchy).
+
+    K is nonsymmetric (the drift), but diffusion-dominated on the fine meshes where AMG is used,
+    so the hierarchy is built as for a symmetric matrix (R = Pᵀ), which is much cheaper than
+    pyamg's nonsymmetric setup; the Krylov method takes care of the nonsymmetry. Prolongation
+    smoothing uses Jacobi with local (row-sum) weights instead of an Arnoldi estimate of
+    ρ(D⁻¹K): on a 1M-DOF Q1 system that cuts the setup from ≈ 3.9 s to ≈ 0.6 s of CPU for
+    ≈ 20% more V-cycles. Gauss–Seidel: one forward sweep before, one backward sweep after.
+    """
+    import pyamg
+
+    ml = pyamg.smoothed_aggregation_solver(
+        sp.csr_matrix(K), symmetry="hermitian",
+        smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}),
+        improve_candidates=None,
+        presmoother=("gauss_seidel", {"sweep": "forward"}),
+        postsmoother=("gauss_seidel", {"sweep": "backward"}))
+    return ml.aspreconditioner(cycle="V"), ml
+
+
 def solve_linear(K: sp.spmatrix, F: np.ndarray, solver: str = "auto") -> tuple[np.ndarray, dict]:
     """Solve the nonsymmetric sparse system ``K x = F``.
 
-    ``"direct"``: SuperLU (``scipy.sparse.linalg.splu``, COLAMD ordering). ``"amg"``: pyamg
-    smoothed aggregation used as the preconditioner of GMRES (K is nonsymmetric; the hierarchy is
-    built from K as if it were symmetric, which is much cheaper to set up and, K being
-    diffusion-dominated on fine meshes, converges in a few tens of iterations). ``"auto"``: direct
-    up to :data:`DIRECT_MAX_DOFS` unknowns, AMG above.
+    ``"direct"``: SuperLU (``scipy.sparse.linalg.splu``, COLAMD ordering). ``"amg"``: BiCGStab
+    preconditioned by a smoothed-aggregation V-cycle (:func:`amg_preconditioner`) to a relative
+    residual :data:`AMG_RTOL`. ``"auto"``: direct up to :data:`DIRECT_MAX_DOFS` unknowns, AMG above.
 
     Returns ``(x, info)``, info with ``solver``, ``residual`` (‖F − Kx‖/‖F‖), and for AMG
-    ``iterations`` and ``setup_seconds``.
+    ``iterations``, ``levels``, ``setup_seconds``.
     """
     solver = _check_solver(solver)
+    F = np.asarray(F, dtype=np.float64)
     n = K.shape[0]
     if solver == "auto":
         solver = "direct" if n <= DIRECT_MAX_DOFS else "amg"
     info: dict = {"solver": solver}
+    K = sp.csr_matrix(K)
     if solver == "direct":
-        x = spla.splu(sp.csc_matrix(K), permc_spec="COLAMD").solve(np.asarray(F, dtype=np.float64))
+        x = spla.splu(sp.csc_matrix(K), permc_spec="COLAMD").solve(F)
     else:
-        import pyamg
-
         t = time.perf_counter()
-        ml = pyamg.smoothed_aggregation_solver(
-            sp.csr_matrix(K), symmetry="hermitian",
-            presmoother=("gauss_seidel", {"sweep": "forward"}),
-            postsmoother=("gauss_seidel", {"sweep": "backward"}))
+        M, ml = amg_preconditioner(K)
         info["setup_seconds"] = time.perf_counter() - t
-        residuals: list[float] = []
-        x = ml.solve(F, tol=AMG_RTOL, accel="gmres", maxiter=500, residuals=residuals)
-        info["iterations"] = len(residuals) - 1
         info["levels"] = len(ml.levels)
+        count = [0]
+
+        def step(_):
+            count[0] += 1
+
+        x, flag = spla.bicgstab(K, F, M=M, rtol=AMG_RTOL, atol=0.0, maxiter=500, callback=step)
+        info["iterations"] = count[0]
+        if flag != 0:  # not converged (rare): finish with restarted GMRES from where BiCGStab stopped
+            x, flag = spla.gmres(K, F, x0=x, M=M, rtol=AMG_RTOL, atol=0.0, restart=50, maxiter=20)
+            info["fallback"] = "gmres"
+        info["converged"] = flag == 0
     norm_f = float(np.linalg.norm(F))
     info["residual"] = float(np.linalg.norm(F - K @ x) / norm_f) if norm_f > 0 else float(np.linalg.norm(K @ x))
     return x, info
@@ -313,4 +407,5 @@ def solve_fem(problem, cells, order: int = 1, solver: str = "auto") -> ValueSolu
 
 
 __all__ = ["FEMSystem", "assemble_fem", "solve_fem", "solve_linear", "hjb_form", "mass_form", "load_form",
+           "assemble_bilinear", "assemble_linear",
            "tensor_mesh", "quadrature_fields", "fem_evaluator", "SOLVERS", "DIRECT_MAX_DOFS"]

@@ -112,15 +112,17 @@ def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_
 
     points = np.asarray(points, dtype=np.float64)
     m, n = points.shape
-    parts = []
-    for start in range(0, max(m, 1), block):
+    out = {"drift": np.empty((m, n)), "diffusion": np.empty((m, n, n)), "div_diffusion": np.empty((m, n)),
+           "reward_rate": np.empty(m)}
+    for start in range(0, m, block):
         chunk = points[start:start + block]
-        if chunk.shape[0] < block:
-            chunk = np.concatenate([chunk, np.broadcast_to(points[:1], (block - chunk.shape[0], n))])
-        parts.append(problem.coefficients(chunk, check=True))
-    cat = lambda name: np.concatenate([getattr(c, name) for c in parts])[:m]  # noqa: E731
-    return Coefficients(points=points, drift=cat("drift"), diffusion=cat("diffusion"),
-                        div_diffusion=cat("div_diffusion"), reward_rate=cat("reward_rate"))
+        k = chunk.shape[0]
+        if k < block:
+            chunk = np.concatenate([chunk, np.broadcast_to(points[:1], (block - k, n))])
+        c = problem.coefficients(chunk, check=True)
+        for name, arr in out.items():
+            arr[start:start + k] = getattr(c, name)[:k]
+    return Coefficients(points=points, **out)
 
 
 __all__ = ["ValueSolution", "check_box_problem", "check_cells", "evaluate_coefficients"]
