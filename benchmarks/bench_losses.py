@@ -118,7 +118,9 @@ def main(argv=None) -> int:
         "",
         f"Command: `{cmd.strip()}`  ",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPU cores, {platform.processor() or platform.platform()}; "
-        f"jax {jax.__version__} ({jax.default_backend()}); date {_dt.date.today().isoformat()}.  ",
+        f"jax {jax.__version__} ({jax.default_backend()}); date {_dt.date.today().isoformat()}; "
+        f"load average at the end {os.getloadavg()[0]:.1f} (other jobs share the cores: absolute times and, "
+        "less so, ratios are inflated).  ",
         f"MLP 2×256 tanh, float32, batch {args.batch}; median of {args.repeats} steps "
         f"({args.hessian_repeats} for the full Hessian), all variants of a row timed round-robin in one run.",
         "",
