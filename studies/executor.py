@@ -16,8 +16,9 @@ calls run::
   (the head node's GCS address, as printed by ``ray start --head``), ``"auto"`` (the cluster this
   machine belongs to) or ``"ray://host:10001"`` (Ray Client) the executor joins that cluster.
   Ray is an optional dependency: ``pip install hjb-toolkit[distributed]``. The cluster's nodes
-  need hjb-toolkit installed (the same version); a local instance's workers see this process's
-  ``sys.path``.
+  need hjb-toolkit installed (the same version), and the paths a cell writes to must be on a
+  filesystem every node shares (else each cell's files stay on the node that ran it); a local
+  instance's workers see this process's ``sys.path``.
 
 Both backends return the results in input order, call ``on_result(index, result)`` on the host as
 each cell finishes (in completion order), and re-raise the first failing cell as a
@@ -217,8 +218,10 @@ class RayExecutor(Executor):
         connect_timeout: seconds (> 0) allowed for reaching a cluster: the TCP/HTTP2 pre-check
             and Ray's own GCS connection retries are each bounded by it.
         num_cpus: CPUs of the local instance (default: all); ignored when joining a cluster.
-        cpus_per_task, gpus_per_task: Ray resources each cell requests (a GPU cluster sets
-            ``gpus_per_task=1`` so that each training run gets its own device).
+        cpus_per_task, gpus_per_task: Ray resources each cell requests. On a GPU cluster set
+            ``gpus_per_task`` (e.g. 1) so that each cell gets its own device: Ray (2.5x) leaves
+            every GPU of the node visible to a task that requested none, and concurrent JAX
+            processes on one GPU each preallocate 75 % of its memory.
         max_retries: how often Ray reruns a cell whose *worker process died* (node lost, OOM);
             an exception raised by the cell itself is never retried.
 

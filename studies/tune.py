@@ -34,9 +34,11 @@ controls ``seed``, ``num_seeds`` and ``updates_per_chunk``, with ``total_timeste
 ``result.json`` (which trial is the incumbent, its fitness and numbers), ``trials/<id>/`` (each
 trial's run folder) and ``dehb/`` (DEHB's own state). Every file is written atomically.
 
-Note: `rl.ppo` bakes every hyperparameter into the compiled program, so each trial compiles its
-own (about a minute for hopper on a 2-core CPU); the trials' (steps/update, minibatch, epochs)
-shapes do not matter for that.
+Cost: at present `rl.ppo` bakes every hyperparameter (and the run length) into the compiled
+program, so every trial compiles its own, about a minute for hopper on a 2-core CPU, whatever its
+(steps/update, minibatch, epochs) shape. On a multi-node Ray cluster ``out`` must be on a shared
+filesystem for the trials' run folders to land there (trials.csv and the preset are written by
+this process either way).
 
 References:
   Awad, Mallik, Hutter (2021), DEHB: Evolutionary Hyperband for Scalable, Robust and Efficient
@@ -98,8 +100,7 @@ def search_space(critic: str, overrides: dict | None = None, seed: int | None = 
     Raises:
         ValueError: every hyperparameter is fixed by ``overrides`` (nothing left to tune).
     """
-    import ConfigSpace as CS
-
+    CS = _require("ConfigSpace")
     names = searched(critic, overrides)
     if not names:
         raise ValueError("every Table-2 hyperparameter is fixed by --set; nothing left to tune")
@@ -117,6 +118,16 @@ def search_space(critic: str, overrides: dict | None = None, seed: int | None = 
             hps.append(CS.UniformFloatHyperparameter(name, values[0], values[1], log=log))
     cs.add(hps)
     return cs
+
+
+def _require(module: str):
+    """Import one of the optional tuning dependencies, or say how to install them."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ValueError(f"hjbtk tune needs {module}: pip install 'hjb-toolkit[tune]'") from None
 
 
 def _python_value(name: str, value: Any) -> Any:
@@ -272,8 +283,8 @@ def _nanmean(x) -> float:
 # ----------------------------------------------------------------------------- DEHB
 
 def _make_dehb(cs, config: TuneConfig, state_dir: Path):
-    from dehb import DEHB
-    from loguru import logger
+    DEHB = _require("dehb").DEHB
+    logger = _require("loguru").logger
 
     # dehb logs every ask/tell at INFO to stdout and adds a log file per instance; our progress
     # lines say what matters.
@@ -312,6 +323,8 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
 
     t_start = time.perf_counter()
     out = Path(out)
+    cs = search_space(config.critic, config.overrides, seed=config.seed)
+    _require("dehb")  # before anything is written
     if (out / "trials.csv").exists() or (out / "trials").exists():
         raise ValueError(f"--out {str(out)!r} already holds a tuning run's trials; use another folder "
                          f"(nothing was overwritten)")
@@ -319,8 +332,6 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
     settings = {**config.to_dict(), "searched": list(searched(config.critic, config.overrides)),
                 "executor": executor.describe()}
     out = outdir.claim(out, STUDY, settings)
-
-    cs = search_space(config.critic, config.overrides, seed=config.seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # dehb 0.1.1 calls ConfigSpace's old names
         dehb = _make_dehb(cs, config, out / "dehb")
@@ -375,10 +386,10 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
                 best = row
             if progress:
                 total = f"/{fevals}" if fevals is not None else ""
-                print(f"[tune {config.env}/{config.critic}] trial {row['trial'] + 1}{total} "
-                      f"(bracket {row['bracket']}, {row['fidelity']} steps): fitness {row['fitness']:.4g} "
-                      f"in {row['seconds'] or 0:.0f} s; incumbent: trial {best['trial'] + 1}, "
-                      f"fitness {best['fitness']:.4g} at {best['fidelity']} steps",
+                print(f"[tune {config.env}/{config.critic}] {len(rows)}{total} done: trial {row['trial']} "
+                      f"(bracket {row['bracket']}, {row['fidelity']} steps) fitness {row['fitness']:.4g} "
+                      f"in {row['seconds'] or 0:.0f} s; incumbent: trial {best['trial']} "
+                      f"(fitness {best['fitness']:.4g} at {best['fidelity']} steps)",
                       file=sys.stderr, flush=True)
 
         executor.map(trial_fn, items, on_result=finished, names=[f"trial {it['trial']}" for it in items])

@@ -35,7 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--ray-address", help="Ray cluster address host:port, ray://host:port or auto "
                                          "(default with --executor ray: start a local Ray instance)")
     p.add_argument("--num-cpus", type=int, help="CPUs of a local Ray instance (default: all)")
-    p.add_argument("--gpus-per-trial", type=float, help="GPUs each trial requests on a Ray cluster (default 0)")
+    p.add_argument("--gpus-per-trial", type=float,
+                   help="GPUs each trial requests on a Ray GPU cluster, e.g. 1 (default 0: no GPU reserved)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--out", required=True, help="output folder (new or empty)")
     p.set_defaults(func=run)
@@ -58,7 +59,7 @@ def run(args) -> int:
     with make_executor(args.executor, address=args.ray_address, num_cpus=args.num_cpus, **options) as ex:
         result = tune.tune(config, args.out, executor=ex, progress=not args.quiet)
     inc = result.incumbent
-    print(f"incumbent: trial {inc['trial'] + 1} of {len(result.trials)}, fitness {inc['fitness']:.4g} "
+    print(f"incumbent: trial {inc['trial']} (of {len(result.trials)} trials), fitness {inc['fitness']:.4g} "
           f"({config.objective}) at {inc['fidelity']} steps -> {result.out / 'incumbent.json'} "
           f"({result.wall_seconds:.0f} s)")
     return 0

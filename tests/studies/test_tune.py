@@ -16,6 +16,8 @@ import pytest
 from studies import tune
 from studies.cli import main
 
+pytest.importorskip("dehb")
+
 
 def _synthetic_trial(item: dict) -> dict:
     """A known landscape: best at learning_rate 1e-4 and clip_range 0.2; more steps → lower fitness."""
@@ -75,7 +77,7 @@ def test_dehb_with_a_synthetic_objective_writes_a_loadable_preset(tmp_path, caps
     cfg = PPOConfig.from_preset(str(out / "incumbent.json"), env="hopper", critic="beta-dtd")
     assert cfg.learning_rate == preset["learning_rate"] and cfg.num_epochs == int(best["num_epochs"])
     assert json.loads((out / "config.json").read_text())["study"] == "tune"
-    assert "trial 14/14" in capsys.readouterr().err
+    assert "] 14/14 done: trial " in capsys.readouterr().err
     # A second run into the same folder is refused rather than mixed with the first.
     with pytest.raises(ValueError, match="already holds a tuning run"):
         tune.tune(config, out, trial_fn=_synthetic_trial)
@@ -116,7 +118,23 @@ def test_hjbtk_tune_runs_a_real_hopper_trial(tmp_path, capsys):
     cfg = PPOConfig.from_preset(str(out / "incumbent.json"), env="hopper", critic="beta-dtd")
     assert (cfg.num_envs, cfg.num_steps, cfg.hidden_sizes, cfg.total_timesteps) == (8, 8, (16, 16), 384)
     assert cfg.beta == pytest.approx(float(rows[0]["beta"]))
-    assert "incumbent: trial 1 of 1" in capsys.readouterr().out
+    assert "incumbent: trial 0 (of 1 trials)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_hjbtk_tune_on_a_local_ray_instance_runs_real_trials_in_parallel(tmp_path):
+    """Two real hopper trials at once on a 2-CPU Ray instance (~2-3 min here: two compiles)."""
+    pytest.importorskip("ray")
+    out = tmp_path / "tune"
+    rc = main(["tune", "--env", "hopper", "--critic", "td", "--budget-min", "128", "--budget-max", "384",
+               "--fevals", "2", "--set", "num_envs=8", "--set", "num_steps=8", "--set", "minibatch_size=64",
+               "--set", "num_epochs=1", "--set", "hidden_sizes=[16,16]", "--set", "episode_length=10",
+               "--executor", "ray", "--num-cpus", "2", "--quiet", "--out", str(out)])
+    assert rc == 0
+    rows = _rows(out / "trials.csv")
+    assert len(rows) == 2 and all(float(r["fitness"]) < tune.FAILED_FITNESS for r in rows)
+    assert {r["trial"] for r in rows} == {"0", "1"}
+    assert (out / "trials" / "0001" / "returns.csv").exists()
 
 
 @pytest.mark.parametrize("argv, message", [
