@@ -202,9 +202,10 @@ def _check_reachable(address: str, timeout: float) -> str:
             # A cluster with TLS (RAY_USE_TLS=1) does not answer a plaintext handshake.
             if os.environ.get("RAY_USE_TLS", "0") in ("0", "") and not _speaks_http2(sock):
                 raise _unreachable(address, f"{resolved} is not a Ray (gRPC) server")
+    except TimeoutError:
+        raise _unreachable(address, f"{resolved}: no answer within {timeout:g} s") from None
     except OSError as e:
-        why = e.strerror or type(e).__name__
-        raise _unreachable(address, f"{resolved}: {why} within {timeout:g} s") from None
+        raise _unreachable(address, f"{resolved}: {e.strerror or type(e).__name__}") from None
     return resolved
 
 

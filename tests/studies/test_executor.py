@@ -131,7 +131,7 @@ def test_address_that_is_not_a_ray_server_is_refused():
     port = srv.getsockname()[1]
     try:
         t0 = time.perf_counter()
-        with pytest.raises(ValueError, match="not a Ray|TimeoutError"):
+        with pytest.raises(ValueError, match="not a Ray|no answer within 1 s"):
             make_executor("ray", address=f"127.0.0.1:{port}", connect_timeout=1.0)
         assert time.perf_counter() - t0 < 5.0
     finally:
