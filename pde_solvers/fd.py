@@ -139,7 +139,7 @@ def solve_fd(problem, cells, solver: str = "auto") -> ValueSolution:
     t0 = time.perf_counter()
     A, rhs, axes, coeffs = assemble_fd(problem, cells)
     t1 = time.perf_counter()
-    values, info = solve_linear(A, rhs, solver)
+    values, info = solve_linear(A, rhs, solver, dim=problem.dim)
     t2 = time.perf_counter()
     info["wall_offdiagonal"] = _wall_offdiagonal(coeffs, axes)
     if info["wall_offdiagonal"] > WALL_OFFDIAGONAL_TOL:

@@ -36,17 +36,20 @@ from skfem.element import DiscreteField
 from pde_solvers.solution import ValueSolution, check_box_problem, check_cells, evaluate_coefficients
 
 SOLVERS = ("auto", "direct", "amg")
-DIRECT_MAX_DOFS = 150_000
-"""``solver="auto"`` factorises systems up to this many unknowns and uses AMG above."""
+DIRECT_MAX_DOFS = {1: float("inf"), 2: 150_000, 3: 10_000}
+"""``solver="auto"`` factorises systems up to this many unknowns (by dimension) and uses AMG above.
+1-D systems are banded (O(N) to factorise). In 2-D SuperLU beats AMG up to ≈ 150k unknowns
+(5 s at 263k, DESIGN.md §7); in 3-D the fill-in grows much faster: measured on 2 cores, 36k
+unknowns take ≈ 25 s of CPU direct against ≈ 4 s with AMG, while 5k take 0.6 s direct."""
 
 AMG_RTOL = 1e-9
 """Relative residual ‖F − KV‖/‖F‖ asked of the AMG-preconditioned BiCGStab (far below the
 discretisation error of any mesh that fits in memory, so the solve never limits the accuracy)."""
 
-ASSEMBLY_CHUNK = 1 << 14
-"""Elements per block in :func:`assemble_bilinear`: small enough that a block's quadrature arrays
-(≈ 0.5 MB each for Q1 in 2-D) stay in cache, large enough that NumPy's per-call overhead is
-negligible. Measured on a 1M-DOF Q1 mesh: ≈ 3× faster than one pass over all elements."""
+ASSEMBLY_POINTS = 1 << 16
+"""Quadrature points per block in :func:`assemble_bilinear`: small enough that a block's arrays
+(0.5 MB each) stay in cache, large enough that NumPy's per-call overhead is negligible. On a
+1M-DOF Q1 mesh this is ≈ 3× faster than one pass over all elements."""
 
 ASSEMBLY_THREADS = min(2, os.cpu_count() or 1)
 """Threads over element blocks (NumPy releases the GIL in the elementwise kernels)."""
@@ -161,8 +164,9 @@ def _block_basis(basis, block: slice) -> list:
     return [DiscreteField(np.asarray(phi)[block], grad=phi.grad[:, block]) for (phi,) in basis.basis]
 
 
-def _over_blocks(work, n_elements: int) -> None:
-    blocks = [slice(s, min(s + ASSEMBLY_CHUNK, n_elements)) for s in range(0, n_elements, ASSEMBLY_CHUNK)]
+def _over_blocks(work, n_elements: int, points_per_element: int) -> None:
+    size = max(1, ASSEMBLY_POINTS // points_per_element)
+    blocks = [slice(s, min(s + size, n_elements)) for s in range(0, n_elements, size)]
     if len(blocks) == 1 or ASSEMBLY_THREADS == 1:
         for b in blocks:
             work(b)
@@ -171,23 +175,47 @@ def _over_blocks(work, n_elements: int) -> None:
             list(pool.map(work, blocks))
 
 
+def _probes(n: int, shape: tuple) -> list:
+    """Test-function stand-ins with (value, gradient) = (1, 0), (0, e_1), …, (0, e_n) on (E, Q)."""
+    zero, one = np.zeros(shape), np.ones(shape)
+    out = [DiscreteField(one, grad=np.zeros((n, *shape)))]
+    for d in range(n):
+        g = np.zeros((n, *shape))
+        g[d] = 1.0
+        out.append(DiscreteField(zero, grad=g))
+    return out
+
+
 def assemble_bilinear(form: BilinearForm, basis, **fields) -> sp.csr_matrix:
     """The matrix A_ij = form(φ_j, φ_i) (row = test function), like ``form.assemble(basis, **fields)``.
 
-    Same quadrature and the same form function as scikit-fem's own assembly, but evaluated over
-    blocks of :data:`ASSEMBLY_CHUNK` elements (cache-resident arrays) on :data:`ASSEMBLY_THREADS`
-    threads. Fields are arrays (…, E, Q) on the quadrature points, or scalars.
+    Same quadrature and the same form function as scikit-fem's own assembly, organised for speed:
+
+    - A bilinear form is linear in the test function v = (v, ∇v), so for each trial function φ_j
+      the form is evaluated once per probe (v, ∇v) = (1, 0), (0, e_d), giving the coefficients
+      c_0, c_d of v and ∂_d v at every quadrature point; then
+      A_ij = Σ_q w_q (c_0 φ_i + Σ_d c_d ∂_dφ_i). That is Nbfun·(n + 1) form evaluations instead
+      of Nbfun² (Q2 in 2-D: 27 instead of 81; Q2 in 3-D: 108 instead of 729).
+    - Elements are processed in blocks of about :data:`ASSEMBLY_POINTS` quadrature points
+      (cache-resident arrays) on :data:`ASSEMBLY_THREADS` threads.
+
+    Fields are arrays (…, E, Q) on the quadrature points, or scalars. Tests check the result
+    against ``form.assemble`` to round-off.
     """
     nb, ne = basis.Nbfun, basis.nelems
+    n, nq = basis.mesh.dim(), basis.dx.shape[1]
     data = np.empty((nb, nb, ne))
 
     def work(block: slice) -> None:
         w, phi, dx = _block_fields(fields, block), _block_basis(basis, block), basis.dx[block]
+        probes = _probes(n, dx.shape)
+        # (nb, n + 1, E, Q): each test function's value and partial derivatives
+        tests = np.stack([np.concatenate([np.asarray(p)[None], p.grad]) for p in phi])
         for j in range(nb):
-            for i in range(nb):
-                data[j, i, block] = np.sum(form.form(phi[j], phi[i], w) * dx, axis=1)
+            coef = np.stack([form.form(phi[j], probe, w) * dx for probe in probes])  # (n + 1, E, Q)
+            data[j, :, block] = np.einsum("keq,ikeq->ie", coef, tests)
 
-    _over_blocks(work, ne)
+    _over_blocks(work, ne, nq)
     dofs = basis.element_dofs  # (nb, E)
     rows = np.broadcast_to(dofs[None, :, :], data.shape).ravel()
     cols = np.broadcast_to(dofs[:, None, :], data.shape).ravel()
@@ -204,7 +232,7 @@ def assemble_linear(form: LinearForm, basis, **fields) -> np.ndarray:
         for i in range(nb):
             data[i, block] = np.sum(form.form(phi[i], w) * dx, axis=1)
 
-    _over_blocks(work, ne)
+    _over_blocks(work, ne, basis.dx.shape[1])
     return np.bincount(basis.element_dofs.ravel(), weights=data.ravel(), minlength=basis.N)
 
 
@@ -225,7 +253,7 @@ class FEMSystem:
         can be assembled on the same basis, e.g. ``BilinearForm(f).assemble(basis, **fields)``).
       coeffs: the :class:`hjb_toolkit.Coefficients` at the quadrature points.
       axes: node coordinates per axis.
-      seconds: ``mesh``, ``assemble`` timings.
+      seconds: timings ``mesh``, ``assemble`` (= ``basis`` + ``coefficients`` + ``forms``).
 
     The idealised dynamics ∂V/∂t = TV − V discretise to ``M dV/dt = −(1/γ)(K V − F)``.
     """
@@ -252,13 +280,16 @@ def _assemble(problem, cells, order, with_mass: bool) -> FEMSystem:
     mesh, axes = tensor_mesh(box, cells)
     t1 = time.perf_counter()
     basis = Basis(mesh, _ELEMENTS[box.dim, order](), intorder=2 * order + 1)
+    t2 = time.perf_counter()
     fields, coeffs = quadrature_fields(problem, basis)
+    t3 = time.perf_counter()
     K = assemble_bilinear(hjb_form, basis, **fields)
     F = assemble_linear(load_form, basis, reward_rate=fields["reward_rate"])
     M = assemble_bilinear(mass_form, basis) if with_mass else None
-    t2 = time.perf_counter()
+    t4 = time.perf_counter()
+    seconds = {"mesh": t1 - t0, "assemble": t4 - t1, "basis": t2 - t1, "coefficients": t3 - t2, "forms": t4 - t3}
     return FEMSystem(K=K, M=M, F=F, basis=basis, mesh=mesh, dofs=int(basis.N), order=order, cells=cells,
-                     fields=fields, coeffs=coeffs, axes=axes, seconds={"mesh": t1 - t0, "assemble": t2 - t1})
+                     fields=fields, coeffs=coeffs, axes=axes, seconds=seconds)
 
 
 def assemble_fem(problem, cells, order: int = 1) -> FEMSystem:
@@ -300,12 +331,13 @@ def amg_preconditioner(K: sp.spmatrix):
     return ml.aspreconditioner(cycle="V"), ml
 
 
-def solve_linear(K: sp.spmatrix, F: np.ndarray, solver: str = "auto") -> tuple[np.ndarray, dict]:
+def solve_linear(K: sp.spmatrix, F: np.ndarray, solver: str = "auto", dim: int = 2) -> tuple[np.ndarray, dict]:
     """Solve the nonsymmetric sparse system ``K x = F``.
 
     ``"direct"``: SuperLU (``scipy.sparse.linalg.splu``, COLAMD ordering). ``"amg"``: BiCGStab
     preconditioned by a smoothed-aggregation V-cycle (:func:`amg_preconditioner`) to a relative
-    residual :data:`AMG_RTOL`. ``"auto"``: direct up to :data:`DIRECT_MAX_DOFS` unknowns, AMG above.
+    residual :data:`AMG_RTOL`. ``"auto"``: direct up to ``DIRECT_MAX_DOFS[dim]`` unknowns (``dim``
+    the dimension of the box), AMG above.
 
     Returns ``(x, info)``, info with ``solver``, ``residual`` (‖F − Kx‖/‖F‖), and for AMG
     ``iterations``, ``levels``, ``setup_seconds``.
@@ -314,7 +346,7 @@ def solve_linear(K: sp.spmatrix, F: np.ndarray, solver: str = "auto") -> tuple[n
     F = np.asarray(F, dtype=np.float64)
     n = K.shape[0]
     if solver == "auto":
-        solver = "direct" if n <= DIRECT_MAX_DOFS else "amg"
+        solver = "direct" if n <= DIRECT_MAX_DOFS[dim] else "amg"
     info: dict = {"solver": solver}
     K = sp.csr_matrix(K)
     if solver == "direct":
@@ -398,7 +430,7 @@ def solve_fem(problem, cells, order: int = 1, solver: str = "auto") -> ValueSolu
     t0 = time.perf_counter()
     system = _assemble(problem, cells, order, with_mass=False)
     t1 = time.perf_counter()
-    values, info = solve_linear(system.K, system.F, solver)
+    values, info = solve_linear(system.K, system.F, solver, dim=problem.dim)
     t2 = time.perf_counter()
     seconds = dict(system.seconds, solve=t2 - t1, total=t2 - t0)
     return ValueSolution(method="fem", problem=problem, dofs=system.dofs, cells=system.cells, order=system.order,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -21,7 +22,8 @@ class ValueSolution:
       dofs: number of unknowns.
       cells: cells per axis, a tuple of length n.
       order: polynomial order of the FEM basis (1 or 2); 2 for FD (its consistency order).
-      seconds: wall-clock timings, keys ``mesh``, ``assemble``, ``solve``, ``total``.
+      seconds: wall-clock timings, keys ``mesh``, ``assemble``, ``solve``, ``total`` (FEM adds the
+        parts of ``assemble``: ``basis``, ``coefficients``, ``forms``).
       mesh: the skfem mesh (FEM) or the tuple of 1-D node coordinates per axis (FD).
       coeffs: the :class:`hjb_toolkit.Coefficients` the system was built from (quadrature points
         for FEM, grid nodes for FD).
@@ -100,13 +102,13 @@ COEFFICIENT_BLOCK = 1 << 15
 """Points per call of the problem's jitted coefficient evaluator (see :func:`evaluate_coefficients`)."""
 
 
-def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_BLOCK):
+def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_BLOCK, threads: int = 2):
     """``problem.coefficients(points, check=True)``, evaluated in blocks of a fixed size.
 
     The problem's evaluator is jitted and recompiles for every new number of points (≈ 0.2–1 s
     each). Feeding it blocks of exactly ``block`` points (the last one padded with copies of the
     first point) means one compilation per problem, whatever the mesh, at the cost of evaluating
-    at most ``block − 1`` padding points.
+    at most ``block − 1`` padding points. Blocks are evaluated on ``threads`` threads.
     """
     from hjb_toolkit import Coefficients
 
@@ -114,7 +116,8 @@ def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_
     m, n = points.shape
     out = {"drift": np.empty((m, n)), "diffusion": np.empty((m, n, n)), "div_diffusion": np.empty((m, n)),
            "reward_rate": np.empty(m)}
-    for start in range(0, m, block):
+
+    def fill(start: int) -> None:
         chunk = points[start:start + block]
         k = chunk.shape[0]
         if k < block:
@@ -122,6 +125,14 @@ def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_
         c = problem.coefficients(chunk, check=True)
         for name, arr in out.items():
             arr[start:start + k] = getattr(c, name)[:k]
+
+    starts = range(0, m, block)
+    if len(starts) > 1 and threads > 1:  # XLA and LAPACK release the GIL: blocks run in parallel
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(fill, starts))
+    else:
+        for start in starts:
+            fill(start)
     return Coefficients(points=points, **out)
 
 

@@ -96,11 +96,24 @@ def test_system_identities():
     assert system.K.nnz == system.M.nnz  # same sparsity: every coupling comes from a shared element
 
 
+@pytest.mark.parametrize("order", [1, 2])
+def test_blocked_probe_assembly_equals_scikit_fem_assembly(order, monkeypatch):
+    import pde_solvers.fem as fem
+
+    problem = problem_2d()
+    monkeypatch.setattr(fem, "ASSEMBLY_POINTS", 40)  # many blocks of a few elements, on 2 threads
+    system = assemble_fem(problem, (7, 5), order=order)
+    K = fem.hjb_form.assemble(system.basis, **system.fields)  # scikit-fem's own pairwise assembly
+    np.testing.assert_allclose(system.K.toarray(), K.toarray(), rtol=0, atol=1e-14 * abs(K).max())
+    np.testing.assert_allclose(system.M.toarray(), fem.mass_form.assemble(system.basis).toarray(), atol=1e-15)
+    np.testing.assert_allclose(system.F, fem.load_form.assemble(system.basis, **system.fields), atol=1e-15)
+
+
 def test_solution_interpolates_nodal_values_and_rejects_outside_points():
     problem = problem_2d()
     sol = solve_fem(problem, 8, order=1)
     assert isinstance(sol, ValueSolution) and sol.method == "fem" and sol.dofs == 81
-    assert set(sol.seconds) == {"mesh", "assemble", "solve", "total"}
+    assert {"mesh", "assemble", "solve", "total"} <= set(sol.seconds)
     np.testing.assert_allclose(sol(sol.mesh.p.T), sol.values, atol=1e-12)  # Q1 DOFs are nodal values
     corner = problem.domain.upper[None]
     assert np.isfinite(sol(corner)).all()  # the walls belong to the box
