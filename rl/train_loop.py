@@ -395,11 +395,18 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     else:
         state = trainer.init(keys)
         history, prior = [], {}
+    start_chunk = len(history)
+    end_chunk = config.num_chunks if max_chunks is None else min(config.num_chunks, start_chunk + max_chunks)
+    if start_chunk >= end_chunk:  # a finished run: nothing to do, leave its files as they are
+        steps, returns = _curves(history, config.num_seeds)
+        last = returns[:, -1]
+        final = float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
+        return TrainResult(final_return=final, returns=returns, steps=steps, steps_per_second=float("nan"),
+                           wall_seconds=time.perf_counter() - t_call, compile_seconds=0.0, out_dir=out_dir,
+                           completed=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     compiled, compile_s = _compiled_chunk(trainer, state)
 
-    start_chunk = len(history)
-    end_chunk = config.num_chunks if max_chunks is None else min(config.num_chunks, start_chunk + max_chunks)
     run_s, steps_done, diverged = 0.0, 0, None
     last_save, saved_chunk = time.perf_counter(), start_chunk
     last_metrics: dict = {}

@@ -1,0 +1,263 @@
+"""PPO trainer: learning on hopper per critic, resume equivalence, GAE/masking, β = 0 ≡ TD, bad input.
+
+Compilation dominates (tens of seconds per trainer on this CPU), so the trainers are built once
+per critic in module-scoped fixtures and every test reuses them (rl.train_loop caches trainers
+and compiled chunks per configuration). The positional backend compiles and steps faster than
+the paper's generalized one; the physics does not matter for what is tested here.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rl import ppo_networks as nets
+from rl.ppo import PPOConfig, critic_loss_fn, gae
+from rl.train_loop import get_trainer, run_training
+
+# Small but real: 16 envs x 16 steps per update, 12 chunks of 3 updates = 9216 steps per seed.
+SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128, num_epochs=4,
+             hidden_sizes=(64, 64), total_timesteps=9216, updates_per_chunk=3, num_seeds=2,
+             learning_rate=1e-3)
+
+
+def small_config(critic: str, **kw) -> PPOConfig:
+    return PPOConfig.from_preset("paper", env="hopper", critic=critic, **{**SMALL, **kw})
+
+
+@pytest.fixture(scope="module")
+def random_return() -> float:
+    """Mean return of episodes of the uniformly random policy in the same environment."""
+    env = get_trainer(small_config("td")).env
+    num_envs, steps = 32, 300
+
+    @jax.jit
+    def rollout(key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+
+        def step(s, k):
+            a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            s = jax.vmap(env.step)(s, a)
+            return s, (s.done, s.info["episode_return"])
+
+        _, (done, ret) = jax.lax.scan(step, state, jax.random.split(k_act, steps))
+        return jnp.sum(done * ret) / jnp.sum(done), jnp.sum(done)
+
+    mean, count = rollout(jax.random.PRNGKey(123))
+    assert count >= 32  # every env finished at least one episode on average
+    return float(mean)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> dict:
+    """One short training run per critic (2 seeds each)."""
+    out = {}
+    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5)):
+        cfg = small_config(critic, beta=beta)
+        out[critic] = (cfg, run_training(cfg, tmp_path_factory.mktemp(critic), progress=False))
+    return out
+
+
+@pytest.mark.parametrize("critic", ["td", "beta-naive-dtd", "beta-dtd"])
+def test_each_critic_beats_random_policy(trained, random_return, critic):
+    cfg, result = trained[critic]
+    assert result.completed and result.diverged is None
+    assert result.returns.shape == (cfg.num_seeds, cfg.num_chunks)
+    # The random policy scores ~15-25 here; 3k steps of PPO roughly triple it. Requiring 1.5x the
+    # random return on the mean of 2 seeds is far outside the seed-to-seed spread of the random
+    # estimate (32 envs, ~200 episodes) while leaving room for a slow-learning critic.
+    assert result.final_return > 1.5 * random_return, (result.final_return, random_return)
+
+
+def test_outputs_on_disk(trained):
+    cfg, result = trained["td"]
+    d = result.out_dir
+    for name in ("returns.csv", "returns_seed0.csv", "returns_seed1.csv", "train.json", "returns.png"):
+        assert (d / name).is_file(), name
+    lines = (d / "returns.csv").read_text().splitlines()
+    assert lines[0] == "x,mean,std,n_seeds"
+    assert len(lines) == 1 + cfg.num_chunks
+    x, mean, std, n = lines[-1].split(",")
+    assert int(x) == cfg.num_updates * cfg.batch_size and int(n) == 2
+    assert np.isclose(float(mean), result.final_return)
+    import json
+
+    record = json.loads((d / "train.json").read_text())
+    assert record["config"]["critic"] == "td" and record["completed"]
+    assert record["versions"]["brax"] == "0.14.2"
+    assert np.isclose(record["discount_rate"], -np.log(0.99) / 0.008, rtol=1e-5)
+
+
+def test_resume_matches_uninterrupted_run(trained, tmp_path):
+    cfg, full = trained["td"]
+    part = run_training(cfg, tmp_path, progress=False, max_chunks=2)
+    assert not part.completed and part.returns.shape[1] == 2
+    resumed = run_training(cfg, tmp_path, resume=True, progress=False)
+    assert resumed.completed
+    np.testing.assert_array_equal(resumed.returns, full.returns)  # bitwise on CPU
+    assert (tmp_path / "returns_seed1.csv").read_text() == (full.out_dir / "returns_seed1.csv").read_text()
+
+
+def test_resume_errors_leave_disk_untouched(trained, tmp_path):
+    cfg, full = trained["td"]
+    with pytest.raises(ValueError, match="no checkpoint"):
+        run_training(cfg, tmp_path / "empty", resume=True, progress=False)
+    assert not (tmp_path / "empty").exists()
+
+    # a fresh run into a folder holding checkpoints would overwrite them
+    with pytest.raises(ValueError, match="already holds"):
+        run_training(cfg, full.out_dir, progress=False)
+
+    # another configuration cannot resume this checkpoint
+    with pytest.raises(ValueError, match="another configuration"):
+        run_training(cfg.replace(ent_coef=0.5), full.out_dir, resume=True, progress=False)
+
+    # a corrupt checkpoint: damage every file of it, then resume
+    run_dir = tmp_path / "corrupt"
+    import shutil
+
+    shutil.copytree(full.out_dir, run_dir)
+    for p in sorted((run_dir / "checkpoints").rglob("*")):
+        if p.is_file():
+            p.write_bytes(b"garbage")
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    with pytest.raises(ValueError, match="unreadable"):
+        run_training(cfg, run_dir, resume=True, progress=False)
+    after = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    assert before == after
+
+
+def _critic_batch(key, n=11, b=64):
+    ks = jax.random.split(key, 4)
+    obs = jax.random.normal(ks[0], (b, n))
+    done = (jax.random.uniform(ks[1], (b,)) < 0.2).astype(jnp.float32)
+    return {"obs": obs, "next_obs": obs + 0.05 * jax.random.normal(ks[2], (b, n)),
+            "reward": jax.random.normal(ks[3], (b,)), "terminal": done, "successor": 1.0 - done,
+            "target": jax.random.normal(ks[1], (b,))}
+
+
+def test_beta_zero_critic_equals_td_critic():
+    critic = nets.Critic((32, 32), "tanh")
+    params = critic.init(jax.random.PRNGKey(0), jnp.zeros(11))
+    norm = nets.normalizer_update(nets.normalizer_init(11), 3.0 + 2.0 * jax.random.normal(jax.random.PRNGKey(1), (50, 11)))
+    value_fn = lambda p, s: critic.apply(p, nets.normalize(norm, s))  # noqa: E731
+    batch = _critic_batch(jax.random.PRNGKey(2))
+    td = critic_loss_fn(small_config("td"))
+    ref_loss, ref_grad = jax.value_and_grad(lambda p: td(value_fn, p, batch)[0])(params)
+    for name in ("beta-dtd", "beta-naive-dtd"):
+        mixed = critic_loss_fn(small_config(name, beta=0.0))
+        loss, grad = jax.value_and_grad(lambda p: mixed(value_fn, p, batch)[0])(params)
+        np.testing.assert_allclose(loss, ref_loss, rtol=1e-6)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), grad, ref_grad)
+    # and β > 0 does change it (the dTD part is live)
+    half = critic_loss_fn(small_config("beta-dtd", beta=0.5))
+    assert not np.isclose(half(value_fn, params, batch)[0], ref_loss)
+
+
+def test_dtd_critic_ignores_next_obs_across_episode_ends():
+    """Rows with done = 1 (successor = 0) must not influence the dTD part of the critic."""
+    critic = nets.Critic((32, 32), "tanh")
+    params = critic.init(jax.random.PRNGKey(0), jnp.zeros(11))
+    value_fn = lambda p, s: critic.apply(p, s)  # noqa: E731
+    batch = _critic_batch(jax.random.PRNGKey(3))
+    loss = critic_loss_fn(small_config("beta-dtd", beta=1.0))
+    moved = dict(batch, next_obs=jnp.where(batch["successor"][:, None] > 0, batch["next_obs"], 1e3))
+    np.testing.assert_allclose(loss(value_fn, params, moved)[0], loss(value_fn, params, batch)[0], rtol=1e-6)
+
+
+def _gae_reference(r, v, nv, term, done, g, lam):
+    adv = np.zeros_like(r)
+    carry = np.zeros(r.shape[1])
+    for t in reversed(range(r.shape[0])):
+        delta = r[t] + g * (1 - term[t]) * nv[t] - v[t]
+        carry = delta + g * lam * (1 - done[t]) * carry
+        adv[t] = carry
+    return adv
+
+
+def test_gae_bootstraps_truncation_and_not_termination():
+    rng = np.random.default_rng(0)
+    T, E = 7, 3
+    r, v, nv = (rng.normal(size=(T, E)).astype(np.float32) for _ in range(3))
+    term = np.zeros((T, E), np.float32)
+    trunc = np.zeros((T, E), np.float32)
+    term[2, 0] = 1.0
+    trunc[4, 1] = 1.0
+    done = np.maximum(term, trunc)
+    adv, ret = gae(r, v, nv, term, done, 0.9, 0.8)
+    np.testing.assert_allclose(adv, _gae_reference(r, v, nv, term, done, 0.9, 0.8), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ret, adv + v, rtol=1e-6)
+    # at the truncated step the advantage is the one-step δ with the true successor's value
+    np.testing.assert_allclose(adv[4, 1], r[4, 1] + 0.9 * nv[4, 1] - v[4, 1], rtol=1e-5)
+    # at the terminated step there is no bootstrap at all
+    np.testing.assert_allclose(adv[2, 0], r[2, 0] - v[2, 0], rtol=1e-5)
+
+
+def test_normalizer_matches_numpy():
+    x = np.random.default_rng(1).normal(2.0, 3.0, size=(5, 40, 4)).astype(np.float32)
+    state = nets.normalizer_init(4)
+    for batch in x:
+        state = nets.normalizer_update(state, jnp.asarray(batch))
+    flat = x.reshape(-1, 4)
+    np.testing.assert_allclose(state.mean, flat.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(state.var, flat.var(0), rtol=1e-4)
+
+
+def test_value_gradient_is_taken_through_the_normaliser():
+    critic = nets.Critic((16,), "tanh")
+    params = critic.init(jax.random.PRNGKey(0), jnp.zeros(3))
+    norm = nets.NormalizerState(jnp.array([1.0, -2.0, 0.5]), jnp.array([4.0, 0.25, 9.0]), jnp.array(10.0))
+    s = jnp.array([0.3, 0.1, -0.7])
+    g_raw = jax.grad(lambda x: critic.apply(params, nets.normalize(norm, x)))(s)
+    g_z = jax.grad(lambda z: critic.apply(params, z))(nets.normalize(norm, s))
+    np.testing.assert_allclose(g_raw, g_z / jnp.sqrt(norm.var + 1e-6), rtol=1e-5)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(env="walker"), "unknown env"),
+    (dict(critic="dqn"), "unknown critic"),
+    (dict(backend="bullet"), "unknown backend"),
+    (dict(critic="beta-dtd", beta=1.5), "beta must be in"),
+    (dict(critic="beta-dtd", beta=-0.1), "beta must be in"),
+    (dict(critic="beta-dtd", beta=None), "needs beta"),
+    (dict(critic="td", beta=0.3), "beta applies only"),
+    (dict(noise=-0.01), "noise must be"),
+    (dict(noise_target="action"), "unknown noise_target"),
+    (dict(total_timesteps=0), "total_timesteps"),
+    (dict(num_seeds=0), "num_seeds"),
+    (dict(minibatch_size=100), "must divide"),
+    (dict(discount=1.0), "discount"),
+])
+def test_bad_config_raises(kw, match):
+    base = dict(env="hopper", critic="td")
+    with pytest.raises(ValueError, match=match):
+        PPOConfig(**{**base, **kw})
+
+
+def test_presets_table3_and_json(tmp_path):
+    from rl.presets import load_preset, paper_preset
+
+    td = paper_preset("hopper", "td")
+    assert (td["num_steps"], td["num_epochs"], td["minibatch_size"], td["learning_rate"]) == (32, 7, 512, 1.18e-3)
+    bd = paper_preset("humanoid", "beta-dtd")
+    assert (bd["gae_lambda"], bd["clip_range"], bd["beta"]) == (0.888, 0.713, 0.332)
+    assert paper_preset("ant", "beta-naive-dtd")["beta"] == 0.241
+    cfg = PPOConfig.from_preset("paper", env="halfcheetah", critic="td")
+    assert cfg.num_envs == 64 and cfg.vf_coef == 0.513 and cfg.beta is None
+    f = tmp_path / "p.json"
+    f.write_text('{"num_envs": 8, "minibatch_size": 64}')
+    assert load_preset(f) == {"num_envs": 8, "minibatch_size": 64}
+    assert PPOConfig.from_preset(str(f), env="hopper", critic="td").num_envs == 8
+    f.write_text('{"num_env": 8}')
+    with pytest.raises(ValueError, match="unknown field"):
+        load_preset(f)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_preset(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="unknown env"):
+        paper_preset("walker", "td")

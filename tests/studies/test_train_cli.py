@@ -1,0 +1,75 @@
+"""``hjbtk train``: bad input exits 2 with one line, nothing lost on disk; a tiny end-to-end run.
+
+The end-to-end run uses the same small configuration as tests/rl/test_ppo.py (through a JSON
+preset), so in one pytest process it reuses that module's compiled trainer.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from studies.cli import main
+
+SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128, num_epochs=4,
+             hidden_sizes=[64, 64], updates_per_chunk=3, learning_rate=1e-3)
+
+
+def _run(argv, capsys):
+    rc = main(argv)
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--env", "walker", "--critic", "td"], "unknown env 'walker'"),
+    (["--env", "hopper", "--critic", "dqn"], "unknown critic 'dqn'"),
+    (["--env", "hopper", "--critic", "beta-dtd", "--beta", "1.5"], "beta must be in [0, 1]"),
+    (["--env", "hopper", "--critic", "td", "--noise", "-0.1"], "noise must be"),
+    (["--env", "hopper", "--critic", "td", "--noise-target", "action"], "unknown noise_target"),
+    (["--env", "hopper", "--critic", "td", "--seeds", "0"], "--seeds must be >= 1"),
+    (["--env", "hopper", "--critic", "td", "--timesteps", "0"], "--timesteps must be >= 1"),
+    (["--env", "hopper", "--critic", "td", "--backend", "bullet"], "unknown backend"),
+    (["--critic", "td"], "--env and --critic are required"),
+    (["--resume"], "no checkpoint"),
+])
+def test_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, match):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("precious")
+    rc, _, err = _run(["train", *argv, "--out", str(out)], capsys)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hjbtk: error:") and match in lines[0], err
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
+    assert (out / "keep.txt").read_text() == "precious"
+
+
+def test_train_end_to_end_and_resume(tmp_path, capsys):
+    preset = tmp_path / "small.json"
+    preset.write_text(json.dumps(SMALL))
+    out = tmp_path / "run"
+    argv = ["train", "--env", "hopper", "--critic", "td", "--seeds", "2", "--timesteps", "9216",
+            "--preset", str(preset), "--quiet", "--out", str(out)]
+    rc, stdout, _ = _run(argv, capsys)
+    assert rc == 0 and stdout.startswith("done: final return")
+    for name in ("returns.csv", "returns_seed0.csv", "returns_seed1.csv", "train.json", "returns.png"):
+        assert (out / name).is_file()
+    assert (out / "returns.csv").read_text().splitlines()[0] == "x,mean,std,n_seeds"
+    record = json.loads((out / "train.json").read_text())
+    assert record["config"]["num_envs"] == 16 and record["config"]["num_seeds"] == 2
+
+    # a second fresh run into the same folder is refused, the run is kept
+    before = (out / "returns.csv").read_text()
+    rc, _, err = _run(argv, capsys)
+    assert rc == 2 and "already holds" in err
+    assert (out / "returns.csv").read_text() == before
+
+    # --resume of a finished run reads its config from the checkpoint and has nothing left to do
+    rc, stdout, _ = _run(["train", "--resume", "--quiet", "--out", str(out)], capsys)
+    assert rc == 0 and stdout.startswith("done")
+    assert (out / "returns.csv").read_text() == before
+    # flags that contradict the checkpoint are refused
+    rc, _, err = _run(["train", "--resume", "--critic", "beta-dtd", "--out", str(out)], capsys)
+    assert rc == 2 and "differ" in err
