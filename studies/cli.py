@@ -44,7 +44,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _enable_compilation_cache() -> None:
+    """Keep compiled XLA programs on disk between runs (Brax/PPO programs take a minute to compile).
+
+    ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable.
+    """
+    import os
+
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
+        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "hjb-toolkit", "jax"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    if "jax" in sys.modules:  # a command module imported jax already: its config read the env too early
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"] or None)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv: list[str] | None = None) -> int:
+    _enable_compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -163,14 +163,10 @@ def run_cell(task: dict) -> dict:
     ``progress``. Resumes from a checkpoint in ``dir`` when one exists. Writes ``dir/cell.json``
     last, which marks the cell finished.
     """
-    from rl.ppo import PPOConfig
     from rl.train_loop import has_checkpoint, run_training
 
     d = Path(task["dir"])
-    cfg = PPOConfig.from_preset(
-        task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
-        noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
-        num_seeds=task["seeds"], total_timesteps=task["steps"], **dict(task["overrides"]))
+    cfg = cell_config(task)
     resume = has_checkpoint(d)
     t0 = time.perf_counter()
     result = run_training(cfg, d, resume=resume, progress=task.get("progress", True))
@@ -183,6 +179,16 @@ def run_cell(task: dict) -> dict:
                "diverged": result.diverged}
     write_json(d / "cell.json", summary)
     return summary
+
+
+def cell_config(task: dict):
+    """The `rl.ppo.PPOConfig` of a cell task (see :func:`run_cell`)."""
+    from rl.ppo import PPOConfig
+
+    return PPOConfig.from_preset(
+        task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
+        noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
+        num_seeds=task["seeds"], total_timesteps=task["steps"], **dict(task["overrides"]))
 
 
 def read_seed_curves(d: Path) -> tuple[np.ndarray, np.ndarray]:

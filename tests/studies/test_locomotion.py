@@ -1,0 +1,105 @@
+"""The locomotion grid end to end on its quick preset (real Brax hopper, tiny budget)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from studies import locomotion
+from studies.cli import main
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def quick_grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("loco")
+    summary = locomotion.run_study(locomotion.QUICK, out, progress=False)
+    return out, summary
+
+
+def test_quick_grid_writes_every_output(quick_grid):
+    out, summary = quick_grid
+    cells = locomotion.QUICK.cells()
+    assert len(cells) == 3  # hopper × noise 0 × three critics
+    for cell in cells:
+        header = (out / "cells" / cell.key / "returns.csv").read_text().splitlines()[0]
+        assert header == "x,mean,std,n_seeds"
+        info = json.loads((out / "cells" / cell.key / "cell.json").read_text())
+        assert len(info["final_return"]) == locomotion.QUICK.seeds
+        assert all(np.isfinite(info["final_return"]))
+    for fig in ("figure1.png", "figure1.pdf"):
+        assert (out / fig).stat().st_size > 1000
+    assert (out / "figure1.png").read_bytes()[:8] == PNG_MAGIC
+    rows = (out / "cells.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 * locomotion.QUICK.seeds
+    text = summary.read_text()
+    assert "β-dTD − TD" in text and "| hopper | 0 | state | beta-dtd |" in text
+
+
+def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
+    out, _ = quick_grid
+    import rl.train_loop
+
+    def boom(*a, **k):
+        raise AssertionError("a finished cell was trained again")
+
+    monkeypatch.setattr(rl.train_loop, "run_training", boom)
+    locomotion.run_study(locomotion.QUICK, out, progress=False)
+
+
+def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
+    from rl.train_loop import run_training
+
+    config = dataclasses.replace(locomotion.QUICK, critics=("td",))
+    cell = config.cells()[0]
+    d = tmp_path / "cells" / cell.key
+    task = {**dataclasses.asdict(cell), **config.shared(), "overrides": list(config.overrides)}
+    from studies import outdir
+
+    outdir.claim(tmp_path, locomotion.STUDY, config.to_dict())  # as run_study does before any cell
+    run_training(locomotion.cell_config(task), d, max_chunks=1, progress=False)  # "killed" after one chunk
+    locomotion.run_study(config, tmp_path, progress=False)
+    info = json.loads((d / "cell.json").read_text())
+    assert info["resumed"] is True
+    # The resumed run ends with the uninterrupted run's numbers (same seeds, CPU).
+    done = json.loads((quick_grid[0] / "cells" / cell.key / "cell.json").read_text())
+    np.testing.assert_allclose(info["final_return"], done["final_return"], rtol=1e-5)
+
+
+def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
+    import ray  # noqa: F401  (the distributed extra is part of the test install: fail, don't skip)
+    config = dataclasses.replace(locomotion.QUICK, critics=("td",))
+    locomotion.run_study(config, tmp_path, executor="ray", progress=False)
+    key = config.cells()[0].key
+    ours = (tmp_path / "cells" / key / "returns.csv").read_text()
+    local = (quick_grid[0] / "cells" / key / "returns.csv").read_text()
+    assert ours == local
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"envs": ("hopper", "walker")}, "unknown name 'walker' in envs"),
+    ({"critics": ()}, "critics must not be empty"),
+    ({"noise_levels": ()}, "grid would be empty"),
+    ({"noise_levels": (-0.1,)}, "noise_levels must be finite and >= 0"),
+    ({"seeds": 0}, "seeds must be >= 1"),
+    ({"noise_targets": ("action",)}, "unknown name 'action' in noise_targets"),
+])
+def test_bad_grid_options(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(locomotion.QUICK, **kwargs)
+
+
+def test_refuses_a_folder_of_another_study(tmp_path, capsys):
+    (tmp_path / "config.json").write_text('{"study": "convergence"}')
+    rc = main(["study", "locomotion", "--quick", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "convergence" in err[0]
+    assert (tmp_path / "config.json").read_text() == '{"study": "convergence"}'
+
+
+def test_cli_unknown_env_is_one_line_exit_2(tmp_path, capsys):
+    rc = main(["study", "locomotion", "--envs", "walker", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "walker" in err[0]
