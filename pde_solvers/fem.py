@@ -175,27 +175,18 @@ def _over_blocks(work, n_elements: int, points_per_element: int) -> None:
             list(pool.map(work, blocks))
 
 
-def _probes(n: int, shape: tuple) -> list:
-    """Test-function stand-ins with (value, gradient) = (1, 0), (0, e_1), …, (0, e_n) on (E, Q)."""
-    zero, one = np.zeros(shape), np.ones(shape)
-    out = [DiscreteField(one, grad=np.zeros((n, *shape)))]
-    for d in range(n):
-        g = np.zeros((n, *shape))
-        g[d] = 1.0
-        out.append(DiscreteField(zero, grad=g))
-    return out
-
-
 def assemble_bilinear(form: BilinearForm, basis, **fields) -> sp.csr_matrix:
     """The matrix A_ij = form(φ_j, φ_i) (row = test function), like ``form.assemble(basis, **fields)``.
 
     Same quadrature and the same form function as scikit-fem's own assembly, organised for speed:
 
-    - A bilinear form is linear in the test function v = (v, ∇v), so for each trial function φ_j
-      the form is evaluated once per probe (v, ∇v) = (1, 0), (0, e_d), giving the coefficients
-      c_0, c_d of v and ∂_d v at every quadrature point; then
-      A_ij = Σ_q w_q (c_0 φ_i + Σ_d c_d ∂_dφ_i). That is Nbfun·(n + 1) form evaluations instead
-      of Nbfun² (Q2 in 2-D: 27 instead of 81; Q2 in 3-D: 108 instead of 729).
+    - For each trial function φ_j the form is called once with *all* test functions of the
+      element stacked along a new axis after the component axis (values (nb, E, Q), gradients
+      (n, nb, E, Q)); the form's arithmetic broadcasts over it, so everything that depends only
+      on the trial function and the coefficients (D∇φ_j, μ̄·∇φ_j, …) is computed once instead of
+      once per test function: Nbfun calls instead of Nbfun² (Q2 in 3-D: 27 instead of 729).
+      This needs the form to combine components through sums over the leading axis, as
+      :func:`dot` and :func:`mul` (and ``skfem.helpers.dot``) do.
     - Elements are processed in blocks of about :data:`ASSEMBLY_POINTS` quadrature points
       (cache-resident arrays) on :data:`ASSEMBLY_THREADS` threads.
 
@@ -203,19 +194,16 @@ def assemble_bilinear(form: BilinearForm, basis, **fields) -> sp.csr_matrix:
     against ``form.assemble`` to round-off.
     """
     nb, ne = basis.Nbfun, basis.nelems
-    n, nq = basis.mesh.dim(), basis.dx.shape[1]
     data = np.empty((nb, nb, ne))
 
     def work(block: slice) -> None:
         w, phi, dx = _block_fields(fields, block), _block_basis(basis, block), basis.dx[block]
-        probes = _probes(n, dx.shape)
-        # (nb, n + 1, E, Q): each test function's value and partial derivatives
-        tests = np.stack([np.concatenate([np.asarray(p)[None], p.grad]) for p in phi])
+        tests = DiscreteField(np.stack([np.asarray(p) for p in phi]),  # (nb, E, Q)
+                              grad=np.stack([p.grad for p in phi], axis=1))  # (n, nb, E, Q)
         for j in range(nb):
-            coef = np.stack([form.form(phi[j], probe, w) * dx for probe in probes])  # (n + 1, E, Q)
-            data[j, :, block] = np.einsum("keq,ikeq->ie", coef, tests)
+            data[j, :, block] = np.sum(form.form(phi[j], tests, w) * dx, axis=-1)
 
-    _over_blocks(work, ne, nq)
+    _over_blocks(work, ne, basis.dx.shape[1] * nb)
     dofs = basis.element_dofs  # (nb, E)
     rows = np.broadcast_to(dofs[None, :, :], data.shape).ravel()
     cols = np.broadcast_to(dofs[:, None, :], data.shape).ravel()
