@@ -15,11 +15,11 @@ METHODS = ("fem", "fd", "lqr")
 
 DEFAULT_CELLS = {
     ("fem", 1): {1: 256, 2: 128, 3: 20},
-    ("fem", 2): {1: 128, 2: 64, 3: 12},
+    ("fem", 2): {1: 128, 2: 64, 3: 10},
     ("fd", 2): {1: 512, 2: 160, 3: 24},
 }
 """Cells per axis when ``--cells`` is not given: each solve takes a few seconds on 2 cores
-(≈ 16k–26k unknowns in 2-D, ≈ 9k–16k in 3-D), with errors well below plotting resolution."""
+(≈ 16k–26k unknowns in 2-D, ≈ 9k–15k in 3-D), with errors well below plotting resolution."""
 
 GRID_POINTS = {1: 65, 2: 33, 3: 11}
 """Points per axis of the coarse grid on which solution.json reports V (walls included)."""
