@@ -1,0 +1,815 @@
+"""How fast the idealised dynamics ∂V/∂t = TV − V really converge, next to the paper's bound.
+
+The paper (Proposition 2, appendix A.3) proves ‖V(t) − V^π‖_{L²} ≤ e^{−λt}‖V(0) − V^π‖_{L²} with
+λ = c/γ, c = min(γ − b²/α, α/4), under the condition γ > b²/α. The error e = V − V^π obeys
+∂e/∂t = −(1/γ)(γ − L)e, so e(t) = e^{−t}·e^{(t/γ)L}e(0): since e^{sL} is a Markov semigroup and
+L1 = 0 (constant functions are invariant), the asymptotic rate is exactly 1 for every γ > 0,
+whatever the paper's condition says (DESIGN.md §2–3). This module measures that on the Galerkin
+discretisation of the same bilinear form B (``pde_solvers.assemble_fem``):
+
+    M de/dt = −(1/γ) K e,    K = the matrix of B (row = test function), M = the mass matrix.
+
+Four rates, all divided by γ so that they are rates in the time t of ∂V/∂t = TV − V:
+
+- ``paper_rate`` c/γ and ``l2_bound_rate`` (γ − b²/α)/γ from :func:`hjb_toolkit.theory.coercivity`;
+- ``numerical_abscissa`` ω = min eig(½(K + Kᵀ), M)/γ: the exact worst-case *instantaneous* decay
+  rate of ‖e‖_M, since d/dt ½‖e‖²_M = −eᵀKe/γ = −eᵀ½(K + Kᵀ)e/γ ≤ −ω‖e‖²_M, hence
+  ‖e(t)‖_M ≤ e^{−ωt}‖e(0)‖_M (the discrete analogue of the paper's Grönwall step);
+- ``spectral_abscissa`` min Re λ over K x = λ M x, divided by γ: the asymptotic rate;
+- ``empirical_rate``: the fitted late-time slope of −log‖e(t)‖_M from integrating the dynamics
+  (an L-stable second-order SDIRK scheme, :func:`integrate_error`).
+
+The ordering, and why it holds:
+
+- ``paper_rate ≤ l2_bound_rate``: c ≤ γ − b²/α by definition of c.
+- ``l2_bound_rate ≤ numerical_abscissa``: pointwise, ½∇VᵀD∇V + (w·∇V)V ≥ −|w|²V²/(2α) with
+  w = −μ̄ + ½ div D, |w| ≤ b, so B(V, V) ≥ (γ − b²/(2α))‖V‖² for every V in H¹, and hence for every
+  V in the finite-element subspace: the Galerkin Rayleigh quotient is bounded by the same constant
+  (with a factor 2 to spare over the paper's b²/α).
+- ``numerical_abscissa ≤ spectral_abscissa``: for an eigenpair K x = λ M x,
+  Re λ = x*½(K + Kᵀ)x / x*Mx ≥ ω γ.
+- ``spectral_abscissa ≤ 1``: K1 = γM1 exactly (every term of B but γ∫Vv differentiates the trial
+  function), so λ = γ is an eigenvalue; ω ≤ 1 likewise (the Rayleigh quotient at 1 is γ).
+- ``empirical_rate`` → ``spectral_abscissa`` as the fit window moves to late times, for an initial
+  error with a component along the slowest mode; over a finite window it can differ by the
+  contamination of the next modes (and, for non-normal K, be a little below), so it is compared
+  within a tolerance, not as a strict inequality.
+
+The discrete iteration V_{k+1} = V_k + η(TV_k − V_k), the explicit Euler step of the same dynamics,
+has the error iteration matrix I − ηA, A = M⁻¹K/γ. It is stable iff |1 − ηλ| < 1 for every
+eigenvalue λ of A, i.e. η < min_λ 2 Re λ/|λ|² (:func:`max_stable_step`). The largest eigenvalues
+grow like h⁻² (T is unbounded), so the bound shrinks like h² (:func:`step_bound_scaling`).
+
+Eigenvalues come from ARPACK in shift-invert mode (``eigsh``/``eigs`` with a shift and a SuperLU
+factorisation), so meshes of 10⁴–10⁵ DOFs work; systems of at most ``_DENSE_MAX_DOFS`` DOFs use
+dense LAPACK, which is exact and faster there.
+
+References:
+  Paper, Proposition 2 and appendix A.3 (coercivity of B and the Grönwall argument).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Sequence
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+_DENSE_MAX_DOFS = 50
+"""Systems up to this many DOFs use dense LAPACK. Kept tiny: on a loaded 2-core machine the
+multithreaded dense eigensolvers were measured at 0.4–2 s for 169 unknowns (BLAS threads
+oversubscribed), ARPACK with SuperLU at 20–100 ms."""
+_MAX_SHIFT_TRIES = 40
+
+# ---------------------------------------------------------------------------------------------
+# Results
+
+
+@dataclass(frozen=True, eq=False)
+class ConvergenceRates:
+    """Rates of ∂V/∂t = TV − V on one discretisation (all rates divided by γ).
+
+    Fields (arrays are float64 NumPy):
+      problem: the problem's name (None for bare matrices).
+      discount_rate: γ.
+      cells, order, dofs, h: the mesh (cells, order and h are None for bare matrices).
+      paper_rate: c/γ, c = min(γ − b²/α, α/4) (≤ 0 when the paper's condition fails; NaN
+        without coercivity constants).
+      l2_bound_rate: (γ − b²/α)/γ, the paper's L² estimate without the H¹ cap α/4.
+      paper_condition_holds: γ > b²/α (None without coercivity constants).
+      threshold: b²/α (NaN without coercivity constants).
+      numerical_abscissa: min eig(½(K + Kᵀ), M)/γ, the worst-case instantaneous decay rate of ‖e‖_M.
+      spectral_abscissa: min Re eig(K, M)/γ, the asymptotic decay rate.
+      empirical_rate: fitted decay rate of ‖e(t)‖_M over ``fit_window`` (see ``trajectory_start``).
+      eigenvalues: (k,) complex, the computed eigenvalues of (K, M)/γ with the smallest real parts,
+        ascending real part.
+      symmetric_eigenvalues: (k,) the smallest eigenvalues of (½(K + Kᵀ), M)/γ, ascending.
+      times: (steps + 1,) the time grid of the integration, t_j = j·t_final/steps.
+      error: (steps + 1,) ‖V(t_j) − V^π‖_M along the trajectory.
+      envelope: (steps + 1,) max over ``n_random`` random initial errors of ‖e(t_j)‖_M/‖e(0)‖_M (a
+        sampled lower estimate of the worst case ‖exp(−tM⁻¹K/γ)‖_M ≤ e^{−ω t}); NaN with n_random=0.
+      trajectory_start: what V(0) was: "zero" (V(0) = 0, the error is −V^π) or "random" (no load).
+      fit_window: (t_start, t_end) of the empirical fit.
+      t_final, steps: the integration window and its number of (SDIRK) time steps.
+      n_random, seed: the random initial errors of the envelope.
+      seconds: wall time per phase (assemble, coercivity, eig, integrate, total).
+    """
+
+    problem: str | None
+    discount_rate: float
+    cells: Any
+    order: int | None
+    dofs: int
+    h: float | None
+    paper_rate: float
+    l2_bound_rate: float
+    paper_condition_holds: bool | None
+    threshold: float
+    numerical_abscissa: float
+    spectral_abscissa: float
+    empirical_rate: float
+    eigenvalues: np.ndarray
+    symmetric_eigenvalues: np.ndarray
+    times: np.ndarray
+    error: np.ndarray
+    envelope: np.ndarray
+    trajectory_start: str
+    fit_window: tuple[float, float]
+    t_final: float
+    steps: int
+    n_random: int
+    seed: int
+    seconds: dict = field(default_factory=dict)
+
+    @property
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t, ‖V(t) − V^π‖_M), for plotting."""
+        return self.times, self.error
+
+    @property
+    def ratio_empirical_to_paper(self) -> float:
+        """empirical_rate / paper_rate (NaN where the paper gives no positive rate)."""
+        return self.empirical_rate / self.paper_rate if self.paper_rate > 0 else float("nan")
+
+    def summary(self) -> dict:
+        """The scalar fields, JSON-ready (the field names of issue 3)."""
+        return {
+            "problem": self.problem,
+            "discount_rate": self.discount_rate,
+            "cells": self.cells,
+            "order": self.order,
+            "dofs": self.dofs,
+            "h": self.h,
+            "paper_rate": self.paper_rate,
+            "l2_bound_rate": self.l2_bound_rate,
+            "numerical_abscissa": self.numerical_abscissa,
+            "spectral_abscissa": self.spectral_abscissa,
+            "empirical_rate": self.empirical_rate,
+            "paper_condition_holds": self.paper_condition_holds,
+            "threshold": self.threshold,
+            "ratio_empirical_to_paper": self.ratio_empirical_to_paper,
+            "fit_window": list(self.fit_window),
+            "trajectory_start": self.trajectory_start,
+            "t_final": self.t_final,
+            "steps": self.steps,
+            "n_random": self.n_random,
+            "seed": self.seed,
+            "envelope_max": float(np.nanmax(self.envelope)) if np.isfinite(self.envelope).any() else float("nan"),
+        }
+
+    def to_dict(self) -> dict:
+        """Every field, JSON-ready: the summary plus the spectra, the trajectory and the envelope."""
+        d = self.summary()
+        d["eigenvalues"] = {"real": self.eigenvalues.real, "imag": self.eigenvalues.imag}
+        d["symmetric_eigenvalues"] = self.symmetric_eigenvalues
+        d["trajectory"] = {"t": self.times, "error": self.error, "envelope": self.envelope}
+        d["seconds"] = self.seconds
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class StepBound:
+    """The largest stable step of V_{k+1} = V_k + η(TV_k − V_k) on one discretisation.
+
+    Fields:
+      eta_max: min over the computed eigenvalues λ of A = M⁻¹K/γ of 2 Re λ/|λ|² (0 if some
+        Re λ ≤ 0); the iteration is stable for η < eta_max and diverges for η > eta_max.
+      limiting_eigenvalue: the λ attaining the minimum (complex).
+      largest_eigenvalue: the computed λ of largest modulus (≈ C/h²).
+      dofs, cells, order, h: the mesh (None for bare matrices).
+      problem, discount_rate: what was discretised.
+    """
+
+    eta_max: float
+    limiting_eigenvalue: complex
+    largest_eigenvalue: complex
+    dofs: int
+    discount_rate: float
+    problem: str | None = None
+    cells: Any = None
+    order: int | None = None
+    h: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class StepDemo:
+    """The iteration run at ``factor · eta_max`` for each factor.
+
+    Fields:
+      bound: the :class:`StepBound`.
+      factors: (f,) multiples of eta_max that were run.
+      etas: (f,) the step sizes.
+      ratios: (f, iterations + 1) ‖V_k − V^π‖_M/‖V_0 − V^π‖_M.
+      stable: (f,) bool, whether the last ratio is below the first (decay) — it must be True below
+        the bound and False above it.
+    """
+
+    bound: StepBound
+    factors: np.ndarray
+    etas: np.ndarray
+    ratios: np.ndarray
+    stable: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class StepScaling:
+    """eta_max against the mesh size: eta_max ≈ C·h^exponent (expect exponent ≈ 2).
+
+    Fields: h (k,), eta_max (k,), dofs (k,), cells (list), exponent (the least-squares slope of
+    log eta_max against log h over the finest three meshes, where γ no longer matters).
+    """
+
+    h: np.ndarray
+    eta_max: np.ndarray
+    dofs: np.ndarray
+    cells: list
+    exponent: float
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks
+
+
+def _check_positive_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_positive_float(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a positive real number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return v
+
+
+def _check_matrices(K, M) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+    K = sp.csc_matrix(K, dtype=np.float64)
+    M = sp.csc_matrix(M, dtype=np.float64)
+    if K.shape[0] != K.shape[1] or M.shape != K.shape:
+        raise ValueError(f"K and M must be square of the same shape, got K {K.shape} and M {M.shape}")
+    return K, M
+
+
+def _check_n_eigs(n_eigs, dofs: int, cells=None) -> int:
+    n_eigs = _check_positive_int("n_eigs", n_eigs)
+    # ARPACK's eigs needs k < n − 1; the dense path could do more, but one rule keeps results
+    # independent of the solver chosen.
+    if n_eigs > dofs - 2:
+        where = f"cells={cells!r} gives" if cells is not None else "the matrices have"
+        raise ValueError(f"n_eigs={n_eigs} eigenvalues need at least n_eigs + 2 = {n_eigs + 2} degrees of freedom, "
+                         f"but {where} dofs={dofs}: refine the mesh (more cells) or ask for fewer eigenvalues")
+    return n_eigs
+
+
+def _check_method(method: str) -> str:
+    if method not in ("auto", "dense", "sparse"):
+        raise ValueError(f"method must be 'auto', 'dense' or 'sparse', got {method!r}")
+    return method
+
+
+def _use_dense(method: str, dofs: int) -> bool:
+    return method == "dense" or (method == "auto" and dofs <= _DENSE_MAX_DOFS)
+
+
+def _dense_standard(X: sp.spmatrix, M: sp.spmatrix) -> np.ndarray:
+    """L⁻¹ X L⁻ᵀ with M = L Lᵀ: the same eigenvalues as the pencil (X, M), symmetric if X is
+    (a standard eigenproblem is several times faster than QZ or generalized eigh here)."""
+    L = np.linalg.cholesky(M.toarray())
+    Y = sla.solve_triangular(L, X.toarray(), lower=True)
+    return sla.solve_triangular(L, Y.T, lower=True).T
+
+
+# ---------------------------------------------------------------------------------------------
+# Spectra
+
+
+def _spd_factor(S: sp.csc_matrix):
+    """SuperLU of a symmetric S without pivoting, or None when S is not positive definite.
+
+    With a symmetric permutation and no row interchanges, S = P L D Lᵀ Pᵀ with D = diag(U), so by
+    Sylvester's law of inertia S is positive definite iff every pivot is > 0.
+    """
+    try:
+        lu = spla.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    except RuntimeError:  # an exactly zero pivot: singular, so not positive definite
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c) or np.any(lu.U.diagonal() <= 0.0):
+        return None
+    return lu
+
+
+def _v0(n: int) -> np.ndarray:
+    # A fixed start vector makes ARPACK's answers reproducible run to run.
+    return np.random.default_rng(12345).standard_normal(n)
+
+
+def symmetric_spectrum(K, M, discount_rate: float, *, n_eigs: int = 6, method: str = "auto") -> np.ndarray:
+    """The ``n_eigs`` smallest eigenvalues of (½(K + Kᵀ), M), divided by γ, ascending.
+
+    The first is the numerical abscissa ω. Sparse path: a shift σ below the spectrum is found by
+    stepping down from the Rayleigh quotient of the constant vector (an upper bound on ω) until
+    ½(K + Kᵀ) − σM is positive definite (:func:`_spd_factor`), then ``eigsh`` in shift-invert mode
+    returns the eigenvalues nearest σ, which are the smallest.
+
+    Args:
+      K: (n, n) sparse, the matrix of B. M: (n, n) sparse SPD mass matrix.
+      discount_rate: γ > 0.
+      n_eigs: how many eigenvalues.
+      method: "auto" (dense LAPACK up to 50 DOFs), "dense" or "sparse".
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    n_eigs = _check_n_eigs(n_eigs, n)
+    S = ((K + K.T) * (0.5 / g)).tocsc()
+    if _use_dense(_check_method(method), n):
+        return sla.eigvalsh(_dense_standard(S, M))[:n_eigs]
+    one = np.ones(n)
+    q = float(one @ (S @ one)) / float(one @ (M @ one))
+    delta = 0.05 * max(abs(q), 1.0)
+    for _ in range(_MAX_SHIFT_TRIES):
+        sigma = q - delta
+        lu = _spd_factor((S - sigma * M).tocsc())
+        if lu is not None:
+            break
+        delta *= 4.0
+    else:
+        raise RuntimeError(f"no shift below the spectrum of the symmetric part was found (tried down to {q - delta:.3g})")
+    op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
+    vals = spla.eigsh(S, k=n_eigs, M=M, sigma=sigma, which="LM", OPinv=op, v0=_v0(n),
+                      return_eigenvectors=False, tol=1e-10)
+    return np.sort(vals.real)
+
+
+def spectrum(K, M, discount_rate: float, *, n_eigs: int = 6, method: str = "auto",
+             shift: float | None = None) -> np.ndarray:
+    """The ``n_eigs`` eigenvalues of K x = λ M x with the smallest real parts, divided by γ.
+
+    Sparse path: ``eigs`` in shift-invert mode at a real shift σ left of the spectrum (default:
+    the numerical abscissa minus a margin; every eigenvalue has Re λ ≥ ω), returning the eigenvalues
+    nearest σ. Nearest-to-σ equals smallest-real-part for spectra in the usual parabolic region of
+    an elliptic operator; the dense path (exact) is used up to 50 DOFs and in the tests to check it.
+
+    Args:
+      K, M, discount_rate, n_eigs, method: as in :func:`symmetric_spectrum`.
+      shift: σ (in units of γ), overriding the default.
+
+    Returns:
+      (n_eigs,) complex, ascending real part (ties: ascending imaginary part).
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    n_eigs = _check_n_eigs(n_eigs, n)
+    A = (K * (1.0 / g)).tocsc()
+    if _use_dense(_check_method(method), n):
+        vals = np.linalg.eigvals(_dense_standard(A, M))
+    else:
+        if shift is None:
+            omega = symmetric_spectrum(K, M, g, n_eigs=1, method="sparse")[0]
+            shift = omega - 0.05 * max(abs(omega), 1.0)
+        lu = spla.splu((A - shift * M).tocsc())
+        op = spla.LinearOperator((n, n), matvec=lu.solve, dtype=np.float64)
+        vals = spla.eigs(A, k=n_eigs, M=M, sigma=shift, which="LM", OPinv=op, v0=_v0(n),
+                         return_eigenvectors=False, tol=1e-10)
+    vals = np.asarray(vals, dtype=np.complex128)
+    order = np.lexsort((vals.imag, vals.real))
+    return vals[order][:n_eigs]
+
+
+def top_spectrum(K, M, discount_rate: float, *, n_eigs: int = 2, method: str = "auto", tol: float = 1e-3) -> np.ndarray:
+    """The ``n_eigs`` eigenvalues of A = M⁻¹K/γ of largest modulus, descending modulus.
+
+    Sparse path: ``eigs`` in regular mode (M⁻¹ by SuperLU). The top of a discrete elliptic
+    spectrum is clustered, so ARPACK's residual test converges slowly there, while the Ritz values
+    themselves converge fast: the default loose ``tol`` gives λ_max to ~1e-4 relative (measured on
+    a 2-D convection–diffusion toy: 3e-5 at 10⁴ DOFs in 7 s, 1.4e-4 at 9·10⁴ DOFs in 28 s); the
+    Ritz values lie inside the spectrum, so η_max built from them errs on the large side by
+    about as much. Dense LAPACK up to 50 DOFs (exact).
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    n_eigs = _check_n_eigs(n_eigs, n)
+    A = (K * (1.0 / g)).tocsc()
+    if _use_dense(_check_method(method), n):
+        vals = np.linalg.eigvals(_dense_standard(A, M))
+    else:
+        try:
+            vals = spla.eigs(A, k=n_eigs, M=M, which="LM", v0=_v0(n), return_eigenvectors=False, tol=tol,
+                             ncv=min(n - 1, max(2 * n_eigs + 1, 30)), maxiter=2000)
+        except spla.ArpackNoConvergence as e:
+            if len(e.eigenvalues) == 0:
+                raise RuntimeError(f"ARPACK found no eigenvalue of largest modulus (dofs={n}, tol={tol})") from None
+            vals = e.eigenvalues
+    vals = np.asarray(vals, dtype=np.complex128)
+    return vals[np.argsort(-np.abs(vals), kind="stable")][:n_eigs]
+
+
+# ---------------------------------------------------------------------------------------------
+# Time integration
+
+
+_SDIRK_GAMMA = 1.0 - math.sqrt(0.5)
+"""Alexander's two-stage SDIRK: L-stable, second order, stiffly accurate, one matrix for both stages."""
+
+
+def sdirk_factor(x):
+    """The per-step amplification R(−x) of the scheme for a mode of rate λ, x = τλ:
+    R(−x) = (1 − (1 − 2g)x)/(1 + gx)², g = 1 − 1/√2 (→ 0 as x → ∞: L-stable)."""
+    g = _SDIRK_GAMMA
+    return (1.0 - (1.0 - 2.0 * g) * x) / (1.0 + g * x) ** 2
+
+
+def integrate_error(K, M, discount_rate: float, initial_errors, t_final: float, steps: int):
+    """Integrate M de/dt = −(1/γ) K e with ``steps`` equal steps of an L-stable SDIRK scheme.
+
+    The scheme is Alexander's two-stage SDIRK (second order, L-stable: a mode of rate λ is damped by
+    :func:`sdirk_factor` (τλ) per step, which → 0 for stiff modes, so none lingers; Crank–Nicolson's
+    factor → −1 would give a false late-time rate). Implicit Euler is L-stable too, but first order:
+    its rate for the slowest mode is log(1 + τ)/τ (0.976 at τ = 0.05), which bends a trajectory
+    plotted over t ~ 100 visibly away from e^{−t}; here the rate is accurate to ~τ²/6·λ³ (1.6e-3 at
+    τ = 0.2). Each column is renormalised every step and its log-norm accumulated, so the result
+    neither underflows nor loses digits: the scheme is linear, so this is exact.
+
+    Integrating the error e = V − V^π is the same as integrating M dV/dt = −(1/γ)(K V − F) and
+    subtracting V^π: the scheme is affine and V^π (K V^π = F) is its fixed point; it avoids the
+    cancellation that would floor ‖V − V^π‖ at round-off long before the slow mode has been seen.
+
+    Args:
+      K: (n, n), M: (n, n) sparse. discount_rate: γ.
+      initial_errors: (n,) or (n, m) initial errors (nonzero columns).
+      t_final: > 0. steps: >= 1.
+
+    Returns:
+      times (steps + 1,), log_norms (steps + 1, m): log(‖e(t_j)‖_M/‖e(0)‖_M) per column.
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    t_final = _check_positive_float("t_final", t_final)
+    steps = _check_positive_int("steps", steps)
+    K, M = _check_matrices(K, M)
+    E = np.array(initial_errors, dtype=np.float64)
+    if E.ndim == 1:
+        E = E[:, None]
+    if E.ndim != 2 or E.shape[0] != K.shape[0]:
+        raise ValueError(f"initial_errors must have shape ({K.shape[0]},) or ({K.shape[0]}, m), got {np.shape(initial_errors)}")
+    tau = t_final / steps
+    A = (K * (1.0 / g)).tocsr()
+    lu = spla.splu((M + (_SDIRK_GAMMA * tau) * A).tocsc())
+    ME = M @ E
+    norms = np.sqrt(np.einsum("ij,ij->j", E, ME))
+    if np.any(norms <= 0.0) or not np.all(np.isfinite(norms)):
+        raise ValueError("initial_errors: every column must be a finite, nonzero vector")
+    ME = ME / norms
+    c2 = (1.0 - _SDIRK_GAMMA) * tau
+    log_norms = np.zeros((steps + 1, E.shape[1]))
+    for j in range(1, steps + 1):
+        Y1 = lu.solve(ME)                       # (M + gτA) Y1 = M e_n
+        E = lu.solve(ME - c2 * (A @ Y1))        # (M + gτA) Y2 = M e_n − (1 − g)τ A Y1, e_{n+1} = Y2
+        ME = M @ E
+        nrm = np.sqrt(np.einsum("ij,ij->j", E, ME))
+        log_norms[j] = log_norms[j - 1] + np.log(nrm)
+        ME = ME / nrm
+    return np.linspace(0.0, t_final, steps + 1), log_norms
+
+
+def _fit_rate(times: np.ndarray, log_norm: np.ndarray, tau: float, window: tuple[float, float]) -> float:
+    """The decay rate λ of the dominant mode from the slope s of −log‖e‖ over ``window``.
+
+    The scheme damps a mode λ by q = R(−τλ) per step (:func:`sdirk_factor`); with q = e^{−sτ}
+    measured, λ is the root x/τ of q(1 + gx)² = 1 − (1 − 2g)x nearest 0 (a quadratic), which
+    removes the scheme's O(τ²) bias for the dominant mode.
+    """
+    sel = (times >= window[0] - 1e-12) & (times <= window[1] + 1e-12)
+    slope = -np.polyfit(times[sel], log_norm[sel], 1)[0]
+    q = math.exp(-slope * tau)
+    g = _SDIRK_GAMMA
+    a, b, c = q * g * g, 2.0 * q * g + 1.0 - 2.0 * g, q - 1.0
+    x = 2.0 * c / (-b - math.sqrt(b * b - 4.0 * a * c))  # the root nearest 0, without cancellation
+    return float(x / tau)
+
+
+def _default_t_final(eigenvalues: np.ndarray) -> float:
+    """A window long enough for the slowest mode to dominate over its second half.
+
+    With gap = (next distinct real part − smallest real part), the next mode is down by
+    e^{−gap·t_final/2} ≤ e^{−6} relative at the start of the fit window (times its initial
+    amplitude ratio). Clipped to [10, 300]: beyond, the gap is < 0.04 and the contamination of the
+    fitted rate, ≈ gap·(amplitude ratio)·e^{−gap·t}, is below ~1e-2·(amplitude ratio) anyway.
+    """
+    re = np.unique(np.round(eigenvalues.real, 10))
+    gap = re[1] - re[0] if re.size > 1 else 1.0
+    return float(np.clip(12.0 / max(gap, 1e-12), 10.0, 300.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Rates
+
+
+def _coercivity_fields(coercivity) -> dict:
+    if coercivity is None:
+        return dict(paper_rate=float("nan"), l2_bound_rate=float("nan"), paper_condition_holds=None, threshold=float("nan"))
+    return dict(paper_rate=float(coercivity.paper_rate), l2_bound_rate=float(coercivity.l2_bound_rate),
+                paper_condition_holds=bool(coercivity.condition_holds), threshold=float(coercivity.threshold))
+
+
+def rates_from_matrices(K, M, discount_rate: float, F=None, *, coercivity=None, t_final: float | None = None,
+                        steps: int | None = None, step_size: float = 0.05, n_random: int = 8, seed: int = 0,
+                        n_eigs: int = 6, fit_fraction: float = 0.5, method: str = "auto") -> ConvergenceRates:
+    """All rates of M dV/dt = −(1/γ)(K V − F) for given matrices (see the module docstring).
+
+    Args:
+      K: (n, n) sparse, the matrix of B (row = test, column = trial). M: (n, n) mass matrix.
+      discount_rate: γ > 0 (the γ that K was assembled with).
+      F: (n,) load. With it the trajectory starts from V(0) = 0 (error −V^π, V^π = K⁻¹F);
+        without it, from the first random initial error.
+      coercivity: an object with ``paper_rate, l2_bound_rate, condition_holds, threshold``
+        (:class:`hjb_toolkit.theory.Coercivity`), or None (those fields become NaN/None).
+      t_final: the integration window (default: long enough for the slowest mode, see
+        :func:`_default_t_final`). steps: time steps (default: ceil(t_final/step_size),
+        at least 200, at most 6000). step_size: the target τ when ``steps`` is not given; the
+        fit removes the scheme's bias for the dominant mode (:func:`_fit_rate`), so τ ≈ 0.05–0.2 is
+        accurate to round-off for the rate and to O(τ²) for the plotted trajectory.
+      n_random: random initial errors (i.i.d. standard normal DOF values) for the envelope.
+      seed: their seed.
+      n_eigs: eigenvalues computed per spectrum (needs dofs >= n_eigs + 2).
+      fit_fraction: the empirical rate is fitted over the last ``fit_fraction`` of [0, t_final].
+      method: eigen-solver, "auto" | "dense" | "sparse".
+    """
+    t0 = time.perf_counter()
+    g = _check_positive_float("discount_rate", discount_rate)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    n_eigs = _check_n_eigs(n_eigs, n)
+    n_random = _check_positive_int("n_random", n_random, minimum=0)
+    if t_final is not None:
+        t_final = _check_positive_float("t_final", t_final)
+    if steps is not None:
+        steps = _check_positive_int("steps", steps)
+    step_size = _check_positive_float("step_size", step_size)
+    fit_fraction = float(fit_fraction)
+    if not 0.0 < fit_fraction <= 1.0:
+        raise ValueError(f"fit_fraction must be in (0, 1], got {fit_fraction!r}")
+    if F is None and n_random == 0:
+        raise ValueError("n_random must be >= 1 when no load F is given (the trajectory starts from a random error)")
+
+    sym = symmetric_spectrum(K, M, g, n_eigs=n_eigs, method=method)
+    eig = spectrum(K, M, g, n_eigs=n_eigs, method=method,
+                   shift=None if _use_dense(method, n) else sym[0] - 0.05 * max(abs(sym[0]), 1.0))
+    t_eig = time.perf_counter()
+
+    if t_final is None:
+        t_final = _default_t_final(eig)
+    if steps is None:
+        steps = int(np.clip(math.ceil(t_final / step_size), 200, 6000))
+    if steps < 4:
+        raise ValueError(f"steps={steps} is too few: the fit needs at least 4 steps")
+    window = (t_final * (1.0 - fit_fraction), t_final)
+    if int(np.floor(steps * fit_fraction)) < 3:
+        raise ValueError(f"steps={steps} with fit_fraction={fit_fraction} leaves fewer than 3 steps in the fit window")
+
+    rng = np.random.default_rng(seed)
+    columns = []
+    if F is not None:
+        F = np.asarray(F, dtype=np.float64).reshape(-1)
+        if F.shape != (n,):
+            raise ValueError(f"F must have shape ({n},), got {F.shape}")
+        v_pi = spla.splu(K.tocsc()).solve(F)
+        if np.any(v_pi != 0.0):
+            columns.append(-v_pi)
+        else:
+            F = None
+    start = "zero" if F is not None else "random"
+    columns.extend(rng.standard_normal((n, n_random)).T)
+    E0 = np.stack(columns, axis=1)
+    times, log_norms = integrate_error(K, M, g, E0, t_final, steps)
+    tau = t_final / steps
+    first = log_norms[:, 0]
+    norm0 = float(np.sqrt(E0[:, 0] @ (M @ E0[:, 0])))
+    error = norm0 * np.exp(first)
+    rand = log_norms[:, 1:] if start == "zero" else log_norms
+    envelope = np.exp(rand.max(axis=1)) if n_random else np.full(times.shape, np.nan)
+    empirical = _fit_rate(times, first, tau, window)
+    t_int = time.perf_counter()
+
+    return ConvergenceRates(
+        problem=None, discount_rate=g, cells=None, order=None, dofs=n, h=None,
+        **_coercivity_fields(coercivity),
+        numerical_abscissa=float(sym[0]), spectral_abscissa=float(eig[0].real), empirical_rate=empirical,
+        eigenvalues=eig, symmetric_eigenvalues=sym, times=times, error=error, envelope=envelope,
+        trajectory_start=start, fit_window=window, t_final=float(t_final), steps=int(steps),
+        n_random=n_random, seed=int(seed),
+        seconds={"eig": t_eig - t0, "integrate": t_int - t_eig, "total": t_int - t0},
+    )
+
+
+def mesh_size(problem, cells) -> float:
+    """h = the largest cell width, max_i (hi_i − lo_i)/cells_i, for a tensor mesh of the problem's box."""
+    widths = np.asarray(problem.domain.widths, dtype=np.float64)
+    c = np.broadcast_to(np.asarray(cells, dtype=np.float64), widths.shape)
+    return float(np.max(widths / c))
+
+
+def _assemble(problem, cells, order):
+    from pde_solvers.fem import assemble_fem
+
+    return assemble_fem(problem, cells, order)
+
+
+def coercivity_at(coercivity, discount_rate: float):
+    """The paper's constants at another γ without recomputing the sup/inf over the box.
+
+    α, b and the threshold b²/α do not depend on γ; c = min(γ − b²/α, α/4), paper_rate = c/γ,
+    l2_bound_rate = (γ − b²/α)/γ and the condition γ > b²/α are re-derived with the definitions
+    of :func:`hjb_toolkit.theory.coercivity`.
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    c = min(g - coercivity.threshold, coercivity.alpha / 4.0)
+    return replace(coercivity, discount_rate=g, c=c, paper_rate=c / g,
+                   l2_bound_rate=(g - coercivity.threshold) / g, condition_holds=bool(g > coercivity.threshold))
+
+
+def convergence_rates(problem, cells, order: int = 1, *, t_final: float | None = None, steps: int | None = None,
+                      step_size: float = 0.05, n_random: int = 8, seed: int = 0, n_eigs: int = 6,
+                      fit_fraction: float = 0.5, method: str = "auto", discount_rate: float | None = None,
+                      system=None, coercivity=None) -> ConvergenceRates:
+    """Rates of the idealised dynamics ∂V/∂t = TV − V for ``problem`` on a P``order`` FEM mesh.
+
+    Assembles K, M, F with :func:`pde_solvers.fem.assemble_fem` (the correct-sign weak form of
+    appendix A.3, DESIGN.md §3), takes α, b and the paper's c from
+    :func:`hjb_toolkit.theory.coercivity`, and measures the rates with :func:`rates_from_matrices`
+    (the keyword arguments are documented there). The trajectory starts from V(0) = 0.
+
+    Args:
+      problem: a :class:`hjb_toolkit.FixedPolicyProblem` on a Box.
+      cells: cells per axis (as in ``assemble_fem``).
+      order: 1 or 2.
+      discount_rate: measure at this γ instead of ``problem.discount_rate``. B depends on γ only
+        through γ∫Vv (and F not at all), so K_γ = K + (γ − γ_problem)M exactly, and the constants
+        follow from :func:`coercivity_at`: a γ sweep needs one assembly and one coercivity.
+      system: the ``FEMSystem`` of ``problem`` (at its own γ), if already assembled.
+      coercivity: the :class:`hjb_toolkit.theory.Coercivity` of ``problem`` (at its own γ), if known.
+
+    Raises:
+      ValueError: bad ``t_final``, ``steps``, ``n_random``, ``fit_fraction``, ``discount_rate``, or
+        ``n_eigs`` too many for the mesh (naming ``cells``).
+    """
+    t0 = time.perf_counter()
+    g = problem.discount_rate if discount_rate is None else _check_positive_float("discount_rate", discount_rate)
+    if system is None:
+        system = _assemble(problem, cells, order)
+    _check_n_eigs(n_eigs, int(system.dofs), cells)
+    K = system.K if g == problem.discount_rate else (system.K + (g - problem.discount_rate) * system.M)
+    t_asm = time.perf_counter()
+    if coercivity is None:
+        from hjb_toolkit.theory import coercivity as _coercivity
+
+        coercivity = _coercivity(problem)
+    coercivity = coercivity_at(coercivity, g)
+    t_coer = time.perf_counter()
+    res = rates_from_matrices(K, system.M, g, system.F, coercivity=coercivity,
+                              t_final=t_final, steps=steps, step_size=step_size, n_random=n_random, seed=seed,
+                              n_eigs=n_eigs, fit_fraction=fit_fraction, method=method)
+    seconds = {"assemble": t_asm - t0, "coercivity": t_coer - t_asm, **res.seconds,
+               "total": time.perf_counter() - t0}
+    return replace(res, problem=problem.name, cells=cells, order=order, dofs=int(system.dofs),
+                   h=mesh_size(problem, cells), seconds=seconds)
+
+
+# ---------------------------------------------------------------------------------------------
+# The discrete iteration V_{k+1} = V_k + η(TV_k − V_k)
+
+
+def step_bound_from_matrices(K, M, discount_rate: float, *, n_eigs: int = 6, method: str = "auto") -> StepBound:
+    """η_max = min_λ 2 Re λ/|λ|² over the eigenvalues of A = M⁻¹K/γ (0 if some Re λ ≤ 0).
+
+    |1 − ηλ|² = 1 − 2η Re λ + η²|λ|² < 1 ⟺ η < 2 Re λ/|λ|². The minimum is attained at the
+    largest eigenvalues (≈ C/h²) on any mesh fine enough to matter; the smallest-real-part ones are
+    included as well, so a coarse mesh or an eigenvalue with Re λ ≤ 0 is handled. In the dense
+    path every eigenvalue is used.
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    n_eigs = _check_n_eigs(n_eigs, n)
+    if _use_dense(_check_method(method), n):
+        lam = np.asarray(np.linalg.eigvals(_dense_standard(K / g, M)), dtype=np.complex128)
+    else:
+        lam = np.concatenate([top_spectrum(K, M, g, n_eigs=2, method="sparse"),
+                              spectrum(K, M, g, n_eigs=n_eigs, method="sparse")])
+    largest = lam[np.argmax(np.abs(lam))]
+    if np.any(lam.real <= 0.0):
+        i = int(np.argmin(lam.real))
+        return StepBound(eta_max=0.0, limiting_eigenvalue=complex(lam[i]), largest_eigenvalue=complex(largest),
+                         dofs=n, discount_rate=g)
+    ratio = 2.0 * lam.real / np.abs(lam) ** 2
+    i = int(np.argmin(ratio))
+    return StepBound(eta_max=float(ratio[i]), limiting_eigenvalue=complex(lam[i]), largest_eigenvalue=complex(largest),
+                     dofs=n, discount_rate=g)
+
+
+def max_stable_step(problem, cells, order: int = 1, *, n_eigs: int = 6, method: str = "auto") -> StepBound:
+    """The largest stable η of V_{k+1} = V_k + η(TV_k − V_k) on a P``order`` mesh of ``problem``.
+
+    In the M-discretisation TV − V = −M⁻¹(K V − F)/γ (see :func:`step_bound_from_matrices`).
+    """
+    system = _assemble(problem, cells, order)
+    _check_n_eigs(n_eigs, int(system.dofs), cells)
+    b = step_bound_from_matrices(system.K, system.M, problem.discount_rate, n_eigs=n_eigs, method=method)
+    return replace(b, problem=problem.name, cells=cells, order=order, h=mesh_size(problem, cells))
+
+
+def iterate(K, M, discount_rate: float, eta: float, iterations: int, *, F=None, V0=None, seed: int = 0) -> np.ndarray:
+    """Run V_{k+1} = V_k − (η/γ) M⁻¹(K V_k − F) and return ‖V_k − V^π‖_M/‖V_0 − V^π‖_M.
+
+    Args:
+      K, M: (n, n) sparse. discount_rate: γ. eta: the step η > 0. iterations: >= 1.
+      F: (n,) load (default 0, so V^π = 0). V0: (n,) start (default: i.i.d. standard normal DOF
+        values from ``seed``, which excite the fastest modes that decide stability).
+
+    Returns:
+      (iterations + 1,) ratios; inf once the iterate overflows.
+    """
+    g = _check_positive_float("discount_rate", discount_rate)
+    eta = _check_positive_float("eta", eta)
+    iterations = _check_positive_int("iterations", iterations)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    F = np.zeros(n) if F is None else np.asarray(F, dtype=np.float64).reshape(n)
+    v_pi = spla.splu(K.tocsc()).solve(F) if np.any(F) else np.zeros(n)
+    V = np.random.default_rng(seed).standard_normal(n) if V0 is None else np.array(V0, dtype=np.float64).reshape(n)
+    m_lu = spla.splu(M)
+    e = V - v_pi
+    norm0 = math.sqrt(float(e @ (M @ e)))
+    if norm0 == 0.0:
+        raise ValueError("V0 equals V^π: there is no error to follow")
+    out = np.empty(iterations + 1)
+    out[0] = 1.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(1, iterations + 1):
+            V = V - (eta / g) * m_lu.solve(K @ V - F)
+            e = V - v_pi
+            out[k] = math.sqrt(max(float(e @ (M @ e)), 0.0)) / norm0
+            if not math.isfinite(out[k]):
+                out[k:] = np.inf
+                break
+    return out
+
+
+def demonstrate_step_bound(problem, cells, order: int = 1, *, factors: Sequence[float] = (0.95, 1.05),
+                           iterations: int = 400, seed: int = 0, n_eigs: int = 6) -> StepDemo:
+    """Run the iteration at ``factor · eta_max`` for each factor: stable below 1, divergent above.
+
+    Just above the bound the limiting mode grows by |1 − ηλ| ≈ 1 + 2(factor − 1) per step (real λ),
+    so 400 iterations at 1.05 grow it by ~10¹⁶; just below, every mode contracts.
+    """
+    iterations = _check_positive_int("iterations", iterations)
+    fac = np.asarray(factors, dtype=np.float64).reshape(-1)
+    if fac.size == 0 or np.any(~np.isfinite(fac)) or np.any(fac <= 0):
+        raise ValueError(f"factors must be positive multiples of eta_max, got {list(factors)!r}")
+    system = _assemble(problem, cells, order)
+    bound = step_bound_from_matrices(system.K, system.M, problem.discount_rate, n_eigs=n_eigs)
+    bound = replace(bound, problem=problem.name, cells=cells, order=order, h=mesh_size(problem, cells))
+    if bound.eta_max <= 0.0:
+        raise ValueError(f"problem {problem.name!r} on cells={cells!r} has an eigenvalue with Re λ ≤ 0: "
+                         f"no step size is stable")
+    etas = fac * bound.eta_max
+    ratios = np.stack([iterate(system.K, system.M, problem.discount_rate, float(eta), iterations, F=system.F, seed=seed)
+                       for eta in etas])
+    return StepDemo(bound=bound, factors=fac, etas=etas, ratios=ratios, stable=ratios[:, -1] < 1.0)
+
+
+def step_bound_scaling(problem, cells_list: Sequence, order: int = 1, *, n_eigs: int = 6) -> StepScaling:
+    """eta_max on a sequence of meshes and its fitted power of h (≈ 2: T is a second-order operator).
+
+    The exponent is the slope of log eta_max against log h over the finest three meshes: on coarse
+    meshes the zero-order term (A = I + …) still matters and the slope is below 2.
+    """
+    cells_list = list(cells_list)
+    if len(cells_list) < 2:
+        raise ValueError(f"cells_list must hold at least 2 meshes to fit a slope, got {cells_list!r}")
+    bounds = [max_stable_step(problem, c, order, n_eigs=n_eigs) for c in cells_list]
+    h = np.array([b.h for b in bounds])
+    eta = np.array([b.eta_max for b in bounds])
+    finest = np.argsort(h)[:3]
+    exponent = float(np.polyfit(np.log(h[finest]), np.log(eta[finest]), 1)[0])
+    return StepScaling(h=h, eta_max=eta, dofs=np.array([b.dofs for b in bounds]), cells=cells_list, exponent=exponent)
+
+
+__all__ = [
+    "ConvergenceRates", "StepBound", "StepDemo", "StepScaling",
+    "convergence_rates", "coercivity_at", "rates_from_matrices", "symmetric_spectrum", "spectrum", "top_spectrum",
+    "integrate_error", "max_stable_step", "step_bound_from_matrices", "iterate", "demonstrate_step_bound",
+    "step_bound_scaling", "mesh_size",
+]

@@ -1,0 +1,54 @@
+"""``hjbtk rates PROBLEM``: the convergence rates of ∂V/∂t = TV − V for one problem (issue 3).
+
+Writes ``DIR/rates.json`` (every field of :class:`pde_solvers.rates.ConvergenceRates`: the rates,
+spectra, trajectory and envelope) and ``DIR/rates.png``/``.pdf`` (log error against t with each
+bound as a line), and prints the scalar fields.
+"""
+
+from __future__ import annotations
+
+_DEFAULT_CELLS = {1: 128, 2: 32, 3: 12}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "rates", help="convergence rates of the idealised dynamics dV/dt = TV - V for one problem",
+        description="Measure the rates of dV/dt = TV - V on a finite-element mesh: the paper's c/gamma, the L2 "
+                    "estimate (gamma - b^2/alpha)/gamma, the numerical and spectral abscissae and the empirical "
+                    "decay rate; write DIR/rates.json and a figure, print the fields.")
+    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`)")
+    p.add_argument("--cells", type=int, default=None,
+                   help="cells per axis (default by dimension: 1-D 128, 2-D 32, 3-D 12)")
+    p.add_argument("--order", type=int, default=1, choices=(1, 2), help="finite-element order (default 1)")
+    p.add_argument("--discount-rate", type=float, default=None, help="override the problem's discount rate gamma")
+    p.add_argument("--t-final", type=float, default=None,
+                   help="integration window (default: long enough for the slowest mode)")
+    p.add_argument("--steps", type=int, default=None, help="time steps of the L-stable SDIRK integrator (default: t_final/0.05, 200..6000)")
+    p.add_argument("--n-random", type=int, default=8, help="random initial errors for the envelope (default 8)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random initial errors")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from hjb_toolkit import problems
+    from pde_solvers.rates import convergence_rates
+    from studies.convergence import plot_error
+    from studies.io import write_json
+
+    overrides = {} if args.discount_rate is None else {"discount_rate": args.discount_rate}
+    problem = problems.get(args.problem, **overrides)
+    cells = args.cells if args.cells is not None else _DEFAULT_CELLS[problem.dim]
+    if cells < 1:
+        raise ValueError(f"--cells must be >= 1, got {cells}")
+    r = convergence_rates(problem, cells, args.order, t_final=args.t_final, steps=args.steps,
+                          n_random=args.n_random, seed=args.seed)
+    out = Path(args.out)
+    write_json(out / "rates.json", r.to_dict())
+    plot_error(problem.name, [r], out / "rates")
+    for key, value in r.summary().items():
+        print(f"{key:26s} {value}")
+    print(f"{'written':26s} {out / 'rates.json'}")
+    return 0
