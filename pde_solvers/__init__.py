@@ -2,6 +2,9 @@
 
 - :func:`solve_fem`: scikit-fem, P1/P2 (Q1/Q2 on rectangles and hexahedra), natural Neumann walls.
 - :func:`solve_fd`: second-order central finite differences with ghost-point walls (a cross-check).
+- :func:`convergence_rates`: the paper's rate c/γ against the discretised operator's numerical and
+  spectral abscissae and the measured decay of ∂V/∂t = TV − V; :func:`max_stable_step` for the
+  discrete iteration V_{k+1} = V_k + η(TV_k − V_k).
 - :func:`assemble_fem`: the FEM matrices ``K``, ``M``, ``F`` (:class:`FEMSystem`) for the dynamics
   ``M dV/dt = −(1/γ)(K V − F)``.
 
@@ -13,8 +16,8 @@ from pde_solvers.fem import FEMSystem, assemble_fem, solve_fem
 from pde_solvers.solution import ValueSolution
 
 __all__ = ["ValueSolution", "solve_fem", "solve_fd", "assemble_fem", "FEMSystem"]
+from pde_solvers.rates import (ConvergenceRates, convergence_rates, demonstrate_step_bound, max_stable_step,
+                               step_bound_scaling)
 
-# --- rates (owner: helper "rates"; re-exported by the lead) ------------------------------------
-# from pde_solvers.rates import ...
-# __all__ += [...]
-# ------------------------------------------------------------------------------------------------
+__all__ += ["ConvergenceRates", "convergence_rates", "demonstrate_step_bound", "max_stable_step",
+            "step_bound_scaling"]

@@ -1,4 +1,4 @@
-"""Session-wide test settings.
+"""Session-wide test settings (at the repository root, so that the packages, not tests/<pkg>/, are on sys.path).
 
 JAX's persistent compilation cache is pointed at one folder per test session, so a program that
 two tests (or a test and a Ray worker process it starts) compile identically is compiled once.
