@@ -93,19 +93,17 @@ class ConvergenceStudyConfig:
         return self
 
 
-def run_convergence_study(config: ConvergenceStudyConfig, out_dir, progress: Callable[[str], None] | None = print) -> list:
+def run_study(config: ConvergenceStudyConfig, out_dir, progress: Callable[[str], None] | None = print) -> list:
     """Run the study and write its files into ``out_dir``; returns the :class:`ConvergenceRates`."""
     from hjb_toolkit import problems, theory
     from pde_solvers.fem import assemble_fem
     from pde_solvers.rates import convergence_rates
-    from studies.io import write_json
+    from studies import outdir
 
     config = config.validate()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     names = list(config.problems) or problems.names()
     t_start = time.perf_counter()
-    write_json(out / "config.json", {**dataclasses.asdict(config), "problems": names,
+    out = outdir.claim(out_dir, "convergence", {**dataclasses.asdict(config), "problems": names,
                                      "machine": platform.platform(), "python": platform.python_version(),
                                      "started": time.strftime("%Y-%m-%d %H:%M:%S")})
     results, constants = [], {}
@@ -339,6 +337,6 @@ def plot_rates_vs_gamma(results: list, constants: dict, path_stem) -> list:
     return save_figure(fig, path_stem)
 
 
-__all__ = ["ConvergenceStudyConfig", "run_convergence_study", "summary_markdown",
+__all__ = ["ConvergenceStudyConfig", "run_study", "summary_markdown",
            "problem_statement", "plot_error", "plot_rates_vs_gamma", "draw_error_panel",
            "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES"]

@@ -48,9 +48,10 @@ def run_demo(out: str | Path = "demo", *, progress: bool = True) -> Path:
 
     t = time.perf_counter()
     log("== 1/3 convergence rates (quick) ==")
-    conv_summary = convergence.run_study(convergence.ConvergenceConfig.quick(), out / "convergence")
+    convergence.run_study(convergence.ConvergenceStudyConfig.quick(), out / "convergence", progress=log)
     seconds["convergence"] = time.perf_counter() - t
-    parts.append(("Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence", conv_summary))
+    parts.append(("Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
+                  out / "convergence" / "summary.md"))
 
     t = time.perf_counter()
     log("== 2/3 value error of model-free critics (quick) ==")

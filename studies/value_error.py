@@ -191,9 +191,9 @@ def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[
     from rl.evaluation import Cell, FitConfig, fit_grid
     from studies import io
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    io.write_json(out / "config.json", asdict(config))
+    from studies import outdir
+
+    out = outdir.claim(out_dir, "value-error", asdict(config))
     t_start = time.perf_counter()
     refs: dict[tuple, Reference] = {}
     fits: dict[tuple, list] = {}

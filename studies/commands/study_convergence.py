@@ -18,7 +18,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from studies.convergence import ConvergenceStudyConfig, run_convergence_study
+    from studies.convergence import ConvergenceStudyConfig, run_study
 
     changes = {}
     if args.problems:
@@ -26,6 +26,6 @@ def run(args) -> int:
     if args.discount_rates:
         changes["discount_rates"] = tuple(args.discount_rates)
     config = ConvergenceStudyConfig.quick(**changes) if args.quick else ConvergenceStudyConfig(**changes)
-    run_convergence_study(config, args.out)
+    run_study(config, args.out)
     print(f"written {args.out}/summary.md")
     return 0
