@@ -88,6 +88,7 @@ def raw_env(backend: str, calls: int = 10) -> dict:
     t0 = time.perf_counter()
     state = jax.block_until_ready(roll(state, jax.random.PRNGKey(1)))
     compile_s = time.perf_counter() - t0
+    state = jax.block_until_ready(roll(state, jax.random.PRNGKey(99)))  # warm: must not recompile
     t0 = time.perf_counter()
     for i in range(calls):
         state = roll(state, jax.random.PRNGKey(2 + i))

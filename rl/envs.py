@@ -4,8 +4,8 @@
 
 - perturbs the physical state before every step (``noise_target="state"``, the default):
   each component of the pipeline's joint positions q and velocities qd is replaced by
-  ``x + coef·|x|·ξ``, ξ ~ N(0, 1) (paper §6, "Environment"); quaternions of free and ball joints
-  are renormalised and every derived quantity (world poses, centre-of-mass frames, mass matrix,
+  ``x + coef·|x|·ξ``, ξ ~ N(0, 1) (paper §6, "Environment"); the orientation quaternions of free
+  joints (ant, humanoid torso) are renormalised and every derived quantity (world poses, centre-of-mass frames, mass matrix,
   constraint Jacobians) is recomputed by the backend's own ``pipeline_init(q, qd)``. The step then
   runs the simulator from the perturbed state, so the noise enters the dynamics (an SDE) and the
   reward, termination test and observation of the step are all computed by the environment
@@ -75,20 +75,22 @@ def check_env_args(name: str, noise: float = 0.0, noise_target: str = "state",
 
 
 def _quaternion_indices(link_types: str) -> np.ndarray:
-    """Rows of four q indices holding a unit quaternion (free joints: q[3:7], ball joints: q[0:4]).
+    """Rows of four q indices holding a unit quaternion: q[3:7] of every free link ('f').
+
+    Brax's other link types '1', '2', '3' are that many one-dof joints (hinges/slides), whose q
+    entries are plain coordinates (brax.base.Q_WIDTHS).
 
     Returns:
-        (k, 4) int array, k = number of free and ball joints.
+        (k, 4) int array, k = number of free links.
     """
-    widths = {"f": 7, "1": 1, "2": 2, "3": 4}
+    from brax.base import Q_WIDTHS
+
     rows, start = [], 0
     for t in link_types:
         if t == "f":
-            rows.append(range(start + 3, start + 7))
-        elif t == "3":
-            rows.append(range(start, start + 4))
-        start += widths[t]
-    return np.asarray([list(r) for r in rows], dtype=np.int32).reshape(-1, 4)
+            rows.append(list(range(start + 3, start + 7)))
+        start += Q_WIDTHS[t]
+    return np.asarray(rows, dtype=np.int32).reshape(-1, 4)
 
 
 def make_env(name: str, noise: float = 0.0, noise_target: str = "state",
@@ -201,7 +203,9 @@ class NoisyEnv(Wrapper):
             obs = self._noisy_obs(obs, key_obs)
             first_obs = self._noisy_obs(first_obs, key_obs)
         steps = info["steps"] + 1.0
-        terminated = nstate.done
+        # Brax's `1.0 - is_healthy` is weakly typed; a strong float32 keeps the state's types fixed
+        # from step to step (otherwise a jitted step called on its own output recompiles).
+        terminated = jnp.asarray(nstate.done, jnp.float32) * jnp.ones((), jnp.float32)
         truncated = jnp.where(steps >= self.episode_length, 1.0 - terminated, 0.0)
         done = jnp.maximum(terminated, truncated)
         episode_return = info["episode_return"] * (1.0 - state.done) + nstate.reward
