@@ -15,7 +15,9 @@ into the same folder skips what is finished.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import math
 import platform
 import re
 import time
@@ -71,6 +73,10 @@ def run_demo(out: str | Path = "demo", *, progress: bool = True) -> Path:
              "Model-based ground truth and model-free learning on the same problems, on a small default "
              f"(quick presets). Total {total:.0f} s on {platform.processor() or platform.machine()} "
              f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}).", "",
+             "| convergence of ∂V/∂t = TV − V | learned vs exact V | PPO on hopper |", "|---|---|---|",
+             "| ![rates](convergence/rates_vs_gamma.png) | ![value](value_error/value_ou1d.png) "
+             "| ![returns](locomotion/figure1.png) |", "",
+             "## Headlines", "", *headlines(out), "",
              "Sections:", *[f"{i + 1}. {title}" for i, (title, _, _) in enumerate(parts)], ""]
     for i, (title, sub, summary) in enumerate(parts):
         lines += [f"## {i + 1}. {title}", "", f"Full results: [`{sub}/`]({sub}/summary.md).", "",
@@ -79,3 +85,44 @@ def run_demo(out: str | Path = "demo", *, progress: bool = True) -> Path:
     write_text(path, "\n".join(lines))
     log(f"wrote {path} ({total:.0f} s)")
     return path
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _num(x: str) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def headlines(out: Path) -> list[str]:
+    """One bullet per study, computed from its CSV files (nothing here is typed in by hand)."""
+    conv = _rows(out / "convergence" / "rates.csv")
+    emp = [_num(r["empirical_rate"]) for r in conv]
+    holds = [r for r in conv if r["paper_condition_holds"] == "True"]
+    ratios = [_num(r["ratio_empirical_to_paper"]) for r in holds]
+    lines = [f"- **Convergence.** Over {len({r['problem'] for r in conv})} problems × "
+             f"{len({r['discount_rate'] for r in conv})} discount rates the measured decay rate of ‖V(t) − V^π‖ is "
+             f"{min(emp):.4f}–{max(emp):.4f}. The paper's condition γ > b²/α holds in {len(holds)} of {len(conv)} "
+             f"cases; there its rate c/γ is {min(ratios):.3g}× to {max(ratios):.3g}× below the measured one, and "
+             "where it fails the paper gives no rate although the error still decays."]
+    ve = [r for r in _rows(out / "value_error" / "summary.csv") if r["sweep"] == "dt"]
+    by_loss: dict[str, list[str]] = {}
+    for r in ve:
+        label = r["loss"] + (f" (β={_num(r['beta']):g})" if r["beta"] else "")
+        by_loss.setdefault(label, []).append(f"{_num(r['error_mean']):.3g} at Δt={_num(r['dt']):g}")
+    lines.append("- **Model-free evaluation** (relative L² error against the exact V, mean over seeds): "
+                 + "; ".join(f"{k}: {', '.join(v)}" for k, v in by_loss.items()) + ".")
+    loco = _rows(out / "locomotion" / "cells.csv")
+    finals: dict[str, list[float]] = {}
+    for r in loco:
+        finals.setdefault(r["critic"], []).append(_num(r["final_return"]))
+    lines.append("- **PPO on hopper** (short run, final episodic return, mean over seeds): "
+                 + ", ".join(f"{k} {sum(v) / len(v):.0f}" for k, v in finals.items())
+                 + ". At this budget the runs only show that every critic trains; the paper-scale comparison is "
+                 "`hjbtk study locomotion`.")
+    return lines
