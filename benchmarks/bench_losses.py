@@ -4,9 +4,10 @@ One "step" is ``jax.grad`` of the loss with respect to the parameters on a batch
 jitted, for a 2×256 tanh MLP value network (float32). Variants:
 
 - ``td``: rl.losses.td.
-- ``dtd``: rl.losses.dtd (one forward-over-reverse HVP per row: jvp of value_and_grad along Δs).
-- ``dtd-fwdfwd``: the same prediction by forward-over-forward (nested jvp: ∇V·Δs and ΔsᵀHΔs as the
-  first and second directional derivatives), for comparison.
+- ``dtd``: rl.losses.dtd as used everywhere (forward-over-forward: nested jvp along Δs, ∇V·Δs and
+  ΔsᵀHΔs as the first and second directional derivatives).
+- ``dtd-fwdrev``: rl.losses.dtd(mode="forward-over-reverse"): one HVP per row (jvp of
+  value_and_grad along Δs), for comparison.
 - ``dtd-hessian``: the prediction from the full ``jax.hessian`` per row (O(n²) memory, O(n) HVPs).
 
 All variants of one n are timed round-robin in the same run (so that a busy machine slows them
@@ -36,19 +37,8 @@ from rl.networks import value_network
 DISCOUNT = float(np.exp(-1.0 * 0.01))
 
 
-def _dtd_fwdfwd(value_fn, params, batch, *, discount):
-    s, sn = batch["obs"], batch["next_obs"]
-
-    def row(x, d):
-        d = jax.lax.stop_gradient(d)
-        f = lambda y: value_fn(params, y)
-        first = lambda y: jax.jvp(f, (y,), (d,))[1]
-        g, h = jax.jvp(first, (x,), (d,))
-        return g + 0.5 * h
-
-    pred = jax.vmap(row)(s, sn - s)
-    target = -batch["reward"] - jnp.log(discount) * jax.lax.stop_gradient(jax.vmap(lambda y: value_fn(params, y))(sn))
-    return jnp.mean((pred - target) ** 2), {}
+def _dtd_fwdrev(value_fn, params, batch, *, discount):
+    return losses.dtd(value_fn, params, batch, discount=discount, mode="forward-over-reverse")
 
 
 def _dtd_hessian(value_fn, params, batch, *, discount):
@@ -64,7 +54,7 @@ def _dtd_hessian(value_fn, params, batch, *, discount):
     return jnp.mean((pred - target) ** 2), {}
 
 
-VARIANTS = {"td": losses.td, "dtd": losses.dtd, "dtd-fwdfwd": _dtd_fwdfwd, "dtd-hessian": _dtd_hessian}
+VARIANTS = {"td": losses.td, "dtd": losses.dtd, "dtd-fwdrev": _dtd_fwdrev, "dtd-hessian": _dtd_hessian}
 
 
 def _batch(n: int, size: int, seed: int = 0):
@@ -110,7 +100,7 @@ def main(argv=None) -> int:
         t = bench_dim(n, args.batch, args.repeats, args.hessian_repeats)
         rows.append((n, t))
         print(f"n={n:4d}  td {1e3 * t['td']:8.2f} ms  dtd {t['dtd'] / t['td']:5.2f}x  "
-              f"dtd-fwdfwd {t['dtd-fwdfwd'] / t['td']:5.2f}x  dtd-hessian {t['dtd-hessian'] / t['td']:7.1f}x", flush=True)
+              f"dtd-fwdrev {t['dtd-fwdrev'] / t['td']:5.2f}x  dtd-hessian {t['dtd-hessian'] / t['td']:7.1f}x", flush=True)
 
     cmd = "python benchmarks/bench_losses.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [
@@ -124,14 +114,15 @@ def main(argv=None) -> int:
         f"MLP 2×256 tanh, float32, batch {args.batch}; median of {args.repeats} steps "
         f"({args.hessian_repeats} for the full Hessian), all variants of a row timed round-robin in one run.",
         "",
-        "| n | TD (ms) | dTD (ms) | dTD / TD | dTD fwd-over-fwd / TD | full Hessian / TD |",
+        "| n | TD (ms) | dTD (ms) | dTD / TD | dTD fwd-over-rev / TD | full Hessian / TD |",
         "|---:|---:|---:|---:|---:|---:|",
     ]
     for n, t in rows:
         lines.append(f"| {n} | {1e3 * t['td']:.2f} | {1e3 * t['dtd']:.2f} | {t['dtd'] / t['td']:.2f} | "
-                     f"{t['dtd-fwdfwd'] / t['td']:.2f} | {t['dtd-hessian'] / t['td']:.1f} |")
-    lines += ["", "dTD = rl.losses.dtd: one jvp of value_and_grad along Δs per row (forward-over-reverse); "
-              "fwd-over-fwd = nested jvp; full Hessian = jax.hessian per row.", ""]
+                     f"{t['dtd-fwdrev'] / t['td']:.2f} | {t['dtd-hessian'] / t['td']:.1f} |")
+    lines += ["", "dTD = rl.losses.dtd (default mode: forward-over-forward, nested jvp along Δs per row); "
+              "fwd-over-rev = rl.losses.dtd(mode='forward-over-reverse'), one jvp of value_and_grad (an HVP) per row; "
+              "full Hessian = jax.hessian per row.", ""]
     text = "\n".join(lines)
     print(text)
     if args.out:

@@ -103,28 +103,47 @@ def _regression(prediction, target, mask, extra: dict | None = None) -> tuple[ja
 
 # ----------------------------------------------------------------------------- dTD prediction
 
-def _dtd_row(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool):
+_MODES = ("forward-over-forward", "forward-over-reverse")
+
+
+def _dtd_row(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool,
+             mode: str = "forward-over-forward"):
     """(V(s), ∇V(s)·Δs + ½ΔsᵀH(s)Δs) for one state, sharing one forward pass.
 
-    Forward-over-reverse: ``jax.jvp`` of ``value_and_grad`` along Δs gives, in ONE pass,
-    primal (V, ∇V) and tangent (∇V·Δs, HΔs) — V, the first-order term and the Hessian-vector
-    product share the network's forward activations. Δs is a constant of this computation.
+    ``forward-over-forward`` (default): the inner ``jax.jvp`` along Δs gives (V, ∇V·Δs); the
+    outer ``jax.jvp`` of that, again along Δs, gives (∇V·Δs, ΔsᵀHΔs) — the second directional
+    derivative, i.e. ΔsᵀHΔs without ever forming HΔs. Everything is forward mode along one
+    direction, O(n) like the HVP of the paper's §5.3 but cheaper under the parameter gradient that
+    wraps it (benchmarks/bench_losses.py: 2.5–2.8× a TD step against 3.1–3.2× for
+    forward-over-reverse, 2×256 MLP, quiet machine).
+
+    ``forward-over-reverse``: ``jax.jvp`` of ``value_and_grad`` along Δs, giving (V, ∇V) and
+    (∇V·Δs, HΔs) — one Hessian-vector product, then Δsᵀ(HΔs).
+
+    Δs is a constant of this computation in both modes.
     """
     ds = jax.lax.stop_gradient(ds)
-    if second_order:
-        vg = jax.value_and_grad(lambda x: value_fn(params, x))
-        (v, _), (dv, hds) = jax.jvp(vg, (s,), (ds,))
-        return v, dv + 0.5 * jnp.vdot(ds, hds)
-    v, dv = jax.jvp(lambda x: value_fn(params, x), (s,), (ds,))
-    return v, dv
+    f = lambda x: value_fn(params, x)  # noqa: E731
+    if not second_order:
+        return jax.jvp(f, (s,), (ds,))
+    if mode == "forward-over-forward":
+        inner = lambda x: jax.jvp(f, (x,), (ds,))  # noqa: E731
+        (v, dv), (_, dsHds) = jax.jvp(inner, (s,), (ds,))
+        return v, dv + 0.5 * dsHds
+    (v, _), (dv, hds) = jax.jvp(jax.value_and_grad(f), (s,), (ds,))
+    return v, dv + 0.5 * jnp.vdot(ds, hds)
 
 
-def _dtd_terms(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool):
+def _dtd_terms(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool,
+               mode: str = "forward-over-forward"):
     """Batched :func:`_dtd_row`: (B, n), (B, n) → ((B,) values, (B,) predictions)."""
-    return jax.vmap(_dtd_row, in_axes=(None, None, 0, 0, None))(value_fn, params, s, ds, second_order)
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {list(_MODES)}, got {mode!r}")
+    return jax.vmap(_dtd_row, in_axes=(None, None, 0, 0, None, None))(value_fn, params, s, ds, second_order, mode)
 
 
-def dtd_prediction(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool = True) -> jax.Array:
+def dtd_prediction(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool = True,
+                   mode: str = "forward-over-forward") -> jax.Array:
     """The dTD prediction ∇V(s)·Δs + ½ ΔsᵀH(s)Δs for a batch, H = ∇²V.
 
     Args:
@@ -138,14 +157,16 @@ def dtd_prediction(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, secon
     Returns:
       (B,) predictions: the paper's Table 1 dTD prediction multiplied by Δt (§6.1 scaling).
 
-    One Hessian-vector product per row, O(n) (paper §5.3), by forward-over-reverse
-    (``jax.jvp`` of ``jax.value_and_grad`` along Δs).
+      mode: "forward-over-forward" (default: nested ``jax.jvp`` along Δs, the second directional
+        derivative ΔsᵀHΔs directly) or "forward-over-reverse" (``jax.jvp`` of
+        ``jax.value_and_grad``: one Hessian-vector product HΔs, then Δsᵀ(HΔs)). Both are O(n) per
+        row (paper §5.3) and agree to round-off; the first is cheaper (see :func:`_dtd_row`).
     """
     s = jnp.asarray(s)
     ds = jnp.asarray(ds)
     if s.ndim != 2 or ds.shape != s.shape:
         raise ValueError(f"s and ds must both have shape (batch, n); got s {s.shape} and ds {ds.shape}")
-    return _dtd_terms(value_fn, params, s, ds, second_order)[1]
+    return _dtd_terms(value_fn, params, s, ds, second_order, mode)[1]
 
 
 # ----------------------------------------------------------------------------- losses
@@ -172,7 +193,8 @@ def td(value_fn: ValueFn, params, batch: Batch, *, discount) -> tuple[jax.Array,
     return _regression(prediction, target, mask)
 
 
-def naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True) -> tuple[jax.Array, dict]:
+def naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
+              mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
     """naive-dTD: prediction −log(γ_d)·V(s), target r + ∇V̄(s)·Δs + ½ΔsᵀH̄(s)Δs.
 
     Table 1, second row (γV(s_t) against ρ + Δs/Δt·∇V + ½ΔsΔsᵀ/Δt:∇²V), times Δt by §6.1:
@@ -181,14 +203,14 @@ def naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order
     """
     _check_discount(discount)
     s = batch["obs"]
-    v, pred_dtd = _dtd_terms(value_fn, params, s, _successor_states(batch) - s, second_order)
+    v, pred_dtd = _dtd_terms(value_fn, params, s, _successor_states(batch) - s, second_order, mode)
     prediction = -jnp.log(discount) * v
     target = batch["reward"] + jax.lax.stop_gradient(pred_dtd)
     return _regression(prediction, target, _row_mask(batch, "successor"))
 
 
 def dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
-        target_state: str = "next") -> tuple[jax.Array, dict]:
+        target_state: str = "next", mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
     """dTD: prediction ∇V(s)·Δs + ½ΔsᵀH(s)Δs, target −r − log(γ_d)·V̄(s′).
 
     Table 1, third row, in the discrete scaling of §6.1 ("dTD Target: −r − log(γ_d)V(s_{t+Δt}),
@@ -197,6 +219,7 @@ def dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool
 
     Args:
       second_order: include ½ΔsᵀHΔs (``False``: the ODE variant, paper §4.1).
+      mode: how ΔsᵀHΔs is differentiated, see :func:`dtd_prediction`.
       target_state: ``"next"`` bootstraps from V̄(s′) as the paper writes; ``"current"`` from
         V̄(s), which is what the public code does (an ablation, DESIGN.md §6).
 
@@ -206,7 +229,7 @@ def dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool
     if target_state not in _TARGET_STATES:
         raise ValueError(f"target_state must be one of {list(_TARGET_STATES)}, got {target_state!r}")
     s, s_next = batch["obs"], _successor_states(batch)
-    _, prediction = _dtd_terms(value_fn, params, s, s_next - s, second_order)
+    _, prediction = _dtd_terms(value_fn, params, s, s_next - s, second_order, mode)
     bootstrap = s_next if target_state == "next" else s
     target = -batch["reward"] - jnp.log(discount) * jax.lax.stop_gradient(_values(value_fn, params, bootstrap))
     return _regression(prediction, target, _row_mask(batch, "successor"))

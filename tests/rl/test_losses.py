@@ -65,12 +65,13 @@ def _x64():
         yield
 
 
+@pytest.mark.parametrize("mode", ["forward-over-forward", "forward-over-reverse"])
 @pytest.mark.parametrize("kind,fn", [("quadratic", quadratic_v), ("mlp", mlp_v)])
 @pytest.mark.parametrize("second_order", [True, False])
-def test_dtd_prediction_matches_full_hessian(kind, fn, second_order):
+def test_dtd_prediction_matches_full_hessian(kind, fn, second_order, mode):
     params, batch = _params(kind), _batch()
     ds = batch["next_obs"] - batch["obs"]
-    got = losses.dtd_prediction(fn, params, batch["obs"], ds, second_order=second_order)
+    got = losses.dtd_prediction(fn, params, batch["obs"], ds, second_order=second_order, mode=mode)
     want = _reference_prediction(fn, params, batch["obs"], ds, second_order)
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-10, atol=1e-12)
 
@@ -88,12 +89,19 @@ def test_dtd_prediction_is_not_the_public_code_formula(kind, fn):
     assert np.max(np.abs(got - bug)) > 1e-2
 
 
-def test_dtd_prediction_treats_ds_as_a_constant():
+@pytest.mark.parametrize("mode", ["forward-over-forward", "forward-over-reverse"])
+def test_dtd_prediction_treats_ds_as_a_constant(mode):
     # Differentiating the prediction with respect to Δs must give zero (stop_gradient): Δs is data.
     params, batch = _params("mlp"), _batch()
     ds = batch["next_obs"] - batch["obs"]
-    g = jax.grad(lambda d: losses.dtd_prediction(mlp_v, params, batch["obs"], d).sum())(ds)
+    g = jax.grad(lambda d: losses.dtd_prediction(mlp_v, params, batch["obs"], d, mode=mode).sum())(ds)
     np.testing.assert_array_equal(np.asarray(g), 0.0)
+
+
+def test_dtd_prediction_rejects_unknown_mode():
+    params, batch = _params("mlp"), _batch()
+    with pytest.raises(ValueError, match="mode must be one of"):
+        losses.dtd_prediction(mlp_v, params, batch["obs"], batch["obs"], mode="hessian")
 
 
 @pytest.mark.parametrize("kind,fn", [("quadratic", quadratic_v), ("mlp", mlp_v)])
