@@ -8,7 +8,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = (("fem", "FEM ground truth: assemble + solve time against DOFs"),
             ("losses", "Critic losses: one dTD gradient step against one TD step"),
-            ("ppo", "PPO on Brax hopper: training throughput"))
+            ("ppo", "PPO on Brax hopper: training throughput"),
+            ("main_job", "The main job (hjbtk demo) and the test suite"))
 HEADER = """# Benchmarks
 
 Speed and scaling of hjb-toolkit on the project's development machine (2 CPU cores, "Intel(R) Xeon(R)

@@ -66,8 +66,15 @@ def _config(args):
         if clash:
             raise CLIError(f"--resume: flag(s) {', '.join(clash)} differ from the checkpointed run in {args.out}")
         return config
+    if args.preset != "paper" and (args.env is None or args.critic is None):
+        # A preset file (e.g. hjbtk tune's incumbent.json) names its env and critic.
+        from rl.presets import load_preset
+
+        fields = load_preset(args.preset)
+        args.env = args.env if args.env is not None else fields.get("env")
+        args.critic = args.critic if args.critic is not None else fields.get("critic")
     if args.env is None or args.critic is None:
-        raise CLIError("--env and --critic are required (unless --resume)")
+        raise CLIError("--env and --critic are required (unless --resume, or a --preset file that names them)")
     return PPOConfig.from_preset(args.preset, env=args.env, critic=args.critic, **_overrides(args))
 
 

@@ -73,3 +73,15 @@ def test_train_end_to_end_and_resume(tmp_path, capsys):
     # flags that contradict the checkpoint are refused
     rc, _, err = _run(["train", "--resume", "--critic", "beta-dtd", "--out", str(out)], capsys)
     assert rc == 2 and "differ" in err
+
+
+def test_preset_file_naming_env_and_critic_needs_no_flags(tmp_path, capsys):
+    # hjbtk tune writes incumbent.json with env and critic inside; --preset FILE alone must do.
+    preset = tmp_path / "incumbent.json"
+    preset.write_text(json.dumps({**SMALL, "env": "hopper", "critic": "td"}))
+    out = tmp_path / "run"
+    rc, stdout, err = _run(["train", "--preset", str(preset), "--seeds", "2", "--timesteps", "9216",
+                            "--quiet", "--out", str(out)], capsys)
+    assert rc == 0, err
+    record = json.loads((out / "train.json").read_text())
+    assert (record["config"]["env"], record["config"]["critic"]) == ("hopper", "td")
