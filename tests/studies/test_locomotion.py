@@ -46,7 +46,11 @@ def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
         raise AssertionError("a finished cell was trained again")
 
     monkeypatch.setattr(rl.train_loop, "run_training", boom)
-    locomotion.run_study(locomotion.QUICK, out, progress=False)
+    markers = sorted((out / "cells").glob("*/cell.json"))
+    before = [m.stat().st_mtime_ns for m in markers]
+    summary = locomotion.run_study(locomotion.QUICK, out, progress=False)
+    assert [m.stat().st_mtime_ns for m in markers] == before  # no cell was touched
+    assert summary.is_file()
 
 
 def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
