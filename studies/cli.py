@@ -5,13 +5,15 @@ Each subcommand lives in its own module under :mod:`studies.commands` and define
 imports (jax, brax, scikit-fem) happen inside each command's ``run`` so that ``hjbtk --help``
 and ``hjbtk problems`` start quickly.
 
-Errors a user can cause (bad names, bad ranges) exit with status 2 and one line on stderr.
+Errors a user can cause (bad names, bad ranges) exit with status 2 and one line on stderr
+(``HJBTK_DEBUG=1`` shows the traceback instead).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -49,7 +51,6 @@ def _enable_compilation_cache() -> None:
 
     ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable.
     """
-    import os
 
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
         os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "hjb-toolkit", "jax"))
@@ -68,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = args.func(args)
     except (CLIError, ValueError, TypeError, FileNotFoundError) as e:
+        if os.environ.get("HJBTK_DEBUG"):  # the full traceback, for developers
+            raise
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"hjbtk: error: {msg}", file=sys.stderr)
         return 2
