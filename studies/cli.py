@@ -51,7 +51,6 @@ def _enable_compilation_cache() -> None:
 
     ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable.
     """
-
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
         os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "hjb-toolkit", "jax"))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")

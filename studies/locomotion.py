@@ -229,30 +229,31 @@ def run_study(config: LocomotionConfig, out: str | Path, *, executor: str = "loc
     """Run (or resume) the grid into ``out``; returns the path of ``summary.md``."""
     from studies.executor import make_executor
 
-    out = outdir.claim(out, STUDY, config.to_dict(), must_match=("seeds", "steps", "preset", "overrides"))
-    cells = config.cells()
-    todo, done = [], {}
-    for cell in cells:
-        d = out / "cells" / cell.key
-        marker = d / "cell.json"
-        if marker.exists():
-            done[cell.key] = json.loads(marker.read_text())
-        else:
-            todo.append(cell)
-    _log(progress, f"locomotion: {len(cells)} cells, {len(done)} already finished, {len(todo)} to run "
-                   f"({config.seeds} seeds × {config.steps} steps each, executor={executor})")
-    tasks = [{**dataclasses.asdict(c), "dir": str(out / "cells" / c.key), **config.shared(),
-              "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
-             for c in todo]
+    claim = dict(must_match=("seeds", "steps", "preset", "overrides"))
+    outdir.claim(out, STUDY, config.to_dict(), dry_run=True, **claim)  # refuse a wrong folder first
+    with make_executor(executor, address=ray_address) as ex:  # a bad --ray-address fails before any write
+        out = outdir.claim(out, STUDY, config.to_dict(), **claim)
+        cells = config.cells()
+        todo, done = [], {}
+        for cell in cells:
+            marker = out / "cells" / cell.key / "cell.json"
+            if marker.exists():
+                done[cell.key] = json.loads(marker.read_text())
+            else:
+                todo.append(cell)
+        _log(progress, f"locomotion: {len(cells)} cells, {len(done)} already finished, {len(todo)} to run "
+                       f"({config.seeds} seeds × {config.steps} steps each, executor={executor})")
+        tasks = [{**dataclasses.asdict(c), "dir": str(out / "cells" / c.key), **config.shared(),
+                  "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
+                 for c in todo]
 
-    def finished(i: int, summary: dict) -> None:
-        done[todo[i].key] = summary
-        fin = mean_interval(summary["final_return"])
-        _log(progress, f"  [{len(done)}/{len(cells)}] {todo[i].key}: final return {fin.format()} "
-                       f"({summary['wall_seconds']:.0f} s)")
+        def finished(i: int, summary: dict) -> None:
+            done[todo[i].key] = summary
+            fin = mean_interval(summary["final_return"])
+            _log(progress, f"  [{len(done)}/{len(cells)}] {todo[i].key}: final return {fin.format()} "
+                           f"({summary['wall_seconds']:.0f} s)")
 
-    if tasks:
-        with make_executor(executor, address=ray_address) as ex:
+        if tasks:
             ex.map(run_cell, tasks, on_result=finished)
     return write_outputs(config, out, cells, done)
 

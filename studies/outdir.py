@@ -15,7 +15,8 @@ from typing import Iterable
 from studies.io import write_json
 
 
-def claim(out: str | Path, study: str, config: dict, *, must_match: Iterable[str] = ()) -> Path:
+def claim(out: str | Path, study: str, config: dict, *, must_match: Iterable[str] = (),
+          dry_run: bool = False) -> Path:
     """Create or reuse ``out`` for ``study``; write ``out/config.json``.
 
     Args:
@@ -24,6 +25,7 @@ def claim(out: str | Path, study: str, config: dict, *, must_match: Iterable[str
       config: JSON-able settings of this run.
       must_match: keys of ``config`` whose values must equal those of an earlier run in ``out``
         (the settings that every cell shares). Other keys (e.g. the grid's lists) may change.
+      dry_run: only check; create and write nothing.
 
     Raises:
       ValueError: ``out`` is a file; holds a different study; holds files but no config.json;
@@ -50,6 +52,7 @@ def claim(out: str | Path, study: str, config: dict, *, must_match: Iterable[str
     elif out.exists() and any(out.iterdir()):
         raise ValueError(f"--out {str(out)!r} is not empty and holds no hjbtk study (no config.json); "
                          f"use an empty or new folder")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(cfg_path, {"study": study, **config})
+    if not dry_run:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(cfg_path, {"study": study, **config})
     return out

@@ -107,3 +107,17 @@ def test_cli_unknown_env_is_one_line_exit_2(tmp_path, capsys):
     rc = main(["study", "locomotion", "--envs", "walker", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "walker" in err[0]
+
+
+def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "o"
+    rc = main(["study", "locomotion", "--quick", "--executor", "ray", "--ray-address", f"127.0.0.1:{port}",
+               "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--ray-address" in err[0]
+    assert not out.exists()
