@@ -22,12 +22,14 @@ interior smooth extrema, and could in principle miss a narrow extremum between g
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from hjb_toolkit.domain import Box
-from hjb_toolkit.problem import FixedPolicyProblem
+from hjb_toolkit.problem import FixedPolicyProblem, check_discount_rate
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,24 @@ class Coercivity:
     l2_bound_rate: float  # (γ − b²/α) / γ
     condition_holds: bool  # γ > b²/α
     method: str  # how sup/inf over the box were taken
+
+    @classmethod
+    def from_bounds(cls, alpha: float, mu_sup: float, div_sup: float, discount_rate: float,
+                    method: str) -> "Coercivity":
+        """The paper's constants from α, sup‖μ̄‖, sup‖div D‖ and γ (appendix A.3)."""
+        b = mu_sup + 0.5 * div_sup
+        undetermined = dict(c=math.nan, paper_rate=math.nan, l2_bound_rate=math.nan, condition_holds=False)
+        return cls(alpha=alpha, mu_sup=mu_sup, div_sup=div_sup, b=b, threshold=b * b / alpha,
+                   discount_rate=discount_rate, method=method, **undetermined).at(discount_rate)
+
+    def at(self, discount_rate: float) -> "Coercivity":
+        """The same problem's constants at another γ: α, b and b²/α do not depend on γ, so no
+        sup/inf over the box is recomputed; c = min(γ − b²/α, α/4), c/γ, (γ − b²/α)/γ and the
+        condition are."""
+        g = check_discount_rate(discount_rate)
+        c = min(g - self.threshold, self.alpha / 4.0)
+        return dataclasses.replace(self, discount_rate=g, c=c, paper_rate=c / g,
+                                   l2_bound_rate=(g - self.threshold) / g, condition_holds=bool(g > self.threshold))
 
 
 def _grid_points(box: Box, max_points: int) -> np.ndarray:
@@ -98,13 +118,7 @@ def coercivity(problem: FixedPolicyProblem, points=None, *, max_grid_points: int
     alpha, mu_sup, div_sup = float(best[0]), float(-best[1]), float(-best[2])
     if alpha <= 0:
         raise ValueError(f"coercivity: D is not uniformly elliptic on the box (inf λ_min(D) = {alpha:.3g} ≤ 0)")
-    b = mu_sup + 0.5 * div_sup
-    g = problem.discount_rate
-    threshold = b * b / alpha
-    c = min(g - threshold, alpha / 4.0)
-    return Coercivity(alpha=alpha, mu_sup=mu_sup, div_sup=div_sup, b=b, threshold=threshold, discount_rate=g,
-                      c=c, paper_rate=c / g, l2_bound_rate=(g - threshold) / g, condition_holds=bool(g > threshold),
-                      method=method)
+    return Coercivity.from_bounds(alpha, mu_sup, div_sup, problem.discount_rate, method)
 
 
 def _refine(problem, box, pts, q, signs, best, n_starts) -> np.ndarray:

@@ -627,19 +627,6 @@ def _assemble(problem, cells, order):
     return assemble_fem(problem, cells, order)
 
 
-def coercivity_at(coercivity, discount_rate: float):
-    """The paper's constants at another γ without recomputing the sup/inf over the box.
-
-    α, b and the threshold b²/α do not depend on γ; c = min(γ − b²/α, α/4), paper_rate = c/γ,
-    l2_bound_rate = (γ − b²/α)/γ and the condition γ > b²/α are re-derived with the definitions
-    of :func:`hjb_toolkit.theory.coercivity`.
-    """
-    g = _check_positive_float("discount_rate", discount_rate)
-    c = min(g - coercivity.threshold, coercivity.alpha / 4.0)
-    return replace(coercivity, discount_rate=g, c=c, paper_rate=c / g,
-                   l2_bound_rate=(g - coercivity.threshold) / g, condition_holds=bool(g > coercivity.threshold))
-
-
 def convergence_rates(problem, cells, order: int = 1, *, t_final: float | None = None, steps: int | None = None,
                       step_size: float = 0.05, n_random: int = 8, seed: int = 0, n_eigs: int = 6,
                       fit_fraction: float = 0.5, method: str = "auto", discount_rate: float | None = None,
@@ -657,7 +644,7 @@ def convergence_rates(problem, cells, order: int = 1, *, t_final: float | None =
       order: 1 or 2.
       discount_rate: measure at this γ instead of ``problem.discount_rate``. B depends on γ only
         through γ∫Vv (and F not at all), so K_γ = K + (γ − γ_problem)M exactly, and the constants
-        follow from :func:`coercivity_at`: a γ sweep needs one assembly and one coercivity.
+        follow from ``Coercivity.at``: a γ sweep needs one assembly and one coercivity.
       system: the ``FEMSystem`` of ``problem`` (at its own γ), if already assembled.
       coercivity: the :class:`hjb_toolkit.theory.Coercivity` of ``problem`` (at its own γ), if known.
 
@@ -676,7 +663,7 @@ def convergence_rates(problem, cells, order: int = 1, *, t_final: float | None =
         from hjb_toolkit.theory import coercivity as _coercivity
 
         coercivity = _coercivity(problem)
-    coercivity = coercivity_at(coercivity, g)
+    coercivity = coercivity.at(g)
     t_coer = time.perf_counter()
     res = rates_from_matrices(K, system.M, g, system.F, coercivity=coercivity,
                               t_final=t_final, steps=steps, step_size=step_size, n_random=n_random, seed=seed,
@@ -809,7 +796,7 @@ def step_bound_scaling(problem, cells_list: Sequence, order: int = 1, *, n_eigs:
 
 __all__ = [
     "ConvergenceRates", "StepBound", "StepDemo", "StepScaling",
-    "convergence_rates", "coercivity_at", "rates_from_matrices", "symmetric_spectrum", "spectrum", "top_spectrum",
+    "convergence_rates", "rates_from_matrices", "symmetric_spectrum", "spectrum", "top_spectrum",
     "integrate_error", "max_stable_step", "step_bound_from_matrices", "iterate", "demonstrate_step_bound",
     "step_bound_scaling", "mesh_size",
 ]

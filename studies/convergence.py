@@ -8,7 +8,7 @@ dynamics ∂V/∂t = TV − V (:mod:`pde_solvers.rates`): the paper's c/γ, the 
 
 Each problem is assembled once and its coercivity constants computed once: B depends on γ only
 through γ∫Vv, so K at another γ is K + (γ − γ₀)M exactly, and α, b do not depend on γ
-(``convergence_rates(..., discount_rate=γ)``, ``pde_solvers.rates.coercivity_at``).
+(``convergence_rates(..., discount_rate=γ)``, ``hjb_toolkit.theory.Coercivity.at``).
 
 Outputs in ``out_dir``: ``config.json``, ``rates.csv`` (one row per problem × γ),
 ``trajectories.csv`` (tidy: problem, γ, t, relative error, envelope), ``summary.md`` (the table

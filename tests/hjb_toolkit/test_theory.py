@@ -96,3 +96,16 @@ def test_realspace_is_rejected():
                               reward_rate=lambda s: -s[0] ** 2, discount_rate=1.0)
     with pytest.raises(ValueError, match="bounded Box"):
         coercivity(prob)
+
+
+def test_constants_at_another_discount_rate_equal_a_fresh_computation():
+    from hjb_toolkit import problems, theory
+
+    p = problems.get("ou1d")
+    moved = theory.coercivity(p).at(0.3)
+    fresh = theory.coercivity(p.replace(discount_rate=0.3))
+    for name in ("alpha", "b", "threshold", "c", "paper_rate", "l2_bound_rate"):
+        assert getattr(moved, name) == pytest.approx(getattr(fresh, name), rel=1e-9), name
+    assert moved.condition_holds is fresh.condition_holds is False  # 0.3 < b²/α = 0.8
+    with pytest.raises(ValueError, match="discount_rate"):
+        theory.coercivity(p).at(-1.0)
