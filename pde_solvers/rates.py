@@ -60,6 +60,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from hjb_toolkit.problem import check_discount_rate
+
 _DENSE_MAX_DOFS = 50
 """Systems up to this many DOFs use dense LAPACK. Kept tiny: on a loaded 2-core machine the
 multithreaded dense eigensolvers were measured at 0.4–2 s for 169 unknowns (BLAS threads
@@ -328,7 +330,7 @@ def symmetric_spectrum(K, M, discount_rate: float, *, n_eigs: int = 6, method: s
       n_eigs: how many eigenvalues.
       method: "auto" (dense LAPACK up to 50 DOFs), "dense" or "sparse".
     """
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     K, M = _check_matrices(K, M)
     n = K.shape[0]
     n_eigs = _check_n_eigs(n_eigs, n)
@@ -368,7 +370,7 @@ def spectrum(K, M, discount_rate: float, *, n_eigs: int = 6, method: str = "auto
     Returns:
       (n_eigs,) complex, ascending real part (ties: ascending imaginary part).
     """
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     K, M = _check_matrices(K, M)
     n = K.shape[0]
     n_eigs = _check_n_eigs(n_eigs, n)
@@ -398,7 +400,7 @@ def top_spectrum(K, M, discount_rate: float, *, n_eigs: int = 2, method: str = "
     Ritz values lie inside the spectrum, so η_max built from them errs on the large side by
     about as much. Dense LAPACK up to 50 DOFs (exact).
     """
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     K, M = _check_matrices(K, M)
     n = K.shape[0]
     n_eigs = _check_n_eigs(n_eigs, n)
@@ -455,7 +457,7 @@ def integrate_error(K, M, discount_rate: float, initial_errors, t_final: float, 
     Returns:
       times (steps + 1,), log_norms (steps + 1, m): log(‖e(t_j)‖_M/‖e(0)‖_M) per column.
     """
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     t_final = _check_positive_float("t_final", t_final)
     steps = _check_positive_int("steps", steps)
     K, M = _check_matrices(K, M)
@@ -548,7 +550,7 @@ def rates_from_matrices(K, M, discount_rate: float, F=None, *, coercivity=None, 
       method: eigen-solver, "auto" | "dense" | "sparse".
     """
     t0 = time.perf_counter()
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     K, M = _check_matrices(K, M)
     n = K.shape[0]
     n_eigs = _check_n_eigs(n_eigs, n)
@@ -653,7 +655,7 @@ def convergence_rates(problem, cells, order: int = 1, *, t_final: float | None =
         ``n_eigs`` too many for the mesh (naming ``cells``).
     """
     t0 = time.perf_counter()
-    g = problem.discount_rate if discount_rate is None else _check_positive_float("discount_rate", discount_rate)
+    g = problem.discount_rate if discount_rate is None else check_discount_rate(discount_rate)
     if system is None:
         system = _assemble(problem, cells, order)
     _check_n_eigs(n_eigs, int(system.dofs), cells)
@@ -686,7 +688,7 @@ def step_bound_from_matrices(K, M, discount_rate: float, *, n_eigs: int = 6, met
     included as well, so a coarse mesh or an eigenvalue with Re λ ≤ 0 is handled. In the dense
     path every eigenvalue is used.
     """
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     K, M = _check_matrices(K, M)
     n = K.shape[0]
     n_eigs = _check_n_eigs(n_eigs, n)
@@ -728,7 +730,7 @@ def iterate(K, M, discount_rate: float, eta: float, iterations: int, *, F=None, 
     Returns:
       (iterations + 1,) ratios; inf once the iterate overflows.
     """
-    g = _check_positive_float("discount_rate", discount_rate)
+    g = check_discount_rate(discount_rate)
     eta = _check_positive_float("eta", eta)
     iterations = _check_positive_int("iterations", iterations)
     K, M = _check_matrices(K, M)

@@ -27,6 +27,15 @@ def _dense(width: int, scale: float) -> nn.Dense:
     return nn.Dense(width, kernel_init=nn.initializers.orthogonal(scale), bias_init=nn.initializers.zeros)
 
 
+def _torso(z, hidden: Sequence[int], activation: str):
+    """The hidden layers shared in shape by actor and critic; called inside a compact ``__call__``,
+    so the Dense layers are named Dense_0, Dense_1, … of the calling module."""
+    act = ACTIVATIONS[activation]
+    for width in hidden:
+        z = act(_dense(width, np.sqrt(2.0))(z))
+    return z
+
+
 class Actor(nn.Module):
     """z (..., n) → (mean (..., m), log_std (m,)) of a diagonal Gaussian policy."""
 
@@ -36,9 +45,7 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, z):
-        act = ACTIVATIONS[self.activation]
-        for width in self.hidden:
-            z = act(_dense(width, np.sqrt(2.0))(z))
+        z = _torso(z, self.hidden, self.activation)
         mean = _dense(self.action_size, 0.01)(z)
         log_std = self.param("log_std", nn.initializers.zeros, (self.action_size,))
         return mean, log_std
@@ -52,9 +59,7 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, z):
-        act = ACTIVATIONS[self.activation]
-        for width in self.hidden:
-            z = act(_dense(width, np.sqrt(2.0))(z))
+        z = _torso(z, self.hidden, self.activation)
         return _dense(1, 1.0)(z)[..., 0]
 
 
