@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from hjb_toolkit import problems  # noqa: E402
 from pde_solvers import solve_fem  # noqa: E402
-from studies.io import write_json, write_text  # noqa: E402
+from hjb_toolkit.io import write_json, write_text  # noqa: E402
 
 PROBLEMS = {1: "statediff1d", 2: "statediff2d", 3: "lq3d"}
 

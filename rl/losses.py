@@ -34,7 +34,8 @@ References:
 from __future__ import annotations
 
 import inspect
-from typing import Callable, Mapping
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -304,26 +305,97 @@ def scaled(loss: Loss, factor: float) -> Loss:
     return wrapped
 
 
-LOSS_NAMES = ("td", "naive-dtd", "dtd", "beta-dtd", "beta-naive-dtd")
+# ----------------------------------------------------------------------------- registry
+
+#: What a loss needs besides one transition (s, r, s′): ``"transition"`` (nothing more),
+#: ``"previous"`` (s_{t−1} of the same path), ``"two-successors"`` (a second, independent s′ of the
+#: same s: a simulator that can branch), ``"model"`` (the known μ̄ and D: a diagnostic only).
+NEEDS = ("transition", "previous", "two-successors", "model")
+
+
+@dataclass(frozen=True)
+class LossSpec:
+    """One registered critic loss: the single place that knows its name, its β and its needs.
+
+    ``build(beta)`` returns the loss function; ``beta`` is ``None`` unless ``takes_beta``.
+    ``ppo_critic`` says whether PPO can use it as its critic (``hjbtk train --critic``).
+    """
+
+    name: str
+    build: Callable[[float | None], Loss]
+    takes_beta: bool
+    needs: str
+    ppo_critic: bool
+    summary: str
+
+
+#: Every critic loss by name. Argparse ``choices``, presets, studies and validation read this.
+LOSSES: dict[str, LossSpec] = {}
+
+
+def register(spec: LossSpec) -> LossSpec:
+    if spec.name in LOSSES:
+        raise ValueError(f"loss {spec.name!r} is registered already")
+    if spec.needs not in NEEDS:
+        raise ValueError(f"needs must be one of {NEEDS}, got {spec.needs!r}")
+    LOSSES[spec.name] = spec
+    return spec
+
+
+register(LossSpec("td", lambda beta: td, False, "transition", True, "TD(0): V(s) → r + γ_d V̄(s′)"))
+register(LossSpec("naive-dtd", lambda beta: naive_dtd, False, "transition", False,
+                  "−log(γ_d)V(s) → r + ∇V̄·Δs + ½ΔsᵀH̄Δs"))
+register(LossSpec("dtd", lambda beta: dtd, False, "transition", False,
+                  "∇V·Δs + ½ΔsᵀHΔs → −r − log(γ_d)V̄(s′) (biased on SDE samples)"))
+register(LossSpec("beta-naive-dtd", lambda beta: mix(td, naive_dtd, beta), True, "transition", True,
+                  "(1 − β)·TD + β·naive-dTD"))
+register(LossSpec("beta-dtd", lambda beta: mix(td, dtd, beta), True, "transition", True,
+                  "(1 − β)·TD + β·dTD"))
+
+
+def loss_names(*, needs: Sequence[str] | None = None) -> tuple[str, ...]:
+    """Registered loss names, optionally only those whose ``needs`` is in ``needs``."""
+    return tuple(n for n, s in LOSSES.items() if needs is None or s.needs in needs)
+
+
+def critic_names() -> tuple[str, ...]:
+    """The losses PPO can use as its critic."""
+    return tuple(n for n, s in LOSSES.items() if s.ppo_critic)
+
+
+def beta_names() -> tuple[str, ...]:
+    """The losses that take β (the dTD weight of a β-mixture)."""
+    return tuple(n for n, s in LOSSES.items() if s.takes_beta)
+
+
+def spec(name: str, *, among: Sequence[str] | None = None, what: str = "loss") -> LossSpec:
+    """The registered spec of ``name``; a ``ValueError`` listing the valid names otherwise."""
+    valid = tuple(among) if among is not None else loss_names()
+    if name not in valid:
+        raise ValueError(f"unknown {what} {name!r}; valid names: {', '.join(valid)}")
+    return LOSSES[name]
+
+
+def check_beta_for(name: str, beta) -> float | None:
+    """Validate ``beta`` against loss ``name``: required in [0, 1] for β-losses, ``None`` otherwise."""
+    s = spec(name)
+    if s.takes_beta:
+        if beta is None:
+            raise ValueError(f"loss {name!r} needs beta in [0, 1] (the dTD weight)")
+        return _check_beta(beta)
+    if beta is not None:
+        raise ValueError(f"beta applies only to the losses {sorted(beta_names())}; got beta={beta!r} for loss {name!r}")
+    return None
 
 
 def get(name: str, beta: float | None = None) -> Loss:
-    """A loss by name: ``td``, ``naive-dtd``, ``dtd``, ``beta-dtd`` = mix(td, dtd, β),
-    ``beta-naive-dtd`` = mix(td, naive_dtd, β).
+    """A loss by name (see :data:`LOSSES`): ``td``, ``naive-dtd``, ``dtd``, ``beta-dtd`` =
+    mix(td, dtd, β), ``beta-naive-dtd`` = mix(td, naive_dtd, β), ...
 
-    ``beta`` is required for the ``beta-*`` names and must be left ``None`` for the others.
+    ``beta`` is required for the losses that take it and must be left ``None`` for the others.
     """
-    plain = {"td": td, "naive-dtd": naive_dtd, "dtd": dtd}
-    mixed = {"beta-dtd": dtd, "beta-naive-dtd": naive_dtd}
-    if name in plain:
-        if beta is not None:
-            raise ValueError(f"beta applies only to the losses {sorted(mixed)}; got beta={beta!r} for loss {name!r}")
-        return plain[name]
-    if name in mixed:
-        if beta is None:
-            raise ValueError(f"loss {name!r} needs beta in [0, 1] (the dTD weight)")
-        return mix(td, mixed[name], beta)
-    raise ValueError(f"unknown loss {name!r}; valid names: {', '.join(LOSS_NAMES)}")
+    return spec(name).build(check_beta_for(name, beta))
 
 
-__all__ = ["LOSS_NAMES", "dtd", "dtd_prediction", "get", "mix", "naive_dtd", "scaled", "td"]
+__all__ = ["LOSSES", "LossSpec", "NEEDS", "beta_names", "check_beta_for", "critic_names", "dtd", "dtd_prediction",
+           "get", "loss_names", "mix", "naive_dtd", "register", "scaled", "spec", "td"]

@@ -243,7 +243,7 @@ def problem_statement(name: str, rs: list, co) -> str:
 
 
 def write_outputs(results: list, constants: dict, config: ConvergenceStudyConfig, out: Path, seconds: float) -> None:
-    from studies.io import write_csv, write_text
+    from hjb_toolkit.io import write_csv, write_text
 
     write_csv(out / "rates.csv", [_row(r, constants[r.problem]) for r in results])
     write_csv(out / "trajectories.csv", [row for r in results for row in _trajectory_rows(r, config.trajectory_points)])
@@ -286,7 +286,7 @@ def draw_error_panel(ax, r) -> None:
 def plot_error(name: str, rs: list, path_stem) -> list:
     import matplotlib.pyplot as plt
 
-    from studies.figures import save_figure
+    from hjb_toolkit.io import save_figure
 
     k = len(rs)
     ncol = min(k, 3)
@@ -306,7 +306,7 @@ def plot_error(name: str, rs: list, path_stem) -> list:
 def plot_rates_vs_gamma(results: list, constants: dict, path_stem) -> list:
     import matplotlib.pyplot as plt
 
-    from studies.figures import save_figure
+    from hjb_toolkit.io import save_figure
 
     names = list(dict.fromkeys(r.problem for r in results))
     ncol = min(len(names), 4)

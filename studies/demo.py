@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from studies import outdir
-from studies.io import write_text
+from hjb_toolkit.io import write_text
 
 STUDY = "demo"
 

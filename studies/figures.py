@@ -1,6 +1,5 @@
-"""Figures shared by every study and CLI command (Agg backend, atomic files).
+"""Figures shared by every study and CLI command (Agg backend; files via :func:`hjb_toolkit.io.save_figure`).
 
-- :func:`save_figure` writes a figure in several formats, each atomically, and closes it.
 - :func:`plot_value` draws one or more value functions on a box: a line per entry in 1-D, a heat
   map per entry in 2-D (side by side, one colour scale), and three slices through the centre per
   entry in 3-D (one row per entry, one colour scale).
@@ -9,7 +8,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -20,45 +18,11 @@ matplotlib.use("Agg")  # files only; never open a window (also safe on headless 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from studies.io import _FILE_MODE  # noqa: E402
+from hjb_toolkit.io import save_figure  # noqa: E402
 
 ValueFn = Callable[[np.ndarray], np.ndarray]
 
 _AXIS_LABELS = ("$s_1$", "$s_2$", "$s_3$")
-
-
-def save_figure(fig, path_stem: str | os.PathLike, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
-    """Save ``fig`` as ``path_stem.<fmt>`` for each format, atomically, then close it.
-
-    Args:
-      fig: a matplotlib Figure.
-      path_stem: destination without extension (parent directories are created).
-      formats: e.g. ``("png", "pdf")``.
-
-    Returns:
-      The written paths, in the order of ``formats``.
-    """
-    stem = Path(path_stem)
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    written = []
-    try:
-        for fmt in formats:
-            fmt = fmt.lstrip(".").lower()
-            dest = stem.parent / f"{stem.name}.{fmt}"
-            fd, tmp = tempfile.mkstemp(dir=stem.parent, prefix=f".{dest.name}.", suffix=".tmp")
-            os.close(fd)
-            try:
-                fig.savefig(tmp, format=fmt, dpi=150, bbox_inches="tight")
-                os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600; figures are meant to be shared
-                os.replace(tmp, dest)
-            except BaseException:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-                raise
-            written.append(dest)
-    finally:
-        plt.close(fig)
-    return written
 
 
 def _evaluate(fn: ValueFn, points: np.ndarray, label: str) -> np.ndarray:

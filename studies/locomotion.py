@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from studies import outdir
-from studies.io import write_csv, write_json, write_text
+from hjb_toolkit.io import write_csv, write_json, write_text
 from studies.stats import difference_interval, mean_interval
 
 STUDY = "locomotion"
@@ -295,7 +295,7 @@ def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from studies.figures import save_figure
+    from hjb_toolkit.io import save_figure
 
     envs = [e for e in config.envs if any(c.env == e for c in cells)]
     noises = sorted({c.noise for c in cells})
@@ -329,7 +329,7 @@ def figure_ablation(out: Path, cells: list[Cell], attr: str, stem: Path) -> None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from studies.figures import save_figure
+    from hjb_toolkit.io import save_figure
 
     groups = sorted({(c.env, c.noise, c.critic) for c in cells if c.critic != "td"})
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(3.8 * max(1, len(groups)), 3), squeeze=False)

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Iterable
 
-from studies.io import write_json
+from hjb_toolkit.io import write_json
 
 
 def claim(out: str | Path, study: str, config: dict, *, must_match: Iterable[str] = (),

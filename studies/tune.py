@@ -60,7 +60,7 @@ from typing import Any, Callable
 import numpy as np
 
 from studies import outdir
-from studies.io import write_csv, write_json
+from hjb_toolkit.io import write_csv, write_json
 
 STUDY = "tune"
 OBJECTIVES = ("final", "auc")

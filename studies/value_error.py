@@ -189,7 +189,7 @@ def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[
     """Run the study; returns {"rows": per-seed rows, "summary": per-cell rows, "files": [...]}."""
     from hjb_toolkit import problems
     from rl.evaluation import Cell, FitConfig, fit_grid
-    from studies import io
+    from hjb_toolkit import io
 
     from studies import outdir
 
@@ -270,7 +270,8 @@ _SWEEP_AXIS = {"dt": ("dt", "Î”t", True), "noise": ("noise", "noise level c (D â
 def _figures(config, summary, fits, refs, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
-    from studies.figures import plot_value, save_figure
+    from hjb_toolkit.io import save_figure
+    from studies.figures import plot_value
 
     written = []
     for prob in config.problems:

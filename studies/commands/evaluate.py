@@ -32,7 +32,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from hjb_toolkit import problems
     from rl.evaluation import FitConfig, fit_value
-    from studies import io
+    from hjb_toolkit import io
     from studies.figures import plot_value
     from studies.value_error import _errors, _reference
 

@@ -36,7 +36,7 @@ def run(args) -> int:
     from hjb_toolkit import problems
     from pde_solvers.rates import convergence_rates
     from studies.convergence import plot_error
-    from studies.io import write_json
+    from hjb_toolkit.io import write_json
 
     overrides = {} if args.discount_rate is None else {"discount_rate": args.discount_rate}
     problem = problems.get(args.problem, **overrides)

@@ -63,7 +63,7 @@ def run(args) -> int:
     from hjb_toolkit import problems
     from studies.cli import CLIError
     from studies.figures import plot_value
-    from studies.io import write_json
+    from hjb_toolkit.io import write_json
 
     spec = problems.spec(args.problem)  # ValueError listing the valid names if unknown
     if args.cells is not None and args.cells < 1:
