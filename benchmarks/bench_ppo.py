@@ -21,10 +21,15 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
+from brax import envs
+from brax.training.agents.ppo import networks as ppo_networks
+from brax.training.agents.ppo import train as ppo
 
-from rl.ppo import PPOConfig
-from rl.train_loop import _cpu_name, _atomic_write_bytes, run_training
+from hjb_toolkit.io import write_text
+from rl.envs import make_env
+from rl.presets import from_preset
+from rl.results import cpu_name
+from rl.train_loop import run_training
 
 NUM_ENVS, UNROLL, MINIBATCH, EPOCHS = 64, 32, 512, 7
 
@@ -32,7 +37,7 @@ NUM_ENVS, UNROLL, MINIBATCH, EPOCHS = 64, 32, 512, 7
 def ours(backend: str, critic: str, updates: int) -> dict:
     beta = 0.572 if critic != "td" else None
     # TD's Table 3 hopper column for both critics: only the critic loss differs.
-    cfg = PPOConfig.from_preset("paper", env="hopper", critic="td", backend=backend).replace(
+    cfg = from_preset("paper", env="hopper", critic="td", backend=backend).replace(
         critic=critic, beta=beta, total_timesteps=updates * NUM_ENVS * UNROLL, updates_per_chunk=updates // 3)
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
@@ -42,11 +47,7 @@ def ours(backend: str, critic: str, updates: int) -> dict:
 
 
 def brax_ppo(backend: str, updates: int) -> dict:
-    from brax import envs
-    from brax.training.agents.ppo import networks as ppo_networks
-    from brax.training.agents.ppo import train as ppo
-
-    cfg = PPOConfig.from_preset("paper", env="hopper", critic="td")
+    cfg = from_preset("paper", env="hopper", critic="td")
     env = envs.get_environment("hopper", backend=backend)
     steps_per_update = NUM_ENVS * UNROLL
     sps, times = [], []
@@ -72,8 +73,6 @@ def brax_ppo(backend: str, updates: int) -> dict:
 
 
 def raw_env(backend: str, calls: int = 10) -> dict:
-    from rl.envs import make_env
-
     env = make_env("hopper", backend=backend)
 
     @jax.jit
@@ -116,7 +115,7 @@ def main(argv=None) -> int:
         "# PPO throughput (hopper)",
         "",
         f"Command: `{cmd}`  ",
-        f"Machine: {_cpu_name()}, CPU only, jax {jax.__version__}; load average during the run "
+        f"Machine: {cpu_name()}, CPU only, jax {jax.__version__}; load average during the run "
         f"{load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f} (the machine is shared; numbers are only comparable within "
         "this table).  ",
         f"Date: {datetime.datetime.now().isoformat(timespec='minutes')}  ",
@@ -134,7 +133,7 @@ def main(argv=None) -> int:
     ]
     text = "\n".join(lines)
     print(text)
-    _atomic_write_bytes(Path(args.out), text.encode())
+    write_text(Path(args.out), text)
     return 0
 
 

@@ -29,29 +29,64 @@ signature. Per transition, ``state.info`` tells
 
 At ``noise=0`` no random numbers touch the state: the wrapper is exactly the plain Brax
 environment (plus the episode bookkeeping).
+
+This module is the one environment registry: :data:`ENVS` maps a name to an :class:`EnvSpec`
+(its family and maker); :func:`names`, :func:`spec` and :func:`check_env_args` are what presets,
+studies and the command line read. Brax's locomotion tasks are registered now; other families
+(e.g. ``sde:<problem>`` for the hjb_toolkit problems) register their own makers the same way.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from brax import envs as brax_envs
+from brax.base import Q_WIDTHS
 from brax.envs.base import Wrapper
 
-ENV_NAMES: dict[str, str] = {
-    "hopper": "hopper",
-    "halfcheetah": "halfcheetah",
-    "ant": "ant",
-    "humanoid": "humanoid",
-}
 BACKENDS = ("generalized", "positional", "spring", "mjx")
 NOISE_TARGETS = ("state", "obs")
 
 
-def names() -> list[str]:
+@dataclass(frozen=True)
+class EnvSpec:
+    """One registered environment.
+
+    ``make(noise, noise_target, backend, episode_length, **env_kwargs)`` builds it (arguments
+    already checked); ``family`` says where it comes from ("brax"; later e.g. "sde").
+    """
+
+    name: str
+    family: str
+    make: Callable[..., "NoisyEnv"]
+    summary: str
+
+
+#: Every environment by name. Argparse help, presets, studies and validation read this.
+ENVS: dict[str, EnvSpec] = {}
+
+
+def register(env_spec: EnvSpec) -> EnvSpec:
+    if env_spec.name in ENVS:
+        raise ValueError(f"env {env_spec.name!r} is registered already")
+    ENVS[env_spec.name] = env_spec
+    return env_spec
+
+
+def names() -> tuple[str, ...]:
     """The environment names `make_env` accepts."""
-    return list(ENV_NAMES)
+    return tuple(ENVS)
+
+
+def spec(name: str) -> EnvSpec:
+    """The registered spec of ``name``; a ValueError listing the valid names otherwise."""
+    if name not in ENVS:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENVS)}")
+    return ENVS[name]
 
 
 def check_env_args(name: str, noise: float = 0.0, noise_target: str = "state",
@@ -61,8 +96,7 @@ def check_env_args(name: str, noise: float = 0.0, noise_target: str = "state",
     Raises:
         ValueError: naming the bad parameter and the valid values.
     """
-    if name not in ENV_NAMES:
-        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    spec(name)
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if noise_target not in NOISE_TARGETS:
@@ -83,8 +117,6 @@ def _quaternion_indices(link_types: str) -> np.ndarray:
     Returns:
         (k, 4) int array, k = number of free links.
     """
-    from brax.base import Q_WIDTHS
-
     rows, start = [], 0
     for t in link_types:
         if t == "f":
@@ -98,7 +130,7 @@ def make_env(name: str, noise: float = 0.0, noise_target: str = "state",
     """Build a Brax environment with process (or observation) noise, truncation and auto-reset.
 
     Args:
-        name: one of `names()` (hopper, halfcheetah, ant, humanoid).
+        name: one of `names()` (the registry :data:`ENVS`: hopper, halfcheetah, ant, humanoid).
         noise: coef ≥ 0 of x ← x + coef·|x|·N(0, 1) (paper §6; the paper uses 0, 0.01, 0.05).
         noise_target: "state" (perturb q, qd of the simulator; default) or "obs" (perturb the
             observation only).
@@ -114,8 +146,15 @@ def make_env(name: str, noise: float = 0.0, noise_target: str = "state",
         ValueError: unknown name, backend or noise target; negative noise.
     """
     check_env_args(name, noise, noise_target, backend, episode_length)
-    base = brax_envs.get_environment(ENV_NAMES[name], backend=backend, **env_kwargs)
-    return NoisyEnv(base, float(noise), noise_target, int(episode_length))
+    return spec(name).make(float(noise), noise_target, backend, int(episode_length), **env_kwargs)
+
+
+def _brax_maker(brax_name: str) -> Callable[..., "NoisyEnv"]:
+    def make(noise: float, noise_target: str, backend: str, episode_length: int, **env_kwargs) -> NoisyEnv:
+        base = brax_envs.get_environment(brax_name, backend=backend, **env_kwargs)
+        return NoisyEnv(base, noise, noise_target, episode_length)
+
+    return make
 
 
 class NoisyEnv(Wrapper):
@@ -200,8 +239,9 @@ class NoisyEnv(Wrapper):
         obs = nstate.obs
         first_obs = info["first_obs"]
         if self.noise > 0 and self.noise_target == "obs":
-            obs = self._noisy_obs(obs, key_obs)
-            first_obs = self._noisy_obs(first_obs, key_obs)
+            key_next, key_first = jax.random.split(key_obs)  # two observations: independent draws
+            obs = self._noisy_obs(obs, key_next)
+            first_obs = self._noisy_obs(first_obs, key_first)
         steps = info["steps"] + 1.0
         # Brax's `1.0 - is_healthy` is weakly typed; a strong float32 keeps the state's types fixed
         # from step to step (otherwise a jitted step called on its own output recompiles).
@@ -229,3 +269,10 @@ class NoisyEnv(Wrapper):
             done=done,
             info=info,
         )
+
+
+for _name, _summary in (("hopper", "Brax Hopper (obs 11, act 3, Δt 0.008)"),
+                        ("halfcheetah", "Brax HalfCheetah (obs 17, act 6, Δt 0.05)"),
+                        ("ant", "Brax Ant (obs 27, act 8, Δt 0.05)"),
+                        ("humanoid", "Brax Humanoid (obs 244, act 17, Δt 0.015)")):
+    register(EnvSpec(_name, "brax", _brax_maker(_name), _summary))

@@ -46,6 +46,7 @@ Batch = Mapping[str, jax.Array]
 Loss = Callable[..., tuple[jax.Array, dict]]
 
 _TARGET_STATES = ("next", "current")
+TARGET_STATES = _TARGET_STATES
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -21,6 +21,9 @@ weight and β. What the table does not give comes from elsewhere, and is stated 
   ``activation="relu"`` to reproduce that.
 - β-naive-dTD: the paper does not list its values. We use the β-dTD column (including its β) for
   each environment, so that the two dTD variants differ only in the critic loss.
+
+This module depends on `rl.ppo` (PPOConfig) and never the other way: :func:`from_preset` is
+where a preset becomes a config.
 """
 
 from __future__ import annotations
@@ -29,8 +32,9 @@ import dataclasses
 import json
 from pathlib import Path
 
-ENVS = ("hopper", "halfcheetah", "ant", "humanoid")
-CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
+from rl import envs as rl_envs
+from rl import losses as rl_losses
+from rl.ppo import PPOConfig
 
 # Table 3 columns: (steps/update, epochs, minibatch, lr, normalize_advantage, gae_lambda,
 # clip_range, ent_coef, vf_coef, beta)
@@ -65,17 +69,21 @@ COMMON = {
 }
 
 
+def _column(critic: str) -> str:
+    """Table 3's column of a critic: TD's for td, β-dTD's for every critic that takes β."""
+    return "beta-dtd" if rl_losses.LOSSES[critic].takes_beta else "td"
+
+
 def paper_preset(env: str, critic: str) -> dict:
     """PPOConfig fields for ``env`` and ``critic`` from the paper's Table 3 (see module doc).
 
     Raises:
         ValueError: unknown env or critic (the message lists the valid names).
     """
-    if env not in ENVS:
-        raise ValueError(f"unknown env {env!r}; valid: {', '.join(ENVS)}")
-    if critic not in CRITICS:
-        raise ValueError(f"unknown critic {critic!r}; valid: {', '.join(CRITICS)}")
-    column = "td" if critic == "td" else "beta-dtd"
+    if rl_envs.spec(env).name not in _TABLE3["td"]:
+        raise ValueError(f"the paper's Table 3 has no preset for env {env!r}; it has {', '.join(_TABLE3['td'])}")
+    rl_losses.spec(critic, among=rl_losses.critic_names(), what="critic")
+    column = _column(critic)
     values = dict(zip(_FIELDS, _TABLE3[column][env]))
     return {"env": env, "critic": critic, **COMMON, **values}
 
@@ -86,8 +94,6 @@ def load_preset(path: str | Path) -> dict:
     Raises:
         ValueError: the file is missing, not JSON, not an object, or names an unknown field.
     """
-    from rl.ppo import PPOConfig
-
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -101,6 +107,36 @@ def load_preset(path: str | Path) -> dict:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"preset file {str(path)!r} has unknown field(s) {unknown}; valid: {sorted(known)}")
-    if "hidden_sizes" in data:
-        data["hidden_sizes"] = tuple(data["hidden_sizes"])
     return data
+
+
+def from_preset(preset: str = "paper", *, env: str = "hopper", critic: str = "td", **overrides) -> PPOConfig:
+    """A config from ``preset`` ("paper": Table 3 via `paper_preset`, or the path of a JSON file of
+    fields, applied over the paper preset for env/critic), then ``overrides``.
+
+    ``overrides`` with value None are ignored (convenient for optional CLI flags).
+    """
+    fields = paper_preset(env, critic)
+    if preset != "paper":
+        fields.update(load_preset(preset))
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    return PPOConfig(**fields)
+
+
+def _cell(value) -> str:
+    return "—" if value is None else str(value)
+
+
+def paper_values(field: str) -> str | None:
+    """The paper's value of a PPOConfig field, as text for ``--help``; None where it gives none.
+
+    Table 3 fields list every environment's TD and β-dTD values; the shared settings one value.
+    """
+    if field in COMMON:
+        value = COMMON[field]
+        return ", ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+    if field not in _FIELDS:
+        return None
+    i = _FIELDS.index(field)
+    cells = [f"{env} {_cell(_TABLE3['td'][env][i])}/{_cell(_TABLE3['beta-dtd'][env][i])}" for env in _TABLE3["td"]]
+    return "Table 3, TD/β-dTD: " + ", ".join(cells)

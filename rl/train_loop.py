@@ -1,42 +1,87 @@
-"""Drive a PPO run in jitted chunks: progress, metrics, NaN guard, checkpoints, result files.
+"""Drive a PPO run in jitted chunks: progress, metrics, NaN guard, checkpoints, results, logging.
 
 `run_training(config, out_dir)` alternates one jitted chunk (``updates_per_chunk`` PPO updates for
 every seed, `rl.ppo.Trainer.chunk`) with host work: a progress line (steps/s, return), the NaN
-guard, results and orbax checkpoints. Everything a chunk depends on (parameters, optimiser,
+guard, result files (`rl.results`), orbax checkpoints (`rl.checkpoints`) and, opt-in, TensorBoard
+scalars (``log="tensorboard"``). Everything a chunk depends on (parameters, optimiser,
 normaliser, environment states, RNG) is in the checkpointed state and the host-side history is
 in the checkpoint's metadata, so on CPU a resumed run ends with the same numbers as an
 uninterrupted one.
 
-Outputs in ``out_dir``: ``returns.csv`` (x, mean, std, n_seeds: x = environment steps per seed;
-mean/std across seeds of the mean return of the training episodes that ended in the chunk,
-carried forward over chunks where a seed finished none), ``returns_seed<k>.csv`` (x, return and
-the chunk's mean losses), ``train.json`` (config, final return, steps/s, compile and wall time,
-versions), ``returns.png``, ``checkpoints/`` (orbax; the last two are kept). Files are written
-atomically.
+Trainers and their compiled chunks are kept in a bounded least-recently-used cache
+(:data:`CACHE_SIZE` configurations, the seed excluded), so a long tuning run does not keep every
+compiled program alive.
+
+Outputs in ``out_dir``: see `rl.results`; ``checkpoints/`` (the last two are kept);
+``tensorboard/`` with ``log="tensorboard"`` (scalars per chunk at x = environment steps per seed:
+``return/mean``, ``return/seed<k>``, ``loss/<name>`` for every chunk metric, ``perf/steps_per_second``).
 """
 
 from __future__ import annotations
 
-import csv
-import datetime
-import io
-import json
+import collections
+import dataclasses
 import math
-import os
-import platform
+import struct
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Hashable
 
 import jax
 import numpy as np
+from tensorboardX import SummaryWriter
+from tensorboardX.proto import event_pb2
 
+from rl import checkpoints
+from rl.checkpoints import has_checkpoint, load_config
 from rl.ppo import PPOConfig, Trainer, make_trainer
+from rl.results import curves, final_return, write_results
 
-_TRAINERS: dict[PPOConfig, Trainer] = {}
-_COMPILED: dict[PPOConfig, tuple] = {}
+CACHE_SIZE = 4
+"""Configurations (seed excluded) whose trainer and compiled chunk stay cached in this process."""
+LOGGERS = ("tensorboard",)
+"""What ``log`` accepts besides None."""
+
+
+class LRUCache:
+    """A dict of at most ``maxsize`` entries; the least recently used goes first."""
+
+    def __init__(self, maxsize: int):
+        if isinstance(maxsize, bool) or int(maxsize) != maxsize or maxsize < 1:
+            raise ValueError(f"maxsize must be an integer >= 1, got {maxsize!r}")
+        self.maxsize = int(maxsize)
+        self._data: collections.OrderedDict = collections.OrderedDict()
+
+    def get(self, key: Hashable, make: Callable[[], object]):
+        """The entry of ``key``, built by ``make()`` (and the oldest entry dropped) if missing."""
+        if key in self._data:
+            self._data.move_to_end(key)
+            return self._data[key]
+        value = make()
+        self._data[key] = value
+        while len(self._data) > self.maxsize:
+            self._data.popitem(last=False)
+        return value
+
+    def __contains__(self, key: Hashable) -> bool:
+        return key in self._data
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def clear(self) -> None:
+        self._data.clear()
+
+
+@dataclass(eq=False)
+class _Entry:
+    trainer: Trainer
+    compiled: object = None
+
+
+_CACHE = LRUCache(CACHE_SIZE)
 
 
 @dataclass(frozen=True)
@@ -67,255 +112,68 @@ class TrainResult:
     metrics: dict = field(default_factory=dict)
 
 
+def _entry(config: PPOConfig) -> _Entry:
+    key = config.replace(seed=0)  # the seed does not change the compiled code
+    return _CACHE.get(key, lambda: _Entry(make_trainer(key)))
+
+
 def get_trainer(config: PPOConfig) -> Trainer:
-    """`make_trainer(config)`, cached per process (the seed does not change the compiled code)."""
-    key = config.replace(seed=0)
-    if key not in _TRAINERS:
-        _TRAINERS[key] = make_trainer(key)
-    trainer = _TRAINERS[key]
-    return trainer if config.seed == 0 else _with_config(trainer, config)
-
-
-def _with_config(trainer: Trainer, config: PPOConfig) -> Trainer:
-    import dataclasses
-
-    return dataclasses.replace(trainer, config=config)
+    """`make_trainer(config)`, cached (LRU, :data:`CACHE_SIZE` configurations, seed excluded)."""
+    trainer = _entry(config).trainer
+    return trainer if config.seed == 0 else dataclasses.replace(trainer, config=config)
 
 
 def _compiled_chunk(trainer: Trainer, state) -> tuple[object, float]:
-    key = trainer.config.replace(seed=0)
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
+    entry = _entry(trainer.config)
+    if entry.compiled is not None:
+        return entry.compiled, 0.0
     t0 = time.perf_counter()
-    compiled = trainer.chunk.lower(state).compile()
-    _COMPILED[key] = compiled
-    return compiled, time.perf_counter() - t0
+    entry.compiled = trainer.chunk.lower(state).compile()
+    return entry.compiled, time.perf_counter() - t0
 
 
-# ----------------------------------------------------------------------------- atomic files
+# ----------------------------------------------------------------------------- logging
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+class _TensorBoard:
+    """Scalars of every chunk through tensorboardX into ``out_dir/tensorboard``."""
 
+    def __init__(self, out_dir: Path):
+        self.writer = SummaryWriter(logdir=str(out_dir / "tensorboard"))
 
-def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(rows)
-    _atomic_write_bytes(path, buf.getvalue().encode())
+    def chunk(self, x: int, seed_returns: np.ndarray, curve: np.ndarray, means: dict, rate: float) -> None:
+        finite = curve[np.isfinite(curve)]
+        if finite.size:
+            self.writer.add_scalar("return/mean", float(finite.mean()), x)
+        for k, r in enumerate(seed_returns):
+            if np.isfinite(r):
+                self.writer.add_scalar(f"return/seed{k}", float(r), x)
+        for name, values in sorted(means.items()):
+            self.writer.add_scalar(f"loss/{name}", float(np.mean(values)), x)
+        if math.isfinite(rate):
+            self.writer.add_scalar("perf/steps_per_second", rate, x)
+        self.writer.flush()
 
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    return x
+    def close(self) -> None:
+        self.writer.close()
 
 
-def _write_json(path: Path, obj) -> None:
-    _atomic_write_bytes(path, (json.dumps(_jsonable(obj), indent=2) + "\n").encode())
+def read_tensorboard(logdir: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar in the event files of ``logdir``: tag → [(step, value), …] in file order.
 
-
-# ----------------------------------------------------------------------------- checkpoints
-
-def _manager(ckpt_dir: Path, create: bool):
-    import orbax.checkpoint as ocp
-
-    options = ocp.CheckpointManagerOptions(max_to_keep=2, create=create, enable_async_checkpointing=False)
-    return ocp.CheckpointManager(ckpt_dir.absolute(), options=options, item_names=("state", "meta"))
-
-
-def _leaves(state) -> dict:
-    return {f"{i:05d}": leaf for i, leaf in enumerate(jax.tree.leaves(state))}
-
-
-def _save_checkpoint(ckpt_dir: Path, step: int, state, meta: dict) -> None:
-    import orbax.checkpoint as ocp
-
-    with _manager(ckpt_dir, create=True) as mngr:
-        mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_leaves(state)),
-                                                meta=ocp.args.JsonSave(_jsonable(meta))))
-        mngr.wait_until_finished()
-
-
-def has_checkpoint(out_dir: str | Path) -> bool:
-    ckpt_dir = Path(out_dir) / "checkpoints"
-    if not ckpt_dir.is_dir():
-        return False
-    with _manager(ckpt_dir, create=False) as mngr:
-        return mngr.latest_step() is not None
-
-
-def load_checkpoint_meta(out_dir: str | Path) -> dict:
-    """The metadata (config, history) of the latest checkpoint in ``out_dir``.
-
-    Raises:
-        ValueError: no checkpoint, or an unreadable one.
+    Reads the TFRecord framing (length, CRC, Event protobuf, CRC) directly, so neither TensorFlow
+    nor TensorBoard is needed.
     """
-    import orbax.checkpoint as ocp
-
-    out_dir = Path(out_dir)
-    if not has_checkpoint(out_dir):
-        raise ValueError(f"no checkpoint to resume from in {str(out_dir)!r}")
-    try:
-        with _manager(out_dir / "checkpoints", create=False) as mngr:
-            step = mngr.latest_step()
-            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    except Exception as e:  # orbax raises many types for damaged files
-        raise ValueError(f"the checkpoint in {str(out_dir)!r} is unreadable ({type(e).__name__}: "
-                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
-    if not isinstance(meta, dict) or "config" not in meta or "history" not in meta:
-        raise ValueError(f"the checkpoint in {str(out_dir)!r} is unreadable (metadata incomplete)")
-    return meta
-
-
-def load_config(out_dir: str | Path) -> PPOConfig:
-    """The PPOConfig of the run checkpointed in ``out_dir`` (ValueError if none)."""
-    return PPOConfig.from_dict(load_checkpoint_meta(out_dir)["config"])
-
-
-def _restore(out_dir: Path, abstract_state) -> tuple[object, dict]:
-    import orbax.checkpoint as ocp
-
-    meta = load_checkpoint_meta(out_dir)
-    abstract = _leaves(abstract_state)
-    try:
-        with _manager(out_dir / "checkpoints", create=False) as mngr:
-            step = mngr.latest_step()
-            leaves = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
-    except Exception as e:
-        raise ValueError(f"the checkpoint in {str(out_dir)!r} is unreadable ({type(e).__name__}: "
-                         f"{str(e).splitlines()[0] if str(e) else ''})") from None
-    if sorted(leaves) != sorted(abstract):
-        raise ValueError(f"the checkpoint in {str(out_dir)!r} does not match this configuration's state")
-    for k, ref in abstract.items():
-        if tuple(leaves[k].shape) != tuple(ref.shape) or leaves[k].dtype != ref.dtype:
-            raise ValueError(f"the checkpoint in {str(out_dir)!r} does not match this configuration's state "
-                             f"(leaf {k}: {leaves[k].shape} {leaves[k].dtype} vs {ref.shape} {ref.dtype})")
-    treedef = jax.tree.structure(abstract_state)
-    state = jax.tree.unflatten(treedef, [jax.numpy.asarray(leaves[k]) for k in sorted(leaves)])
-    return state, meta
-
-
-# ----------------------------------------------------------------------------- results
-
-def _curves(history: list[dict], num_seeds: int) -> tuple[np.ndarray, np.ndarray]:
-    """(steps (P,), per-seed returns (num_seeds, P)) with NaN carried forward per seed."""
-    steps = np.array([h["x"] for h in history], dtype=np.int64)
-    raw = np.array([[np.nan if r is None else r for r in h["returns"]] for h in history],
-                   dtype=np.float64).reshape(len(history), num_seeds).T
-    filled = raw.copy()
-    for k in range(num_seeds):
-        last = np.nan
-        for i in range(filled.shape[1]):
-            if np.isfinite(filled[k, i]):
-                last = filled[k, i]
-            else:
-                filled[k, i] = last
-    return steps, filled
-
-
-def _versions() -> dict:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "brax", "flax", "optax", "orbax-checkpoint", "numpy"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    return out
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} cores)"
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _plot(path: Path, steps: np.ndarray, returns: np.ndarray, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    if steps.size:
-        mean = np.nanmean(returns, axis=0) if returns.size else np.array([])
-        std = np.nanstd(returns, axis=0) if returns.size else np.array([])
-        ax.plot(steps, mean, label="mean over seeds")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.25, label="± std")
-        ax.legend(loc="best")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("episodic return")
-    ax.set_title(title)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
-    _atomic_write_bytes(path, buf.getvalue())
-
-
-def _write_results(out_dir: Path, config: PPOConfig, trainer: Trainer, history: list[dict],
-                   summary: dict) -> tuple[np.ndarray, np.ndarray, float]:
-    steps, returns = _curves(history, config.num_seeds)
-    rows = []
-    for i, x in enumerate(steps):
-        col = returns[:, i]
-        finite = col[np.isfinite(col)]
-        rows.append([int(x), float(finite.mean()) if finite.size else "",
-                     float(finite.std()) if finite.size else "", int(finite.size)])
-    _write_csv(out_dir / "returns.csv", ["x", "mean", "std", "n_seeds"], rows)
-    metric_names = sorted(history[0]["metrics"]) if history else []
-    for k in range(config.num_seeds):
-        seed_rows = [[int(h["x"]), "" if not np.isfinite(returns[k, i]) else float(returns[k, i]),
-                      int(h["episodes"][k])] + [h["metrics"][m][k] for m in metric_names]
-                     for i, h in enumerate(history)]
-        _write_csv(out_dir / f"returns_seed{k}.csv", ["x", "return", "episodes"] + metric_names, seed_rows)
-    last = returns[:, -1] if returns.size else np.array([np.nan])
-    final_return = float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
-    record = {
-        "config": config.to_dict(),
-        "final_return": final_return,
-        "final_return_per_seed": last,
-        "env_steps_per_seed": int(steps[-1]) if steps.size else 0,
-        "dt": trainer.dt,
-        "discount_rate": trainer.discount_rate,
-        "obs_size": trainer.obs_size,
-        "action_size": trainer.action_size,
-        "versions": _versions(),
-        "cpu": _cpu_name(),
-        "jax_devices": [str(d) for d in jax.devices()],
-        "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        **summary,
-    }
-    _write_json(out_dir / "train.json", record)
-    noise = f", noise {config.noise} ({config.noise_target})" if config.noise else ""
-    beta = f", β={config.beta}" if config.beta is not None else ""
-    _plot(out_dir / "returns.png", steps, returns, f"{config.env}: {config.critic}{beta}{noise}")
-    return steps, returns, final_return
+    scalars: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(Path(logdir).glob("events.out.tfevents.*")):
+        data = path.read_bytes()
+        pos = 0
+        while pos + 12 <= len(data):
+            (length,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12:pos + 12 + length])
+            pos += 12 + length + 4
+            for value in event.summary.value:
+                scalars.setdefault(value.tag, []).append((int(event.step), float(value.simple_value)))
+    return scalars
 
 
 # ----------------------------------------------------------------------------- progress
@@ -348,7 +206,8 @@ def _non_finite(metrics: dict) -> list[str]:
 # ----------------------------------------------------------------------------- run
 
 def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
-                 max_chunks: int | None = None, checkpoint_interval_s: float = 60.0) -> TrainResult:
+                 max_chunks: int | None = None, checkpoint_interval_s: float = 60.0,
+                 log: str | None = None) -> TrainResult:
     """Train PPO per ``config``, writing results and checkpoints to ``out_dir``.
 
     Args:
@@ -361,6 +220,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
             the end.
         checkpoint_interval_s: save a checkpoint after a chunk when this much time passed since the
             last one (and always after the last chunk of the call).
+        log: None, or "tensorboard": write scalars of every chunk to ``out_dir/tensorboard``.
 
     Returns:
         A `TrainResult`. If a chunk produced non-finite numbers the run stops before it,
@@ -375,6 +235,8 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
         raise TypeError(f"config must be a PPOConfig, got {type(config).__name__}")
     if max_chunks is not None and (int(max_chunks) != max_chunks or max_chunks < 1):
         raise ValueError(f"max_chunks must be an integer >= 1 or None, got {max_chunks!r}")
+    if log is not None and log not in LOGGERS:
+        raise ValueError(f"unknown log {log!r}; valid: {', '.join(LOGGERS)} (or none)")
     out_dir = Path(out_dir)
     ckpt_dir = out_dir / "checkpoints"
     if resume:
@@ -389,7 +251,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     trainer = get_trainer(config)
     keys = trainer.seed_keys()
     if resume:
-        state, meta = _restore(out_dir, jax.eval_shape(trainer.init, keys))
+        state, meta = checkpoints.restore(out_dir, jax.eval_shape(trainer.init, keys))
         history = list(meta["history"])
         prior = dict(meta.get("totals", {}))
     else:
@@ -398,14 +260,13 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     start_chunk = len(history)
     end_chunk = config.num_chunks if max_chunks is None else min(config.num_chunks, start_chunk + max_chunks)
     if start_chunk >= end_chunk:  # a finished run: nothing to do, leave its files as they are
-        steps, returns = _curves(history, config.num_seeds)
-        last = returns[:, -1]
-        final = float(np.nanmean(last)) if np.isfinite(last).any() else float("nan")
-        return TrainResult(final_return=final, returns=returns, steps=steps, steps_per_second=float("nan"),
+        steps, returns = curves(history, config.num_seeds)
+        return TrainResult(final_return=final_return(returns), returns=returns, steps=steps, steps_per_second=float("nan"),
                            wall_seconds=time.perf_counter() - t_call, compile_seconds=0.0, out_dir=out_dir,
                            completed=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     compiled, compile_s = _compiled_chunk(trainer, state)
+    board = _TensorBoard(out_dir) if log == "tensorboard" else None
 
     run_s, steps_done, diverged = 0.0, 0, None
     last_save, saved_chunk = time.perf_counter(), start_chunk
@@ -430,7 +291,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
                  if k not in ("episodes", "return_sum", "params_finite")}
         last_metrics = {k: float(v.mean()) for k, v in means.items()}
         history.append({"x": (c + 1) * config.steps_per_chunk,
-                        "returns": [None if not np.isfinite(r) else float(r) for r in seed_returns],
+                        "returns": [float(r) for r in seed_returns],
                         "episodes": [int(e) for e in episodes],
                         "metrics": {k: [float(x) for x in v] for k, v in means.items()}})
         rate = steps_done / run_s if run_s > 0 else float("nan")
@@ -438,24 +299,28 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
                   "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
         is_last = c + 1 == end_chunk
         if is_last or time.perf_counter() - last_save >= checkpoint_interval_s:
-            _save_checkpoint(ckpt_dir, c + 1, state,
+            checkpoints.save(ckpt_dir, c + 1, state,
                              {"config": config.to_dict(), "history": history, "totals": totals})
             last_save, saved_chunk = time.perf_counter(), c + 1
             summary = _summary(config, c + 1, rate, compile_s, t_call, totals, None)
-            _write_results(out_dir, config, trainer, history, summary)
+            write_results(out_dir, config, trainer, history, summary)
+        _, curve = curves(history, config.num_seeds)
+        if board is not None:
+            board.chunk((c + 1) * config.steps_per_chunk, seed_returns, curve[:, -1], means, rate)
         if progress:
-            _, curve = _curves(history, config.num_seeds)
-            ret = float(np.nanmean(curve[:, -1])) if np.isfinite(curve[:, -1]).any() else float("nan")
+            ret = final_return(curve)
             eta = (config.num_chunks - c - 1) * config.steps_per_chunk * config.num_seeds / rate
             print(_progress_line(config, c + 1, (c + 1) * config.steps_per_chunk, rate, ret, eta),
                   file=sys.stderr, flush=True)
 
+    if board is not None:
+        board.close()
     rate = steps_done / run_s if run_s > 0 else float("nan")
     totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
               "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
     if diverged:
         if saved_chunk < len(history):  # checkpoint the last good state
-            _save_checkpoint(ckpt_dir, len(history), state,
+            checkpoints.save(ckpt_dir, len(history), state,
                              {"config": config.to_dict(), "history": history, "totals": totals})
         diverged = diverged.replace(f"(chunk {saved_chunk})", f"(chunk {len(history)})")
         if progress:
@@ -463,10 +328,10 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     done_chunks = len(history)
     summary = _summary(config, done_chunks, rate, compile_s, t_call, totals, diverged)
     if history or diverged:
-        steps, returns, final_return = _write_results(out_dir, config, trainer, history, summary)
+        steps, returns, final = write_results(out_dir, config, trainer, history, summary)
     else:
-        steps, returns, final_return = np.zeros(0, np.int64), np.zeros((config.num_seeds, 0)), float("nan")
-    return TrainResult(final_return=final_return, returns=returns, steps=steps, steps_per_second=rate,
+        steps, returns, final = np.zeros(0, np.int64), np.zeros((config.num_seeds, 0)), float("nan")
+    return TrainResult(final_return=final, returns=returns, steps=steps, steps_per_second=rate,
                        wall_seconds=time.perf_counter() - t_call, compile_seconds=compile_s, out_dir=out_dir,
                        completed=done_chunks == config.num_chunks, diverged=diverged, metrics=last_metrics)
 
@@ -485,3 +350,7 @@ def _summary(config: PPOConfig, chunks_done: int, rate: float, compile_s: float,
         "wall_seconds": time.perf_counter() - t_call,
         **totals,
     }
+
+
+__all__ = ["CACHE_SIZE", "LOGGERS", "LRUCache", "TrainResult", "get_trainer", "has_checkpoint", "load_config",
+           "read_tensorboard", "run_training"]

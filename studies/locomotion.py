@@ -34,19 +34,30 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import numpy as np
 
+from hjb_toolkit.io import save_figure, write_csv, write_json, write_text
+from rl import envs as rl_envs
+from rl import losses as rl_losses
+from rl.presets import from_preset
+from rl import train_loop
 from studies import outdir
-from hjb_toolkit.io import write_csv, write_json, write_text
+from studies.executor import make_executor
 from studies.stats import difference_interval, mean_interval
 
 STUDY = "locomotion"
-ENVS = ("hopper", "halfcheetah", "ant", "humanoid")
-CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
-NOISE_TARGETS = ("state", "obs")
-DTD_TARGETS = ("next", "current")
+FIGURE1_CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
+"""The critics of the paper's Figure 1 (the default grid); any PPO critic of rl.losses can be chosen."""
 CRITIC_COLORS = {"td": "tab:blue", "beta-naive-dtd": "tab:orange", "beta-dtd": "tab:green"}
 FINAL_FRACTION = 0.1
+
+
+def critic_color(critic: str) -> str:
+    """The critic's colour in every figure: the paper's three fixed, the others from tab10."""
+    if critic in CRITIC_COLORS:
+        return CRITIC_COLORS[critic]
+    return f"C{3 + rl_losses.critic_names().index(critic) % 7}"
 
 
 @dataclass(frozen=True)
@@ -67,9 +78,9 @@ class LocomotionConfig:
         tuple of (name, value) pairs so that the config stays hashable.
     """
 
-    envs: tuple[str, ...] = ENVS
+    envs: tuple[str, ...] = field(default_factory=rl_envs.names)
     noise_levels: tuple[float, ...] = (0.0, 0.01, 0.05)
-    critics: tuple[str, ...] = CRITICS
+    critics: tuple[str, ...] = FIGURE1_CRITICS
     seeds: int = 5
     timesteps: int = 2_500_000
     budget: float = 1.0
@@ -79,10 +90,10 @@ class LocomotionConfig:
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
 
     def __post_init__(self):
-        _check_names("envs", self.envs, ENVS)
-        _check_names("critics", self.critics, CRITICS)
-        _check_names("noise_targets", self.noise_targets, NOISE_TARGETS)
-        _check_names("dtd_targets", self.dtd_targets, DTD_TARGETS)
+        _check_names("envs", self.envs, rl_envs.names())
+        _check_names("critics", self.critics, rl_losses.critic_names())
+        _check_names("noise_targets", self.noise_targets, rl_envs.NOISE_TARGETS)
+        _check_names("dtd_targets", self.dtd_targets, rl_losses.TARGET_STATES)
         if not self.noise_levels:
             raise ValueError("noise_levels must name at least one noise coefficient (the grid would be empty)")
         for x in self.noise_levels:
@@ -107,8 +118,9 @@ class LocomotionConfig:
             for noise in self.noise_levels:
                 for critic in self.critics:
                     for nt in self.noise_targets:
-                        # The dTD target does not exist for TD: one TD cell per noise target.
-                        for dt in (self.dtd_targets if critic != "td" else ("next",)):
+                        # The dTD target exists only for the β-critics: one TD cell per noise target.
+                        takes = rl_losses.LOSSES[critic].takes_beta
+                        for dt in (self.dtd_targets if takes else rl_losses.TARGET_STATES[:1]):
                             cell = Cell(env, float(noise), critic, nt, dt)
                             if cell.key not in seen:
                                 seen.add(cell.key)
@@ -148,7 +160,7 @@ class Cell:
 
 
 QUICK = LocomotionConfig(
-    envs=("hopper",), noise_levels=(0.0,), critics=CRITICS, seeds=2, timesteps=4096,
+    envs=("hopper",), noise_levels=(0.0,), critics=FIGURE1_CRITICS, seeds=2, timesteps=4096,
     overrides=(("num_envs", 16), ("num_steps", 16), ("num_epochs", 2), ("minibatch_size", 64),
                ("updates_per_chunk", 4)),
 )
@@ -163,13 +175,11 @@ def run_cell(task: dict) -> dict:
     ``progress``. Resumes from a checkpoint in ``dir`` when one exists. Writes ``dir/cell.json``
     last, which marks the cell finished.
     """
-    from rl.train_loop import has_checkpoint, run_training
-
     d = Path(task["dir"])
     cfg = cell_config(task)
-    resume = has_checkpoint(d)
+    resume = train_loop.has_checkpoint(d)
     t0 = time.perf_counter()
-    result = run_training(cfg, d, resume=resume, progress=task.get("progress", True))
+    result = train_loop.run_training(cfg, d, resume=resume, progress=task.get("progress", True))
     x, per_seed = read_seed_curves(d)
     final, auc = curve_statistics(x, per_seed)
     summary = {"cell": {k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
@@ -183,9 +193,7 @@ def run_cell(task: dict) -> dict:
 
 def cell_config(task: dict):
     """The `rl.ppo.PPOConfig` of a cell task (see :func:`run_cell`)."""
-    from rl.ppo import PPOConfig
-
-    return PPOConfig.from_preset(
+    return from_preset(
         task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
         noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
         num_seeds=task["seeds"], total_timesteps=task["steps"], **dict(task["overrides"]))
@@ -227,8 +235,6 @@ def curve_statistics(x: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndar
 def run_study(config: LocomotionConfig, out: str | Path, *, executor: str = "local",
               ray_address: str | None = None, progress: bool = True) -> Path:
     """Run (or resume) the grid into ``out``; returns the path of ``summary.md``."""
-    from studies.executor import make_executor
-
     claim = dict(must_match=("seeds", "steps", "preset", "overrides"))
     outdir.claim(out, STUDY, config.to_dict(), dry_run=True, **claim)  # refuse a wrong folder first
     with make_executor(executor, address=ray_address) as ex:  # a bad --ray-address fails before any write
@@ -290,13 +296,6 @@ def _curve(out: Path, cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from hjb_toolkit.io import save_figure
-
     envs = [e for e in config.envs if any(c.env == e for c in cells)]
     noises = sorted({c.noise for c in cells})
     fig, axes = plt.subplots(len(envs), len(noises), figsize=(3.6 * len(noises), 2.8 * len(envs)),
@@ -307,7 +306,7 @@ def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Pa
             for cell in cells:
                 if cell.env == env and cell.noise == noise:
                     x, m, s = _curve(out, cell)
-                    color = CRITIC_COLORS[cell.critic]
+                    color = critic_color(cell.critic)
                     ax.plot(x, m, color=color, label=cell.critic)
                     ax.fill_between(x, m - s, m + s, color=color, alpha=0.2, linewidth=0)
             if r == 0:
@@ -324,13 +323,6 @@ def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Pa
 
 
 def figure_ablation(out: Path, cells: list[Cell], attr: str, stem: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from hjb_toolkit.io import save_figure
-
     groups = sorted({(c.env, c.noise, c.critic) for c in cells if c.critic != "td"})
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(3.8 * max(1, len(groups)), 3), squeeze=False)
     for ax, (env, noise, critic) in zip(axes[0], groups):

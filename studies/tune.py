@@ -30,7 +30,7 @@ trial: id, bracket, fidelity, steps run, fitness, final return, AUC, seconds, an
 hyperparameter; rewritten after each trial), ``incumbent.json`` (the best trial among those run at
 the largest fidelity reached, as a preset file: every `rl.ppo.PPOConfig` field except the run
 controls ``seed``, ``num_seeds`` and ``updates_per_chunk``, with ``total_timesteps = budget_max``;
-`hjbtk train --env E --critic C --preset out/incumbent.json` and `PPOConfig.from_preset` load it),
+`hjbtk train --env E --critic C --preset out/incumbent.json` and `rl.presets.from_preset` load it),
 ``result.json`` (which trial is the incumbent, its fitness and numbers), ``trials/<id>/`` (each
 trial's run folder) and ``dehb/`` (DEHB's own state). Every file is written atomically.
 
@@ -48,6 +48,7 @@ References:
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
 import sys
@@ -59,8 +60,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from studies import outdir
 from hjb_toolkit.io import write_csv, write_json
+from rl import losses as rl_losses
+from rl import presets
+from rl.ppo import PPOConfig
+from rl.train_loop import run_training
+from studies import outdir
+from studies.executor import LocalExecutor
+from studies.locomotion import curve_statistics
 
 STUDY = "tune"
 OBJECTIVES = ("final", "auc")
@@ -81,8 +88,9 @@ _TABLE2: dict[str, tuple] = {
     "beta": ("float", (0.0, 1.0), False),
 }
 TUNABLE = tuple(_TABLE2)
-BETA_CRITICS = ("beta-naive-dtd", "beta-dtd")
 TABLE2_NUM_ENVS = 64
+PAPER_BUDGET = presets.COMMON["total_timesteps"]
+"""The paper's environment steps per run (2.5M): the default largest fidelity."""
 # Run controls, not hyperparameters: left out of the incumbent preset.
 _NOT_IN_PRESET = ("seed", "num_seeds", "updates_per_chunk")
 
@@ -91,7 +99,7 @@ def searched(critic: str, overrides: dict | None = None) -> tuple[str, ...]:
     """The Table-2 hyperparameters searched for ``critic``: β only for β-critics, minus overrides."""
     overrides = overrides or {}
     return tuple(n for n in TUNABLE
-                 if n not in overrides and (n != "beta" or critic in BETA_CRITICS))
+                 if n not in overrides and (n != "beta" or critic in rl_losses.beta_names()))
 
 
 def search_space(critic: str, overrides: dict | None = None, seed: int | None = None):
@@ -122,8 +130,6 @@ def search_space(critic: str, overrides: dict | None = None, seed: int | None = 
 
 def _require(module: str):
     """Import one of the optional tuning dependencies, or say how to install them."""
-    import importlib
-
     try:
         return importlib.import_module(module)
     except ImportError:
@@ -145,12 +151,12 @@ class TuneConfig:
     """Settings of one DEHB tuning run (`hjbtk tune`)."""
 
     env: str
-    """Brax environment (rl.presets.ENVS)."""
+    """Environment with a paper preset (rl.envs registry, rl.presets Table 3)."""
     critic: str
-    """Critic loss: td, beta-naive-dtd, beta-dtd."""
-    budget_min: int = 2_500_000 // 27
-    """Smallest fidelity: environment steps per seed of the cheapest trials (> 0)."""
-    budget_max: int = 2_500_000
+    """Critic loss: a PPO critic of the rl.losses registry (rl.losses.critic_names())."""
+    budget_min: int | None = None
+    """Smallest fidelity: environment steps per seed of the cheapest trials (> 0; None: budget_max // 27)."""
+    budget_max: int = PAPER_BUDGET
     """Largest fidelity: environment steps per seed of a full trial (> budget_min; the paper: 2.5M)."""
     fevals: int | None = None
     """Stop after this many trials (exclusive with brackets; neither: 30 trials)."""
@@ -168,10 +174,10 @@ class TuneConfig:
     """PPOConfig fields set for every trial; a Table-2 name here is fixed (not searched)."""
 
     def __post_init__(self):
-        from rl import presets
-        from rl.ppo import PPOConfig
-
         presets.paper_preset(self.env, self.critic)  # ValueError naming the valid envs / critics
+        if self.budget_min is None and not isinstance(self.budget_max, bool) and int(self.budget_max) == self.budget_max:
+            # Hyperband's three promotions at eta = 3: budget_max / 3³.
+            object.__setattr__(self, "budget_min", max(1, int(self.budget_max) // 27))
         for name in ("budget_min", "budget_max"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value <= 0:
@@ -196,8 +202,8 @@ class TuneConfig:
         if bad:
             raise ValueError(f"--set: {', '.join(bad)} cannot be set; settable PPOConfig fields: "
                              f"{', '.join(sorted(known - owned))}")
-        if "beta" in self.overrides and self.critic not in BETA_CRITICS:
-            raise ValueError(f"--set beta applies only to the critics {', '.join(BETA_CRITICS)}")
+        if "beta" in self.overrides and self.critic not in rl_losses.beta_names():
+            raise ValueError(f"--set beta applies only to the critics {', '.join(rl_losses.beta_names())}")
         self._check_every_shape()
 
     def _check_every_shape(self) -> None:
@@ -207,7 +213,7 @@ class TuneConfig:
                         for n in ("num_steps", "minibatch_size")}
         for steps in shape_values["num_steps"]:
             for mb in shape_values["minibatch_size"]:
-                beta = {"beta": 0.5} if self.critic in BETA_CRITICS and "beta" not in self.overrides else {}
+                beta = {"beta": 0.5} if self.critic in rl_losses.beta_names() and "beta" not in self.overrides else {}
                 try:
                     self.base_config(num_steps=steps, minibatch_size=mb, total_timesteps=self.budget_min, **beta)
                 except ValueError as e:
@@ -216,11 +222,9 @@ class TuneConfig:
 
     def base_config(self, **hyper):
         """The PPOConfig of one trial: paper preset ← overrides ← ``hyper`` (sampled values)."""
-        from rl.ppo import PPOConfig
-
         fields = {"num_envs": TABLE2_NUM_ENVS, **self.overrides, "seed": self.seed, "num_seeds": self.num_seeds,
                   **hyper}
-        return PPOConfig.from_preset("paper", env=self.env, critic=self.critic, **fields)
+        return presets.from_preset("paper", env=self.env, critic=self.critic, **fields)
 
     @property
     def budget_kind(self) -> tuple[str, int]:
@@ -255,10 +259,6 @@ def run_trial(item: dict) -> dict:
     trial's numbers: fitness, final_return, auc, steps (per seed actually run), seconds,
     compile_seconds, diverged.
     """
-    from rl.ppo import PPOConfig
-    from rl.train_loop import run_training
-    from studies.locomotion import curve_statistics
-
     t0 = time.perf_counter()
     config = PPOConfig.from_dict(item["config"])
     result = run_training(config, item["out_dir"], progress=False)
@@ -319,8 +319,6 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
     Raises:
         ValueError: ``out`` holds another study or an earlier tuning run's trials.
     """
-    from studies.executor import LocalExecutor
-
     t_start = time.perf_counter()
     out = Path(out)
     cs = search_space(config.critic, config.overrides, seed=config.seed)

@@ -10,15 +10,20 @@ DIR/incumbent.json``, and DIR/trials.csv, DIR/config.json, DIR/result.json.
 
 from __future__ import annotations
 
+from rl import envs as rl_envs
+from rl import losses as rl_losses
+from studies import tune
+from studies.executor import make_executor
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("tune", help="tune PPO hyperparameters with DEHB (paper Table 2 search space)")
-    p.add_argument("--env", required=True, help="environment: hopper, halfcheetah, ant, humanoid")
-    p.add_argument("--critic", required=True, help="critic loss: td, beta-naive-dtd, beta-dtd")
+    p.add_argument("--env", required=True, help=f"environment: {', '.join(rl_envs.names())}")
+    p.add_argument("--critic", required=True, help=f"critic loss: {', '.join(rl_losses.critic_names())}")
     p.add_argument("--budget-min", type=int, help="smallest fidelity, environment steps per seed "
                                                   "(default: budget-max / 27)")
-    p.add_argument("--budget-max", type=int, default=2_500_000,
-                   help="largest fidelity, environment steps per seed (default 2.5M, the paper's)")
+    p.add_argument("--budget-max", type=int,
+                   help=f"largest fidelity, environment steps per seed (default {tune.PAPER_BUDGET}, the paper's)")
     stop = p.add_mutually_exclusive_group()
     stop.add_argument("--fevals", type=int, help="number of trials (default 30)")
     stop.add_argument("--brackets", "--iterations", dest="brackets", type=int,
@@ -43,11 +48,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from studies import tune
-    from studies.executor import make_executor
-
-    budget_min = args.budget_min if args.budget_min is not None else max(1, args.budget_max // 27)
-    config = tune.TuneConfig(env=args.env, critic=args.critic, budget_min=budget_min, budget_max=args.budget_max,
+    budget = {"budget_max": args.budget_max} if args.budget_max is not None else {}
+    config = tune.TuneConfig(env=args.env, critic=args.critic, budget_min=args.budget_min, **budget,
                              fevals=args.fevals, brackets=args.brackets, eta=args.eta, seed=args.seed,
                              num_seeds=args.seeds, objective=args.objective,
                              overrides=tune.parse_overrides(args.overrides))

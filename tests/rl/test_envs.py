@@ -156,6 +156,33 @@ def test_obs_noise_leaves_the_simulator_alone(noisy_steps):
     assert rel.max() < 6.0  # a N(0,1) draw beyond 6 sd has probability ~1e-9
 
 
+def test_obs_noise_of_the_two_observations_of_a_reset_step_is_independent(plain):
+    """At an auto-reset step the agent gets a noisy first observation and a noisy final_obs; their
+    standardised noises ξ = (noisy − clean)/(coef·|clean|) must be independent draws, not one."""
+    env = make_env("hopper", noise=NOISE, noise_target="obs", backend=BACKEND, episode_length=1)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    action = jnp.array([0.3, -0.2, 0.5])
+    nxt = jax.jit(env.step)(state, action)
+    assert float(nxt.done) == 1.0  # episode_length 1: every step ends the episode
+    clean_final = np.asarray(jax.jit(plain.step)(state.replace(done=jnp.zeros(())), action).obs)
+    clean_first = np.asarray(state.info["first_obs"])
+    ok = (np.abs(clean_final) > 1e-6) & (np.abs(clean_first) > 1e-6)
+    assert ok.sum() >= 5
+    xi_final = (np.asarray(nxt.info["final_obs"]) - clean_final)[ok] / (NOISE * np.abs(clean_final[ok]))
+    xi_first = (np.asarray(nxt.obs) - clean_first)[ok] / (NOISE * np.abs(clean_first[ok]))
+    assert np.abs(xi_final).max() < 6.0 and np.abs(xi_first).max() < 6.0  # both are N(0, 1) draws
+    assert not np.allclose(xi_final, xi_first, rtol=1e-3, atol=1e-3)
+
+
+def test_registry_lists_and_checks_names():
+    from rl import envs
+
+    assert envs.names() == ("hopper", "halfcheetah", "ant", "humanoid")
+    assert envs.spec("ant").family == "brax"
+    with pytest.raises(ValueError, match="unknown env 'walker'; valid: hopper, halfcheetah, ant, humanoid"):
+        envs.spec("walker")
+
+
 @pytest.mark.parametrize("kw, match", [
     (dict(name="walker"), "unknown env"),
     (dict(name="hopper", backend="bullet"), "unknown backend"),

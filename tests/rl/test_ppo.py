@@ -8,16 +8,20 @@ the paper's generalized one; the physics does not matter for what is tested here
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
-from rl import ppo_networks as nets
+from rl import networks as nets
+from rl import ppo
 from rl.ppo import PPOConfig, critic_loss_fn, gae
+from rl.presets import from_preset
 from rl.train_loop import get_trainer, run_training
 
 # Small but real: 16 envs x 16 steps per update, 12 chunks of 3 updates = 9216 steps per seed.
@@ -27,7 +31,7 @@ SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128
 
 
 def small_config(critic: str, **kw) -> PPOConfig:
-    return PPOConfig.from_preset("paper", env="hopper", critic=critic, **{**SMALL, **kw})
+    return from_preset("paper", env="hopper", critic=critic, **{**SMALL, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -248,12 +252,12 @@ def test_presets_table3_and_json(tmp_path):
     bd = paper_preset("humanoid", "beta-dtd")
     assert (bd["gae_lambda"], bd["clip_range"], bd["beta"]) == (0.888, 0.713, 0.332)
     assert paper_preset("ant", "beta-naive-dtd")["beta"] == 0.241
-    cfg = PPOConfig.from_preset("paper", env="halfcheetah", critic="td")
+    cfg = from_preset("paper", env="halfcheetah", critic="td")
     assert cfg.num_envs == 64 and cfg.vf_coef == 0.513 and cfg.beta is None
     f = tmp_path / "p.json"
     f.write_text('{"num_envs": 8, "minibatch_size": 64}')
     assert load_preset(f) == {"num_envs": 8, "minibatch_size": 64}
-    assert PPOConfig.from_preset(str(f), env="hopper", critic="td").num_envs == 8
+    assert from_preset(str(f), env="hopper", critic="td").num_envs == 8
     f.write_text('{"num_env": 8}')
     with pytest.raises(ValueError, match="unknown field"):
         load_preset(f)
@@ -261,3 +265,129 @@ def test_presets_table3_and_json(tmp_path):
         load_preset(tmp_path / "missing.json")
     with pytest.raises(ValueError, match="unknown env"):
         paper_preset("walker", "td")
+
+
+# ----------------------------------------------------------------------------- the parts, by hand
+
+def test_clipped_surrogate_inside_and_outside_the_clip():
+    # ε = 0.2: ratios 0.5 and 1.5 lie outside [0.8, 1.2], 1.0 and 1.1 inside.
+    ratio = jnp.array([0.5, 1.0, 1.1, 1.5, 0.5, 1.5])
+    adv = jnp.array([1.0, 1.0, -2.0, 1.0, -1.0, -1.0])
+    # min(ρA, clip(ρ)A) row by row: 0.5, 1, −2.2, 1.2 (clipped), −0.8 (clipped), −1.5
+    expected = -(0.5 + 1.0 - 2.2 + 1.2 - 0.8 - 1.5) / 6
+    loss = ppo.clipped_surrogate_loss(ratio, adv, 0.2)
+    np.testing.assert_allclose(loss, expected, rtol=1e-6)
+    # where the clipped term is the minimum, the ratio gets no gradient
+    grad = jax.grad(ppo.clipped_surrogate_loss)(ratio, adv, 0.2)
+    np.testing.assert_allclose(grad, -np.array([1.0, 1.0, -2.0, 0.0, 0.0, -1.0]) / 6, rtol=1e-6)
+
+
+def test_entropy_of_a_diagonal_gaussian():
+    sigma = np.array([0.5, 1.0, 2.0])
+    expected = np.sum(0.5 * np.log(2 * np.pi * np.e * sigma**2))  # Σ ½ log(2πeσ²)
+    np.testing.assert_allclose(nets.gaussian_entropy(jnp.log(jnp.asarray(sigma))), expected, rtol=1e-6)
+
+
+def test_approx_kl_by_hand():
+    # ρ = 2 and ρ = 1/2: ((2 − 1 − log 2) + (1/2 − 1 + log 2)) / 2 = 1/4
+    np.testing.assert_allclose(ppo.approx_kl(jnp.log(jnp.array([2.0, 0.5]))), 0.25, rtol=1e-6)
+    assert float(ppo.approx_kl(jnp.zeros(4))) == 0.0
+
+
+def _tiny_loss_setup(**config_kw):
+    cfg = small_config("td", hidden_sizes=(8,), **config_kw)
+    actor, critic = nets.Actor(2, (8,), "tanh"), nets.Critic((8,), "tanh")
+    k = jax.random.split(jax.random.PRNGKey(0), 8)
+    params = {"actor": actor.init(k[0], jnp.zeros(3)), "critic": critic.init(k[1], jnp.zeros(3))}
+    b = 16
+    mb = {"obs": jax.random.normal(k[2], (b, 3)), "final_obs": jax.random.normal(k[3], (b, 3)),
+          "action": jax.random.normal(k[4], (b, 2)), "logp": -2.0 + 0.1 * jax.random.normal(k[5], (b,)),
+          "advantage": jax.random.normal(k[6], (b,)), "return": jax.random.normal(k[7], (b,)),
+          "reward": jnp.ones(b), "terminated": jnp.zeros(b), "done": jnp.zeros(b)}
+    return cfg, actor, critic, params, mb
+
+
+def test_ppo_loss_weights_the_value_loss_by_vf_coef():
+    cfg, actor, critic, params, mb = _tiny_loss_setup(vf_coef=0.3, ent_coef=0.05, clip_range=0.2)
+    critic_loss = critic_loss_fn(cfg)
+    total, m = ppo.ppo_loss(params, None, mb, actor=actor, critic=critic, critic_loss=critic_loss, config=cfg)
+    # by hand: the TD critic regresses V(s) on the GAE return
+    value_loss = np.mean((np.asarray(critic.apply(params["critic"], mb["obs"])) - np.asarray(mb["return"])) ** 2)
+    mean, log_std = actor.apply(params["actor"], mb["obs"])
+    ratio = np.exp(np.asarray(nets.gaussian_log_prob(mean, log_std, mb["action"]) - mb["logp"]))
+    adv = np.asarray(mb["advantage"])
+    policy = -np.mean(np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv))
+    entropy = float(nets.gaussian_entropy(log_std))
+    np.testing.assert_allclose(m["value_loss"], value_loss, rtol=1e-5)
+    np.testing.assert_allclose(m["policy_loss"], policy, rtol=1e-5)
+    np.testing.assert_allclose(total, policy + 0.3 * value_loss - 0.05 * entropy, rtol=1e-5)
+    # the critic's gradient is vf_coef times the critic loss's gradient; vf_coef = 0 leaves it alone
+    grad = jax.grad(lambda p: ppo.ppo_loss(p, None, mb, actor=actor, critic=critic, critic_loss=critic_loss,
+                                           config=cfg)[0])(params)["critic"]
+    ref = jax.grad(lambda c: critic_loss(ppo.value_function(critic, None), c, ppo.critic_batch(mb))[0])(
+        params["critic"])
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, 0.3 * b, rtol=1e-5, atol=1e-8), grad, ref)
+    zero = cfg.replace(vf_coef=0.0)
+    grad0 = jax.grad(lambda p: ppo.ppo_loss(p, None, mb, actor=actor, critic=critic, critic_loss=critic_loss,
+                                            config=zero)[0])(params)["critic"]
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grad0))
+
+
+def test_one_epoch_with_one_minibatch_is_one_adam_step_on_the_batch():
+    cfg, actor, critic, params, mb = _tiny_loss_setup()
+    cfg = cfg.replace(num_envs=4, num_steps=4, minibatch_size=16)
+    loss_fn = functools.partial(ppo.ppo_loss, actor=actor, critic=critic, critic_loss=critic_loss_fn(cfg), config=cfg)
+    tx = ppo.optimizer(cfg)
+    (new_params, _), metrics = ppo.sgd_epoch((params, tx.init(params)), jax.random.PRNGKey(5), batch=mb,
+                                             loss_fn=loss_fn, tx=tx, normalizer=None, config=cfg)
+    grads = jax.grad(lambda p: loss_fn(p, None, mb)[0])(params)  # a permutation does not change a mean
+    updates, _ = tx.update(grads, tx.init(params), params)
+    expected = optax.apply_updates(params, updates)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), new_params, expected)
+    np.testing.assert_allclose(metrics["grad_norm"][0], optax.global_norm(grads), rtol=1e-5)
+
+
+def test_previous_states_mask_episode_and_rollout_starts():
+    obs = jnp.arange(8.0).reshape(4, 2, 1)  # (T, E, n): s_t of env e is 2t + e
+    done = jnp.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])  # env 0 ends at t = 1
+    prev_obs, prev_successor = ppo.previous_states(obs, done)
+    np.testing.assert_array_equal(prev_successor, [[0, 0], [1, 1], [0, 1], [1, 1]])
+    np.testing.assert_array_equal(prev_obs[1:, :, 0], obs[:-1, :, 0])  # s_{t−1} where t ≥ 1
+    np.testing.assert_array_equal(prev_obs[0], obs[0])  # a placeholder, masked
+
+
+def test_critic_options_go_to_the_critics_that_take_them():
+    # beta-naive-dtd takes second_order but no target_state; td takes neither: no TypeError
+    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5)):
+        loss = critic_loss_fn(small_config(critic, beta=beta, dtd_target_state="current", dtd_second_order=False))
+        critic_net = nets.Critic((8,), "tanh")
+        p = critic_net.init(jax.random.PRNGKey(0), jnp.zeros(11))
+        assert np.isfinite(float(loss(lambda q, s: critic_net.apply(q, s), p, _critic_batch(jax.random.PRNGKey(1)))[0]))
+    # and for beta-dtd the target state is live
+    value_fn = lambda q, s: nets.Critic((8,), "tanh").apply(q, s)  # noqa: E731
+    p = nets.Critic((8,), "tanh").init(jax.random.PRNGKey(0), jnp.zeros(11))
+    batch = _critic_batch(jax.random.PRNGKey(1))
+    nxt = critic_loss_fn(small_config("beta-dtd", beta=1.0))(value_fn, p, batch)[0]
+    cur = critic_loss_fn(small_config("beta-dtd", beta=1.0, dtd_target_state="current"))(value_fn, p, batch)[0]
+    assert not np.isclose(nxt, cur)
+
+
+def test_hidden_sizes_are_coerced_once_and_hashable():
+    cfg = PPOConfig(hidden_sizes=[64, 32])
+    assert cfg.hidden_sizes == (64, 32) and hash(cfg) == hash(PPOConfig(hidden_sizes=(64, 32)))
+    assert PPOConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="hidden_sizes must be a non-empty sequence of positive integers"):
+        PPOConfig(hidden_sizes=(64, 0))
+
+
+def test_lru_cache_keeps_the_most_recent_entries():
+    from rl.train_loop import LRUCache
+
+    cache = LRUCache(2)
+    made = []
+    for key in ("a", "b", "a", "c", "b"):
+        cache.get(key, lambda key=key: made.append(key) or key.upper())
+    assert made == ["a", "b", "c", "b"]  # "a" was reused; "b" was evicted by "c", then rebuilt
+    assert len(cache) == 2 and "a" not in cache and "c" in cache and "b" in cache
+    with pytest.raises(ValueError, match="maxsize"):
+        LRUCache(0)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from studies.cli import main
@@ -85,3 +86,51 @@ def test_preset_file_naming_env_and_critic_needs_no_flags(tmp_path, capsys):
     assert rc == 0, err
     record = json.loads((out / "train.json").read_text())
     assert (record["config"]["env"], record["config"]["critic"]) == ("hopper", "td")
+
+
+def test_train_help_lists_every_ppo_config_field_with_the_paper_value(capsys):
+    import dataclasses
+
+    from rl.ppo import PPOConfig
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for f in dataclasses.fields(PPOConfig):
+        assert "--" + f.name.replace("_", "-") in text, f.name
+    assert "--seeds" in text and "--timesteps" in text and "--no-anneal-lr" in text
+    assert "Passes over the batch per update. [paper: Table 3, TD/β-dTD: hopper 7/19," in text
+    assert "[paper: 64]" in text  # num_envs
+
+
+def test_generated_flags_override_the_preset(tmp_path, capsys):
+    from studies.cli import build_parser
+    from studies.commands import train
+
+    args = build_parser().parse_args(["train", "--env", "hopper", "--critic", "beta-dtd", "--num-epochs", "3",
+                                      "--hidden-sizes", "32", "16", "--no-anneal-lr", "--seeds", "2",
+                                      "--out", str(tmp_path)])
+    cfg = train._config(args)
+    assert (cfg.num_epochs, cfg.hidden_sizes, cfg.anneal_lr, cfg.num_seeds) == (3, (32, 16), False, 2)
+    assert cfg.beta == 0.572 and cfg.minibatch_size == 256  # the rest from Table 3 (hopper, β-dTD)
+
+
+def test_train_writes_tensorboard_scalars(tmp_path, capsys):
+    from rl.train_loop import read_tensorboard
+
+    preset = tmp_path / "small.json"
+    preset.write_text(json.dumps(SMALL))
+    out = tmp_path / "run"
+    rc, _, err = _run(["train", "--env", "hopper", "--critic", "td", "--seeds", "2", "--timesteps", "9216",
+                       "--preset", str(preset), "--quiet", "--log", "tensorboard", "--out", str(out)], capsys)
+    assert rc == 0, err
+    scalars = read_tensorboard(out / "tensorboard")
+    chunks = [int(line.split(",")[0]) for line in (out / "returns.csv").read_text().splitlines()[1:]]
+    for tag in ("loss/policy_loss", "loss/value_loss", "loss/approx_kl", "loss/grad_norm",
+                "loss/entropy", "loss/value_mean", "perf/steps_per_second"):
+        assert [step for step, _ in scalars[tag]] == chunks, tag
+    means = {int(line.split(",")[0]): float(line.split(",")[1])
+             for line in (out / "returns.csv").read_text().splitlines()[1:]}
+    finite = {x: m for x, m in means.items() if np.isfinite(m)}  # chunks after some seed's first episode
+    assert finite and [step for step, _ in scalars["return/mean"]] == list(finite)
+    assert np.allclose([v for _, v in scalars["return/mean"]], list(finite.values()), rtol=1e-5)

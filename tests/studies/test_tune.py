@@ -51,8 +51,7 @@ def test_table2_search_space():
 
 
 def test_dehb_with_a_synthetic_objective_writes_a_loadable_preset(tmp_path, capsys):
-    from rl.ppo import PPOConfig
-    from rl.presets import load_preset
+    from rl.presets import from_preset, load_preset
 
     config = tune.TuneConfig(env="hopper", critic="beta-dtd", budget_min=100, budget_max=900, fevals=14)
     result = tune.tune(config, tmp_path / "t", trial_fn=_synthetic_trial)
@@ -74,7 +73,7 @@ def test_dehb_with_a_synthetic_objective_writes_a_loadable_preset(tmp_path, caps
     assert preset["env"] == "hopper" and preset["critic"] == "beta-dtd"
     # Both loaders of the train CLI accept it, and the preset's values win over the paper's.
     assert load_preset(out / "incumbent.json")["beta"] == preset["beta"]
-    cfg = PPOConfig.from_preset(str(out / "incumbent.json"), env="hopper", critic="beta-dtd")
+    cfg = from_preset(str(out / "incumbent.json"), env="hopper", critic="beta-dtd")
     assert cfg.learning_rate == preset["learning_rate"] and cfg.num_epochs == int(best["num_epochs"])
     assert json.loads((out / "config.json").read_text())["study"] == "tune"
     assert "] 14/14 done: trial " in capsys.readouterr().err
@@ -101,7 +100,7 @@ def test_dehb_trials_run_through_a_ray_executor(tmp_path):
 
 def test_hjbtk_tune_runs_a_real_hopper_trial(tmp_path, capsys):
     """One real trial, as small as the trainer allows: 8 envs × 8 steps, 1 epoch, 10-step episodes."""
-    from rl.ppo import PPOConfig
+    from rl.presets import from_preset
 
     out = tmp_path / "tune"
     rc = main(["tune", "--env", "hopper", "--critic", "beta-dtd", "--budget-min", "128", "--budget-max", "384",
@@ -115,7 +114,7 @@ def test_hjbtk_tune_runs_a_real_hopper_trial(tmp_path, capsys):
     seed_curve = _rows(out / "trials" / "0000" / "returns_seed0.csv")
     assert float(rows[0]["fitness"]) == pytest.approx(-float(seed_curve[-1]["return"]), rel=1e-6)
     assert np.isfinite(float(rows[0]["fitness"])) and float(rows[0]["fitness"]) < tune.FAILED_FITNESS
-    cfg = PPOConfig.from_preset(str(out / "incumbent.json"), env="hopper", critic="beta-dtd")
+    cfg = from_preset(str(out / "incumbent.json"), env="hopper", critic="beta-dtd")
     assert (cfg.num_envs, cfg.num_steps, cfg.hidden_sizes, cfg.total_timesteps) == (8, 8, (16, 16), 384)
     assert cfg.beta == pytest.approx(float(rows[0]["beta"]))
     assert "incumbent: trial 0 (of 1 trials)" in capsys.readouterr().out
