@@ -271,50 +271,51 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     run_s, steps_done, diverged = 0.0, 0, None
     last_save, saved_chunk = time.perf_counter(), start_chunk
     last_metrics: dict = {}
-    for c in range(start_chunk, end_chunk):
-        t0 = time.perf_counter()
-        new_state, metrics = compiled(state)
-        metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-        dt = time.perf_counter() - t0
-        bad = _non_finite(metrics)
-        if bad:
-            x0 = c * config.steps_per_chunk
-            diverged = (f"training diverged in chunk {c + 1} (after {x0} steps): non-finite {'; '.join(bad)}; "
-                        f"kept the last good checkpoint (chunk {saved_chunk}) and results")
-            break
-        state = new_state
-        run_s += dt
-        steps_done += config.steps_per_chunk * config.num_seeds
-        episodes = metrics["episodes"].sum(axis=1)
-        seed_returns = np.where(episodes > 0, metrics["return_sum"].sum(axis=1) / np.maximum(episodes, 1), np.nan)
-        means = {k: v.mean(axis=1) for k, v in metrics.items()
-                 if k not in ("episodes", "return_sum", "params_finite")}
-        last_metrics = {k: float(v.mean()) for k, v in means.items()}
-        history.append({"x": (c + 1) * config.steps_per_chunk,
-                        "returns": [float(r) for r in seed_returns],
-                        "episodes": [int(e) for e in episodes],
-                        "metrics": {k: [float(x) for x in v] for k, v in means.items()}})
-        rate = steps_done / run_s if run_s > 0 else float("nan")
-        totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
-                  "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
-        is_last = c + 1 == end_chunk
-        if is_last or time.perf_counter() - last_save >= checkpoint_interval_s:
-            checkpoints.save(ckpt_dir, c + 1, state,
-                             {"config": config.to_dict(), "history": history, "totals": totals})
-            last_save, saved_chunk = time.perf_counter(), c + 1
-            summary = _summary(config, c + 1, rate, compile_s, t_call, totals, None)
-            write_results(out_dir, config, trainer, history, summary)
-        _, curve = curves(history, config.num_seeds)
+    try:
+        for c in range(start_chunk, end_chunk):
+            t0 = time.perf_counter()
+            new_state, metrics = compiled(state)
+            metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+            dt = time.perf_counter() - t0
+            bad = _non_finite(metrics)
+            if bad:
+                x0 = c * config.steps_per_chunk
+                diverged = (f"training diverged in chunk {c + 1} (after {x0} steps): non-finite {'; '.join(bad)}; "
+                            f"kept the last good checkpoint (chunk {saved_chunk}) and results")
+                break
+            state = new_state
+            run_s += dt
+            steps_done += config.steps_per_chunk * config.num_seeds
+            episodes = metrics["episodes"].sum(axis=1)
+            seed_returns = np.where(episodes > 0, metrics["return_sum"].sum(axis=1) / np.maximum(episodes, 1), np.nan)
+            means = {k: v.mean(axis=1) for k, v in metrics.items()
+                     if k not in ("episodes", "return_sum", "params_finite")}
+            last_metrics = {k: float(v.mean()) for k, v in means.items()}
+            history.append({"x": (c + 1) * config.steps_per_chunk,
+                            "returns": [float(r) for r in seed_returns],
+                            "episodes": [int(e) for e in episodes],
+                            "metrics": {k: [float(x) for x in v] for k, v in means.items()}})
+            rate = steps_done / run_s if run_s > 0 else float("nan")
+            totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
+                      "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
+            is_last = c + 1 == end_chunk
+            if is_last or time.perf_counter() - last_save >= checkpoint_interval_s:
+                checkpoints.save(ckpt_dir, c + 1, state,
+                                 {"config": config.to_dict(), "history": history, "totals": totals})
+                last_save, saved_chunk = time.perf_counter(), c + 1
+                summary = _summary(config, c + 1, rate, compile_s, t_call, totals, None)
+                write_results(out_dir, config, trainer, history, summary)
+            _, curve = curves(history, config.num_seeds)
+            if board is not None:
+                board.chunk((c + 1) * config.steps_per_chunk, seed_returns, curve[:, -1], means, rate)
+            if progress:
+                ret = final_return(curve)
+                eta = (config.num_chunks - c - 1) * config.steps_per_chunk * config.num_seeds / rate
+                print(_progress_line(config, c + 1, (c + 1) * config.steps_per_chunk, rate, ret, eta),
+                      file=sys.stderr, flush=True)
+    finally:
         if board is not None:
-            board.chunk((c + 1) * config.steps_per_chunk, seed_returns, curve[:, -1], means, rate)
-        if progress:
-            ret = final_return(curve)
-            eta = (config.num_chunks - c - 1) * config.steps_per_chunk * config.num_seeds / rate
-            print(_progress_line(config, c + 1, (c + 1) * config.steps_per_chunk, rate, ret, eta),
-                  file=sys.stderr, flush=True)
-
-    if board is not None:
-        board.close()
+            board.close()
     rate = steps_done / run_s if run_s > 0 else float("nan")
     totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
               "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}

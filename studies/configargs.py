@@ -6,7 +6,7 @@
 - a field ``num_envs`` becomes ``--num-envs`` (``dest="num_envs"``); ``aliases`` add other
   spellings of the same flag;
 - the help is the string literal written under the field in the class body (the CleanRL/tyro
-  convention), plus ``note(field)`` in brackets where it returns text (e.g. the paper's value);
+  convention), plus ``[paper preset: note(field)]`` where ``note`` returns text;
 - ``bool`` fields get ``--flag/--no-flag``; ``tuple[T, ...]`` fields take one or more values
   (``--hidden-sizes 64 64``); ``T | None`` fields take a T; int, float and str fields their type;
 - every flag defaults to None, "not given": the caller's defaults (a preset file, the
@@ -82,7 +82,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Se
         text = docs.get(f.name, "")
         extra = note(f.name) if note is not None else None
         if extra:
-            text = f"{text} [paper: {extra}]" if text else f"[paper: {extra}]"
+            text = f"{text} [paper preset: {extra}]" if text else f"[paper preset: {extra}]"
         parser.add_argument(_flag(f.name), *aliases.get(f.name, ()), dest=f.name, default=None,
                             help=text.replace("%", "%%"), **_argument(hints[f.name]))
         added.append(f.name)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+from studies import locomotion
+
 
 def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(x) for x in text.replace(",", " ").split())
@@ -30,10 +34,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import dataclasses
-
-    from studies import locomotion
-
     base = locomotion.QUICK if args.quick else locomotion.LocomotionConfig()
     changes = {}
     for name, flag, value, conv in (("envs", "--envs", args.envs, _names),

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from brax import envs as brax_envs
 
+from rl import envs
 from rl.envs import make_env
 
 BACKEND = "positional"
@@ -175,8 +176,6 @@ def test_obs_noise_of_the_two_observations_of_a_reset_step_is_independent(plain)
 
 
 def test_registry_lists_and_checks_names():
-    from rl import envs
-
     assert envs.names() == ("hopper", "halfcheetah", "ant", "humanoid")
     assert envs.spec("ant").family == "brax"
     with pytest.raises(ValueError, match="unknown env 'walker'; valid: hopper, halfcheetah, ant, humanoid"):

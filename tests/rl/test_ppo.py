@@ -9,20 +9,21 @@ the paper's generalized one; the physics does not matter for what is tested here
 from __future__ import annotations
 
 import functools
-import os
-from pathlib import Path
+import json
+import shutil
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from flax import struct
 
 from rl import networks as nets
 from rl import ppo
 from rl.ppo import PPOConfig, critic_loss_fn, gae
-from rl.presets import from_preset
-from rl.train_loop import get_trainer, run_training
+from rl.presets import from_preset, load_preset, paper_preset
+from rl.train_loop import LRUCache, get_trainer, run_training
 
 # Small but real: 16 envs x 16 steps per update, 12 chunks of 3 updates = 9216 steps per seed.
 SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128, num_epochs=4,
@@ -90,8 +91,6 @@ def test_outputs_on_disk(trained):
     x, mean, std, n = lines[-1].split(",")
     assert int(x) == cfg.num_updates * cfg.batch_size and int(n) == 2
     assert np.isclose(float(mean), result.final_return)
-    import json
-
     record = json.loads((d / "train.json").read_text())
     assert record["config"]["critic"] == "td" and record["completed"]
     assert record["versions"]["brax"] == "0.14.2"
@@ -124,8 +123,6 @@ def test_resume_errors_leave_disk_untouched(trained, tmp_path):
 
     # a corrupt checkpoint: damage every file of it, then resume
     run_dir = tmp_path / "corrupt"
-    import shutil
-
     shutil.copytree(full.out_dir, run_dir)
     for p in sorted((run_dir / "checkpoints").rglob("*")):
         if p.is_file():
@@ -245,8 +242,6 @@ def test_bad_config_raises(kw, match):
 
 
 def test_presets_table3_and_json(tmp_path):
-    from rl.presets import load_preset, paper_preset
-
     td = paper_preset("hopper", "td")
     assert (td["num_steps"], td["num_epochs"], td["minibatch_size"], td["learning_rate"]) == (32, 7, 512, 1.18e-3)
     bd = paper_preset("humanoid", "beta-dtd")
@@ -381,8 +376,6 @@ def test_hidden_sizes_are_coerced_once_and_hashable():
 
 
 def test_lru_cache_keeps_the_most_recent_entries():
-    from rl.train_loop import LRUCache
-
     cache = LRUCache(2)
     made = []
     for key in ("a", "b", "a", "c", "b"):
@@ -391,3 +384,42 @@ def test_lru_cache_keeps_the_most_recent_entries():
     assert len(cache) == 2 and "a" not in cache and "c" in cache and "b" in cache
     with pytest.raises(ValueError, match="maxsize"):
         LRUCache(0)
+
+
+@struct.dataclass
+class _WalkState:
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    info: dict
+
+
+class _Walk:
+    """s′ = s + a (a clipped by the rollout), r = Σa; a stand-in for a Brax env, one environment."""
+
+    def step(self, state, action):
+        obs = state.obs + action
+        zero = jnp.zeros(())
+        return _WalkState(obs, jnp.sum(action), zero,
+                          {"terminated": zero, "final_obs": obs, "episode_return": state.info["episode_return"]})
+
+
+def test_rollout_samples_the_gaussian_policy_and_steps_with_clipped_actions():
+    actor = nets.Actor(2, (8,), "tanh")
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros(2))
+    params["params"]["log_std"] = jnp.log(jnp.array([3.0, 0.1]))  # wide in a₀ (clipped often), narrow in a₁
+    e, t = 5, 6
+    state = _WalkState(jnp.zeros((e, 2)), jnp.zeros(e), jnp.zeros(e), {"terminated": jnp.zeros(e),
+                       "final_obs": jnp.zeros((e, 2)), "episode_return": jnp.zeros(e)})
+    key = jax.random.PRNGKey(3)
+    _, traj = ppo.rollout(_Walk(), actor, params, None, state, key, t)
+    obs = np.zeros((e, 2), np.float32)
+    for i, k in enumerate(jax.random.split(key, t)):  # the same draws, by hand
+        mean, log_std = actor.apply(params, obs)
+        action = np.asarray(mean + jnp.exp(log_std) * jax.random.normal(k, (e, 2)))
+        np.testing.assert_allclose(traj["obs"][i], obs, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(traj["action"][i], action, rtol=1e-5, atol=1e-6)  # stored unclipped
+        obs = obs + np.clip(action, -1.0, 1.0)
+        np.testing.assert_allclose(traj["final_obs"][i], obs, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(traj["reward"][i], np.clip(action, -1.0, 1.0).sum(-1), rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(traj["action"])[..., 0]).max() > 1.0  # clipping was exercised

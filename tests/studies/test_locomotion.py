@@ -2,11 +2,13 @@
 
 import dataclasses
 import json
+import socket
 
 import numpy as np
 import pytest
 
-from studies import locomotion
+from rl import train_loop
+from studies import locomotion, outdir
 from studies.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -40,12 +42,10 @@ def test_quick_grid_writes_every_output(quick_grid):
 
 def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
     out, _ = quick_grid
-    import rl.train_loop
-
     def boom(*a, **k):
         raise AssertionError("a finished cell was trained again")
 
-    monkeypatch.setattr(rl.train_loop, "run_training", boom)
+    monkeypatch.setattr(train_loop, "run_training", boom)
     markers = sorted((out / "cells").glob("*/cell.json"))
     before = [m.stat().st_mtime_ns for m in markers]
     summary = locomotion.run_study(locomotion.QUICK, out, progress=False)
@@ -54,16 +54,12 @@ def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
 
 
 def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
-    from rl.train_loop import run_training
-
     config = dataclasses.replace(locomotion.QUICK, critics=("td",))
     cell = config.cells()[0]
     d = tmp_path / "cells" / cell.key
     task = {**dataclasses.asdict(cell), **config.shared(), "overrides": list(config.overrides)}
-    from studies import outdir
-
     outdir.claim(tmp_path, locomotion.STUDY, config.to_dict())  # as run_study does before any cell
-    run_training(locomotion.cell_config(task), d, max_chunks=1, progress=False)  # "killed" after one chunk
+    train_loop.run_training(locomotion.cell_config(task), d, max_chunks=1, progress=False)  # "killed" after one chunk
     locomotion.run_study(config, tmp_path, progress=False)
     info = json.loads((d / "cell.json").read_text())
     assert info["resumed"] is True
@@ -110,8 +106,6 @@ def test_cli_unknown_env_is_one_line_exit_2(tmp_path, capsys):
 
 
 def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys):
-    import socket
-
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -6,12 +6,16 @@ preset), so in one pytest process it reuses that module's compiled trainer.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
-from studies.cli import main
+from rl.ppo import PPOConfig
+from rl.train_loop import read_tensorboard
+from studies.cli import build_parser, main
+from studies.commands import train
 
 SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128, num_epochs=4,
              hidden_sizes=[64, 64], updates_per_chunk=3, learning_rate=1e-3)
@@ -89,24 +93,17 @@ def test_preset_file_naming_env_and_critic_needs_no_flags(tmp_path, capsys):
 
 
 def test_train_help_lists_every_ppo_config_field_with_the_paper_value(capsys):
-    import dataclasses
-
-    from rl.ppo import PPOConfig
-
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     for f in dataclasses.fields(PPOConfig):
         assert "--" + f.name.replace("_", "-") in text, f.name
     assert "--seeds" in text and "--timesteps" in text and "--no-anneal-lr" in text
-    assert "Passes over the batch per update. [paper: Table 3, TD/β-dTD: hopper 7/19," in text
-    assert "[paper: 64]" in text  # num_envs
+    assert "Passes over the batch per update. [paper preset: Table 3, TD/β-dTD: hopper 7/19," in text
+    assert "[paper preset: 64]" in text  # num_envs
 
 
 def test_generated_flags_override_the_preset(tmp_path, capsys):
-    from studies.cli import build_parser
-    from studies.commands import train
-
     args = build_parser().parse_args(["train", "--env", "hopper", "--critic", "beta-dtd", "--num-epochs", "3",
                                       "--hidden-sizes", "32", "16", "--no-anneal-lr", "--seeds", "2",
                                       "--out", str(tmp_path)])
@@ -116,8 +113,6 @@ def test_generated_flags_override_the_preset(tmp_path, capsys):
 
 
 def test_train_writes_tensorboard_scalars(tmp_path, capsys):
-    from rl.train_loop import read_tensorboard
-
     preset = tmp_path / "small.json"
     preset.write_text(json.dumps(SMALL))
     out = tmp_path / "run"

@@ -9,12 +9,15 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 
 import numpy as np
 import pytest
 
+from rl.presets import from_preset, load_preset
 from studies import tune
 from studies.cli import main
+from studies.executor import make_executor
 
 pytest.importorskip("dehb")
 
@@ -51,8 +54,6 @@ def test_table2_search_space():
 
 
 def test_dehb_with_a_synthetic_objective_writes_a_loadable_preset(tmp_path, capsys):
-    from rl.presets import from_preset, load_preset
-
     config = tune.TuneConfig(env="hopper", critic="beta-dtd", budget_min=100, budget_max=900, fevals=14)
     result = tune.tune(config, tmp_path / "t", trial_fn=_synthetic_trial)
     out = tmp_path / "t"
@@ -84,8 +85,6 @@ def test_dehb_with_a_synthetic_objective_writes_a_loadable_preset(tmp_path, caps
 
 def test_dehb_trials_run_through_a_ray_executor(tmp_path):
     pytest.importorskip("ray")
-    from studies.executor import make_executor
-
     config = tune.TuneConfig(env="hopper", critic="td", budget_min=100, budget_max=300, fevals=6,
                              overrides={"num_steps": 8})
     with make_executor("ray", num_cpus=2) as ex:
@@ -100,8 +99,6 @@ def test_dehb_trials_run_through_a_ray_executor(tmp_path):
 
 def test_hjbtk_tune_runs_a_real_hopper_trial(tmp_path, capsys):
     """One real trial, as small as the trainer allows: 8 envs × 8 steps, 1 epoch, 10-step episodes."""
-    from rl.presets import from_preset
-
     out = tmp_path / "tune"
     rc = main(["tune", "--env", "hopper", "--critic", "beta-dtd", "--budget-min", "128", "--budget-max", "384",
                "--fevals", "1", "--set", "num_envs=8", "--set", "num_steps=8", "--set", "minibatch_size=64",
@@ -150,8 +147,6 @@ def test_hjbtk_tune_on_a_local_ray_instance_runs_real_trials_in_parallel(tmp_pat
     (["--env", "hopper", "--critic", "td", "--executor", "dask"], "unknown executor 'dask'"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
-    import re
-
     rc = main(["tune", *argv, "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and re.search(message, err[0]), err
