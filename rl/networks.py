@@ -82,7 +82,8 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return dense(1)(torso(x, self.hidden, self.activation))[..., 0]
+        x = torso(x, self.hidden, self.activation)  # first: flax names layers in order of creation
+        return dense(1)(x)[..., 0]
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,4 +1,4 @@
-"""PPO with a pluggable critic loss (TD, β-naive-dTD, β-dTD) on Brax, in the PureJaxRL style.
+"""PPO with a pluggable critic loss (any PPO critic of the rl.losses registry) on Brax, PureJaxRL style.
 
 One update (per seed) reads top to bottom:
 
