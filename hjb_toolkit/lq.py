@@ -32,6 +32,9 @@ CVODES integrator applied to the finite-horizon (backward) equations, integrated
 
 from __future__ import annotations
 
+import casadi as ca
+import control
+import jax.numpy as jnp
 import numpy as np
 
 from hjb_toolkit.domain import Box, Domain
@@ -149,8 +152,6 @@ class LinearQuadraticProblem:
 
     # --- closed form (python-control) --------------------------------------------------------
     def _control_value_params(self) -> tuple[np.ndarray, float]:
-        import control
-
         m, w = self.shifted_closed_loop, self.state_weight
         # control.lyap(X, Y) solves X P + P Xᵀ + Y = 0; with X = Mᵀ, Y = −W this is MᵀP + PM = W.
         p = np.asarray(control.lyap(m.T, -w), dtype=np.float64)
@@ -167,8 +168,6 @@ class LinearQuadraticProblem:
 
     def value_fn(self):
         """V as a ``jax.numpy`` function of one state s (n,) → () (for autodiff, e.g. residuals)."""
-        import jax.numpy as jnp
-
         p, c = self.P, self.c
         return lambda s: jnp.dot(s, jnp.asarray(p) @ s) + c
 
@@ -177,8 +176,6 @@ class LinearQuadraticProblem:
 
         Raises ValueError when no stabilising solution exists ((A − γ/2 I, B) not stabilisable or
         (A − γ/2 I, Q) with an unobservable mode on the imaginary axis)."""
-        import control
-
         a = self.A - 0.5 * self.discount_rate * np.eye(self.dim)
         try:
             k, _, _ = control.lqr(a, self.B, self.Q, self.R)
@@ -201,8 +198,6 @@ class LinearQuadraticProblem:
         integrated by casadi's CVODES (BDF) from P = 0, c = 0 until the right-hand side vanishes
         (relative size < ``tol``). Converges because M is Hurwitz and γ > 0.
         """
-        import casadi as ca
-
         n = self.dim
         m, w, d = self.shifted_closed_loop, self.state_weight, self.diffusion_matrix
         x = ca.SX.sym("x", n * n + 1)
@@ -222,8 +217,6 @@ class LinearQuadraticProblem:
             dS/dτ = ÃᵀS + SÃ − S B R⁻¹ Bᵀ S + Q,   S_0 = 0,   Ã = A − γ/2 I,
 
         integrated by casadi's CVODES until stationary; K* = R⁻¹BᵀS_∞."""
-        import casadi as ca
-
         n = self.dim
         a = self.A - 0.5 * self.discount_rate * np.eye(n)
         g = self.B @ np.linalg.solve(self.R, self.B.T)
@@ -240,8 +233,6 @@ class LinearQuadraticProblem:
         """Σ (n, n) of the stationary law of dS = A_cl S dt + σ dB: A_cl Σ + Σ A_clᵀ + σσᵀ = 0.
 
         Raises ValueError when A_cl is not Hurwitz (no stationary law)."""
-        import control
-
         a = self.closed_loop
         if not _is_hurwitz(a):
             raise ValueError(f"stationary_cov needs a stable closed loop: A − BK must be Hurwitz, its eigenvalues "
@@ -265,7 +256,6 @@ class LinearQuadraticProblem:
 
         ``domain`` defaults to :meth:`box` (±4 stationary std). On a box the Neumann solution
         differs from :meth:`value` near the walls (DESIGN.md §3)."""
-        import jax.numpy as jnp
 
         domain = self.box() if domain is None else domain
         if domain.dim != self.dim:
@@ -290,8 +280,6 @@ class LinearQuadraticProblem:
 
 def _integrate_to_steady(x, rhs, x0: np.ndarray, time_scale: float, tol: float) -> np.ndarray:
     """Integrate dx/dt = rhs(x) with CVODES in chunks of 10·time_scale until ‖rhs‖ ≤ tol·(1 + ‖x‖)."""
-    import casadi as ca
-
     chunk = 10.0 * time_scale
     f = ca.integrator("f", "cvodes", {"x": x, "ode": rhs}, 0.0, chunk,
                       {"abstol": 1e-14, "reltol": 1e-12, "max_num_steps": 100000})

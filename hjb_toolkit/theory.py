@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 from hjb_toolkit.domain import Box
 from hjb_toolkit.problem import FixedPolicyProblem, check_discount_rate
@@ -122,8 +123,6 @@ def coercivity(problem: FixedPolicyProblem, points=None, *, max_grid_points: int
 
 
 def _refine(problem, box, pts, q, signs, best, n_starts) -> np.ndarray:
-    from scipy.optimize import minimize
-
     best = best.copy()
     bounds = list(zip(box.lower, box.upper))
     for j in range(3):

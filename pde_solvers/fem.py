@@ -26,6 +26,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+import pyamg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from skfem import (Basis, BilinearForm, ElementHex1, ElementHex2, ElementLineP1, ElementLineP2,
@@ -308,8 +309,6 @@ def amg_preconditioner(K: sp.spmatrix):
     ρ(D⁻¹K): on a 1M-DOF Q1 system that cuts the setup from ≈ 3.9 s to ≈ 0.6 s of CPU for
     ≈ 20% more V-cycles. Gauss–Seidel: one forward sweep before, one backward sweep after.
     """
-    import pyamg
-
     ml = pyamg.smoothed_aggregation_solver(
         sp.csr_matrix(K), symmetry="hermitian",
         smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}),

@@ -8,6 +8,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from hjb_toolkit import Box, Coefficients
+
 
 @dataclass(frozen=True, eq=False)
 class ValueSolution:
@@ -74,8 +76,6 @@ class ValueSolution:
 
 def check_box_problem(problem):
     """The problem's domain must be a bounded :class:`hjb_toolkit.Box`; returns it."""
-    from hjb_toolkit import Box
-
     domain = getattr(problem, "domain", None)
     if not isinstance(domain, Box):
         raise ValueError(f"problem.domain must be a bounded Box (the solvers discretise a box with reflecting "
@@ -110,8 +110,6 @@ def evaluate_coefficients(problem, points: np.ndarray, block: int = COEFFICIENT_
     first point) means one compilation per problem, whatever the mesh, at the cost of evaluating
     at most ``block − 1`` padding points. Blocks are evaluated on ``threads`` threads.
     """
-    from hjb_toolkit import Coefficients
-
     points = np.asarray(points, dtype=np.float64)
     m, n = points.shape
     out = {"drift": np.empty((m, n)), "diffusion": np.empty((m, n, n)), "div_diffusion": np.empty((m, n)),

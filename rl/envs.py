@@ -36,7 +36,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax import envs as brax_envs
+
+from rl import quiet  # noqa: F401  (first: MuJoCo/Brax without their known start-up messages)
+from brax import envs as brax_envs  # noqa: E402
 from brax.envs.base import Wrapper
 
 ENV_NAMES: dict[str, str] = {
@@ -46,6 +48,17 @@ ENV_NAMES: dict[str, str] = {
     "humanoid": "humanoid",
 }
 BACKENDS = ("generalized", "positional", "spring", "mjx")
+
+
+class EnvironmentUnavailable(RuntimeError):
+    """An environment failed to build, reset or step for a reason outside this project (usually an
+    incompatible MuJoCo/Brax install). Carries ``env`` (the name) and ``cause`` (the original error);
+    the command line prints it as one line that points to ``hjbtk doctor``."""
+
+    def __init__(self, env: str, stage: str, cause: BaseException):
+        self.env, self.stage, self.cause = env, stage, cause
+        first = str(cause).strip().splitlines()[0] if str(cause).strip() else ""
+        super().__init__(f"environment {env!r} failed at {stage}: {type(cause).__name__}: {first}")
 NOISE_TARGETS = ("state", "obs")
 
 
@@ -114,15 +127,19 @@ def make_env(name: str, noise: float = 0.0, noise_target: str = "state",
         ValueError: unknown name, backend or noise target; negative noise.
     """
     check_env_args(name, noise, noise_target, backend, episode_length)
-    base = brax_envs.get_environment(ENV_NAMES[name], backend=backend, **env_kwargs)
-    return NoisyEnv(base, float(noise), noise_target, int(episode_length))
+    try:
+        base = brax_envs.get_environment(ENV_NAMES[name], backend=backend, **env_kwargs)
+    except Exception as e:  # the model load (brax.io.mjcf) is where an incompatible MuJoCo fails
+        raise EnvironmentUnavailable(name, "construction", e) from e
+    return NoisyEnv(base, float(noise), noise_target, int(episode_length), name=name)
 
 
 class NoisyEnv(Wrapper):
     """Process/observation noise + episode limit + auto-reset around one Brax env (see module doc)."""
 
-    def __init__(self, env, noise: float, noise_target: str, episode_length: int):
+    def __init__(self, env, noise: float, noise_target: str, episode_length: int, name: str = "env"):
         super().__init__(env)
+        self.name = name
         self.noise = noise
         self.noise_target = noise_target
         self.episode_length = episode_length
@@ -169,7 +186,10 @@ class NoisyEnv(Wrapper):
     # -- Brax API ----------------------------------------------------------------------------
     def reset(self, rng):
         rng, key_reset, key_obs = jax.random.split(rng, 3)
-        state = self.env.reset(key_reset)
+        try:  # at trace time: an error inside Brax/MuJoCo (not in this wrapper) is the install's
+            state = self.env.reset(key_reset)
+        except Exception as e:
+            raise EnvironmentUnavailable(self.name, "reset", e) from e
         zero = jnp.zeros((), jnp.float32)
         obs = state.obs
         info = dict(state.info)
@@ -195,7 +215,10 @@ class NoisyEnv(Wrapper):
         pipeline_state = state.pipeline_state
         if self.noise > 0 and self.noise_target == "state":
             pipeline_state = self.perturb(pipeline_state, key_state)
-        nstate = self.env.step(state.replace(pipeline_state=pipeline_state, done=jnp.zeros_like(state.done)), action)
+        try:
+            nstate = self.env.step(state.replace(pipeline_state=pipeline_state, done=jnp.zeros_like(state.done)), action)
+        except Exception as e:
+            raise EnvironmentUnavailable(self.name, "step", e) from e
 
         obs = nstate.obs
         first_obs = info["first_obs"]

@@ -22,9 +22,10 @@ import platform
 import re
 import time
 from pathlib import Path
+from typing import Callable
 
-from studies import outdir
 from hjb_toolkit.io import write_text
+from studies import convergence, locomotion, outdir, value_error
 
 STUDY = "demo"
 
@@ -39,52 +40,114 @@ def _demote(markdown: str, prefix: str) -> str:
     return re.sub(r"(!?\[[^\]]*\]\()(?!https?:|/)([^)]+\))", lambda m: f"{m.group(1)}{prefix}/{m.group(2)}", text)
 
 
-def run_demo(out: str | Path = "demo", *, progress: bool = True) -> Path:
-    """Run the three quick studies into ``out`` and write ``out/report.md``; returns its path."""
-    from studies import convergence, locomotion, value_error
+@dataclasses.dataclass(frozen=True)
+class Part:
+    """One part of the demo: a quick study written into ``OUT/<folder>``."""
 
+    key: str
+    title: str
+    folder: str
+    run: Callable[[Path, Callable[[str], None], bool], Path]  # (folder, log, progress) -> summary.md
+    headline: Callable[[Path], str]
+    figure: str  # relative to the part's folder, shown in the report's first table
+
+
+def _run_convergence(folder: Path, log, progress: bool) -> Path:
+    convergence.run_study(convergence.ConvergenceStudyConfig.quick(), folder, progress=log)
+    return folder / "summary.md"
+
+
+def _run_value_error(folder: Path, log, progress: bool) -> Path:
+    value_error.run_study(value_error.ValueErrorConfig.quick(), folder, progress=log)
+    return folder / "summary.md"
+
+
+def _run_locomotion(folder: Path, log, progress: bool) -> Path:
+    return Path(locomotion.run_study(dataclasses.replace(locomotion.QUICK, timesteps=LOCOMOTION_STEPS), folder,
+                                     progress=progress))
+
+
+def parts() -> tuple[Part, ...]:
+    return (
+        Part("convergence", "Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
+             _run_convergence, _convergence_headline, "rates_vs_gamma.png"),
+        Part("value_error", "Model-free vs exact: what do TD and dTD learn?", "value_error", _run_value_error,
+             _value_error_headline, "value_ou1d.png"),
+        Part("locomotion", "Locomotion: PPO with TD, β-naive-dTD and β-dTD critics", "locomotion", _run_locomotion,
+             _locomotion_headline, "figure1.png"),
+    )
+
+
+@dataclasses.dataclass
+class DemoResult:
+    """``report`` (the path of report.md) and ``failures`` ({part key: one-line reason})."""
+
+    report: Path
+    failures: dict[str, str]
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
+
+
+def run_demo(out: str | Path = "demo", *, progress: bool = True) -> DemoResult:
+    """Run the quick studies into ``out`` and write ``out/report.md``.
+
+    A part that raises is reported in ``report.md`` (which part, and why) and the demo goes on
+    with the next; ``DemoResult.failures`` lists them, so that the caller can exit non-zero.
+    """
     out = outdir.claim(out, STUDY, {"locomotion_steps": LOCOMOTION_STEPS}, must_match=("locomotion_steps",))
     log = print if progress else (lambda *_: None)
     seconds: dict[str, float] = {}
-    parts = []
-
-    t = time.perf_counter()
-    log("== 1/3 convergence rates (quick) ==")
-    convergence.run_study(convergence.ConvergenceStudyConfig.quick(), out / "convergence", progress=log)
-    seconds["convergence"] = time.perf_counter() - t
-    parts.append(("Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
-                  out / "convergence" / "summary.md"))
-
-    t = time.perf_counter()
-    log("== 2/3 value error of model-free critics (quick) ==")
-    value_error.run_study(value_error.ValueErrorConfig.quick(), out / "value_error", progress=log)
-    seconds["value_error"] = time.perf_counter() - t
-    parts.append(("Model-free vs exact: what do TD and dTD learn?", "value_error", out / "value_error" / "summary.md"))
-
-    t = time.perf_counter()
-    log("== 3/3 PPO on Brax hopper, one short run per critic ==")
-    loco = dataclasses.replace(locomotion.QUICK, timesteps=LOCOMOTION_STEPS)
-    loco_summary = locomotion.run_study(loco, out / "locomotion", progress=progress)
-    seconds["locomotion"] = time.perf_counter() - t
-    parts.append(("Locomotion: PPO with TD, β-naive-dTD and β-dTD critics", "locomotion", loco_summary))
+    failures: dict[str, str] = {}
+    summaries: dict[str, Path] = {}
+    all_parts = parts()
+    for n, part in enumerate(all_parts, 1):
+        log(f"== {n}/{len(all_parts)} {part.title} ==")
+        t = time.perf_counter()
+        try:
+            summaries[part.key] = part.run(out / part.folder, log, progress)
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # the demo reports a failed part and runs the others
+            failures[part.key] = _one_line(e)
+            log(f"!! {part.key} failed: {failures[part.key]}")
+        seconds[part.key] = time.perf_counter() - t
 
     total = sum(seconds.values())
+    ran = [p for p in all_parts if p.key in summaries]
     lines = ["# hjb-toolkit demo report", "",
              "Model-based ground truth and model-free learning on the same problems, on a small default "
              f"(quick presets). Total {total:.0f} s on {platform.processor() or platform.machine()} "
-             f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}).", "",
-             "| convergence of ∂V/∂t = TV − V | learned vs exact V | PPO on hopper |", "|---|---|---|",
-             "| ![rates](convergence/rates_vs_gamma.png) | ![value](value_error/value_ou1d.png) "
-             "| ![returns](locomotion/figure1.png) |", "",
-             "## Headlines", "", *headlines(out), "",
-             "Sections:", *[f"{i + 1}. {title}" for i, (title, _, _) in enumerate(parts)], ""]
-    for i, (title, sub, summary) in enumerate(parts):
-        lines += [f"## {i + 1}. {title}", "", f"Full results: [`{sub}/`]({sub}/summary.md).", "",
-                  _demote(Path(summary).read_text(), sub), ""]
+             f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}).", ""]
+    if failures:
+        lines += ["**Some parts failed** (run `hjbtk doctor` to check the installation):", "",
+                  *[f"- `{k}`: {why}" for k, why in failures.items()], ""]
+    if ran:
+        lines += ["| " + " | ".join(p.key.replace("_", " ") for p in ran) + " |", "|" + "---|" * len(ran),
+                  "| " + " | ".join(f"![{p.key}]({p.folder}/{p.figure})" for p in ran) + " |", ""]
+    lines += ["## Headlines", "", *[_headline(p, out) for p in ran], "",
+              "Sections:", *[f"{i}. {p.title}" + (" — failed" if p.key in failures else "")
+                             for i, p in enumerate(all_parts, 1)], ""]
+    for i, part in enumerate(all_parts, 1):
+        lines += [f"## {i}. {part.title}", ""]
+        if part.key in failures:
+            lines += [f"This part failed: {failures[part.key]}", ""]
+            continue
+        lines += [f"Full results: [`{part.folder}/`]({part.folder}/summary.md).", "",
+                  _demote(Path(summaries[part.key]).read_text(), part.folder), ""]
     path = out / "report.md"
     write_text(path, "\n".join(lines))
-    log(f"wrote {path} ({total:.0f} s)")
-    return path
+    log(f"wrote {path} ({total:.0f} s)" + (f"; failed: {', '.join(failures)}" if failures else ""))
+    return DemoResult(path, failures)
+
+
+def _headline(part: Part, out: Path) -> str:
+    try:
+        return part.headline(out / part.folder)
+    except Exception as e:  # a headline that cannot be computed must not lose the report
+        return f"- **{part.key}**: headline unavailable ({_one_line(e)})."
 
 
 def _rows(path: Path) -> list[dict]:
@@ -99,30 +162,33 @@ def _num(x: str) -> float:
         return math.nan
 
 
-def headlines(out: Path) -> list[str]:
-    """One bullet per study, computed from its CSV files (nothing here is typed in by hand)."""
-    conv = _rows(out / "convergence" / "rates.csv")
+def _convergence_headline(folder: Path) -> str:
+    conv = _rows(folder / "rates.csv")
     emp = [_num(r["empirical_rate"]) for r in conv]
     holds = [r for r in conv if r["paper_condition_holds"] == "True"]
     ratios = [_num(r["ratio_empirical_to_paper"]) for r in holds]
-    lines = [f"- **Convergence.** Over {len({r['problem'] for r in conv})} problems × "
-             f"{len({r['discount_rate'] for r in conv})} discount rates the measured decay rate of ‖V(t) − V^π‖ is "
-             f"{min(emp):.4f}–{max(emp):.4f}. The paper's condition γ > b²/α holds in {len(holds)} of {len(conv)} "
-             f"cases; there its rate c/γ is {min(ratios):.3g}× to {max(ratios):.3g}× below the measured one, and "
-             "where it fails the paper gives no rate although the error still decays."]
-    ve = [r for r in _rows(out / "value_error" / "summary.csv") if r["sweep"] == "dt"]
+    return (f"- **Convergence.** Over {len({r['problem'] for r in conv})} problems × "
+            f"{len({r['discount_rate'] for r in conv})} discount rates the measured decay rate of ‖V(t) − V^π‖ is "
+            f"{min(emp):.4f}–{max(emp):.4f}. The paper's condition γ > b²/α holds in {len(holds)} of {len(conv)} "
+            f"cases; there its rate c/γ is {min(ratios):.3g}× to {max(ratios):.3g}× below the measured one, and "
+            "where it fails the paper gives no rate although the error still decays.")
+
+
+def _value_error_headline(folder: Path) -> str:
+    ve = [r for r in _rows(folder / "summary.csv") if r["sweep"] == "dt"]
     by_loss: dict[str, list[str]] = {}
     for r in ve:
         label = r["loss"] + (f" (β={_num(r['beta']):g})" if r["beta"] else "")
         by_loss.setdefault(label, []).append(f"{_num(r['error_mean']):.3g} at Δt={_num(r['dt']):g}")
-    lines.append("- **Model-free evaluation** (relative L² error against the exact V, mean over seeds): "
-                 + "; ".join(f"{k}: {', '.join(v)}" for k, v in by_loss.items()) + ".")
-    loco = _rows(out / "locomotion" / "cells.csv")
+    return ("- **Model-free evaluation** (relative L² error against the exact V, mean over seeds): "
+            + "; ".join(f"{k}: {', '.join(v)}" for k, v in by_loss.items()) + ".")
+
+
+def _locomotion_headline(folder: Path) -> str:
     finals: dict[str, list[float]] = {}
-    for r in loco:
+    for r in _rows(folder / "cells.csv"):
         finals.setdefault(r["critic"], []).append(_num(r["final_return"]))
-    lines.append("- **PPO on hopper** (short run, final episodic return, mean over seeds): "
-                 + ", ".join(f"{k} {sum(v) / len(v):.0f}" for k, v in finals.items())
-                 + ". At this budget the runs only show that every critic trains; the paper-scale comparison is "
-                 "`hjbtk study locomotion`.")
-    return lines
+    return ("- **PPO on hopper** (short run, final episodic return, mean over seeds): "
+            + ", ".join(f"{k} {sum(v) / len(v):.0f}" for k, v in finals.items())
+            + ". At this budget the runs only show that every critic trains; the paper-scale comparison is "
+            "`hjbtk study locomotion`.")

@@ -1,6 +1,13 @@
-"""``hjbtk demo``: the quick convergence and value-error studies and a short hopper run per critic."""
+"""``hjbtk demo``: the quick convergence and value-error studies and a short hopper run per critic.
+
+A part that fails is reported in ``report.md`` and the others still run; the exit status is then 1.
+"""
 
 from __future__ import annotations
+
+import sys
+
+from studies.demo import run_demo
 
 
 def register(sub) -> None:
@@ -10,8 +17,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from studies.demo import run_demo
-
-    path = run_demo(args.out)
-    print(f"report: {path}")
-    return 0
+    result = run_demo(args.out)
+    print(f"report: {result.report}")
+    for key, why in result.failures.items():
+        print(f"hjbtk: error: demo part {key!r} failed: {why} (run `hjbtk doctor` to check the installation)",
+              file=sys.stderr)
+    return 1 if result.failures else 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from hjb_toolkit import problems, theory
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("problems", help="list the built-in problems",
@@ -18,14 +20,11 @@ def _fmt_box(box) -> str:
 
 
 def run(args) -> int:
-    from hjb_toolkit import problems
-
     rows = []
     for name in problems.names():
         sp = problems.spec(name)
         row = [name, str(sp.dim), _fmt_box(sp.domain), f"{sp.discount_rate:g}"]
         if args.theory:
-            from hjb_toolkit import theory
 
             co = theory.coercivity(sp.make())
             row += [f"{co.alpha:.3g}", f"{co.threshold:.3g}", "yes" if co.condition_holds else "no"]

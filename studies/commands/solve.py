@@ -11,6 +11,14 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
+
+from hjb_toolkit import problems
+from hjb_toolkit.io import write_json
+from pde_solvers import solve_fd, solve_fem
+from studies.cli import CLIError
+from studies.figures import plot_value
+
 METHODS = ("fem", "fd", "lqr")
 
 DEFAULT_CELLS = {
@@ -44,8 +52,6 @@ def register(subparsers) -> None:
 
 
 def _solve(args, spec, problem):
-    from pde_solvers import solve_fd, solve_fem
-
     order = args.order if args.method == "fem" else 2
     cells = args.cells if args.cells is not None else DEFAULT_CELLS[args.method, order][problem.dim]
     if args.method == "fem":
@@ -58,13 +64,6 @@ def _solve(args, spec, problem):
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from hjb_toolkit import problems
-    from studies.cli import CLIError
-    from studies.figures import plot_value
-    from hjb_toolkit.io import write_json
-
     spec = problems.spec(args.problem)  # ValueError listing the valid names if unknown
     if args.cells is not None and args.cells < 1:
         raise CLIError(f"--cells must be >= 1 (cells per axis), got {args.cells}")

@@ -1,0 +1,144 @@
+"""The install's health: the lock pins what is installed, `hjbtk doctor`, environment failures as one
+line, the demo's partial report, and quiet starts."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from studies import demo, doctor
+from studies.cli import main
+
+BROKEN_MUJOCO = "'mujoco._structs.MjModel' object has no attribute 'geom_solmix'"
+
+
+def test_lock_pins_every_distribution_a_locked_install_brings_in():
+    lock = doctor.read_lock()
+    closure = doctor.requirement_closure("hjb-toolkit", ("all",))
+    assert len(closure) > 50  # jax, brax, ray, ... and their dependencies
+    unpinned = sorted(set(closure) - set(lock))
+    differ = {n: (lock[n], v) for n, v in closure.items() if n in lock and lock[n] != v}
+    assert not unpinned, f"installed but not in requirements/lock-all.txt: {unpinned}"
+    assert not differ, f"installed version differs from the lock (lock, installed): {differ}"
+
+
+def test_default_lock_agrees_with_the_full_lock():
+    full = doctor.read_lock()
+    default = doctor.read_lock(doctor.LOCK.with_name("lock.txt"))
+    assert set(default) < set(full)
+    assert {n: v for n, v in default.items() if full[n] != v} == {}
+
+
+def test_read_lock_keeps_only_the_lines_whose_marker_holds(tmp_path):
+    lock = tmp_path / "lock.txt"
+    lock.write_text("numpy==1.0 ; python_full_version < '3.0'\n    # via x\nnumpy==2.0 ; python_full_version >= '3.0'\n"
+                    "Foo_Bar[extra]==3.1\n")
+    assert doctor.read_lock(lock) == {"numpy": "2.0", "foo-bar": "3.1"}
+
+
+def test_doctor_ok_path(capsys):
+    lines: list[str] = []
+    rc = doctor.doctor(printer=lines.append)
+    text = "\n".join(lines)
+    assert rc == 0, text
+    assert "FAIL" not in text
+    for name, _ in doctor.smoke_checks():
+        assert any(line.strip().startswith("ok") and name in line for line in lines), (name, text)
+
+
+def test_known_incompatible_mujoco_is_a_fail_with_its_fix():
+    versions = {p: doctor.installed(p) for p in doctor.PACKAGES} | {"mujoco": "4.1.0"}
+    lines = {line.name: line for line in doctor.version_lines(versions)}
+    assert not lines["mujoco"].ok
+    assert "mujoco<4" in lines["mujoco"].fix
+    assert "FAIL" in lines["mujoco"].render()
+    # the cause of a failed check is traced to the same fix
+    fix = doctor.diagnose(AttributeError(BROKEN_MUJOCO), versions)
+    assert fix.startswith("mujoco 4.1.0 is not supported by brax") and "install mujoco<4" in fix
+
+
+def test_a_failing_check_exits_1_with_cause_and_fix(monkeypatch):
+    def broken():
+        raise AttributeError(BROKEN_MUJOCO)
+
+    monkeypatch.setattr(doctor, "smoke_checks", lambda full=False: [("Brax environments build", broken)])
+    lines: list[str] = []
+    assert doctor.doctor(printer=lines.append) == 1
+    text = "\n".join(lines)
+    assert "FAIL Brax environments build" in text and "geom_solmix" in text and "fix:" in text
+
+
+def test_doctor_command_exit_status(monkeypatch, capsys):
+    monkeypatch.setattr(doctor, "smoke_checks", lambda full=False: [("x", lambda: "fine")])
+    assert main(["doctor"]) == 0
+    monkeypatch.setattr(doctor, "smoke_checks", lambda full=False: [("x", lambda: 1 / 0)])
+    assert main(["doctor"]) == 1
+    assert "FAIL x" in capsys.readouterr().out
+
+
+@pytest.fixture
+def broken_brax(monkeypatch):
+    from brax import envs as brax_envs
+
+    def get_environment(*args, **kwargs):
+        raise AttributeError(BROKEN_MUJOCO)
+
+    monkeypatch.setattr(brax_envs, "get_environment", get_environment)
+
+
+def _one_error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.startswith("hjbtk: error:")]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+def test_train_with_a_broken_environment_is_one_line(broken_brax, tmp_path, capsys):
+    rc = main(["train", "--env", "hopper", "--critic", "td", "--timesteps", "2048", "--out", str(tmp_path / "run")])
+    assert rc == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "'hopper'" in line and "geom_solmix" in line and "hjbtk doctor" in line
+
+
+def test_locomotion_study_with_a_broken_environment_is_one_line(broken_brax, tmp_path, capsys):
+    rc = main(["study", "locomotion", "--quick", "--out", str(tmp_path / "loco")])
+    assert rc == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "'hopper'" in line and "hjbtk doctor" in line
+
+
+def test_debug_keeps_the_traceback(broken_brax, tmp_path, monkeypatch):
+    monkeypatch.setenv("HJBTK_DEBUG", "1")
+    with pytest.raises(Exception, match="geom_solmix"):
+        main(["train", "--env", "hopper", "--critic", "td", "--timesteps", "2048", "--out", str(tmp_path / "run")])
+
+
+def test_demo_writes_its_report_when_a_part_fails(monkeypatch, tmp_path, capsys):
+    def good(folder: Path, log, progress) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "summary.md").write_text("# Good\n\nall fine\n")
+        return folder / "summary.md"
+
+    def bad(folder, log, progress):
+        raise AttributeError(BROKEN_MUJOCO)
+
+    parts = (demo.Part("good", "A part that runs", "good", good, lambda f: "- **good**: yes.", "x.png"),
+             demo.Part("bad", "A part that fails", "bad", bad, lambda f: "- never", "y.png"))
+    monkeypatch.setattr(demo, "parts", lambda: parts)
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 1
+    report = (tmp_path / "demo" / "report.md").read_text()
+    assert "all fine" in report and "- **good**: yes." in report
+    assert "This part failed: AttributeError" in report and "geom_solmix" in report
+    assert "'bad' failed" in capsys.readouterr().err
+
+
+def test_quiet_start_silences_exactly_the_known_messages():
+    code = ("import warnings; import rl.envs; rl.envs.make_env('hopper'); "
+            "print('Failed to import somethingelse: kept'); warnings.warn('another warning stays visible')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout + proc.stderr
+    assert "Failed to import warp" not in out and "Failed to import mujoco_warp" not in out
+    assert "not actively being maintained" not in out
+    assert "another warning stays visible" in out and "kept" in out
