@@ -39,9 +39,9 @@ from pde_solvers.solution import ValueSolution, check_box_problem, check_cells, 
 SOLVERS = ("auto", "direct", "amg")
 DIRECT_MAX_DOFS = {1: float("inf"), 2: 150_000, 3: 10_000}
 """``solver="auto"`` factorises systems up to this many unknowns (by dimension) and uses AMG above.
-1-D systems are banded (O(N) to factorise). In 2-D SuperLU beats AMG up to ≈ 150k unknowns
-(5 s at 263k, DESIGN.md §7); in 3-D the fill-in grows much faster: measured on 2 cores, 36k
-unknowns take ≈ 25 s of CPU direct against ≈ 4 s with AMG, while 5k take 0.6 s direct."""
+1-D systems are banded (O(N) to factorise). In 2-D SuperLU beats AMG up to ≈ 150k unknowns; in
+3-D the fill-in grows much faster, and AMG wins from a few 10k unknowns on. The measured times
+behind these thresholds are in ``benchmarks/results/fem.md`` (``python benchmarks/bench_fem.py``)."""
 
 AMG_RTOL = 1e-9
 """Relative residual ‖F − KV‖/‖F‖ asked of the AMG-preconditioned BiCGStab (far below the
@@ -306,8 +306,8 @@ def amg_preconditioner(K: sp.spmatrix):
     so the hierarchy is built as for a symmetric matrix (R = Pᵀ), which is much cheaper than
     pyamg's nonsymmetric setup; the Krylov method takes care of the nonsymmetry. Prolongation
     smoothing uses Jacobi with local (row-sum) weights instead of an Arnoldi estimate of
-    ρ(D⁻¹K): on a 1M-DOF Q1 system that cuts the setup from ≈ 3.9 s to ≈ 0.6 s of CPU for
-    ≈ 20% more V-cycles. Gauss–Seidel: one forward sweep before, one backward sweep after.
+    ρ(D⁻¹K), which makes the setup several times cheaper for ≈ 20% more V-cycles (setup times
+    per size: ``benchmarks/results/fem.md``). Gauss–Seidel: one forward sweep before, one backward sweep after.
     """
     ml = pyamg.smoothed_aggregation_solver(
         sp.csr_matrix(K), symmetry="hermitian",
