@@ -44,11 +44,26 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax import envs as brax_envs
-from brax.base import Q_WIDTHS
-from brax.envs.base import Wrapper
+
+from rl import quiet  # noqa: F401  (first: MuJoCo/Brax without their known start-up messages)
+from brax import envs as brax_envs  # noqa: E402
+from brax.base import Q_WIDTHS  # noqa: E402
+from brax.envs.base import Wrapper  # noqa: E402
 
 BACKENDS = ("generalized", "positional", "spring", "mjx")
+
+
+class EnvironmentUnavailable(RuntimeError):
+    """An environment failed to build, reset or step for a reason outside this project (usually an
+    incompatible MuJoCo/Brax install). Carries ``env`` (the name) and ``cause`` (the original error);
+    the command line prints it as one line that points to ``hjbtk doctor``."""
+
+    def __init__(self, env: str, stage: str, cause: BaseException):
+        self.env, self.stage, self.cause = env, stage, cause
+        first = str(cause).strip().splitlines()[0] if str(cause).strip() else ""
+        super().__init__(f"environment {env!r} failed at {stage}: {type(cause).__name__}: {first}")
+
+
 NOISE_TARGETS = ("state", "obs")
 
 
@@ -149,10 +164,13 @@ def make_env(name: str, noise: float = 0.0, noise_target: str = "state",
     return spec(name).make(float(noise), noise_target, backend, int(episode_length), **env_kwargs)
 
 
-def _brax_maker(brax_name: str) -> Callable[..., "NoisyEnv"]:
+def _brax_maker(name: str) -> Callable[..., "NoisyEnv"]:
     def make(noise: float, noise_target: str, backend: str, episode_length: int, **env_kwargs) -> NoisyEnv:
-        base = brax_envs.get_environment(brax_name, backend=backend, **env_kwargs)
-        return NoisyEnv(base, noise, noise_target, episode_length)
+        try:
+            base = brax_envs.get_environment(name, backend=backend, **env_kwargs)
+        except Exception as e:  # the model load (brax.io.mjcf) is where an incompatible MuJoCo fails
+            raise EnvironmentUnavailable(name, "construction", e) from e
+        return NoisyEnv(base, noise, noise_target, episode_length, name=name)
 
     return make
 
@@ -160,8 +178,9 @@ def _brax_maker(brax_name: str) -> Callable[..., "NoisyEnv"]:
 class NoisyEnv(Wrapper):
     """Process/observation noise + episode limit + auto-reset around one Brax env (see module doc)."""
 
-    def __init__(self, env, noise: float, noise_target: str, episode_length: int):
+    def __init__(self, env, noise: float, noise_target: str, episode_length: int, name: str = "env"):
         super().__init__(env)
+        self.name = name
         self.noise = noise
         self.noise_target = noise_target
         self.episode_length = episode_length
@@ -208,7 +227,10 @@ class NoisyEnv(Wrapper):
     # -- Brax API ----------------------------------------------------------------------------
     def reset(self, rng):
         rng, key_reset, key_obs = jax.random.split(rng, 3)
-        state = self.env.reset(key_reset)
+        try:  # at trace time: an error inside Brax/MuJoCo (not in this wrapper) is the install's
+            state = self.env.reset(key_reset)
+        except Exception as e:
+            raise EnvironmentUnavailable(self.name, "reset", e) from e
         zero = jnp.zeros((), jnp.float32)
         obs = state.obs
         info = dict(state.info)
@@ -234,7 +256,10 @@ class NoisyEnv(Wrapper):
         pipeline_state = state.pipeline_state
         if self.noise > 0 and self.noise_target == "state":
             pipeline_state = self.perturb(pipeline_state, key_state)
-        nstate = self.env.step(state.replace(pipeline_state=pipeline_state, done=jnp.zeros_like(state.done)), action)
+        try:
+            nstate = self.env.step(state.replace(pipeline_state=pipeline_state, done=jnp.zeros_like(state.done)), action)
+        except Exception as e:
+            raise EnvironmentUnavailable(self.name, "step", e) from e
 
         obs = nstate.obs
         first_obs = info["first_obs"]

@@ -104,9 +104,9 @@ def test_train_help_lists_every_ppo_config_field_with_the_paper_value(capsys):
 
 
 def test_generated_flags_override_the_preset(tmp_path, capsys):
-    args = build_parser().parse_args(["train", "--env", "hopper", "--critic", "beta-dtd", "--num-epochs", "3",
-                                      "--hidden-sizes", "32", "16", "--no-anneal-lr", "--seeds", "2",
-                                      "--out", str(tmp_path)])
+    argv = ["train", "--env", "hopper", "--critic", "beta-dtd", "--num-epochs", "3", "--hidden-sizes", "32", "16",
+            "--no-anneal-lr", "--seeds", "2", "--out", str(tmp_path)]
+    args = build_parser(argv).parse_args(argv)
     cfg = train._config(args)
     assert (cfg.num_epochs, cfg.hidden_sizes, cfg.anneal_lr, cfg.num_seeds) == (3, (32, 16), False, 2)
     assert cfg.beta == 0.572 and cfg.minibatch_size == 256  # the rest from Table 3 (hopper, β-dTD)
