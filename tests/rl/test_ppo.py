@@ -19,6 +19,7 @@ import optax
 import pytest
 from flax import struct
 
+from rl import losses as rl_losses
 from rl import networks as nets
 from rl import ppo
 from rl.ppo import PPOConfig, critic_loss_fn, gae
@@ -423,3 +424,36 @@ def test_rollout_samples_the_gaussian_policy_and_steps_with_clipped_actions():
         np.testing.assert_allclose(traj["final_obs"][i], obs, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(traj["reward"][i], np.clip(action, -1.0, 1.0).sum(-1), rtol=1e-5, atol=1e-6)
     assert np.abs(np.asarray(traj["action"])[..., 0]).max() > 1.0  # clipping was exercised
+
+
+def test_only_critics_that_need_the_previous_state_get_it(monkeypatch):
+    """A critic whose registry spec says needs == "previous" gets prev_obs / prev_successor in its
+    batch; any other critic's batch (and program) stays as it was."""
+    seen = {}
+
+    def spy(name):
+        def loss(value_fn, params, batch, *, discount):
+            seen[name] = set(batch)
+            return jnp.zeros(()), {}
+
+        return loss
+
+    for name, needs in (("spy-previous", "previous"), ("spy-transition", "transition")):
+        monkeypatch.setitem(rl_losses.LOSSES, name, rl_losses.LossSpec(name, lambda beta, n=name: spy(n), False,
+                                                                        needs, True, "test spy"))
+        cfg = PPOConfig(critic=name, num_envs=2, num_steps=4, minibatch_size=8, num_epochs=1, hidden_sizes=(4,),
+                        total_timesteps=8)
+        actor, critic = nets.Actor(2, (4,), "tanh"), nets.Critic((4,), "tanh")
+        params = {"actor": actor.init(jax.random.PRNGKey(0), jnp.zeros(2)),
+                  "critic": critic.init(jax.random.PRNGKey(1), jnp.zeros(2))}
+        tx = ppo.optimizer(cfg)
+        e = cfg.num_envs
+        env_state = _WalkState(jnp.zeros((e, 2)), jnp.zeros(e), jnp.zeros(e), {
+            "terminated": jnp.zeros(e), "final_obs": jnp.zeros((e, 2)), "episode_return": jnp.zeros(e)})
+        ts = ppo.TrainState(params=params, opt_state=tx.init(params), normalizer=nets.normalizer_init(2),
+                            env_state=env_state, rng=jax.random.PRNGKey(2), update=jnp.zeros((), jnp.int32))
+        jax.eval_shape(lambda s: ppo.update(s, env=_Walk(), actor=actor, critic=critic,
+                                            critic_loss=critic_loss_fn(cfg), tx=tx, config=cfg), ts)
+    assert {"prev_obs", "prev_successor"} <= seen["spy-previous"]
+    assert not {"prev_obs", "prev_successor"} & seen["spy-transition"]
+    assert seen["spy-transition"] == {"obs", "next_obs", "reward", "terminal", "successor", "target"}
