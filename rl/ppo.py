@@ -451,7 +451,7 @@ def update(ts: TrainState, _=None, *, env, actor: nets.Actor, critic: nets.Criti
     """One PPO update of one seed: collect, normalise, advantages, ``num_epochs`` SGD epochs.
 
     Returns (the next TrainState, metrics averaged over the update's minibatches, plus episodes,
-    return_sum, value_mean and params_finite).
+    return_sum, value_mean, value_std (of V over the rollout) and params_finite).
     """
     cfg = config
     rng, k_roll, k_sgd = jax.random.split(ts.rng, 3)
@@ -489,6 +489,7 @@ def update(ts: TrainState, _=None, *, env, actor: nets.Actor, critic: nets.Criti
     metrics["episodes"] = jnp.sum(ended)
     metrics["return_sum"] = jnp.sum(ended * traj["episode_return"])
     metrics["value_mean"] = jnp.mean(values)
+    metrics["value_std"] = jnp.std(values)
     metrics["params_finite"] = jnp.all(jnp.stack(
         [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)])).astype(jnp.float32)
     new_ts = TrainState(params=params, opt_state=opt_state, normalizer=normalizer, env_state=env_state,

@@ -14,7 +14,8 @@ compiled program alive.
 
 Outputs in ``out_dir``: see `rl.results`; ``checkpoints/`` (the last two are kept);
 ``tensorboard/`` with ``log="tensorboard"`` (scalars per chunk at x = environment steps per seed:
-``return/mean``, ``return/seed<k>``, ``loss/<name>`` for every chunk metric, ``perf/steps_per_second``).
+``return/mean``, ``return/seed<k>``, ``train/<name>`` for every chunk metric (the losses,
+approx_kl, grad_norm, entropy, value_mean, value_std) and ``perf/steps_per_second``).
 """
 
 from __future__ import annotations
@@ -148,7 +149,7 @@ class _TensorBoard:
             if np.isfinite(r):
                 self.writer.add_scalar(f"return/seed{k}", float(r), x)
         for name, values in sorted(means.items()):
-            self.writer.add_scalar(f"loss/{name}", float(np.mean(values)), x)
+            self.writer.add_scalar(f"train/{name}", float(np.mean(values)), x)
         if math.isfinite(rate):
             self.writer.add_scalar("perf/steps_per_second", rate, x)
         self.writer.flush()

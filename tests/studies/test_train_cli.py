@@ -121,8 +121,8 @@ def test_train_writes_tensorboard_scalars(tmp_path, capsys):
     assert rc == 0, err
     scalars = read_tensorboard(out / "tensorboard")
     chunks = [int(line.split(",")[0]) for line in (out / "returns.csv").read_text().splitlines()[1:]]
-    for tag in ("loss/policy_loss", "loss/value_loss", "loss/approx_kl", "loss/grad_norm",
-                "loss/entropy", "loss/value_mean", "perf/steps_per_second"):
+    for tag in ("train/policy_loss", "train/value_loss", "train/approx_kl", "train/grad_norm",
+                "train/entropy", "train/value_mean", "train/value_std", "perf/steps_per_second"):
         assert [step for step, _ in scalars[tag]] == chunks, tag
     means = {int(line.split(",")[0]): float(line.split(",")[1])
              for line in (out / "returns.csv").read_text().splitlines()[1:]}
