@@ -123,7 +123,7 @@ def from_preset(preset: str = "paper", *, env: str = "hopper", critic: str = "td
     return PPOConfig(**fields)
 
 
-def _cell(value) -> str:
+def _shown(value) -> str:
     return "—" if value is None else str(value)
 
 
@@ -138,5 +138,5 @@ def paper_values(field: str) -> str | None:
     if field not in _FIELDS:
         return None
     i = _FIELDS.index(field)
-    cells = [f"{env} {_cell(_TABLE3['td'][env][i])}/{_cell(_TABLE3['beta-dtd'][env][i])}" for env in _TABLE3["td"]]
-    return "Table 3, TD/β-dTD: " + ", ".join(cells)
+    per_env = [f"{env} {_shown(_TABLE3['td'][env][i])}/{_shown(_TABLE3['beta-dtd'][env][i])}" for env in _TABLE3["td"]]
+    return "Table 3, TD/β-dTD: " + ", ".join(per_env)

@@ -91,6 +91,8 @@ TUNABLE = tuple(_TABLE2)
 TABLE2_NUM_ENVS = 64
 PAPER_BUDGET = presets.COMMON["total_timesteps"]
 """The paper's environment steps per run (2.5M): the default largest fidelity."""
+DEFAULT_FEVALS = 30
+"""Trials when neither fevals nor brackets is given."""
 # Run controls, not hyperparameters: left out of the incumbent preset.
 _NOT_IN_PRESET = ("seed", "num_seeds", "updates_per_chunk")
 
@@ -159,7 +161,7 @@ class TuneConfig:
     budget_max: int = PAPER_BUDGET
     """Largest fidelity: environment steps per seed of a full trial (> budget_min; the paper: 2.5M)."""
     fevals: int | None = None
-    """Stop after this many trials (exclusive with brackets; neither: 30 trials)."""
+    """Stop after this many trials (exclusive with brackets; neither: DEFAULT_FEVALS trials)."""
     brackets: int | None = None
     """Stop after this many Hyperband brackets ("iterations" in DEHB's terms)."""
     eta: int = 3
@@ -230,7 +232,7 @@ class TuneConfig:
     def budget_kind(self) -> tuple[str, int]:
         if self.brackets is not None:
             return "brackets", self.brackets
-        return "fevals", 30 if self.fevals is None else self.fevals
+        return "fevals", DEFAULT_FEVALS if self.fevals is None else self.fevals
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -25,14 +25,16 @@ def register(subparsers) -> None:
     p.add_argument("--budget-max", type=int,
                    help=f"largest fidelity, environment steps per seed (default {tune.PAPER_BUDGET}, the paper's)")
     stop = p.add_mutually_exclusive_group()
-    stop.add_argument("--fevals", type=int, help="number of trials (default 30)")
+    stop.add_argument("--fevals", type=int, help=f"number of trials (default {tune.DEFAULT_FEVALS})")
     stop.add_argument("--brackets", "--iterations", dest="brackets", type=int,
                       help="number of Hyperband brackets (DEHB 'iterations') instead of --fevals")
-    p.add_argument("--eta", type=int, default=3, help="Hyperband promotion factor (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="DEHB seed and every trial's training seed (default 0)")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per trial, vmapped (default 1)")
-    p.add_argument("--objective", default="final",
-                   help="final (default: fitness = -final return) or auc (-mean return over training)")
+    defaults = tune.TuneConfig
+    p.add_argument("--eta", type=int, help=f"Hyperband promotion factor (default {defaults.eta})")
+    p.add_argument("--seed", type=int, help=f"DEHB seed and every trial's training seed (default {defaults.seed})")
+    p.add_argument("--seeds", type=int, dest="num_seeds", metavar="N",
+                   help=f"seeds per trial, vmapped (default {defaults.num_seeds})")
+    p.add_argument("--objective", help=f"{' or '.join(tune.OBJECTIVES)} (default {defaults.objective}): fitness = "
+                                       "-final return or -mean return over training")
     p.add_argument("--set", dest="overrides", action="append", metavar="FIELD=VALUE",
                    help="set a PPOConfig field for every trial (JSON value); a Table-2 name is then not "
                         "searched, e.g. --set num_steps=8 --set noise=0.01 (repeatable)")
@@ -48,11 +50,10 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    budget = {"budget_max": args.budget_max} if args.budget_max is not None else {}
-    config = tune.TuneConfig(env=args.env, critic=args.critic, budget_min=args.budget_min, **budget,
-                             fevals=args.fevals, brackets=args.brackets, eta=args.eta, seed=args.seed,
-                             num_seeds=args.seeds, objective=args.objective,
-                             overrides=tune.parse_overrides(args.overrides))
+    given = {name: getattr(args, name) for name in ("budget_max", "eta", "seed", "num_seeds", "objective")
+             if getattr(args, name) is not None}  # the rest: TuneConfig's defaults, defined once there
+    config = tune.TuneConfig(env=args.env, critic=args.critic, budget_min=args.budget_min, fevals=args.fevals,
+                             brackets=args.brackets, overrides=tune.parse_overrides(args.overrides), **given)
     options = {}
     if args.gpus_per_trial is not None:
         if args.executor != "ray":
