@@ -51,6 +51,7 @@ from brax.base import Q_WIDTHS  # noqa: E402
 from brax.envs.base import Wrapper  # noqa: E402
 
 BACKENDS = ("generalized", "positional", "spring", "mjx")
+NOISE_TARGETS = ("state", "obs")
 
 
 class EnvironmentUnavailable(RuntimeError):
@@ -62,9 +63,6 @@ class EnvironmentUnavailable(RuntimeError):
         self.env, self.stage, self.cause = env, stage, cause
         first = str(cause).strip().splitlines()[0] if str(cause).strip() else ""
         super().__init__(f"environment {env!r} failed at {stage}: {type(cause).__name__}: {first}")
-
-
-NOISE_TARGETS = ("state", "obs")
 
 
 @dataclass(frozen=True)
