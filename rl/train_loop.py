@@ -262,9 +262,9 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     end_chunk = config.num_chunks if max_chunks is None else min(config.num_chunks, start_chunk + max_chunks)
     if start_chunk >= end_chunk:  # a finished run: nothing to do, leave its files as they are
         steps, returns = curves(history, config.num_seeds)
-        return TrainResult(final_return=final_return(returns), returns=returns, steps=steps, steps_per_second=float("nan"),
-                           wall_seconds=time.perf_counter() - t_call, compile_seconds=0.0, out_dir=out_dir,
-                           completed=True)
+        return TrainResult(final_return=final_return(returns), returns=returns, steps=steps,
+                           steps_per_second=float("nan"), wall_seconds=time.perf_counter() - t_call,
+                           compile_seconds=0.0, out_dir=out_dir, completed=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     compiled, compile_s = _compiled_chunk(trainer, state)
     board = _TensorBoard(out_dir) if log == "tensorboard" else None

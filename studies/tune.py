@@ -177,9 +177,9 @@ class TuneConfig:
 
     def __post_init__(self):
         presets.paper_preset(self.env, self.critic)  # ValueError naming the valid envs / critics
-        if self.budget_min is None and not isinstance(self.budget_max, bool) and int(self.budget_max) == self.budget_max:
+        if self.budget_min is None and isinstance(self.budget_max, int) and not isinstance(self.budget_max, bool):
             # Hyperband's three promotions at eta = 3: budget_max / 3³.
-            object.__setattr__(self, "budget_min", max(1, int(self.budget_max) // 27))
+            object.__setattr__(self, "budget_min", max(1, self.budget_max // 27))
         for name in ("budget_min", "budget_max"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value <= 0:
