@@ -180,9 +180,9 @@ class TuneConfig:
         if self.budget_min is None and isinstance(self.budget_max, int) and not isinstance(self.budget_max, bool):
             # Hyperband's three promotions at eta = 3: budget_max / 3³.
             object.__setattr__(self, "budget_min", max(1, self.budget_max // 27))
-        for name in ("budget_min", "budget_max"):
+        for name in ("budget_max", "budget_min"):
             value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value <= 0:
+            if value is None or isinstance(value, bool) or int(value) != value or value <= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be a positive integer (environment steps), "
                                  f"got {value!r}")
         if self.budget_min >= self.budget_max:
