@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from rl import envs as rl_envs
+from rl import losses as rl_losses
 from studies import locomotion
+
+DEFAULTS = locomotion.LocomotionConfig()
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -18,15 +22,20 @@ def _names(text: str) -> tuple[str, ...]:
 def register(sub) -> None:
     p = sub.add_parser("locomotion", help="PPO critics × process noise × environments grid (paper Figure 1)")
     p.add_argument("--quick", action="store_true", help="a tiny grid (hopper, 2 seeds, a few thousand steps) for CI")
-    p.add_argument("--envs", nargs="+", help="environments (default: hopper halfcheetah ant humanoid)")
-    p.add_argument("--noise", nargs="+", help="noise coefficients (default: 0 0.01 0.05)")
-    p.add_argument("--critics", nargs="+", help="critics (default: td beta-naive-dtd beta-dtd)")
-    p.add_argument("--seeds", type=int, help="seeds per cell (default 5)")
-    p.add_argument("--timesteps", type=int, help="environment steps per seed at budget 1 (default 2.5M)")
-    p.add_argument("--budget", type=float, help="factor on --timesteps (default 1)")
+    p.add_argument("--envs", nargs="+", help=f"environments (default: {' '.join(rl_envs.names())})")
+    p.add_argument("--noise", nargs="+",
+                   help=f"noise coefficients (default: {' '.join(f'{x:g}' for x in DEFAULTS.noise_levels)})")
+    p.add_argument("--critics", nargs="+", help=f"critics among {' '.join(rl_losses.critic_names())} "
+                                                f"(default: {' '.join(locomotion.FIGURE1_CRITICS)})")
+    p.add_argument("--seeds", type=int, help=f"seeds per grid entry (default {DEFAULTS.seeds})")
+    p.add_argument("--timesteps", type=int,
+                   help=f"environment steps per seed at budget 1 (default {DEFAULTS.timesteps})")
+    p.add_argument("--budget", type=float, help=f"factor on --timesteps (default {DEFAULTS.budget:g})")
     p.add_argument("--preset", help="'paper' or a preset JSON file (e.g. from hjbtk tune)")
-    p.add_argument("--noise-targets", nargs="+", help="ablation: state and/or obs (default: state)")
-    p.add_argument("--dtd-targets", nargs="+", help="ablation: next and/or current (default: next)")
+    p.add_argument("--noise-targets", nargs="+",
+                   help=f"ablation: any of {' '.join(rl_envs.NOISE_TARGETS)} (default: state)")
+    p.add_argument("--dtd-targets", nargs="+",
+                   help=f"ablation: any of {' '.join(rl_losses.TARGET_STATES)} (default: next)")
     p.add_argument("--executor", default="local", help="local (default) or ray")
     p.add_argument("--ray-address", help="Ray head address host:port (default: start a local Ray instance)")
     p.add_argument("--out", required=True, help="output folder")
@@ -34,7 +43,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    base = locomotion.QUICK if args.quick else locomotion.LocomotionConfig()
+    base = locomotion.QUICK if args.quick else DEFAULTS
     changes = {}
     for name, flag, value, conv in (("envs", "--envs", args.envs, _names),
                                     ("noise_levels", "--noise", args.noise, _floats),
