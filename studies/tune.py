@@ -255,7 +255,7 @@ class TuneResult:
 # ----------------------------------------------------------------------------- one trial
 
 def run_trial(item: dict) -> dict:
-    """Train one configuration; the executor's cell function (module-level, picklable).
+    """Train one configuration; the executor's task function (module-level, picklable).
 
     ``item``: ``config`` (PPOConfig.to_dict()), ``out_dir`` and ``objective``. Returns the
     trial's numbers: fitness, final_return, auc, steps (per seed actually run), seconds,
@@ -314,7 +314,7 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
             study (a tuning run does not resume: DEHB's state depends on every earlier answer).
         executor: a `studies.executor.Executor` (default: a local one); trials run
             ``executor.parallelism`` at a time, DEHB answering each batch before the next.
-        trial_fn: the cell function ``item -> {"fitness", ...}`` (default `run_trial`; tests pass a
+        trial_fn: the task function ``item -> {"fitness", ...}`` (default `run_trial`; tests pass a
             cheap synthetic one). Must be module-level for Ray.
         progress: print one line per finished trial on stderr.
 
