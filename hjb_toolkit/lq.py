@@ -39,6 +39,7 @@ import numpy as np
 
 from hjb_toolkit.domain import Box, Domain
 from hjb_toolkit.problem import FixedPolicyProblem, check_discount_rate
+from hjb_toolkit.sde import ControlledSDE, LinearGaussianPolicy
 
 
 def _matrix(name: str, x, shape: tuple[int | None, int | None]) -> np.ndarray:
@@ -182,6 +183,25 @@ class LinearQuadraticProblem:
         except Exception as e:  # control raises its own ControlArgument / LinAlgError types
             raise ValueError(f"no stabilising discounted-LQR gain for (A − γ/2 I, B, Q, R): {e}") from None
         return np.asarray(k, dtype=np.float64)
+
+    def optimal(self) -> "LinearQuadraticProblem":
+        """The discounted-LQR optimum as a problem: the deterministic feedback a = −K*s (no action
+        noise, Σ_a = 0), whose ``P``, ``c`` give V*(s) = sᵀP*s + c*, the best value any policy reaches.
+
+        Cross-checked by :meth:`casadi_optimal_gain` + :meth:`casadi_value_params` (tests)."""
+        return LinearQuadraticProblem(self.A, self.B, self.optimal_gain(), self.sigma,
+                                      np.zeros_like(self.action_cov), self.Q, self.R, self.discount_rate)
+
+    def controlled_sde(self) -> ControlledSDE:
+        """The controlled SDE before averaging: μ(s, a) = As + Ba, σ constant, ρ(s, a) = −(sᵀQs + aᵀRa)."""
+        a_mat, b_mat, sig, q, r = (jnp.asarray(x) for x in (self.A, self.B, self.sigma, self.Q, self.R))
+        return ControlledSDE(drift=lambda s, a: a_mat @ s + b_mat @ a,
+                             diffusion=lambda s, a: sig + 0.0 * s[0],
+                             reward_rate=lambda s, a: -(jnp.dot(s, q @ s) + jnp.dot(a, r @ a)))
+
+    def policy(self) -> LinearGaussianPolicy:
+        """The policy a = −Ks + N(0, Σ_a) whose value this problem is."""
+        return LinearGaussianPolicy(self.K, self.action_cov)
 
     def with_gain(self, K) -> "LinearQuadraticProblem":
         """The same system under another gain (e.g. ``self.with_gain(self.optimal_gain())``)."""

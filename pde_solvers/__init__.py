@@ -8,6 +8,9 @@
 - :func:`assemble_fem`: the FEM matrices ``K``, ``M``, ``F`` (:class:`FEMSystem`) for the dynamics
   ``M dV/dt = −(1/γ)(K V − F)``.
 
+- :func:`policy_iteration`: the optimal value V* and feedback a*(s) of a controlled SDE, by
+  Howard's algorithm with FEM policy evaluations (:mod:`pde_solvers.optimal`).
+
 Both solvers return a :class:`ValueSolution`, callable on points (m, n) → (m,).
 """
 
@@ -21,3 +24,6 @@ from pde_solvers.rates import (ConvergenceRates, convergence_rates, demonstrate_
 
 __all__ += ["ConvergenceRates", "convergence_rates", "demonstrate_step_bound", "max_stable_step",
             "step_bound_scaling"]
+from pde_solvers.optimal import PolicyIterationResult, policy_iteration
+
+__all__ += ["PolicyIterationResult", "policy_iteration"]

@@ -44,8 +44,9 @@ def _color_range(values: list[np.ndarray]) -> tuple[float, float]:
 
 
 def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike, title: str = "",
-               points_per_axis: int | None = None, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
-    """Plot value functions on a box and save them (see :func:`save_figure`).
+               points_per_axis: int | None = None, formats: Sequence[str] = ("png", "pdf"),
+               quantity: str = "$V(s)$") -> list[Path]:
+    """Plot value functions (or any scalar field, named by ``quantity``) on a box and save them.
 
     Args:
       fns: label → callable ``points (m, n) -> (m,)``.
@@ -54,6 +55,7 @@ def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike,
       title: figure title.
       points_per_axis: evaluation resolution (default 401 in 1-D, 121 in 2-D, 81 in 3-D).
       formats: file formats.
+      quantity: the axis / colour-bar label of the plotted field.
 
     Returns:
       The written paths.
@@ -75,7 +77,7 @@ def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike,
         for label in labels:
             ax.plot(pts[:, 0], _evaluate(fns[label], pts, label), label=label)
         ax.set_xlabel(_AXIS_LABELS[0])
-        ax.set_ylabel("$V(s)$")
+        ax.set_ylabel(quantity)
         if len(labels) > 1:
             ax.legend()
         ax.grid(alpha=0.3)
@@ -94,7 +96,7 @@ def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike,
             ax.set_xlabel(_AXIS_LABELS[0])
             ax.set_ylabel(_AXIS_LABELS[1])
             ax.set_aspect("equal" if _similar(upper - lower) else "auto")
-        fig.colorbar(im, ax=axs[0].tolist(), label="$V(s)$")
+        fig.colorbar(im, ax=axs[0].tolist(), label=quantity)
         fig.suptitle(title)
         return save_figure(fig, path_stem, formats)
 
@@ -121,7 +123,7 @@ def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike,
             ax.set_xlabel(_AXIS_LABELS[a])
             ax.set_ylabel(_AXIS_LABELS[b])
             ax.set_title(f"{label}: {_AXIS_LABELS[fixed]} = {center[fixed]:.3g}")
-    fig.colorbar(im, ax=axs.ravel().tolist(), label="$V(s)$")
+    fig.colorbar(im, ax=axs.ravel().tolist(), label=quantity)
     fig.suptitle(title)
     return save_figure(fig, path_stem, formats)
 

@@ -3,6 +3,11 @@
 Writes ``OUT/solution.json`` (problem, method, DOFs, timings, V on a coarse grid of the box) and
 ``OUT/value.png`` / ``OUT/value.pdf`` (a line in 1-D, a heat map in 2-D, centre slices in 3-D),
 and prints a short summary.
+
+``--method optimal`` solves for the optimal value V* and feedback a*(s) instead, by policy
+iteration on the HJB (:func:`pde_solvers.optimal.policy_iteration`, FEM evaluations; the
+problem's policy is the first one evaluated). For LQ problems the whole-space LQR optimum is
+reported beside it. It adds ``OUT/policy.png``/``.pdf`` and the iterations to ``solution.json``.
 """
 
 from __future__ import annotations
@@ -11,20 +16,23 @@ import time
 import warnings
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from hjb_toolkit import problems
 from hjb_toolkit.io import write_json
 from pde_solvers import solve_fd, solve_fem
+from pde_solvers.optimal import policy_iteration
 from studies.cli import CLIError
 from studies.figures import plot_value
 
-METHODS = ("fem", "fd", "lqr")
+METHODS = ("fem", "fd", "lqr", "optimal")
 
 DEFAULT_CELLS = {
     ("fem", 1): {1: 256, 2: 128, 3: 20},
     ("fem", 2): {1: 128, 2: 64, 3: 10},
     ("fd", 2): {1: 512, 2: 160, 3: 24},
+    ("optimal", 1): {1: 200, 2: 48, 3: 12},
 }
 """Cells per axis when ``--cells`` is not given: each solve takes a few seconds on 2 cores
 (≈ 16k–26k unknowns in 2-D, ≈ 9k–15k in 3-D), with errors well below plotting resolution."""
@@ -40,7 +48,8 @@ def register(subparsers) -> None:
                     "(fem, fd), or evaluate the whole-space linear-quadratic closed form (lqr). Writes "
                     "OUT/solution.json and OUT/value.png/.pdf.")
     p.add_argument("problem", help="a registered problem name (see `hjbtk problems`)")
-    p.add_argument("--method", choices=METHODS, default="fem", help="fem (default), fd, or lqr (closed form)")
+    p.add_argument("--method", choices=METHODS, default="fem",
+                   help="fem (default), fd, lqr (closed form) or optimal (V* and a* by policy iteration)")
     p.add_argument("--order", type=int, choices=(1, 2), default=1, help="FEM element order (default 1)")
     p.add_argument("--cells", type=int, default=None,
                    help="cells per axis (default: a few-second solve, depends on dimension and method)")
@@ -63,8 +72,34 @@ def _solve(args, spec, problem):
     return sol, meta
 
 
+def _controlled(spec):
+    """(sde, initial policy) of a problem built from a controlled SDE, or None."""
+    if spec.sde is not None:
+        return spec.sde, spec.policy
+    if spec.lq is not None:
+        return spec.lq.controlled_sde(), spec.lq.policy()
+    return None
+
+
+def _optimal(args, spec, problem):
+    sde, policy = _controlled(spec)
+    cells = args.cells if args.cells is not None else DEFAULT_CELLS["optimal", 1][problem.dim]
+    result = policy_iteration(sde, policy, problem.domain, problem.discount_rate, cells, order=args.order,
+                              progress=lambda line: print("  " + line))
+    value = result.value
+    meta = {"order": value.order, "cells": list(value.cells), "dofs": value.dofs,
+            "seconds": {"total": sum(h["seconds"] for h in result.history)},
+            "policy_iteration": {"iterations": result.iterations, "converged": result.converged,
+                                 "history": result.history}}
+    return result, meta
+
+
 def run(args) -> int:
     spec = problems.spec(args.problem)  # ValueError listing the valid names if unknown
+    if args.method == "optimal" and _controlled(spec) is None:
+        ok = [n for n in problems.names() if _controlled(problems.spec(n)) is not None]
+        raise CLIError(f"problem {args.problem!r} is given in policy-averaged form only (no controlled SDE to "
+                       f"optimise); --method optimal works for {', '.join(ok)}")
     if args.cells is not None and args.cells < 1:
         raise CLIError(f"--cells must be >= 1 (cells per axis), got {args.cells}")
     if args.method == "lqr" and spec.lq is None:
@@ -82,6 +117,9 @@ def run(args) -> int:
                     "seconds": {"total": time.perf_counter() - t0},
                     "note": "whole-space closed form V = s'Ps + c; on the box it differs from the reflecting "
                             "solution near the walls (compare in the inner half only)"}
+        elif args.method == "optimal":
+            result, meta = _optimal(args, spec, problem)
+            value = result.value
         else:
             value, meta = _solve(args, spec, problem)
     notes = [str(w.message).splitlines()[0] for w in caught if issubclass(w.category, (RuntimeWarning, UserWarning))]
@@ -103,9 +141,24 @@ def run(args) -> int:
         "value": {"points_per_axis": k, "points": grid, "values": values, "center": center,
                   "min": float(values.min()), "max": float(values.max())},
     }
-    json_path = write_json(out / "solution.json", record)
     label = args.method if args.method != "fem" else f"fem P{args.order}"
-    figs = plot_value({label: value}, box, out / "value", title=f"{args.problem}: $V^\\pi$ ({label})")
+    if args.method == "optimal":
+        feedback = jax.vmap(result.feedback())
+        record["policy"] = {"points": grid, "actions": np.asarray(feedback(grid))}
+        curves = {"policy iteration": value}
+        if spec.lq is not None:
+            lqr = spec.lq.optimal()
+            curves["LQR (whole space)"] = lqr.value
+            record["lqr"] = {"P": lqr.P, "c": lqr.c, "K": lqr.K,
+                             "note": "whole-space optimum; on the box compare in the inner half only"}
+        json_path = write_json(out / "solution.json", record)
+        figs = plot_value(curves, box, out / "value", title=f"{args.problem}: $V^*$")
+        figs += plot_value({f"a*_{i + 1}": (lambda pts, i=i: np.asarray(feedback(pts))[:, i])
+                            for i in range(result.actions.shape[-1])}, box, out / "policy",
+                           title=f"{args.problem}: optimal feedback $a^*(s)$", quantity="$a^*(s)$")
+    else:
+        json_path = write_json(out / "solution.json", record)
+        figs = plot_value({label: value}, box, out / "value", title=f"{args.problem}: $V^\\pi$ ({label})")
 
     for note in notes:
         print(f"hjbtk: warning: {note}")

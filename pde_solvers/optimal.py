@@ -1,0 +1,256 @@
+"""The optimal control of a controlled SDE on a box: policy iteration on the HJB (Howard's algorithm).
+
+The optimal value V* solves the HJB equation
+
+    γV = max_a [ρ(s, a) + μ(s, a)·∇V + ½ tr(σσᵀ(s, a) ∇²V)]      (reflecting walls, n·∇V = 0).
+
+Howard's algorithm alternates an exact policy evaluation and a pointwise improvement:
+
+1. **evaluate** the current deterministic feedback a_k(s): solve the fixed-policy HJB
+   ``(γ − L^{a_k})V_k = ρ(·, a_k)`` by finite elements (:func:`pde_solvers.solve_fem`);
+2. **improve**: at every node s of the tensor grid, a_{k+1}(s) = argmax_a H(s, a, ∇V_k, ∇²V_k),
+   with the derivatives of V_k by central differences of its nodal values (one-sided at the
+   walls). The maximiser is found by a search over a bounded grid of actions followed by Newton
+   steps on a (autodiff gradient and Hessian in a), so a Hamiltonian quadratic in a — a
+   control-affine drift with quadratic action cost, such as every LQ problem — is maximised
+   exactly in one Newton step; a step that does not increase H is rejected;
+3. a_{k+1} between nodes is the multilinear interpolation of its nodal values; stop when
+   max|V_{k+1} − V_k| ≤ tol·max|V_k|.
+
+With exact evaluation the values increase monotonically (V_{k+1} ≥ V_k) and converge
+superlinearly; on a mesh the monotonicity holds up to the discretisation error, and
+:class:`PolicyIterationResult` records it (``history[k]["min_gain"]``).
+
+Measured (tests/pde_solvers/test_optimal.py, γ = 1, tol 1e-5–1e-6): lq2d converges in 5
+evaluations and matches the whole-space LQR V* to 1.6e-3 (relative, inner third of a 12-std box,
+48² P1 cells: the mesh error); the pendulum in 5 (32² cells), its grid-mean value rising at every
+step; doublewell1d in 6.
+
+The optimum is a deterministic feedback; :meth:`PolicyIterationResult.gaussian_policy` wraps it
+as a :class:`hjb_toolkit.GaussianPolicy` with a chosen action standard deviation, to compare like
+with like against a stochastic learner.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.ndimage import map_coordinates
+
+from hjb_toolkit import Box, ControlledSDE, GaussianPolicy, check_discount_rate
+from pde_solvers.fem import solve_fem
+from pde_solvers.solution import ValueSolution, check_cells
+
+
+@dataclass
+class PolicyIterationResult:
+    """What :func:`policy_iteration` found.
+
+    Fields:
+      value: the last policy evaluation, V ≈ V* (a :class:`ValueSolution`, callable on points).
+      axes: the 1-D node coordinates of the tensor grid, one array per state axis.
+      actions: (*nodes, k) the improved feedback at the grid nodes.
+      iterations: number of policy evaluations done.
+      converged: whether the value change fell below ``tol``.
+      history: one dict per evaluation: ``iteration``, ``mean_value`` (the grid mean of V_k),
+        ``max_change`` (max|V_k − V_{k−1}|/max|V_{k−1}|), ``min_gain`` (min over nodes of
+        V_k − V_{k−1}: ≥ 0 up to discretisation error), ``newton_accepted`` (share of nodes whose
+        Newton refinement was kept), ``seconds``.
+    """
+
+    value: ValueSolution
+    axes: tuple[np.ndarray, ...]
+    actions: np.ndarray
+    iterations: int
+    converged: bool
+    history: list[dict] = field(default_factory=list)
+
+    def feedback(self) -> Callable[[jax.Array], jax.Array]:
+        """a*(s) as a ``jax.numpy`` function of one state (n,) → (k,) (multilinear interpolation)."""
+        return interpolator(self.axes, self.actions)
+
+    def gaussian_policy(self, std: float | np.ndarray = 0.0) -> GaussianPolicy:
+        """The optimum as a :class:`GaussianPolicy` N(a*(s), diag(std²)); std = 0 is the feedback itself."""
+        k = self.actions.shape[-1]
+        std = np.broadcast_to(np.asarray(std, dtype=np.float64), (k,))
+        if np.any(~np.isfinite(std)) or np.any(std < 0):
+            raise ValueError(f"std must be finite and >= 0, got {std.tolist()}")
+        mean = self.feedback()
+        return GaussianPolicy(mean_fn=mean, std_fn=lambda s: jnp.asarray(std) + 0.0 * s[0])
+
+
+def interpolator(axes: tuple[np.ndarray, ...], values: np.ndarray) -> Callable[[jax.Array], jax.Array]:
+    """Multilinear interpolation of ``values`` (*nodes, k) on a uniform tensor grid, as a jax
+    function of one point (n,) → (k,), constant beyond the walls."""
+    lower = jnp.asarray([a[0] for a in axes])
+    step = jnp.asarray([a[1] - a[0] for a in axes])
+    table = jnp.asarray(np.moveaxis(values, -1, 0))  # (k, *nodes)
+
+    def f(s):
+        coords = (s - lower) / step
+        return jnp.stack([map_coordinates(t, list(coords), order=1, mode="nearest") for t in table])
+
+    return f
+
+
+def _grid(box: Box, cells: tuple[int, ...]) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    axes = tuple(np.linspace(lo, hi, c + 1) for lo, hi, c in zip(box.lower, box.upper, cells))
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return axes, np.stack([m.ravel() for m in mesh], axis=-1)
+
+
+def _derivatives(v: np.ndarray, axes: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """∇V (N, n) and ∇²V (N, n, n) of nodal values ``v`` (*nodes) by second-order differences;
+    the normal derivative at a wall is the Neumann condition's zero."""
+    n = len(axes)
+    grads = np.gradient(v, *axes, edge_order=2) if n > 1 else [np.gradient(v, axes[0], edge_order=2)]
+    grads = [g.copy() for g in grads]
+    for i, g in enumerate(grads):
+        index = [slice(None)] * n
+        for end in (0, -1):
+            index[i] = end
+            g[tuple(index)] = 0.0
+    hess = np.empty(v.shape + (n, n))
+    for i, g in enumerate(grads):
+        second = np.gradient(g, *axes, edge_order=2) if n > 1 else [np.gradient(g, axes[0], edge_order=2)]
+        for j in range(n):
+            hess[..., i, j] = second[j]
+    hess = 0.5 * (hess + np.swapaxes(hess, -1, -2))
+    return np.stack(grads, axis=-1).reshape(-1, n), hess.reshape(-1, n, n)
+
+
+def _hamiltonian(sde: ControlledSDE):
+    def h(s, a, p, hess):
+        sig = sde.diffusion(s, a)
+        return sde.reward_rate(s, a) + jnp.dot(sde.drift(s, a), p) + 0.5 * jnp.sum((sig @ sig.T) * hess)
+
+    return h
+
+
+def _make_improve(sde: ControlledSDE, candidates: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                  newton_steps: int):
+    h = _hamiltonian(sde)
+    cand = jnp.asarray(candidates)
+    lo, hi = jnp.asarray(lower), jnp.asarray(upper)
+    grad_a, hess_a = jax.grad(h, argnums=1), jax.hessian(h, argnums=1)
+
+    def one(s, p, hess):
+        values = jax.vmap(lambda a: h(s, a, p, hess))(cand)
+        a = cand[jnp.argmax(values)]
+        best = jnp.max(values)
+
+        def newton(carry, _):
+            a, best, accepted = carry
+            g, hh = grad_a(s, a, p, hess), hess_a(s, a, p, hess)
+            # ascent direction: −H⁻¹g where H is negative definite; otherwise a gradient step
+            k = g.shape[0]
+            concave = jnp.all(jnp.linalg.eigvalsh(hh) < 0)
+            step = jnp.where(concave, -jnp.linalg.solve(hh - 1e-12 * jnp.eye(k), g), 0.0 * g)
+            trial = jnp.clip(a + step, lo, hi)
+            value = h(s, trial, p, hess)
+            better = value > best
+            return (jnp.where(better, trial, a), jnp.maximum(value, best), accepted | better), None
+
+        (a, best, accepted), _ = jax.lax.scan(newton, (a, best, False), None, length=newton_steps)
+        return a, accepted
+
+    return jax.jit(jax.vmap(one))
+
+
+def _candidates(lower: np.ndarray, upper: np.ndarray, search_points: int) -> np.ndarray:
+    grids = np.meshgrid(*[np.linspace(lo, hi, search_points) for lo, hi in zip(lower, upper)], indexing="ij")
+    return np.stack([g.ravel() for g in grids], axis=-1)
+
+
+def policy_iteration(sde: ControlledSDE, initial_policy, domain: Box, discount_rate: float,
+                     cells: int | tuple[int, ...], *, action_bounds: tuple | None = None, tol: float = 1e-6,
+                     max_iterations: int = 30, search_points: int | None = None, newton_steps: int = 8,
+                     order: int = 1, progress: Callable[[str], None] | None = None) -> PolicyIterationResult:
+    """Howard's policy iteration for the optimal feedback of ``sde`` on ``domain`` (see module doc).
+
+    Args:
+      sde: the controlled SDE (μ(s, a), σ(s, a), ρ(s, a)).
+      initial_policy: the first policy evaluated (anything with ``mean``, ``scale``, ``cov``: a
+        :class:`LinearGaussianPolicy` or :class:`GaussianPolicy`); its noise is used in the first
+        evaluation only.
+      domain: a :class:`Box` (reflecting walls), 1-D to 3-D.
+      discount_rate: γ > 0.
+      cells: FEM cells per axis (the improvement works on the cells + 1 nodes per axis).
+      action_bounds: ``(lower, upper)`` of the action search, each a number or a (k,) array.
+        Default: the range of the initial policy's mean over the grid, widened by 3 times its
+        width plus its noise on each side.
+      tol: stop when max|V_{k+1} − V_k| ≤ tol·max|V_k|.
+      max_iterations: most policy evaluations.
+      search_points: action grid points per action axis (default 41 for k = 1, 15 for k = 2,
+        7 beyond).
+      newton_steps: Newton refinements after the grid search.
+      order: FEM order of the evaluations (1 or 2).
+      progress: called with a line per iteration (e.g. ``print``).
+
+    Returns:
+      A :class:`PolicyIterationResult`.
+    """
+    check_discount_rate(discount_rate)
+    if not isinstance(domain, Box):
+        raise TypeError(f"domain must be a Box (policy iteration runs on a mesh), got {type(domain).__name__}")
+    cells = check_cells(cells, domain.dim)
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be finite and > 0, got {tol!r}")
+    if int(max_iterations) != max_iterations or max_iterations < 1:
+        raise ValueError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
+    if int(newton_steps) != newton_steps or newton_steps < 0:
+        raise ValueError(f"newton_steps must be an integer >= 0, got {newton_steps!r}")
+    axes, nodes = _grid(domain, cells)
+    means = np.asarray(jax.vmap(initial_policy.mean)(jnp.asarray(nodes)), dtype=np.float64)
+    k = means.shape[1]
+    if action_bounds is None:
+        noise = np.sqrt(np.max(np.asarray(jax.vmap(lambda s: jnp.diag(initial_policy.cov(s)))(jnp.asarray(nodes))),
+                               axis=0))
+        width = means.max(axis=0) - means.min(axis=0)
+        lower, upper = means.min(axis=0) - 3 * width - 3 * noise, means.max(axis=0) + 3 * width + 3 * noise
+    else:
+        lower, upper = (np.broadcast_to(np.asarray(b, dtype=np.float64), (k,)).copy() for b in action_bounds)
+    if np.any(~np.isfinite(lower)) or np.any(~np.isfinite(upper)) or np.any(lower >= upper):
+        raise ValueError(f"action_bounds must be finite with lower < upper per action axis, got {lower}, {upper}")
+    if search_points is None:
+        search_points = {1: 41, 2: 15}.get(k, 7)
+    if int(search_points) != search_points or search_points < 2:
+        raise ValueError(f"search_points must be an integer >= 2, got {search_points!r}")
+    improve = _make_improve(sde, _candidates(lower, upper, int(search_points)), lower, upper, int(newton_steps))
+
+    policy, previous, history = initial_policy, None, []
+    converged = False
+    shape = tuple(c + 1 for c in cells)
+    for it in range(1, int(max_iterations) + 1):
+        t = time.perf_counter()
+        problem = sde.averaged(policy, discount_rate, domain, name=f"policy-iteration-{it}")
+        solution = solve_fem(problem, cells, order=order)
+        v = solution(nodes)
+        grad, hess = _derivatives(v.reshape(shape), axes)
+        actions, accepted = improve(jnp.asarray(nodes), jnp.asarray(grad), jnp.asarray(hess))
+        actions = np.asarray(actions, dtype=np.float64)
+        change = np.inf if previous is None else float(np.max(np.abs(v - previous)) / np.max(np.abs(previous)))
+        gain = np.nan if previous is None else float(np.min(v - previous))
+        history.append({"iteration": it, "mean_value": float(np.mean(v)), "max_change": change, "min_gain": gain,
+                        "newton_accepted": float(np.mean(np.asarray(accepted))), "seconds": time.perf_counter() - t})
+        if progress is not None:
+            progress(f"policy iteration {it}: mean V {np.mean(v):.6g}, change {change:.2e}, "
+                     f"min gain {gain:.2e} ({history[-1]['seconds']:.1f} s)")
+        if not np.all(np.isfinite(v)):
+            raise FloatingPointError(f"policy iteration {it}: the policy evaluation is not finite")
+        if previous is not None and change <= tol:
+            converged = True
+            break
+        previous = v
+        table = actions.reshape(shape + (k,))
+        policy = GaussianPolicy(mean_fn=interpolator(axes, table), std_fn=lambda s: jnp.zeros((k,)) + 0.0 * s[0])
+    return PolicyIterationResult(value=solution, axes=axes, actions=actions.reshape(shape + (k,)), iterations=it,
+                                 converged=converged, history=history)
+
+
+__all__ = ["PolicyIterationResult", "interpolator", "policy_iteration"]
