@@ -1,28 +1,28 @@
-"""Run study cells: in this process, or on a Ray cluster, behind one interface.
+"""Run study tasks: in this process, or on a Ray cluster, behind one interface.
 
-A *cell* is one call ``fn(item)`` — e.g. one training run of the locomotion grid (all its seeds
+A *task* is one call ``fn(item)`` — e.g. one training run of the locomotion grid (all its seeds
 vmapped inside the call) or one DEHB trial. A study builds its list of items, asks
 :func:`make_executor` for a backend and calls :meth:`Executor.map`; the backend decides where the
 calls run::
 
     with make_executor("ray", address="10.0.0.1:6379") as ex:
-        returns = ex.map(train_cell, cells, on_result=lambda i, r: record(cells[i], r))
+        returns = ex.map(train_run, runs, on_result=lambda i, r: record(runs[i], r))
 
-- ``"local"`` (default): the cells run one after another in this process. Seeds are already
-  vmapped inside a cell, so a second process on the same machine would only compete for the same
+- ``"local"`` (default): the tasks run one after another in this process. Seeds are already
+  vmapped inside a task, so a second process on the same machine would only compete for the same
   cores (and compile the same program twice).
-- ``"ray"``: each cell is a Ray task (one CPU each by default). Without an address a private local
+- ``"ray"``: each task is a Ray task (one CPU each by default). Without an address a private local
   Ray instance is started (and shut down by :meth:`Executor.close`); with ``address="host:port"``
   (the head node's GCS address, as printed by ``ray start --head``), ``"auto"`` (the cluster this
   machine belongs to) or ``"ray://host:10001"`` (Ray Client) the executor joins that cluster.
   Ray is an optional dependency: ``pip install hjb-toolkit[distributed]``. The cluster's nodes
-  need hjb-toolkit installed (the same version), and the paths a cell writes to must be on a
-  filesystem every node shares (else each cell's files stay on the node that ran it); a local
+  need hjb-toolkit installed (the same version), and the paths a task writes to must be on a
+  filesystem every node shares (else each task's files stay on the node that ran it); a local
   instance's workers see this process's ``sys.path``.
 
 Both backends return the results in input order, call ``on_result(index, result)`` on the host as
-each cell finishes (in completion order), and re-raise the first failing cell as a
-:class:`CellError` naming the cell. ``fn`` and ``items`` must be picklable for Ray: a module-level
+each task finishes (in completion order), and re-raise the first failing task as a
+:class:`TaskError` naming the task. ``fn`` and ``items`` must be picklable for Ray: a module-level
 function and plain data (dicts, dataclasses, numbers, strings).
 """
 
@@ -43,15 +43,15 @@ OnResult = Callable[[int, Any], None]
 Names = Sequence[str] | Callable[[Any], str] | None
 
 
-class CellError(RuntimeError):
-    """A cell raised: carries the cell's ``index``, ``item``, ``label`` and the original ``cause``."""
+class TaskError(RuntimeError):
+    """A task raised: carries the task's ``index``, ``item``, ``label`` and the original ``cause``."""
 
     def __init__(self, index: int, item: Any, cause: BaseException, label: str | None = None):
         self.index = index
         self.item = item
         self.cause = cause
         self.label = label if label is not None else _short_repr(item)
-        super().__init__(f"cell {index} ({self.label}) failed: {type(cause).__name__}: {_first_line(cause)}")
+        super().__init__(f"task {index} ({self.label}) failed: {type(cause).__name__}: {_first_line(cause)}")
 
 
 def _short_repr(item: Any, limit: int = 100) -> str:
@@ -83,7 +83,7 @@ class Executor(ABC):
     @property
     @abstractmethod
     def parallelism(self) -> int:
-        """How many cells can run at the same time (1 for local; CPUs / cpus_per_task for Ray)."""
+        """How many tasks can run at the same time (1 for local; CPUs / cpus_per_task for Ray)."""
 
     @abstractmethod
     def map(
@@ -96,12 +96,12 @@ class Executor(ABC):
     ) -> list:
         """Return ``[fn(item) for item in items]`` (input order).
 
-        ``on_result(index, result)`` is called on the host as each cell finishes, in completion
-        order, so a caller can record finished cells before the whole map is done (a killed grid
+        ``on_result(index, result)`` is called on the host as each task finishes, in completion
+        order, so a caller can record finished tasks before the whole map is done (a killed grid
         then resumes from them). ``names`` (one string per item, or a callable item → string)
-        labels cells in error messages; the default is a shortened ``repr(item)``. The first cell
-        that raises stops the map (cells not yet finished are cancelled) and is re-raised as a
-        :class:`CellError`; an exception raised by ``on_result`` propagates unchanged.
+        labels tasks in error messages; the default is a shortened ``repr(item)``. The first task
+        that raises stops the map (tasks not yet finished are cancelled) and is re-raised as a
+        :class:`TaskError`; an exception raised by ``on_result`` propagates unchanged.
         """
 
     def close(self) -> None:
@@ -135,7 +135,7 @@ class LocalExecutor(Executor):
             try:
                 result = fn(item)
             except Exception as e:
-                raise CellError(i, item, e, labels[i]) from e
+                raise TaskError(i, item, e, labels[i]) from e
             results.append(result)
             if on_result is not None:
                 on_result(i, result)
@@ -210,7 +210,7 @@ def _check_reachable(address: str, timeout: float) -> str:
 
 
 class RayExecutor(Executor):
-    """Each cell is a Ray task.
+    """Each task is a Ray task.
 
     Args:
         address: None → start a private local Ray instance (``num_cpus`` CPUs, no dashboard,
@@ -219,12 +219,12 @@ class RayExecutor(Executor):
         connect_timeout: seconds (> 0) allowed for reaching a cluster: the TCP/HTTP2 pre-check
             and Ray's own GCS connection retries are each bounded by it.
         num_cpus: CPUs of the local instance (default: all); ignored when joining a cluster.
-        cpus_per_task, gpus_per_task: Ray resources each cell requests. On a GPU cluster set
-            ``gpus_per_task`` (e.g. 1) so that each cell gets its own device: Ray (2.5x) leaves
+        cpus_per_task, gpus_per_task: Ray resources each task requests. On a GPU cluster set
+            ``gpus_per_task`` (e.g. 1) so that each task gets its own device: Ray (2.5x) leaves
             every GPU of the node visible to a task that requested none, and concurrent JAX
             processes on one GPU each preallocate 75 % of its memory.
-        max_retries: how often Ray reruns a cell whose *worker process died* (node lost, OOM);
-            an exception raised by the cell itself is never retried.
+        max_retries: how often Ray reruns a task whose *worker process died* (node lost, OOM);
+            an exception raised by the task itself is never retried.
 
     If Ray is already initialised in this process (e.g. by a caller), that connection is used and
     left open on close. Attribute ``start_seconds``: time taken to start or join Ray.
@@ -349,9 +349,9 @@ class RayExecutor(Executor):
                         results[i] = ray.get(ref)
                     except ray.exceptions.RayTaskError as e:
                         cause = e.cause if isinstance(e.cause, BaseException) else e
-                        raise CellError(i, items[i], cause, labels[i]) from cause
+                        raise TaskError(i, items[i], cause, labels[i]) from cause
                     except ray.exceptions.RayError as e:  # worker died, object lost, ...
-                        raise CellError(i, items[i], e, labels[i]) from e
+                        raise TaskError(i, items[i], e, labels[i]) from e
                     if on_result is not None:
                         on_result(i, results[i])
         except BaseException:
@@ -393,4 +393,4 @@ def make_executor(
     return RayExecutor(address, connect_timeout=connect_timeout, num_cpus=num_cpus, **options)
 
 
-__all__ = ["KINDS", "CellError", "Executor", "LocalExecutor", "RayExecutor", "make_executor"]
+__all__ = ["KINDS", "TaskError", "Executor", "LocalExecutor", "RayExecutor", "make_executor"]

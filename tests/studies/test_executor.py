@@ -1,4 +1,4 @@
-"""studies.executor: the local and Ray backends run the same cells to the same results.
+"""studies.executor: the local and Ray backends run the same tasks to the same results.
 
 One local Ray instance (2 CPUs) is shared by the whole module; starting one costs ~8 s here.
 """
@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from studies.executor import CellError, LocalExecutor, RayExecutor, make_executor
+from studies.executor import TaskError, LocalExecutor, RayExecutor, make_executor
 
 ray = pytest.importorskip("ray")
 
@@ -20,7 +20,7 @@ ray = pytest.importorskip("ray")
 # Cell functions live at module level: Ray pickles them by reference and its workers import this
 # module (a local instance hands them the test process's sys.path).
 def _noise_sum(item: dict) -> dict:
-    """A deterministic cell: the sum of n seeded normals, and which process computed it."""
+    """A deterministic task: the sum of n seeded normals, and which process computed it."""
     x = np.random.default_rng(item["seed"]).standard_normal(item["n"])
     return {"seed": item["seed"], "sum": float(x.sum()), "pid": os.getpid()}
 
@@ -78,7 +78,7 @@ def test_local_and_ray_give_the_same_results_in_input_order(ray_executor):
 
 
 def test_ray_calls_on_result_in_completion_order(ray_executor):
-    # Cell 0 sleeps 2 s, cell 1 returns at once; with 2 CPUs both run concurrently, so cell 1
+    # Task 0 sleeps 2 s, task 1 returns at once; with 2 CPUs both run concurrently, so task 1
     # is reported first (the 2 s margin dwarfs worker scheduling jitter).
     calls = []
     results = ray_executor.map(_sleep_then_return, [2.0, 0.0], on_result=lambda i, r: calls.append((i, r)))
@@ -99,13 +99,13 @@ def test_local_reports_each_cell_before_running_the_next():
 def test_a_failing_cell_is_reraised_naming_the_cell(kind, ray_executor):
     ex = LocalExecutor() if kind == "local" else ray_executor
     done = []
-    with pytest.raises(CellError) as info:
+    with pytest.raises(TaskError) as info:
         ex.map(_fail_on_two, [0, 1, 2, 3], on_result=lambda i, r: done.append(i),
                names=lambda x: f"item-{x}")
     err = info.value
     assert err.index == 2 and err.item == 2 and err.label == "item-2"
     assert isinstance(err.cause, ValueError) and "bad item 2" in str(err.cause)
-    assert str(err).startswith("cell 2 (item-2) failed: ValueError: bad item 2")
+    assert str(err).startswith("task 2 (item-2) failed: ValueError: bad item 2")
     assert 2 not in done
     if kind == "local":
         assert done == [0, 1]  # stops at the first failure
