@@ -457,3 +457,9 @@ def test_only_critics_that_need_the_previous_state_get_it(monkeypatch):
     assert {"prev_obs", "prev_successor"} <= seen["spy-previous"]
     assert not {"prev_obs", "prev_successor"} & seen["spy-transition"]
     assert seen["spy-transition"] == {"obs", "next_obs", "reward", "terminal", "successor", "target"}
+
+
+def test_unknown_logger_is_refused_before_anything_runs(tmp_path):
+    with pytest.raises(ValueError, match="unknown log 'wandb'; valid: tensorboard"):
+        run_training(small_config("td"), tmp_path / "run", log="wandb", progress=False)
+    assert not (tmp_path / "run").exists()
