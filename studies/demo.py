@@ -186,7 +186,7 @@ def _value_error_headline(folder: Path) -> str:
 
 def _locomotion_headline(folder: Path) -> str:
     finals: dict[str, list[float]] = {}
-    for r in _rows(folder / "cells.csv"):
+    for r in _rows(folder / "runs.csv"):
         finals.setdefault(r["critic"], []).append(_num(r["final_return"]))
     return ("- **PPO on hopper** (short run, final episodic return, mean over seeds): "
             + ", ".join(f"{k} {sum(v) / len(v):.0f}" for k, v in finals.items())

@@ -1,18 +1,18 @@
 """The paper's Figure-1 grid: environment × process noise × critic × seeds, with ablations.
 
-Every *cell* of the grid is one call of :func:`rl.train_loop.run_training` (its seeds vmapped in one
-process) writing into ``OUT/cells/<cell key>/``; a finished cell leaves ``cell.json`` and is skipped
+Every *run* of the grid is one call of :func:`rl.train_loop.run_training` (its seeds vmapped in one
+process) writing into ``OUT/runs/<run key>/``; a finished run leaves ``run.json`` and is skipped
 when the study is run again, and an unfinished one resumes from its last checkpoint, so a killed
-grid continues where it stopped. Cells run through :mod:`studies.executor` (local by default, or a
+grid continues where it stopped. The runs go through :mod:`studies.executor` (local by default, or a
 Ray cluster).
 
-Outputs in ``OUT``: ``config.json``; per cell ``cells/<key>/returns.csv`` (``x, mean, std,
-n_seeds``, as in the paper's figure) with the trainer's files beside it; ``cells.csv`` (one tidy row
-per cell and seed: final return and area under the curve); ``figure1.png``/``.pdf`` laid out as the
+Outputs in ``OUT``: ``config.json``; per run ``runs/<key>/returns.csv`` (``x, mean, std,
+n_seeds``, as in the paper's figure) with the trainer's files beside it; ``runs.csv`` (one tidy row
+per run and seed: final return and area under the curve); ``figure1.png``/``.pdf`` laid out as the
 paper's Figure 1 (rows: environments, columns: noise levels, mean ± std bands, one colour per
 critic); ``ablation_<name>.png``/``.pdf`` for each ablation; ``summary.md``.
 
-Summary statistics, per cell and over seeds (95 % Student-t intervals, :mod:`studies.stats`):
+Summary statistics, per run and over seeds (95 % Student-t intervals, :mod:`studies.stats`):
 
 - *final return*: the mean episodic return over the last 10 % of the run's environment steps
   (a single last point is too noisy to compare critics);
@@ -22,7 +22,7 @@ Summary statistics, per cell and over seeds (95 % Student-t intervals, :mod:`stu
 
 Ablations the paper does not report (grid options): the process noise on the physical state (the
 paper) or on the observation only (the public code), and the dTD target at s′ (the paper) or at s
-(the public code). Both apply to the dTD critics' cells; the TD cells are shared.
+(the public code). Both apply to the dTD critics' runs; the TD runs are shared.
 """
 
 from __future__ import annotations
@@ -68,13 +68,13 @@ class LocomotionConfig:
       envs: Brax environments (rows of Figure 1).
       noise_levels: process-noise coefficients (columns of Figure 1), each ≥ 0.
       critics: critic losses of PPO, one colour each.
-      seeds: seeds per cell (vmapped inside one training call).
+      seeds: seeds per run (vmapped inside one training call).
       timesteps: environment steps per seed at budget 1 (the paper: 2.5M).
       budget: a factor on ``timesteps`` (e.g. 0.1 for a tenth of the paper's budget).
       preset: "paper" (Table 3) or the path of a preset JSON file (e.g. from ``hjbtk tune``).
       noise_targets: "state" (the paper) and/or "obs" (the public code): the noise ablation.
       dtd_targets: "next" (the paper) and/or "current" (the public code): the dTD-target ablation.
-      overrides: extra PPOConfig fields applied to every cell (e.g. smaller ``num_envs``), as a
+      overrides: extra PPOConfig fields applied to every run (e.g. smaller ``num_envs``), as a
         tuple of (name, value) pairs so that the config stays hashable.
     """
 
@@ -108,27 +108,27 @@ class LocomotionConfig:
 
     @property
     def steps(self) -> int:
-        """Environment steps per seed of every cell."""
+        """Environment steps per seed of every run."""
         return max(1, int(round(self.timesteps * self.budget)))
 
-    def cells(self) -> list["Cell"]:
-        out: list[Cell] = []
+    def runs(self) -> list["Run"]:
+        out: list[Run] = []
         seen = set()
         for env in self.envs:
             for noise in self.noise_levels:
                 for critic in self.critics:
                     for nt in self.noise_targets:
-                        # The dTD target exists only for the β-critics: one TD cell per noise target.
+                        # The dTD target exists only for the β-critics: one TD run per noise target.
                         takes = rl_losses.LOSSES[critic].takes_beta
                         for dt in (self.dtd_targets if takes else rl_losses.TARGET_STATES[:1]):
-                            cell = Cell(env, float(noise), critic, nt, dt)
-                            if cell.key not in seen:
-                                seen.add(cell.key)
-                                out.append(cell)
+                            run = Run(env, float(noise), critic, nt, dt)
+                            if run.key not in seen:
+                                seen.add(run.key)
+                                out.append(run)
         return out
 
     def shared(self) -> dict:
-        """Settings every cell depends on: a rerun into the same folder must keep them."""
+        """Settings every run depends on: a rerun into the same folder must keep them."""
         return {"seeds": int(self.seeds), "steps": self.steps, "preset": str(self.preset),
                 "overrides": [list(kv) for kv in self.overrides]}
 
@@ -147,7 +147,7 @@ def _check_names(param: str, values, valid) -> None:
 
 
 @dataclass(frozen=True)
-class Cell:
+class Run:
     env: str
     noise: float
     critic: str
@@ -166,33 +166,33 @@ QUICK = LocomotionConfig(
 )
 
 
-# ----------------------------------------------------------------------------- one cell
+# ----------------------------------------------------------------------------- one run
 
-def run_cell(task: dict) -> dict:
-    """Train one cell (all its seeds) and summarise it; a module-level function for Ray.
+def train_run(task: dict) -> dict:
+    """Train one run (all its seeds) and summarise it; a module-level function for Ray.
 
-    ``task``: the cell's fields, ``dir``, ``seeds``, ``steps``, ``preset``, ``overrides``,
-    ``progress``. Resumes from a checkpoint in ``dir`` when one exists. Writes ``dir/cell.json``
-    last, which marks the cell finished.
+    ``task``: the run's fields, ``dir``, ``seeds``, ``steps``, ``preset``, ``overrides``,
+    ``progress``. Resumes from a checkpoint in ``dir`` when one exists. Writes ``dir/run.json``
+    last, which marks the run finished.
     """
     d = Path(task["dir"])
-    cfg = cell_config(task)
+    cfg = run_config(task)
     resume = train_loop.has_checkpoint(d)
     t0 = time.perf_counter()
     result = train_loop.run_training(cfg, d, resume=resume, progress=task.get("progress", True))
     x, per_seed = read_seed_curves(d)
     final, auc = curve_statistics(x, per_seed)
-    summary = {"cell": {k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
+    summary = {"run": {k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
                "seeds": task["seeds"], "steps": task["steps"], "final_return": final.tolist(),
                "auc": auc.tolist(), "steps_per_second": float(result.steps_per_second),
                "wall_seconds": time.perf_counter() - t0, "resumed": resume,
                "diverged": result.diverged}
-    write_json(d / "cell.json", summary)
+    write_json(d / "run.json", summary)
     return summary
 
 
-def cell_config(task: dict):
-    """The `rl.ppo.PPOConfig` of a cell task (see :func:`run_cell`)."""
+def run_config(task: dict):
+    """The `rl.ppo.PPOConfig` of a run task (see :func:`train_run`)."""
     return from_preset(
         task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
         noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
@@ -239,29 +239,29 @@ def run_study(config: LocomotionConfig, out: str | Path, *, executor: str = "loc
     outdir.claim(out, STUDY, config.to_dict(), dry_run=True, **claim)  # refuse a wrong folder first
     with make_executor(executor, address=ray_address) as ex:  # a bad --ray-address fails before any write
         out = outdir.claim(out, STUDY, config.to_dict(), **claim)
-        cells = config.cells()
+        runs = config.runs()
         todo, done = [], {}
-        for cell in cells:
-            marker = out / "cells" / cell.key / "cell.json"
+        for run in runs:
+            marker = out / "runs" / run.key / "run.json"
             if marker.exists():
-                done[cell.key] = json.loads(marker.read_text())
+                done[run.key] = json.loads(marker.read_text())
             else:
-                todo.append(cell)
-        _log(progress, f"locomotion: {len(cells)} cells, {len(done)} already finished, {len(todo)} to run "
+                todo.append(run)
+        _log(progress, f"locomotion: {len(runs)} runs, {len(done)} already finished, {len(todo)} to run "
                        f"({config.seeds} seeds × {config.steps} steps each, executor={executor})")
-        tasks = [{**dataclasses.asdict(c), "dir": str(out / "cells" / c.key), **config.shared(),
+        tasks = [{**dataclasses.asdict(c), "dir": str(out / "runs" / c.key), **config.shared(),
                   "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
                  for c in todo]
 
         def finished(i: int, summary: dict) -> None:
             done[todo[i].key] = summary
             fin = mean_interval(summary["final_return"])
-            _log(progress, f"  [{len(done)}/{len(cells)}] {todo[i].key}: final return {fin.format()} "
+            _log(progress, f"  [{len(done)}/{len(runs)}] {todo[i].key}: final return {fin.format()} "
                            f"({summary['wall_seconds']:.0f} s)")
 
         if tasks:
-            ex.map(run_cell, tasks, on_result=finished)
-    return write_outputs(config, out, cells, done)
+            ex.map(train_run, tasks, on_result=finished)
+    return write_outputs(config, out, runs, done)
 
 
 def _log(on: bool, msg: str) -> None:
@@ -269,14 +269,14 @@ def _log(on: bool, msg: str) -> None:
         print(msg, flush=True)
 
 
-def write_outputs(config: LocomotionConfig, out: Path, cells: list[Cell], done: dict) -> Path:
+def write_outputs(config: LocomotionConfig, out: Path, runs: list[Run], done: dict) -> Path:
     rows = []
-    for cell in cells:
-        s = done[cell.key]
+    for run in runs:
+        s = done[run.key]
         for i, (f, a) in enumerate(zip(s["final_return"], s["auc"])):
-            rows.append({**dataclasses.asdict(cell), "seed": i, "final_return": f, "auc": a})
-    write_csv(out / "cells.csv", rows)
-    main = [c for c in cells if c.noise_target == "state" and c.dtd_target == "next"] or cells
+            rows.append({**dataclasses.asdict(run), "seed": i, "final_return": f, "auc": a})
+    write_csv(out / "runs.csv", rows)
+    main = [c for c in runs if c.noise_target == "state" and c.dtd_target == "next"] or runs
     figure_grid(out, main, config, out / "figure1", title="PPO critics under process noise (cf. paper Figure 1)")
     ablations = []
     if len(config.noise_targets) > 1:
@@ -284,30 +284,30 @@ def write_outputs(config: LocomotionConfig, out: Path, cells: list[Cell], done: 
     if len(config.dtd_targets) > 1:
         ablations.append(("dtd_target", "dTD target at s′ (paper) vs at s (public code)"))
     for attr, _ in ablations:
-        figure_ablation(out, cells, attr, out / f"ablation_{attr}")
+        figure_ablation(out, runs, attr, out / f"ablation_{attr}")
     path = out / "summary.md"
-    write_text(path, summary_markdown(config, cells, done, ablations))
+    write_text(path, summary_markdown(config, runs, done, ablations))
     return path
 
 
-def _curve(out: Path, cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    data = _read_columns(out / "cells" / cell.key / "returns.csv")
+def _curve(out: Path, run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    data = _read_columns(out / "runs" / run.key / "returns.csv")
     return tuple(np.asarray(data[k], dtype=float) for k in ("x", "mean", "std"))
 
 
-def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Path, title: str) -> None:
-    envs = [e for e in config.envs if any(c.env == e for c in cells)]
-    noises = sorted({c.noise for c in cells})
+def figure_grid(out: Path, runs: list[Run], config: LocomotionConfig, stem: Path, title: str) -> None:
+    envs = [e for e in config.envs if any(c.env == e for c in runs)]
+    noises = sorted({c.noise for c in runs})
     fig, axes = plt.subplots(len(envs), len(noises), figsize=(3.6 * len(noises), 2.8 * len(envs)),
                              squeeze=False, sharex=True)
     for r, env in enumerate(envs):
         for k, noise in enumerate(noises):
             ax = axes[r][k]
-            for cell in cells:
-                if cell.env == env and cell.noise == noise:
-                    x, m, s = _curve(out, cell)
-                    color = critic_color(cell.critic)
-                    ax.plot(x, m, color=color, label=cell.critic)
+            for run in runs:
+                if run.env == env and run.noise == noise:
+                    x, m, s = _curve(out, run)
+                    color = critic_color(run.critic)
+                    ax.plot(x, m, color=color, label=run.critic)
                     ax.fill_between(x, m - s, m + s, color=color, alpha=0.2, linewidth=0)
             if r == 0:
                 ax.set_title(f"noise coef = {noise:g}")
@@ -322,15 +322,15 @@ def figure_grid(out: Path, cells: list[Cell], config: LocomotionConfig, stem: Pa
     save_figure(fig, stem)
 
 
-def figure_ablation(out: Path, cells: list[Cell], attr: str, stem: Path) -> None:
-    groups = sorted({(c.env, c.noise, c.critic) for c in cells if c.critic != "td"})
+def figure_ablation(out: Path, runs: list[Run], attr: str, stem: Path) -> None:
+    groups = sorted({(c.env, c.noise, c.critic) for c in runs if c.critic != "td"})
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(3.8 * max(1, len(groups)), 3), squeeze=False)
     for ax, (env, noise, critic) in zip(axes[0], groups):
-        for cell in cells:
-            if (cell.env, cell.noise, cell.critic) == (env, noise, critic) or (
-                    cell.critic == "td" and (cell.env, cell.noise) == (env, noise) and attr == "noise_target"):
-                x, m, s = _curve(out, cell)
-                label = f"{cell.critic}, {attr}={getattr(cell, attr)}"
+        for run in runs:
+            if (run.env, run.noise, run.critic) == (env, noise, critic) or (
+                    run.critic == "td" and (run.env, run.noise) == (env, noise) and attr == "noise_target"):
+                x, m, s = _curve(out, run)
+                label = f"{run.critic}, {attr}={getattr(run, attr)}"
                 ax.plot(x, m, label=label)
                 ax.fill_between(x, m - s, m + s, alpha=0.15, linewidth=0)
         ax.set_title(f"{env}, noise {noise:g}, {critic}", fontsize=9)
@@ -341,8 +341,8 @@ def figure_ablation(out: Path, cells: list[Cell], attr: str, stem: Path) -> None
     save_figure(fig, stem)
 
 
-def summary_markdown(config: LocomotionConfig, cells: list[Cell], done: dict, ablations) -> str:
-    lines = [f"# Locomotion study: {len(cells)} cells, {config.seeds} seeds × {config.steps} environment steps",
+def summary_markdown(config: LocomotionConfig, runs: list[Run], done: dict, ablations) -> str:
+    lines = [f"# Locomotion study: {len(runs)} runs, {config.seeds} seeds × {config.steps} environment steps",
              "",
              f"Preset: `{config.preset}`. Final return = mean return over the last {FINAL_FRACTION:.0%} of the steps; "
              "AUC = mean return over training (area under the curve / steps). Intervals: 95 % Student t over "
@@ -350,17 +350,17 @@ def summary_markdown(config: LocomotionConfig, cells: list[Cell], done: dict, ab
              "", "![Figure 1](figure1.png)", "",
              "| env | noise | noise target | critic | dTD target | final return | AUC |",
              "|---|---|---|---|---|---|---|"]
-    for c in cells:
+    for c in runs:
         s = done[c.key]
         lines.append(f"| {c.env} | {c.noise:g} | {c.noise_target} | {c.critic} | "
                      f"{c.dtd_target if c.critic != 'td' else '—'} | {mean_interval(s['final_return']).format()} | "
                      f"{mean_interval(s['auc']).format()} |")
     lines += ["", "## β-dTD − TD", "",
               "| env | noise | noise target | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
-    for c in cells:
+    for c in runs:
         if c.critic != "beta-dtd" or c.dtd_target != "next":
             continue
-        td = Cell(c.env, c.noise, "td", c.noise_target, "next")
+        td = Run(c.env, c.noise, "td", c.noise_target, "next")
         if td.key not in done:
             continue
         dfin = difference_interval(done[c.key]["final_return"], done[td.key]["final_return"])
@@ -370,7 +370,7 @@ def summary_markdown(config: LocomotionConfig, cells: list[Cell], done: dict, ab
     for attr, text in ablations:
         lines += ["", f"## Ablation: {text}", "", f"![ablation](ablation_{attr}.png)", "",
                   "| env | noise | critic | Δ final return (paper − public code) | Δ AUC |", "|---|---|---|---|---|"]
-        for c in cells:
+        for c in runs:
             if (c.critic == "td" and attr == "dtd_target") or getattr(c, attr) != ("state" if attr == "noise_target" else "next"):
                 continue
             other = dataclasses.replace(c, **{attr: "obs" if attr == "noise_target" else "current"})

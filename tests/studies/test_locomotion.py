@@ -23,18 +23,18 @@ def quick_grid(tmp_path_factory):
 
 def test_quick_grid_writes_every_output(quick_grid):
     out, summary = quick_grid
-    cells = locomotion.QUICK.cells()
-    assert len(cells) == 3  # hopper × noise 0 × three critics
-    for cell in cells:
-        header = (out / "cells" / cell.key / "returns.csv").read_text().splitlines()[0]
+    runs = locomotion.QUICK.runs()
+    assert len(runs) == 3  # hopper × noise 0 × three critics
+    for run in runs:
+        header = (out / "runs" / run.key / "returns.csv").read_text().splitlines()[0]
         assert header == "x,mean,std,n_seeds"
-        info = json.loads((out / "cells" / cell.key / "cell.json").read_text())
+        info = json.loads((out / "runs" / run.key / "run.json").read_text())
         assert len(info["final_return"]) == locomotion.QUICK.seeds
         assert all(np.isfinite(info["final_return"]))
     for fig in ("figure1.png", "figure1.pdf"):
         assert (out / fig).stat().st_size > 1000
     assert (out / "figure1.png").read_bytes()[:8] == PNG_MAGIC
-    rows = (out / "cells.csv").read_text().splitlines()
+    rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * locomotion.QUICK.seeds
     text = summary.read_text()
     assert "β-dTD − TD" in text and "| hopper | 0 | state | beta-dtd |" in text
@@ -43,28 +43,28 @@ def test_quick_grid_writes_every_output(quick_grid):
 def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
     out, _ = quick_grid
     def boom(*a, **k):
-        raise AssertionError("a finished cell was trained again")
+        raise AssertionError("a finished run was trained again")
 
     monkeypatch.setattr(train_loop, "run_training", boom)
-    markers = sorted((out / "cells").glob("*/cell.json"))
+    markers = sorted((out / "runs").glob("*/run.json"))
     before = [m.stat().st_mtime_ns for m in markers]
     summary = locomotion.run_study(locomotion.QUICK, out, progress=False)
-    assert [m.stat().st_mtime_ns for m in markers] == before  # no cell was touched
+    assert [m.stat().st_mtime_ns for m in markers] == before  # no run was touched
     assert summary.is_file()
 
 
 def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
     config = dataclasses.replace(locomotion.QUICK, critics=("td",))
-    cell = config.cells()[0]
-    d = tmp_path / "cells" / cell.key
-    task = {**dataclasses.asdict(cell), **config.shared(), "overrides": list(config.overrides)}
-    outdir.claim(tmp_path, locomotion.STUDY, config.to_dict())  # as run_study does before any cell
-    train_loop.run_training(locomotion.cell_config(task), d, max_chunks=1, progress=False)  # "killed" after one chunk
+    run = config.runs()[0]
+    d = tmp_path / "runs" / run.key
+    task = {**dataclasses.asdict(run), **config.shared(), "overrides": list(config.overrides)}
+    outdir.claim(tmp_path, locomotion.STUDY, config.to_dict())  # as run_study does before any run
+    train_loop.run_training(locomotion.run_config(task), d, max_chunks=1, progress=False)  # "killed" after one chunk
     locomotion.run_study(config, tmp_path, progress=False)
-    info = json.loads((d / "cell.json").read_text())
+    info = json.loads((d / "run.json").read_text())
     assert info["resumed"] is True
     # The resumed run ends with the uninterrupted run's numbers (same seeds, CPU).
-    done = json.loads((quick_grid[0] / "cells" / cell.key / "cell.json").read_text())
+    done = json.loads((quick_grid[0] / "runs" / run.key / "run.json").read_text())
     np.testing.assert_allclose(info["final_return"], done["final_return"], rtol=1e-5)
 
 
@@ -72,9 +72,9 @@ def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
     import ray  # noqa: F401  (the distributed extra is part of the test install: fail, don't skip)
     config = dataclasses.replace(locomotion.QUICK, critics=("td",))
     locomotion.run_study(config, tmp_path, executor="ray", progress=False)
-    key = config.cells()[0].key
-    ours = (tmp_path / "cells" / key / "returns.csv").read_text()
-    local = (quick_grid[0] / "cells" / key / "returns.csv").read_text()
+    key = config.runs()[0].key
+    ours = (tmp_path / "runs" / key / "returns.csv").read_text()
+    local = (quick_grid[0] / "runs" / key / "returns.csv").read_text()
     assert ours == local
 
 
