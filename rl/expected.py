@@ -32,9 +32,10 @@ from ``LossSpec.needs``:
 
 What is reported (:class:`ExpectedDynamics`):
 
-- the fixed point θ* of A θ = b, by least squares (minimum norm) where A is singular, with the
-  null space of A (dTD: its prediction ∇V·Δs + ½ΔsᵀHΔs does not see the constant, so A has a
-  zero row);
+- the fixed point θ* of A θ = b; where A is singular, the one the expected flow reaches from
+  θ(0) = 0, with the null spaces of A (dTD: its prediction ∇V·Δs + ½ΔsᵀHΔs does not see the
+  constant, so no gradient moves the level of V: A has a zero row, a left null vector that is the
+  constant function);
 - its errors against V^π through :func:`hjb_toolkit.errors.value_errors` on ν (relative, centred,
   h1);
 - the spectrum of A and of G⁻¹A, G = E_ν[φφᵀ] the Gram matrix.
@@ -62,6 +63,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
@@ -193,11 +195,15 @@ def fit_states(problem: FixedPolicyProblem, dt: float, *, seed: int = 0, config:
     config = FitConfig() if config is None else config
     box = problem.domain
     kernel = make_kernel(problem, config.n_steps)
-    k_init, k_data, _, _ = jax.random.split(jax.random.PRNGKey(int(seed)), 4)
-    lower = jnp.asarray(box.lower, jnp.float32)
-    width = jnp.asarray(box.widths, jnp.float32)
-    s0 = lower + width * jax.random.uniform(k_init, (config.n_paths, box.dim), jnp.float32)
-    obs = np.asarray(jax.jit(kernel)(k_data, s0, jnp.float32(dt)).as_batch()["obs"], np.float64)
+    # float32 as in fit_value (whatever the caller's x64 setting); JAX warns once per float64
+    # constant of the problem that it truncates, which is intended here as there.
+    with jax.enable_x64(False), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
+        k_init, k_data, _, _ = jax.random.split(jax.random.PRNGKey(int(seed)), 4)
+        lower = jnp.asarray(box.lower, jnp.float32)
+        width = jnp.asarray(box.widths, jnp.float32)
+        s0 = lower + width * jax.random.uniform(k_init, (config.n_paths, box.dim), jnp.float32)
+        obs = np.asarray(jax.jit(kernel)(k_data, s0, jnp.float32(dt)).as_batch()["obs"], np.float64)
     stride = max(1, -(-obs.shape[0] // max_points))
     pts = obs[::stride]
     return StateDistribution(pts, np.ones(len(pts)), source=f"fit_value states (seed {seed}, Δt={dt:g}, "
@@ -398,11 +404,15 @@ class ExpectedDynamics:
       problem, loss, beta, dt, discount_rate: what was analysed.
       features: the :class:`FeatureMap`; states: the :class:`StateDistribution` ν.
       A (p, p), b (p,), gram (p, p): E[∇_θ loss] = Aθ − b and G = E_ν[φφᵀ].
-      theta: (p,) the fixed point (minimum-norm least squares where A is singular).
+      theta: (p,) the fixed point the expected flow θ̇ = −(Aθ − b) reaches from θ(0) = 0: Aθ = b
+        with Uᵀθ = 0, U the left null space (least squares where that is singular too).
       residual: ‖Aθ* − b‖/‖b‖ (0 unless b has a part outside the range of A).
-      null_space: (p, k) orthonormal basis of the null space of A (k = 0 when A is regular).
-      null_constness: for each null direction v, ‖v·φ − mean‖_ν/‖v·φ‖_ν (0: the direction is the
-        constant function, as for dTD).
+      null_space: (p, k) orthonormal basis of the (right) null space of A: θ* + null_space·t are
+        fixed points too (k = 0 when A is regular).
+      conserved: (p, k) the left null space U: the flow conserves Uᵀθ (what no gradient moves).
+      null_constness: for each conserved direction u, ‖u·φ − mean‖_ν/‖u·φ‖_ν: 0 when u·φ is the
+        constant function, as for dTD, whose prediction ∇V·Δs + ½ΔsᵀHΔs gives the level of V no
+        gradient (so the level stays where it started).
       eigenvalues: (p,) eigenvalues of A, ascending real part.
       flow_eigenvalues: (p,) eigenvalues of G⁻¹A divided by Δt (per unit of simulated time).
       rate: min Re of the non-null flow eigenvalues; stable: every non-null Re λ(A) > 0.
@@ -425,6 +435,7 @@ class ExpectedDynamics:
     theta: np.ndarray
     residual: float
     null_space: np.ndarray
+    conserved: np.ndarray
     null_constness: np.ndarray
     eigenvalues: np.ndarray
     flow_eigenvalues: np.ndarray
@@ -484,7 +495,11 @@ def analyse(problem: FixedPolicyProblem, loss, dt: float, features: FeatureMap, 
     u, sv, vt = np.linalg.svd(A)
     null_dim = int(np.sum(sv <= _NULL_RTOL * max(sv[0], 1e-300)))
     null_space = vt[p - null_dim:].T if null_dim else np.zeros((p, 0))
-    theta = np.linalg.lstsq(A, b, rcond=_NULL_RTOL)[0]
+    conserved = u[:, p - null_dim:] if null_dim else np.zeros((p, 0))
+    # The flow θ̇ = −(Aθ − b) conserves Uᵀθ for the left null space U (Uᵀ(Aθ − b) = −Uᵀb = 0 when b is
+    # in the range): the fixed point it reaches from θ(0) = 0 solves Aθ = b with Uᵀθ = 0.
+    theta = np.linalg.lstsq(np.vstack([A, conserved.T]), np.concatenate([b, np.zeros(null_dim)]),
+                            rcond=_NULL_RTOL)[0]
     b_norm = float(np.linalg.norm(b))
     residual = float(np.linalg.norm(A @ theta - b)) / b_norm if b_norm > 0 else 0.0
     lam = _sorted(np.linalg.eigvals(A))
@@ -507,7 +522,7 @@ def analyse(problem: FixedPolicyProblem, loss, dt: float, features: FeatureMap, 
     return ExpectedDynamics(
         problem=problem.name, loss=name, beta=beta, dt=dt, discount_rate=problem.discount_rate, features=features,
         states=states, A=A, b=b, gram=G, theta=theta, residual=residual, null_space=null_space,
-        null_constness=np.array([_constness(phi @ v, states.weights) for v in null_space.T]),
+        conserved=conserved, null_constness=np.array([_constness(phi @ v, states.weights) for v in conserved.T]),
         eigenvalues=lam, flow_eigenvalues=flow, rate=float(flow_active.real.min()) if flow_active.size else math.nan,
         stable=stable, eta_max=eta, contraction=contraction, errors=errors,
         n_rows=int(states.points.shape[0] * _nodes(problem.dim, nodes_per_axis) ** (problem.dim * increments_per_row(needs))),
