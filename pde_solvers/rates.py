@@ -138,6 +138,35 @@ class ConvergenceRates:
         """empirical_rate / paper_rate (NaN where the paper gives no positive rate)."""
         return self.empirical_rate / self.paper_rate if self.paper_rate > 0 else float("nan")
 
+    @property
+    def structural_rate(self) -> float:
+        """The asymptotic rate (spectral abscissa): 1 by structure (the constant mode, L1 = 0), so
+        measuring it checks the discretisation (K1 = γM1), not the paper."""
+        return self.spectral_abscissa
+
+    @property
+    def shape_rate(self) -> float:
+        """Re of the second eigenvalue of (K, M)/γ: the asymptotic rate of every error with no
+        component along the slowest (constant) mode, i.e. of the shape of V. NaN if only one was computed."""
+        return float(self.eigenvalues[1].real) if self.eigenvalues.size > 1 else float("nan")
+
+    @property
+    def verdict(self) -> str | None:
+        """:func:`bound_verdict` of this row (None without the paper's constants)."""
+        if self.paper_condition_holds is None:
+            return None
+        return bound_verdict(self.paper_rate, self.paper_condition_holds, self.numerical_abscissa)
+
+    @property
+    def tightness(self) -> float:
+        """ω/(c/γ) where the paper's condition holds (≥ 1 when its bound holds; 1 would be tight), else NaN."""
+        return bound_tightness(self.paper_rate, self.paper_condition_holds, self.numerical_abscissa)
+
+    @property
+    def errors_grow(self) -> bool:
+        """ω < 0: some initial error grows in L²(M) at first (possible only where the condition fails)."""
+        return bool(self.numerical_abscissa < 0.0)
+
     def summary(self) -> dict:
         """The scalar fields, JSON-ready (the field names of issue 3)."""
         return {
@@ -155,6 +184,11 @@ class ConvergenceRates:
             "paper_condition_holds": self.paper_condition_holds,
             "threshold": self.threshold,
             "ratio_empirical_to_paper": self.ratio_empirical_to_paper,
+            "structural_rate": self.structural_rate,
+            "shape_rate": self.shape_rate,
+            "verdict": self.verdict,
+            "tightness": self.tightness,
+            "errors_grow": self.errors_grow,
             "fit_window": list(self.fit_window),
             "trajectory_start": self.trajectory_start,
             "t_final": self.t_final,
@@ -417,6 +451,76 @@ def top_spectrum(K, M, discount_rate: float, *, n_eigs: int = 2, method: str = "
             vals = e.eigenvalues
     vals = np.asarray(vals, dtype=np.complex128)
     return vals[np.argsort(-np.abs(vals), kind="stable")][:n_eigs]
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's bound judged by the numerical abscissa
+
+VERDICTS = ("bound holds", "bound fails", "condition fails")
+_VERDICT_RTOL = 1e-9
+"""c/γ ≤ ω is checked up to this relative round-off of the eigen-solver."""
+
+
+def bound_verdict(paper_rate: float, condition_holds: bool | None, numerical_abscissa: float) -> str:
+    """Whether the paper's bound ‖e(t)‖ ≤ e^{−(c/γ)t}‖e(0)‖ holds on this discretisation.
+
+    The bound has prefactor 1 and holds for all t, so it holds for every initial error iff
+    c/γ ≤ ω, the numerical abscissa (the worst-case instantaneous L²(M) rate: ‖exp(−tA)‖_M ≤ e^{−ωt}
+    with equality to first order at t = 0). On a Galerkin subspace ω_h ≥ ω of the operator, so
+    "bound fails" here would refute the theorem, while "bound holds" is what it predicts.
+
+    Returns one of :data:`VERDICTS`: "condition fails" where γ ≤ b²/α (the paper claims nothing),
+    else "bound holds" iff c/γ ≤ ω (up to round-off), else "bound fails". ``condition_holds=None``
+    (no coercivity constants) raises ``ValueError``.
+    """
+    if condition_holds is None:
+        raise ValueError("condition_holds is None: the paper's constants (coercivity) are needed for a verdict")
+    if not condition_holds:
+        return "condition fails"
+    return "bound holds" if paper_rate <= numerical_abscissa + _VERDICT_RTOL * max(1.0, abs(numerical_abscissa)) \
+        else "bound fails"
+
+
+def bound_tightness(paper_rate: float, condition_holds: bool | None, numerical_abscissa: float) -> float:
+    """ω/(c/γ) where the condition holds (the factor by which the bound's rate could be larger), else NaN."""
+    if not condition_holds or not paper_rate > 0:
+        return float("nan")
+    return float(numerical_abscissa / paper_rate)
+
+
+_WORST_CASE_MAX_DOFS = 1500
+
+
+def worst_case_decay(K, M, discount_rate: float, times) -> np.ndarray:
+    """sup_{e(0)} ‖e(t)‖_M/‖e(0)‖_M = ‖exp(−tA)‖_M, A = M⁻¹K/γ, at each t of ``times`` (ascending, ≥ 0).
+
+    With M = LLᵀ, ‖exp(−tA)‖_M = ‖exp(−tB)‖₂ for B = L⁻¹KL⁻ᵀ/γ. The times must be equally spaced
+    from 0 (t_j = jτ): exp(−τB) is formed once (``scipy.linalg.expm``) and powered. Dense, so for
+    small meshes only (at most 1500 DOFs).
+
+    The curve starts at 1 with slope −ω (the numerical abscissa) and decays like e^{−(spectral
+    abscissa)·t} late; ≤ e^{−ωt} throughout.
+    """
+    g = check_discount_rate(discount_rate)
+    K, M = _check_matrices(K, M)
+    n = K.shape[0]
+    if n > _WORST_CASE_MAX_DOFS:
+        raise ValueError(f"worst_case_decay is dense: dofs={n} exceeds {_WORST_CASE_MAX_DOFS}; use a coarser mesh")
+    t = np.asarray(times, dtype=np.float64).reshape(-1)
+    if t.size < 2 or t[0] != 0.0 or np.any(~np.isfinite(t)):
+        raise ValueError("times must start at 0 and hold at least 2 finite, equally spaced values")
+    tau = t[1] - t[0]
+    if tau <= 0 or not np.allclose(np.diff(t), tau, rtol=1e-9, atol=0.0):
+        raise ValueError("times must be equally spaced and ascending (t_j = j·τ)")
+    B = _dense_standard(K / g, M)
+    step = sla.expm(-tau * B)
+    out = np.empty(t.size)
+    out[0] = 1.0
+    E = np.eye(n)
+    for j in range(1, t.size):
+        E = step @ E
+        out[j] = np.linalg.norm(E, 2)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -797,7 +901,7 @@ def step_bound_scaling(problem, cells_list: Sequence, order: int = 1, *, n_eigs:
 
 
 __all__ = [
-    "ConvergenceRates", "StepBound", "StepDemo", "StepScaling",
+    "VERDICTS", "bound_tightness", "bound_verdict", "worst_case_decay", "ConvergenceRates", "StepBound", "StepDemo", "StepScaling",
     "convergence_rates", "rates_from_matrices", "symmetric_spectrum", "spectrum", "top_spectrum",
     "integrate_error", "max_stable_step", "step_bound_from_matrices", "iterate", "demonstrate_step_bound",
     "step_bound_scaling", "mesh_size",

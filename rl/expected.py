@@ -60,6 +60,7 @@ the step bound and reported separately.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import time
@@ -83,6 +84,8 @@ _DEFAULT_NODES = {1: 10, 2: 6, 3: 4}
 without walls: 17 in 1-D, 9 in 2-D, 5 in 3-D)."""
 _NULL_RTOL = 1e-9
 """A singular value (or |eigenvalue|) below this times the largest counts as zero."""
+_CACHE_SIZE = 64
+"""Compiled row builders and chunk programs kept (per problem/loss/features; Δt is traced)."""
 _CHUNK_ENTRIES = 4_000_000
 """Rows per jitted chunk ≈ this / p²: bounds the (rows, p, p) Jacobian held at once."""
 
@@ -194,7 +197,7 @@ def fit_states(problem: FixedPolicyProblem, dt: float, *, seed: int = 0, config:
         raise ValueError(f"max_points must be an integer >= 1, got {max_points!r}")
     config = FitConfig() if config is None else config
     box = problem.domain
-    kernel = make_kernel(problem, config.n_steps)
+    kernel = _kernel(problem, config.n_steps)
     # float32 as in fit_value (whatever the caller's x64 setting); JAX warns once per float64
     # constant of the problem that it truncates, which is intended here as there.
     with jax.enable_x64(False), warnings.catch_warnings():
@@ -203,11 +206,17 @@ def fit_states(problem: FixedPolicyProblem, dt: float, *, seed: int = 0, config:
         lower = jnp.asarray(box.lower, jnp.float32)
         width = jnp.asarray(box.widths, jnp.float32)
         s0 = lower + width * jax.random.uniform(k_init, (config.n_paths, box.dim), jnp.float32)
-        obs = np.asarray(jax.jit(kernel)(k_data, s0, jnp.float32(dt)).as_batch()["obs"], np.float64)
+        obs = np.asarray(kernel(k_data, s0, jnp.float32(dt)).as_batch()["obs"], np.float64)
     stride = max(1, -(-obs.shape[0] // max_points))
     pts = obs[::stride]
     return StateDistribution(pts, np.ones(len(pts)), source=f"fit_value states (seed {seed}, Δt={dt:g}, "
                                                             f"{config.n_paths}×{config.n_steps}, every {stride}th)")
+
+
+@functools.lru_cache(maxsize=_CACHE_SIZE)
+def _kernel(problem: FixedPolicyProblem, n_steps: int):
+    """fit_value's jitted simulation kernel (Δt traced: one compilation per problem and shape)."""
+    return jax.jit(make_kernel(problem, n_steps))
 
 
 def uniform_states(domain: Box, points_per_axis: int) -> StateDistribution:
@@ -291,9 +300,15 @@ def build_rows(problem: FixedPolicyProblem, needs: str, states: StateDistributio
     XI = np.tile(xis, (m, 1, 1))
     W = np.outer(states.weights, wx).reshape(-1)
     with jax.enable_x64(True):
-        rows = jax.jit(jax.vmap(lambda x, z: _row(problem, needs, x, z, dt)))(jnp.asarray(X), jnp.asarray(XI))
+        rows = _row_fn(problem, needs)(jnp.asarray(X), jnp.asarray(XI), jnp.asarray(dt))
         rows = {key: np.asarray(v, np.float64) for key, v in rows.items()}
     return rows, W
+
+
+@functools.lru_cache(maxsize=_CACHE_SIZE)
+def _row_fn(problem: FixedPolicyProblem, needs: str):
+    """The jitted, vmapped :func:`_row` (Δt traced: one compilation per problem, needs and shape)."""
+    return jax.jit(jax.vmap(lambda x, z, dt: _row(problem, needs, x, z, dt), in_axes=(0, 0, None)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,25 +351,10 @@ def expected_system(problem: FixedPolicyProblem, loss, dt: float, features: Feat
     dt = check_dt(dt)
     _, loss_fn, needs = _resolve_loss(loss, beta)
     rows, weights = build_rows(problem, needs, states, dt, nodes_per_axis)
-    opts = dict(options or {})
-    discount = math.exp(-problem.discount_rate * dt)
+    opts = tuple(sorted(dict(options or {}).items()))
     p = features.size
-
-    def value_fn(theta, s):
-        return jnp.dot(theta, features.fn(s))
-
-    def row_grad(theta, row):
-        batch = {key: v[None] for key, v in row.items()}
-        return jax.grad(lambda th: loss_fn(value_fn, th, batch, discount=discount, **opts)[0])(theta)
-
-    def chunk(rows_c, w_c):
-        g = lambda th: jnp.einsum("r,rp->p", w_c, jax.vmap(row_grad, in_axes=(None, 0))(th, rows_c))  # noqa: E731
-        # g is affine in θ, so its values at 0 and at the unit vectors give b and A exactly. (Not
-        # jax.jacfwd: it would not see the target's θ, which the loss holds under stop_gradient.)
-        g_all = jax.vmap(g)(jnp.concatenate([jnp.zeros((1, p)), jnp.eye(p)]))
-        phi = jax.vmap(features.fn)(rows_c["obs"])
-        return (g_all[1:] - g_all[0]).T, g_all[0], jnp.einsum("r,rp,rq->pq", w_c, phi, phi)
-
+    run = _chunk_fn(loss if isinstance(loss, L.LossSpec) else L.spec(loss), beta, features, opts)
+    discount = jnp.asarray(math.exp(-problem.discount_rate * dt))
     size = max(1, min(len(weights), _CHUNK_ENTRIES // (p * p)))
     n_chunks = -(-len(weights) // size)
     pad = n_chunks * size - len(weights)
@@ -365,14 +365,44 @@ def expected_system(problem: FixedPolicyProblem, loss, dt: float, features: Feat
     g0 = np.zeros(p)
     G = np.zeros((p, p))
     with jax.enable_x64(True):
-        run = jax.jit(chunk)
         for c in range(n_chunks):
             sl = slice(c * size, (c + 1) * size)
-            a, g, gram = run({key: jnp.asarray(v[sl]) for key, v in rows.items()}, jnp.asarray(weights[sl]))
+            a, g, gram = run({key: jnp.asarray(v[sl]) for key, v in rows.items()}, jnp.asarray(weights[sl]), discount)
             A += np.asarray(a)
             g0 += np.asarray(g)
             G += np.asarray(gram)
     return A, -g0, G
+
+
+@functools.lru_cache(maxsize=_CACHE_SIZE)
+def _chunk_fn(spec: L.LossSpec, beta, features: FeatureMap, opts: tuple):
+    """The jitted ``(rows, weights, discount) -> (A, g(0), G)`` of one chunk of rows.
+
+    Cached per loss, β, features and options, with γ_d traced, so a Δt sweep compiles once per
+    loss (per chunk shape).
+    """
+    loss_fn = spec.build(beta if spec.takes_beta else None)
+    options = dict(opts)
+    p = features.size
+
+    def value_fn(theta, s):
+        return jnp.dot(theta, features.fn(s))
+
+    def row_grad(theta, row, discount):
+        batch = {key: v[None] for key, v in row.items()}
+        return jax.grad(lambda th: loss_fn(value_fn, th, batch, discount=discount, **options)[0])(theta)
+
+    def chunk(rows_c, w_c, discount):
+        def g(th):
+            return jnp.einsum("r,rp->p", w_c, jax.vmap(row_grad, in_axes=(None, 0, None))(th, rows_c, discount))
+
+        # g is affine in θ, so its values at 0 and at the unit vectors give b and A exactly. (Not
+        # jax.jacfwd: it would not see the target's θ, which the loss holds under stop_gradient.)
+        g_all = jax.vmap(g)(jnp.concatenate([jnp.zeros((1, p)), jnp.eye(p)]))
+        phi = jax.vmap(features.fn)(rows_c["obs"])
+        return (g_all[1:] - g_all[0]).T, g_all[0], jnp.einsum("r,rp,rq->pq", w_c, phi, phi)
+
+    return jax.jit(chunk)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,11 +23,23 @@ import dataclasses
 import math
 import platform
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
+import matplotlib
+
+matplotlib.use("Agg")  # files only, as studies.figures
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hjb_toolkit import check_discount_rate, problems, theory  # noqa: E402
+from hjb_toolkit.io import save_figure, write_csv, write_text  # noqa: E402
+from pde_solvers.fem import assemble_fem  # noqa: E402
+from pde_solvers.rates import (VERDICTS, convergence_rates, step_bound_from_matrices,  # noqa: E402
+                               symmetric_spectrum, worst_case_decay)
+from studies import dynamics, outdir  # noqa: E402
 
 FULL_DISCOUNT_RATES = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
 QUICK_DISCOUNT_RATES = (0.3, 1.0, 10.0, 1000.0)
@@ -48,6 +60,12 @@ class ConvergenceStudyConfig:
       step_size: target time step τ of the SDIRK integrator (the fitted rate is bias-corrected for τ).
       n_eigs: eigenvalues per spectrum.
       trajectory_points: at most this many points per case in ``trajectories.csv``.
+      worst_cells_1d, worst_cells_2d, worst_cells_3d: the small meshes of the worst-case decay
+        curve ‖exp(−tA)‖_M (dense).
+      worst_t_final, worst_points: its time grid, ``worst_points`` equally spaced times in [0, worst_t_final].
+      step_bound: compute the discrete iteration's largest stable η on each row's mesh.
+      dynamics: the per-loss expected-dynamics sweep (:class:`studies.dynamics.DynamicsConfig`), or
+        None to skip it.
     """
 
     problems: tuple[str, ...] = ()
@@ -61,28 +79,41 @@ class ConvergenceStudyConfig:
     step_size: float = 0.05
     n_eigs: int = 6
     trajectory_points: int = 200
+    worst_cells_1d: int = 48
+    worst_cells_2d: int = 12
+    worst_cells_3d: int = 5
+    worst_t_final: float = 4.0
+    worst_points: int = 41
+    step_bound: bool = True
+    dynamics: dynamics.DynamicsConfig | None = field(default_factory=dynamics.DynamicsConfig)
 
     @classmethod
     def quick(cls, **changes) -> "ConvergenceStudyConfig":
-        """Small meshes and four γ per problem: under a minute on a 2-core machine."""
+        """Small meshes, four γ per problem, the per-loss dynamics on ou1d: about 1.5 min on 2 cores."""
         kw = dict(discount_rates=QUICK_DISCOUNT_RATES, cells_1d=48, cells_2d=20, cells_3d=6, n_random=4,
-                  step_size=0.2, n_eigs=4, trajectory_points=120)
+                  step_size=0.2, n_eigs=4, trajectory_points=120, worst_cells_1d=32, worst_cells_2d=8,
+                  worst_cells_3d=4, worst_points=21, dynamics=dynamics.DynamicsConfig.quick(problems=("ou1d",)))
         kw.update(changes)
         return cls(**kw)
+
+    def worst_cells_for(self, dim: int) -> int:
+        return {1: self.worst_cells_1d, 2: self.worst_cells_2d, 3: self.worst_cells_3d}[dim]
+
+    def worst_times(self) -> np.ndarray:
+        return np.linspace(0.0, self.worst_t_final, self.worst_points)
 
     def cells_for(self, dim: int) -> int:
         return {1: self.cells_1d, 2: self.cells_2d, 3: self.cells_3d}[dim]
 
     def validate(self) -> "ConvergenceStudyConfig":
-        from hjb_toolkit import check_discount_rate, problems
-
         for name in self.problems:
             problems.spec(name)  # ValueError listing the valid names
         if not self.discount_rates:
             raise ValueError("discount_rates must hold at least one γ > 0")
         for g in self.discount_rates:
             check_discount_rate(g)
-        for fname in ("cells_1d", "cells_2d", "cells_3d", "n_random", "n_eigs", "trajectory_points"):
+        for fname in ("cells_1d", "cells_2d", "cells_3d", "n_random", "n_eigs", "trajectory_points",
+                      "worst_cells_1d", "worst_cells_2d", "worst_cells_3d", "worst_points"):
             v = getattr(self, fname)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if fname == "n_random" else 1):
                 raise ValueError(f"{fname} must be a positive integer, got {v!r}")
@@ -90,27 +121,58 @@ class ConvergenceStudyConfig:
             raise ValueError(f"order must be 1 or 2, got {self.order!r}")
         if not (math.isfinite(self.step_size) and self.step_size > 0):
             raise ValueError(f"step_size must be > 0, got {self.step_size!r}")
+        if not (math.isfinite(self.worst_t_final) and self.worst_t_final > 0):
+            raise ValueError(f"worst_t_final must be > 0, got {self.worst_t_final!r}")
+        if self.worst_points < 2:
+            raise ValueError(f"worst_points must be >= 2, got {self.worst_points!r}")
+        if self.dynamics is not None:
+            self.dynamics.validate()
         return self
+
+
+@dataclass(frozen=True, eq=False)
+class WorstCase:
+    """The worst-case decay curve ‖exp(−tA)‖_M of one problem × γ on a small mesh.
+
+    Fields: cells, dofs, times (k,), curve (k,), numerical_abscissa ω of that mesh (the curve is
+    ≤ e^{−ωt}), excess = max_t curve(t)·e^{(c/γ)t} (≤ 1 iff the paper's bound holds for every
+    initial error at these times; NaN where the condition fails).
+    """
+
+    cells: int
+    dofs: int
+    times: np.ndarray
+    curve: np.ndarray
+    numerical_abscissa: float
+    excess: float
+
+
+def worst_case(system, problem, discount_rate: float, paper_rate: float, condition_holds: bool, cells: int,
+               times: np.ndarray) -> WorstCase:
+    """:class:`WorstCase` from a small mesh's ``system`` (assembled at the problem's own γ)."""
+    K = system.K + (discount_rate - problem.discount_rate) * system.M
+    curve = worst_case_decay(K, system.M, discount_rate, times)
+    omega = float(symmetric_spectrum(K, system.M, discount_rate, n_eigs=1)[0])
+    excess = float(np.max(curve * np.exp(paper_rate * times))) if condition_holds else float("nan")
+    return WorstCase(cells=cells, dofs=int(system.dofs), times=times, curve=curve, numerical_abscissa=omega,
+                     excess=excess)
 
 
 def run_study(config: ConvergenceStudyConfig, out_dir, progress: Callable[[str], None] | None = print) -> list:
     """Run the study and write its files into ``out_dir``; returns the :class:`ConvergenceRates`."""
-    from hjb_toolkit import problems, theory
-    from pde_solvers.fem import assemble_fem
-    from pde_solvers.rates import convergence_rates
-    from studies import outdir
-
     config = config.validate()
     names = list(config.problems) or problems.names()
     t_start = time.perf_counter()
     out = outdir.claim(out_dir, "convergence", {**dataclasses.asdict(config), "problems": names,
                                      "machine": platform.platform(), "python": platform.python_version(),
                                      "started": time.strftime("%Y-%m-%d %H:%M:%S")})
-    results, constants = [], {}
+    results, constants, extras = [], {}, {}
     for name in names:
         base = problems.get(name)
         cells = config.cells_for(base.dim)
         system = assemble_fem(base, cells, config.order)
+        w_cells = config.worst_cells_for(base.dim)
+        small = assemble_fem(base, w_cells, config.order)
         co = theory.coercivity(base)
         constants[name] = co
         for g in config.discount_rates:
@@ -118,11 +180,19 @@ def run_study(config: ConvergenceStudyConfig, out_dir, progress: Callable[[str],
                                   n_random=config.n_random, seed=config.seed, n_eigs=config.n_eigs, system=system,
                                   coercivity=co)
             results.append(r)
+            wc = worst_case(small, base, g, r.paper_rate, bool(r.paper_condition_holds), w_cells, config.worst_times())
+            eta = (step_bound_from_matrices(system.K + (g - base.discount_rate) * system.M, system.M, g).eta_max
+                   if config.step_bound else float("nan"))
+            extras[(name, g)] = {"worst": wc, "eta_max_iteration": eta}
             if progress:
-                progress(f"{name:13s} γ={g:<7g} paper {r.paper_rate:+.4g}  l2 {r.l2_bound_rate:+.4g}  "
-                         f"numerical {r.numerical_abscissa:+.4g}  spectral {r.spectral_abscissa:.4f}  "
-                         f"empirical {r.empirical_rate:.4f}  ({r.seconds['total']:.1f} s)")
-    write_outputs(results, constants, config, out, seconds=time.perf_counter() - t_start)
+                progress(f"{name:13s} γ={g:<7g} paper {r.paper_rate:+.4g}  ω {r.numerical_abscissa:+.4g}  "
+                         f"{r.verdict:15s} tightness {r.tightness:.3g}  structural {r.spectral_abscissa:.4f}  "
+                         f"shape {r.shape_rate:.4g}  η_max {eta:.3g}  ({r.seconds['total']:.1f} s)")
+    dyn_rows = []
+    if config.dynamics is not None:
+        dyn_rows = dynamics.run_dynamics(config.dynamics, progress=progress)
+    write_outputs(results, constants, config, out, seconds=time.perf_counter() - t_start, extras=extras,
+                  dynamics_rows=dyn_rows)
     return results
 
 
@@ -130,7 +200,9 @@ def run_study(config: ConvergenceStudyConfig, out_dir, progress: Callable[[str],
 # Outputs
 
 
-def _row(r, co) -> dict:
+def _row(r, co, extra: dict | None = None) -> dict:
+    extra = extra or {}
+    wc = extra.get("worst")
     return {
         "problem": r.problem, "dim": co_dim(r), "cells": r.cells, "order": r.order, "dofs": r.dofs, "h": r.h,
         "discount_rate": r.discount_rate, "alpha": co.alpha, "b": co.b, "threshold": r.threshold,
@@ -142,8 +214,21 @@ def _row(r, co) -> dict:
         "envelope_max": float(np.nanmax(r.envelope)) if np.isfinite(r.envelope).any() else float("nan"),
         "envelope_excess": _envelope_excess(r),
         "fit_t_start": r.fit_window[0], "fit_t_end": r.fit_window[1], "t_final": r.t_final, "steps": r.steps,
+        "verdict": r.verdict, "tightness": r.tightness, "errors_grow": r.errors_grow,
+        "structural_rate": r.structural_rate, "shape_rate": r.shape_rate,
+        "eta_max_iteration": extra.get("eta_max_iteration", float("nan")),
+        "worst_cells": wc.cells if wc else None, "worst_dofs": wc.dofs if wc else None,
+        "worst_numerical_abscissa": wc.numerical_abscissa if wc else float("nan"),
+        "worst_excess": wc.excess if wc else float("nan"),
         "seconds": r.seconds.get("total", float("nan")),
     }
+
+
+def _worst_rows(r, wc: WorstCase) -> list[dict]:
+    return [{"problem": r.problem, "discount_rate": r.discount_rate, "cells": wc.cells, "t": float(t),
+             "worst_case": float(c), "paper_bound": float(math.exp(min(-r.paper_rate * t, 700.0))),
+             "omega_bound": float(math.exp(min(-wc.numerical_abscissa * t, 700.0)))}
+            for t, c in zip(wc.times, wc.curve)]
 
 
 def co_dim(r) -> int:
@@ -177,8 +262,44 @@ def _fmt(x, digits: int = 4) -> str:
     return f"{x:.{digits}g}"
 
 
-def summary_markdown(results: list, constants: dict, config: ConvergenceStudyConfig, seconds: float) -> str:
-    """The summary table and a per-problem statement of how far the paper's rate is below the measured one."""
+def verdict_table(results: list, extras: dict) -> list[str]:
+    """Per problem and γ: the paper's λ = c/γ, ω, the verdict and the tightness ω/λ."""
+    lines = ["## The paper's bound judged by the numerical abscissa", "",
+             "The bound ‖e(t)‖ ≤ e^{−λt}‖e(0)‖ (λ = c/γ) has prefactor 1 and holds for all t, so it holds for every "
+             "initial error iff λ ≤ ω, the numerical abscissa (worst-case instantaneous L²(M) rate). Verdict: "
+             "*condition fails* where γ ≤ b²/α (the paper claims nothing), else *bound holds* iff λ ≤ ω, else "
+             "*bound fails*. Tightness = ω/λ (1 = tight). ω < 0: some error grows at first. The structural rate "
+             "(spectral abscissa) is the constant mode's rate 1 (L1 = 0), evidence of nothing; the shape rate is the "
+             "second eigenvalue, the rate of every error orthogonal to the slowest mode. worst excess = "
+             "max_t ‖exp(−tA)‖_M·e^{λt} on the small mesh (≤ 1 iff the bound holds there). η_max = the largest stable "
+             "step of V ← V + η(TV − V) on the row's mesh (→ 0 like h²).", "",
+             "| problem | γ | b²/α | λ = c/γ | ω | verdict | tightness ω/λ | ω < 0 | structural | shape | "
+             "worst excess | η_max iteration |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        ex = extras.get((r.problem, r.discount_rate), {})
+        wc = ex.get("worst")
+        lines.append(f"| {r.problem} | {_fmt(r.discount_rate)} | {_fmt(r.threshold)} | {_fmt(r.paper_rate)} | "
+                     f"{_fmt(r.numerical_abscissa)} | {r.verdict} | {_fmt(r.tightness, 3)} | {_fmt(r.errors_grow)} | "
+                     f"{_fmt(r.structural_rate, 6)} | {_fmt(r.shape_rate)} | {_fmt(wc.excess if wc else None)} | "
+                     f"{_fmt(ex.get('eta_max_iteration'), 3)} |")
+    counts = {v: sum(r.verdict == v for r in results) for v in VERDICTS}
+    holds = [r for r in results if r.verdict == "bound holds"]
+    fails = [r for r in results if r.verdict == "condition fails"]
+    text = (f"Verdicts over {len(results)} rows: " + ", ".join(f"{v} {n}" for v, n in counts.items()) + ". ")
+    if holds:
+        tight = np.array([r.tightness for r in holds])
+        text += f"Where the bound holds it is {tight.min():.3g}× to {tight.max():.3g}× below ω. "
+    if fails:
+        grow = [r for r in fails if r.errors_grow]
+        text += (f"Where the condition fails, some error really grows (ω < 0) in {len(grow)} of {len(fails)} rows"
+                 + (f" ({', '.join(f'{r.problem} γ={_fmt(r.discount_rate)}' for r in grow)})" if grow else "") + ".")
+    return lines + ["", text, ""]
+
+
+def summary_markdown(results: list, constants: dict, config: ConvergenceStudyConfig, seconds: float,
+                     extras: dict | None = None, dynamics_rows: list | None = None) -> str:
+    """The verdict table, the rates table, a per-problem statement and the per-loss dynamics table."""
     lines = [
         "# Convergence rates of ∂V/∂t = TV − V: the paper's bound against the discretised operator",
         "",
@@ -207,7 +328,10 @@ def summary_markdown(results: list, constants: dict, config: ConvergenceStudyCon
     lines += ["", "Reading the columns: the ordering paper ≤ l2_bound ≤ numerical ≤ spectral ≈ empirical ≤ 1 holds "
               "row by row (tests/pde_solvers/test_rates.py checks why). A numerical abscissa below 1 (or below 0) "
               "means some initial errors decay more slowly than e^{−t} (or grow) for a while in L²; the "
-              "asymptotic rate is still 1.", ""]
+              "asymptotic rate is still 1, by structure.", ""]
+    lines += verdict_table(results, extras or {})
+    if dynamics_rows:
+        lines += dynamics.dynamics_markdown(dynamics_rows)
     return "\n".join(lines)
 
 
@@ -242,15 +366,25 @@ def problem_statement(name: str, rs: list, co) -> str:
     return text
 
 
-def write_outputs(results: list, constants: dict, config: ConvergenceStudyConfig, out: Path, seconds: float) -> None:
-    from hjb_toolkit.io import write_csv, write_text
-
-    write_csv(out / "rates.csv", [_row(r, constants[r.problem]) for r in results])
+def write_outputs(results: list, constants: dict, config: ConvergenceStudyConfig, out: Path, seconds: float,
+                  extras: dict | None = None, dynamics_rows: list | None = None) -> None:
+    extras = extras or {}
+    write_csv(out / "rates.csv", [_row(r, constants[r.problem], extras.get((r.problem, r.discount_rate)))
+                                  for r in results])
     write_csv(out / "trajectories.csv", [row for r in results for row in _trajectory_rows(r, config.trajectory_points)])
-    write_text(out / "summary.md", summary_markdown(results, constants, config, seconds))
+    worst = [row for r in results if (r.problem, r.discount_rate) in extras
+             for row in _worst_rows(r, extras[(r.problem, r.discount_rate)]["worst"])]
+    if worst:
+        write_csv(out / "worst_case.csv", worst)
+    write_text(out / "summary.md", summary_markdown(results, constants, config, seconds, extras, dynamics_rows))
     for name in dict.fromkeys(r.problem for r in results):
-        plot_error(name, [r for r in results if r.problem == name], out / f"error_{name}")
+        rs = [r for r in results if r.problem == name]
+        plot_error(name, rs, out / f"error_{name}", [extras.get((name, r.discount_rate), {}).get("worst") for r in rs])
     plot_rates_vs_gamma(results, constants, out / "rates_vs_gamma")
+    if dynamics_rows:
+        write_csv(out / "dynamics.csv", dynamics_rows)
+        for name in dict.fromkeys(r["problem"] for r in dynamics_rows):
+            dynamics.plot_dynamics(name, dynamics_rows, out / f"dynamics_{name}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -262,14 +396,18 @@ _BOUNDS = (("paper_rate", "paper c/γ", "tab:red", ":"), ("l2_bound_rate", "(γ�
            ("spectral_abscissa", "spectral abscissa", "tab:blue", "-"))
 
 
-def draw_error_panel(ax, r) -> None:
-    """log ‖e(t)‖/‖e(0)‖ from V(0) = 0, the random-start envelope, and e^{−rate·t} per bound."""
+def draw_error_panel(ax, r, worst: WorstCase | None = None) -> None:
+    """log ‖e(t)‖/‖e(0)‖ from V(0) = 0, the random-start envelope, the worst case ‖exp(−tA)‖_M on a
+    small mesh (if given), and e^{−rate·t} per bound."""
     t = r.times
     rel = r.error / r.error[0]
     lo = max(float(np.min(rel[rel > 0])) if np.any(rel > 0) else 1e-300, 1e-300)
     ax.semilogy(t, rel, color="k", lw=2.0, label="‖V(t)−V^π‖/‖V(0)−V^π‖ (V(0)=0)")
     if np.isfinite(r.envelope).any():
         ax.semilogy(t, r.envelope, color="0.5", lw=1.2, label="envelope, random V(0)")
+    if worst is not None:
+        ax.semilogy(worst.times, worst.curve, color="tab:purple", lw=2.0, ls=(0, (4, 1)),
+                    label=f"worst case ‖exp(−tA)‖_M ({worst.dofs} dofs)")
     for attr, label, color, style in _BOUNDS:
         rate = getattr(r, attr)
         if math.isfinite(rate):
@@ -277,23 +415,19 @@ def draw_error_panel(ax, r) -> None:
             ax.semilogy(t, np.exp(np.clip(-rate * t, -690.0, np.log(100.0))), color=color, ls=style, lw=1.2,
                         label=f"e^(−{label}·t), rate {rate:.3g}")
     ax.set_ylim(lo * 0.1, 10.0)
-    cond = "holds" if r.paper_condition_holds else "fails"
-    ax.set_title(f"γ = {r.discount_rate:g} (γ > b²/α {cond})", fontsize=9)
+    ax.set_title(f"γ = {r.discount_rate:g}: {r.verdict}", fontsize=9)
     ax.set_xlabel("t")
     ax.grid(alpha=0.3, which="both")
 
 
-def plot_error(name: str, rs: list, path_stem) -> list:
-    import matplotlib.pyplot as plt
-
-    from hjb_toolkit.io import save_figure
-
+def plot_error(name: str, rs: list, path_stem, worst: list | None = None) -> list:
     k = len(rs)
+    worst = worst if worst is not None else [None] * k
     ncol = min(k, 3)
     nrow = math.ceil(k / ncol)
     fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.6 * nrow), squeeze=False, layout="constrained")
-    for ax, r in zip(axs.ravel(), rs):
-        draw_error_panel(ax, r)
+    for ax, r, wc in zip(axs.ravel(), rs, worst):
+        draw_error_panel(ax, r, wc)
     for ax in axs.ravel()[k:]:
         ax.set_visible(False)
     axs[0, 0].set_ylabel("relative L² (M-norm) error")
@@ -304,10 +438,6 @@ def plot_error(name: str, rs: list, path_stem) -> list:
 
 
 def plot_rates_vs_gamma(results: list, constants: dict, path_stem) -> list:
-    import matplotlib.pyplot as plt
-
-    from hjb_toolkit.io import save_figure
-
     names = list(dict.fromkeys(r.problem for r in results))
     ncol = min(len(names), 4)
     nrow = math.ceil(len(names) / ncol)
@@ -337,6 +467,6 @@ def plot_rates_vs_gamma(results: list, constants: dict, path_stem) -> list:
     return save_figure(fig, path_stem)
 
 
-__all__ = ["ConvergenceStudyConfig", "run_study", "summary_markdown",
+__all__ = ["ConvergenceStudyConfig", "WorstCase", "run_study", "summary_markdown", "verdict_table", "worst_case",
            "problem_statement", "plot_error", "plot_rates_vs_gamma", "draw_error_panel",
            "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES"]
