@@ -219,3 +219,105 @@ def test_bad_inputs_name_the_parameter():
         R.convergence_rates(p, 8, discount_rate=0.0)
     with pytest.raises(ValueError, match="cells_list"):
         R.step_bound_scaling(p, [16])
+
+
+# --- the paper's bound judged by the numerical abscissa (issue 11) ------------------------------
+
+def test_verdicts_and_tightness():
+    assert R.bound_verdict(0.1, True, 0.5) == "bound holds"
+    assert R.bound_verdict(0.6, True, 0.5) == "bound fails"
+    assert R.bound_verdict(-3.0, False, -1.0) == "condition fails"
+    assert R.bound_tightness(0.1, True, 0.5) == pytest.approx(5.0)
+    assert np.isnan(R.bound_tightness(-3.0, False, 0.5))
+    with pytest.raises(ValueError, match="condition_holds"):
+        R.bound_verdict(0.1, None, 0.5)
+    assert set(R.VERDICTS) == {"bound holds", "bound fails", "condition fails"}
+
+
+def test_worst_case_decay_is_the_m_norm_of_the_matrix_exponential():
+    K, M, _ = p1_matrices(30, 1.0, 0.5, 2.0, drift=2.0)
+    times = np.linspace(0.0, 2.0, 21)
+    curve = R.worst_case_decay(K, M, 2.0, times)
+    A = np.linalg.solve(M.toarray(), K.toarray() / 2.0)
+    Lm = np.linalg.cholesky(M.toarray())
+    for j in (0, 1, 5, 20):
+        exact = np.linalg.norm(Lm.T @ sla.expm(-A * times[j]) @ np.linalg.inv(Lm.T), 2)
+        assert curve[j] == pytest.approx(exact, rel=1e-8)
+    omega = R.symmetric_spectrum(K, M, 2.0, n_eigs=1, method="dense")[0]
+    assert np.all(curve <= np.exp(-omega * times) * (1 + 1e-9))
+    # At t = 0 the worst case decays at exactly ω (the definition of the numerical abscissa).
+    tiny = R.worst_case_decay(K, M, 2.0, np.array([0.0, 1e-6]))
+    assert -np.log(tiny[1]) / 1e-6 == pytest.approx(omega, rel=1e-4)
+    with pytest.raises(ValueError, match="equally spaced"):
+        R.worst_case_decay(K, M, 2.0, np.array([0.0, 1.0, 3.0]))
+    with pytest.raises(ValueError, match="start at 0"):
+        R.worst_case_decay(K, M, 2.0, np.array([1.0, 2.0]))
+
+
+def _hidden_cases():
+    """Problems built to stress the bound: strong drift, small diffusion, div D ≠ 0, full D, 2-D
+    rotation; each at γ just above b²/α, at 2·b²/α and at 10·b²/α."""
+    box1 = Box([-1.0], [1.0])
+    box2 = Box([-1.0, -1.0], [1.0, 1.0])
+    one = lambda v: (lambda s: jnp.full((1, 1), v) + 0.0 * s[0])  # noqa: E731
+    cases = {
+        "strong-drift": FixedPolicyProblem(box1, lambda s: -5.0 * s, one(0.5), lambda s: -s[0] ** 2, 1.0),
+        "small-diffusion": FixedPolicyProblem(box1, lambda s: 0.3 * jnp.sin(3.0 * s), one(0.01),
+                                              lambda s: jnp.cos(2.0 * s[0]), 1.0),
+        "outward-drift": FixedPolicyProblem(box1, lambda s: 2.0 * s, one(0.2), lambda s: s[0], 1.0),
+        "div-D": FixedPolicyProblem(box1, lambda s: 0.5 * s,
+                                    lambda s: jnp.reshape(0.3 + 0.25 * jnp.sin(3.0 * s[0]), (1, 1)),
+                                    lambda s: -s[0] ** 2, 1.0),
+        "rotation-2d": FixedPolicyProblem(box2, lambda s: jnp.stack([3.0 * s[1] - s[0], -3.0 * s[0]]),
+                                          lambda s: jnp.array([[0.2 + 0.1 * s[0] ** 2, 0.05], [0.05, 0.1]]),
+                                          lambda s: -(s[0] ** 2 + s[1] ** 2), 1.0),
+    }
+    return cases
+
+
+@pytest.mark.parametrize("name", ["strong-drift", "small-diffusion", "outward-drift", "div-D", "rotation-2d"])
+def test_paper_rate_is_below_the_numerical_abscissa_on_hidden_style_cases(name):
+    from hjb_toolkit.theory import coercivity
+
+    p = _hidden_cases()[name]
+    cells = 40 if p.dim == 1 else 10
+    system = assemble_fem(p, cells)
+    co = coercivity(p)
+    for factor in (1.0001, 1.01, 2.0, 10.0):
+        g = factor * co.threshold
+        K = system.K + (g - p.discount_rate) * system.M
+        omega = R.symmetric_spectrum(K, system.M, g, n_eigs=1)[0]
+        c = co.at(g)
+        assert c.condition_holds
+        # The theorem on the Galerkin subspace: ω_h ≥ (γ − b²/(2α))/γ ≥ c/γ (module docstring).
+        assert c.paper_rate <= omega + 1e-9, (name, factor, c.paper_rate, omega)
+        assert R.bound_verdict(c.paper_rate, True, omega) == "bound holds"
+
+
+def test_paper_rate_is_below_the_numerical_abscissa_on_the_registry():
+    from hjb_toolkit.theory import coercivity
+
+    for name in problems.names():
+        p = problems.get(name)
+        cells = {1: 32, 2: 8, 3: 4}[p.dim]
+        system = assemble_fem(p, cells)
+        co = coercivity(p)
+        for g in (1.001 * co.threshold, 3.0 * co.threshold, max(co.threshold * 30.0, 1.0)):
+            K = system.K + (g - p.discount_rate) * system.M
+            omega = R.symmetric_spectrum(K, system.M, g, n_eigs=1)[0]
+            assert co.at(g).paper_rate <= omega + 1e-9, (name, g)
+        # Where the condition fails the verdict says so (and claims nothing about ω).
+        g = 0.5 * co.threshold
+        assert R.bound_verdict(co.at(g).paper_rate, co.at(g).condition_holds, 0.0) == "condition fails"
+
+
+def test_convergence_rates_report_verdict_structural_and_shape_rates():
+    p = problems.get("ou1d")
+    r = R.convergence_rates(p, 32, n_random=2, step_size=0.2)
+    assert r.verdict == "bound holds" and r.tightness == pytest.approx(r.numerical_abscissa / r.paper_rate)
+    assert r.structural_rate == r.spectral_abscissa == pytest.approx(1.0, abs=1e-9)
+    assert r.shape_rate == pytest.approx(r.eigenvalues[1].real) and r.shape_rate > 1.0
+    s = r.summary()
+    assert s["verdict"] == "bound holds" and not s["errors_grow"]
+    bare = R.rates_from_matrices(*p1_matrices(10)[:2], 1.0, n_random=1, method="dense")
+    assert bare.verdict is None

@@ -1,0 +1,72 @@
+"""``hjbtk expected PROBLEM --loss NAME --dt DT``: a critic loss's exact expected fixed point and rate.
+
+Prints, for linear features (polynomials, or the FEM basis of a mesh with ``--fem-cells``) and
+ν = the states ``fit_value`` trains on: the fixed point's errors against V^π (P2 FEM), the rate
+of the expected flow, its stability and largest stable step, the null space (dTD's level), and
+the fixed point's coefficients; writes ``DIR/expected.json`` with ``--out``.
+"""
+
+from __future__ import annotations
+
+_TRUTH_CELLS = {1: 256, 2: 48, 3: 12}
+_DEGREES = {1: 6, 2: 4, 3: 2}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "expected", help="a critic loss's exact expected fixed point, bias and rate for one problem (rl.expected)",
+        description="Compute the expected semi-gradient A theta - b of a registered critic loss exactly "
+                    "(Gauss-Hermite in the increment, through the simulator's reflection) for linear features "
+                    "and the states fit_value trains on; print the fixed point, its errors against V^pi, the "
+                    "spectrum's rate, stability and largest stable step.")
+    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`)")
+    p.add_argument("--loss", required=True, help="a registered critic loss (see rl.losses.LOSSES)")
+    p.add_argument("--dt", type=float, required=True, help="time step dt > 0")
+    p.add_argument("--beta", type=float, default=None, help="dTD weight of the beta-losses (default 0.5 for them)")
+    p.add_argument("--degree", type=int, default=None, help="polynomial degree (default by dimension: 6, 4, 2)")
+    p.add_argument("--fem-cells", type=int, default=None,
+                   help="use the FEM basis of a tensor mesh with this many cells per axis instead of polynomials")
+    p.add_argument("--order", type=int, default=1, choices=(1, 2), help="FEM basis order with --fem-cells (default 1)")
+    p.add_argument("--max-points", type=int, default=1000, help="states of nu (thinned from fit_value's; default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="fit_value seed whose states are nu")
+    p.add_argument("--out", default=None, help="optional output directory for expected.json")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    import jax
+    import numpy as np
+
+    from hjb_toolkit import problems
+    from hjb_toolkit.io import write_json
+    from rl import expected as E
+    from rl import losses as L
+    from studies import dynamics
+
+    jax.config.update("jax_enable_x64", True)
+    problem = problems.get(args.problem)
+    spec = L.spec(args.loss)
+    beta = (0.5 if args.beta is None else args.beta) if spec.takes_beta else args.beta
+    L.check_beta_for(args.loss, beta)
+    if args.fem_cells is not None:
+        features = dynamics.fem_features(problem.domain, args.fem_cells, args.order)
+    else:
+        features = E.polynomial_features(problem.domain, args.degree or _DEGREES[problem.dim])
+    states = E.fit_states(problem, args.dt, seed=args.seed, max_points=args.max_points)
+    exact, exact_grad = dynamics.truth(problem, _TRUTH_CELLS[problem.dim])
+    r = E.analyse(problem, args.loss, args.dt, features, beta=beta, states=states, exact=exact, exact_grad=exact_grad)
+    summary = r.summary()
+    for key, value in summary.items():
+        print(f"{key:18s} {value}")
+    print(f"{'states':18s} {r.states.source}")
+    print(f"{'theta':18s} {np.array2string(r.theta, precision=5, max_line_width=120)}")
+    if args.out:
+        out = Path(args.out)
+        write_json(out / "expected.json", {**summary, "theta": r.theta, "eigenvalues": {
+            "real": r.eigenvalues.real, "imag": r.eigenvalues.imag}, "flow_eigenvalues": {
+            "real": r.flow_eigenvalues.real, "imag": r.flow_eigenvalues.imag}, "null_space": r.null_space,
+            "states": r.states.source})
+        print(f"{'written':18s} {out / 'expected.json'}")
+    return 0
