@@ -14,6 +14,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from hjb_toolkit import Box, FixedPolicyProblem, problems
+from hjb_toolkit.theory import coercivity
 from pde_solvers import rates as R
 from pde_solvers.fem import assemble_fem
 
@@ -118,8 +119,6 @@ def test_sparse_shift_invert_matches_dense_with_drift():
 def test_rates_are_ordered(name, cells, gammas):
     p = problems.get(name)
     system = assemble_fem(p, cells)
-    from hjb_toolkit.theory import coercivity
-
     co = coercivity(p)
     for g in gammas:
         r = R.convergence_rates(p, cells, discount_rate=g, system=system, coercivity=co, n_random=2, step_size=0.1)
@@ -277,8 +276,6 @@ def _hidden_cases():
 
 @pytest.mark.parametrize("name", ["strong-drift", "small-diffusion", "outward-drift", "div-D", "rotation-2d"])
 def test_paper_rate_is_below_the_numerical_abscissa_on_hidden_style_cases(name):
-    from hjb_toolkit.theory import coercivity
-
     p = _hidden_cases()[name]
     cells = 40 if p.dim == 1 else 10
     system = assemble_fem(p, cells)
@@ -295,8 +292,6 @@ def test_paper_rate_is_below_the_numerical_abscissa_on_hidden_style_cases(name):
 
 
 def test_paper_rate_is_below_the_numerical_abscissa_on_the_registry():
-    from hjb_toolkit.theory import coercivity
-
     for name in problems.names():
         p = problems.get(name)
         cells = {1: 32, 2: 8, 3: 4}[p.dim]

@@ -8,6 +8,7 @@ import json
 import matplotlib.image as mpimg
 import pytest
 
+from rl.losses import loss_names
 from studies.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -44,6 +45,31 @@ def test_quick_study_writes_table_csv_and_figures(tmp_path):
     with open(tmp_path / "trajectories.csv") as f:
         header = next(csv.reader(f))
     assert header == ["problem", "discount_rate", "t", "error_relative", "envelope"]
+    # Issue 11: the verdict per row, judged by the numerical abscissa, and what else goes with it.
+    for row in rows:
+        holds = row["paper_condition_holds"] == "True"
+        assert row["verdict"] == ("bound holds" if holds else "condition fails")
+        if holds:
+            assert float(row["tightness"]) == pytest.approx(
+                float(row["numerical_abscissa"]) / float(row["paper_rate"]), rel=1e-9)
+            assert float(row["worst_excess"]) <= 1.0 + 1e-9  # ‖exp(−tA)‖_M ≤ e^{−(c/γ)t} on the small mesh
+        assert row["errors_grow"] == str(float(row["numerical_abscissa"]) < 0)
+        assert float(row["structural_rate"]) == pytest.approx(1.0, abs=1e-6)
+        assert float(row["shape_rate"]) > 1.0 and 0.0 < float(row["eta_max_iteration"]) < 2.0
+    assert "## The paper's bound judged by the numerical abscissa" in summary and "bound fails 0" in summary
+    with open(tmp_path / "worst_case.csv") as f:
+        worst = list(csv.DictReader(f))
+    assert {w["problem"] for w in worst} == {"ou1d", "statediff2d"}
+    assert all(float(w["worst_case"]) <= float(w["omega_bound"]) * (1 + 1e-9) for w in worst)
+    # The per-loss expected dynamics: every registered loss × Δt on the study's problems.
+    with open(tmp_path / "dynamics.csv") as f:
+        dyn = list(csv.DictReader(f))
+    assert {d["loss"] for d in dyn} == set(loss_names()) and {d["problem"] for d in dyn} == {"ou1d", "statediff2d"}
+    assert {float(d["dt"]) for d in dyn} == {0.1, 0.01, 0.001}
+    assert all(d["null_dim"] == ("1" if d["loss"] == "dtd" else "0") for d in dyn)
+    for stem in ("dynamics_ou1d", "dynamics_statediff2d"):
+        _valid_png(tmp_path / f"{stem}.png")
+    assert "## Per-loss expected dynamics" in summary
 
 
 def test_rates_command_writes_json_with_the_issue_fields(tmp_path, capsys):
