@@ -449,6 +449,8 @@ class ExpectedDynamics:
       eta_max: the largest stable step of θ ← θ − η(Aθ − b) (non-null eigenvalues of A).
       contraction: −log max|1 − ηλ| at η = eta_max/2 (e-folds per update; NaN if unstable).
       errors: ``value_errors`` of V_θ* against V^π on ν ({} without ``exact``).
+      projection_errors: the same for the L²(ν) projection of V^π onto the features: the
+        approximation floor, so that errors − floor is the loss's own bias.
       n_rows, nodes_per_axis: the quadrature; seconds: wall time.
     """
 
@@ -474,6 +476,7 @@ class ExpectedDynamics:
     eta_max: float
     contraction: float
     errors: dict = field(default_factory=dict)
+    projection_errors: dict = field(default_factory=dict)
     n_rows: int = 0
     nodes_per_axis: int | None = None
     seconds: float = 0.0
@@ -499,6 +502,7 @@ class ExpectedDynamics:
                 "null_constness": float(self.null_constness.min()) if self.null_dim else math.nan,
                 "residual": self.residual,
                 **{f"error_{k}": v for k, v in self.errors.items()},
+                **{f"projection_{k}": v for k, v in self.projection_errors.items()},
                 "n_rows": self.n_rows, "nodes_per_axis": self.nodes_per_axis, "seconds": self.seconds}
 
 
@@ -541,20 +545,22 @@ def analyse(problem: FixedPolicyProblem, loss, dt: float, features: FeatureMap, 
     contraction = (float(-np.log(np.max(np.abs(1.0 - 0.5 * eta * lam_active)))) if stable and lam_active.size
                    else math.nan)
     phi = features(states.points)
-    errors = {}
+    errors, best = {}, {}
     if exact is not None:
         v_exact = np.asarray(exact(states.points), np.float64).reshape(-1)
-        grads = {}
-        if exact_grad is not None:
-            grads = dict(value_grad=_grad_at(features, theta, states.points),
-                         exact_grad=np.asarray(exact_grad(states.points), np.float64))
-        errors = value_errors(phi @ theta, v_exact, states.weights, **grads)
+        g_exact = None if exact_grad is None else np.asarray(exact_grad(states.points), np.float64)
+        # The best the features can do: the L²(ν) projection of V^π onto their span.
+        w = states.weights
+        theta_best = np.linalg.lstsq((phi * w[:, None]).T @ phi, (phi * w[:, None]).T @ v_exact, rcond=_NULL_RTOL)[0]
+        for out, th in ((errors, theta), (best, theta_best)):
+            grads = {} if g_exact is None else dict(value_grad=_grad_at(features, th, states.points), exact_grad=g_exact)
+            out.update(value_errors(phi @ th, v_exact, w, **grads))
     return ExpectedDynamics(
         problem=problem.name, loss=name, beta=beta, dt=dt, discount_rate=problem.discount_rate, features=features,
         states=states, A=A, b=b, gram=G, theta=theta, residual=residual, null_space=null_space,
         conserved=conserved, null_constness=np.array([_constness(phi @ v, states.weights) for v in conserved.T]),
         eigenvalues=lam, flow_eigenvalues=flow, rate=float(flow_active.real.min()) if flow_active.size else math.nan,
-        stable=stable, eta_max=eta, contraction=contraction, errors=errors,
+        stable=stable, eta_max=eta, contraction=contraction, errors=errors, projection_errors=best,
         n_rows=int(states.points.shape[0] * _nodes(problem.dim, nodes_per_axis) ** (problem.dim * increments_per_row(needs))),
         nodes_per_axis=_nodes(problem.dim, nodes_per_axis), seconds=time.perf_counter() - t0)
 

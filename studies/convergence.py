@@ -1,20 +1,35 @@
-"""Study: the paper's exponential-convergence rate against the discretised operator (issue 3).
+"""Study: the paper's exponential-convergence bound against the discretised operator, and what
+each critic loss's expected dynamics do (issues 3 and 11).
 
-For every registry problem and a sweep of discount rates γ (including values where the paper's
-condition γ > b²/α fails), measure on a P1/Q1 finite-element mesh the rates of the idealised
-dynamics ∂V/∂t = TV − V (:mod:`pde_solvers.rates`): the paper's c/γ, the L² estimate
-(γ − b²/α)/γ, the numerical abscissa (worst-case instantaneous L² rate), the spectral abscissa
-(asymptotic rate) and the empirical decay rate of ‖V(t) − V^π‖_M from V(0) = 0.
+Part 1, the idealised dynamics ∂V/∂t = TV − V. For every registry problem and a sweep of discount
+rates γ (including values where the paper's condition γ > b²/α fails), on a P1/Q1 finite-element
+mesh (:mod:`pde_solvers.rates`):
+
+- the paper's λ = c/γ and the L² estimate (γ − b²/α)/γ;
+- ω, the numerical abscissa (worst-case instantaneous L²(M) rate). The paper's bound has
+  prefactor 1 and holds for all t, so it is judged against ω: a **verdict** per row — *bound
+  holds* (λ ≤ ω), *bound fails* (λ > ω), *condition fails* (γ ≤ b²/α: the paper claims nothing)
+  — and the **tightness** ω/λ;
+- the **worst-case decay curve** sup_{e(0)} ‖e(t)‖/‖e(0)‖ = ‖exp(−tA)‖_M on a small mesh, plotted
+  against e^{−λt} (figure ``worst_case``); its peak > 1 shows an error that really grows;
+- the asymptotic rate (spectral abscissa), labelled **structural**: it is 1 for every γ because the
+  constant mode decays at exactly rate 1 (L1 = 0 under Neumann; K1 = γM1), so measuring it checks
+  the discretisation, not the paper; the **shape rate**, the second eigenvalue, is the rate of
+  every error without a component along that mode;
+- the empirical decay rate of ‖V(t) − V^π‖_M from V(0) = 0, and the largest stable step η of the
+  discrete iteration V ← V + η(TV − V) on the row's mesh (:func:`pde_solvers.rates.step_bound_from_matrices`).
 
 Each problem is assembled once and its coercivity constants computed once: B depends on γ only
-through γ∫Vv, so K at another γ is K + (γ − γ₀)M exactly, and α, b do not depend on γ
-(``convergence_rates(..., discount_rate=γ)``, ``hjb_toolkit.theory.Coercivity.at``).
+through γ∫Vv, so K at another γ is K + (γ − γ₀)M exactly, and α, b do not depend on γ.
 
-Outputs in ``out_dir``: ``config.json``, ``rates.csv`` (one row per problem × γ),
-``trajectories.csv`` (tidy: problem, γ, t, relative error, envelope), ``summary.md`` (the table
-and, per problem, how far the paper's rate is below the measured one), and figures (PNG + PDF):
-``error_<problem>`` (log error against t with each bound as a line, one panel per γ) and
-``rates_vs_gamma``.
+Part 2, per-algorithm dynamics (:mod:`studies.dynamics`, :mod:`rl.expected`): every registered
+critic loss × Δt, the exact expected semi-gradient's rate, largest stable step and fixed-point bias.
+
+Outputs in ``out_dir``: ``config.json``, ``rates.csv`` (one row per problem × γ, with ``verdict``,
+``tightness``, ``structural_rate``, ``shape_rate``, ``worst_*``, ``eta_max_iteration``),
+``worst_case.csv`` (problem, γ, t, worst case, e^{−λt}, e^{−ωt}), ``trajectories.csv``,
+``dynamics.csv`` (one row per problem × loss × Δt), ``summary.md`` and figures (PNG + PDF):
+``error_<problem>``, ``rates_vs_gamma``, ``worst_case``, ``dynamics_<problem>``.
 """
 
 from __future__ import annotations
@@ -136,7 +151,8 @@ class WorstCase:
 
     Fields: cells, dofs, times (k,), curve (k,), numerical_abscissa ω of that mesh (the curve is
     ≤ e^{−ωt}), excess = max_t curve(t)·e^{(c/γ)t} (≤ 1 iff the paper's bound holds for every
-    initial error at these times; NaN where the condition fails).
+    initial error at these times; NaN where the condition fails), peak = max_t curve(t) (> 1:
+    some error really grows for a while).
     """
 
     cells: int
@@ -145,6 +161,10 @@ class WorstCase:
     curve: np.ndarray
     numerical_abscissa: float
     excess: float
+
+    @property
+    def peak(self) -> float:
+        return float(np.max(self.curve))
 
 
 def worst_case(system, problem, discount_rate: float, paper_rate: float, condition_holds: bool, cells: int,
@@ -220,6 +240,7 @@ def _row(r, co, extra: dict | None = None) -> dict:
         "worst_cells": wc.cells if wc else None, "worst_dofs": wc.dofs if wc else None,
         "worst_numerical_abscissa": wc.numerical_abscissa if wc else float("nan"),
         "worst_excess": wc.excess if wc else float("nan"),
+        "worst_peak": wc.peak if wc else float("nan"),
         "seconds": r.seconds.get("total", float("nan")),
     }
 
@@ -271,17 +292,21 @@ def verdict_table(results: list, extras: dict) -> list[str]:
              "*bound fails*. Tightness = ω/λ (1 = tight). ω < 0: some error grows at first. The structural rate "
              "(spectral abscissa) is the constant mode's rate 1 (L1 = 0), evidence of nothing; the shape rate is the "
              "second eigenvalue, the rate of every error orthogonal to the slowest mode. worst excess = "
-             "max_t ‖exp(−tA)‖_M·e^{λt} on the small mesh (≤ 1 iff the bound holds there). η_max = the largest stable "
-             "step of V ← V + η(TV − V) on the row's mesh (→ 0 like h²).", "",
+             "max_t ‖exp(−tA)‖_M·e^{λt} on the small mesh (≤ 1 iff the bound holds there); worst peak = "
+             "max_t ‖exp(−tA)‖_M (> 1: some error really grows for a while; figure `worst_case`). η_max = the largest "
+             "stable step of V ← V + η(TV − V) on the row's mesh (→ 0 like h²). On a Galerkin subspace ω_h ≥ ω of "
+             "the operator, so ω_h < 0 proves that some error grows, *bound fails* would refute the theorem, and "
+             "*bound holds* is what it predicts (a finer mesh can only lower ω_h).", "",
              "| problem | γ | b²/α | λ = c/γ | ω | verdict | tightness ω/λ | ω < 0 | structural | shape | "
-             "worst excess | η_max iteration |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "worst excess | worst peak | η_max iteration |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         ex = extras.get((r.problem, r.discount_rate), {})
         wc = ex.get("worst")
         lines.append(f"| {r.problem} | {_fmt(r.discount_rate)} | {_fmt(r.threshold)} | {_fmt(r.paper_rate)} | "
                      f"{_fmt(r.numerical_abscissa)} | {r.verdict} | {_fmt(r.tightness, 3)} | {_fmt(r.errors_grow)} | "
                      f"{_fmt(r.structural_rate, 6)} | {_fmt(r.shape_rate)} | {_fmt(wc.excess if wc else None)} | "
+                     f"{_fmt(wc.peak if wc else None)} | "
                      f"{_fmt(ex.get('eta_max_iteration'), 3)} |")
     counts = {v: sum(r.verdict == v for r in results) for v in VERDICTS}
     holds = [r for r in results if r.verdict == "bound holds"]
@@ -290,10 +315,13 @@ def verdict_table(results: list, extras: dict) -> list[str]:
     if holds:
         tight = np.array([r.tightness for r in holds])
         text += f"Where the bound holds it is {tight.min():.3g}× to {tight.max():.3g}× below ω. "
+    peaks = [r for r in fails if (extras.get((r.problem, r.discount_rate), {}).get("worst") or None) is not None
+             and extras[(r.problem, r.discount_rate)]["worst"].peak > 1.0 + 1e-9]
     if fails:
         grow = [r for r in fails if r.errors_grow]
         text += (f"Where the condition fails, some error really grows (ω < 0) in {len(grow)} of {len(fails)} rows"
-                 + (f" ({', '.join(f'{r.problem} γ={_fmt(r.discount_rate)}' for r in grow)})" if grow else "") + ".")
+                 + (f" ({', '.join(f'{r.problem} γ={_fmt(r.discount_rate)}' for r in grow)})" if grow else "") + "; "
+                 f"on the small meshes the worst-case error rises above its initial size in {len(peaks)} of the {len(fails)}.")
     return lines + ["", text, ""]
 
 
@@ -378,9 +406,10 @@ def write_outputs(results: list, constants: dict, config: ConvergenceStudyConfig
         write_csv(out / "worst_case.csv", worst)
     write_text(out / "summary.md", summary_markdown(results, constants, config, seconds, extras, dynamics_rows))
     for name in dict.fromkeys(r.problem for r in results):
-        rs = [r for r in results if r.problem == name]
-        plot_error(name, rs, out / f"error_{name}", [extras.get((name, r.discount_rate), {}).get("worst") for r in rs])
+        plot_error(name, [r for r in results if r.problem == name], out / f"error_{name}")
     plot_rates_vs_gamma(results, constants, out / "rates_vs_gamma")
+    if worst:
+        plot_worst_case(results, extras, out / "worst_case")
     if dynamics_rows:
         write_csv(out / "dynamics.csv", dynamics_rows)
         for name in dict.fromkeys(r["problem"] for r in dynamics_rows):
@@ -396,18 +425,14 @@ _BOUNDS = (("paper_rate", "paper c/γ", "tab:red", ":"), ("l2_bound_rate", "(γ�
            ("spectral_abscissa", "spectral abscissa", "tab:blue", "-"))
 
 
-def draw_error_panel(ax, r, worst: WorstCase | None = None) -> None:
-    """log ‖e(t)‖/‖e(0)‖ from V(0) = 0, the random-start envelope, the worst case ‖exp(−tA)‖_M on a
-    small mesh (if given), and e^{−rate·t} per bound."""
+def draw_error_panel(ax, r) -> None:
+    """log ‖e(t)‖/‖e(0)‖ from V(0) = 0, the random-start envelope, and e^{−rate·t} per bound."""
     t = r.times
     rel = r.error / r.error[0]
     lo = max(float(np.min(rel[rel > 0])) if np.any(rel > 0) else 1e-300, 1e-300)
     ax.semilogy(t, rel, color="k", lw=2.0, label="‖V(t)−V^π‖/‖V(0)−V^π‖ (V(0)=0)")
     if np.isfinite(r.envelope).any():
         ax.semilogy(t, r.envelope, color="0.5", lw=1.2, label="envelope, random V(0)")
-    if worst is not None:
-        ax.semilogy(worst.times, worst.curve, color="tab:purple", lw=2.0, ls=(0, (4, 1)),
-                    label=f"worst case ‖exp(−tA)‖_M ({worst.dofs} dofs)")
     for attr, label, color, style in _BOUNDS:
         rate = getattr(r, attr)
         if math.isfinite(rate):
@@ -420,20 +445,56 @@ def draw_error_panel(ax, r, worst: WorstCase | None = None) -> None:
     ax.grid(alpha=0.3, which="both")
 
 
-def plot_error(name: str, rs: list, path_stem, worst: list | None = None) -> list:
+def plot_error(name: str, rs: list, path_stem) -> list:
     k = len(rs)
-    worst = worst if worst is not None else [None] * k
     ncol = min(k, 3)
     nrow = math.ceil(k / ncol)
     fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.6 * nrow), squeeze=False, layout="constrained")
-    for ax, r, wc in zip(axs.ravel(), rs, worst):
-        draw_error_panel(ax, r, wc)
+    for ax, r in zip(axs.ravel(), rs):
+        draw_error_panel(ax, r)
     for ax in axs.ravel()[k:]:
         ax.set_visible(False)
     axs[0, 0].set_ylabel("relative L² (M-norm) error")
     handles, labels = axs[0, 0].get_legend_handles_labels()
     fig.legend(handles, [lab.split(", rate")[0] for lab in labels], loc="outside lower center", ncol=3, fontsize=8)
     fig.suptitle(f"{name}: error of ∂V/∂t = TV − V against the bounds (cells={rs[0].cells}, dofs={rs[0].dofs})")
+    return save_figure(fig, path_stem)
+
+
+def plot_worst_case(results: list, extras: dict, path_stem) -> list:
+    """sup_{e(0)} ‖e(t)‖/‖e(0)‖ = ‖exp(−tA)‖_M on the small meshes against e^{−(c/γ)t}, e^{−ωt} and
+    e^{−t}: one row per problem, one column per γ."""
+    names = list(dict.fromkeys(r.problem for r in results))
+    gammas = sorted({r.discount_rate for r in results})
+    fig, axs = plt.subplots(len(names), len(gammas), figsize=(3.2 * len(gammas), 2.4 * len(names)),
+                            squeeze=False, layout="constrained")
+    for i, name in enumerate(names):
+        for j, g in enumerate(gammas):
+            ax = axs[i, j]
+            r = next((x for x in results if x.problem == name and x.discount_rate == g), None)
+            wc = extras.get((name, g), {}).get("worst") if r is not None else None
+            if wc is None:
+                ax.set_visible(False)
+                continue
+            t = wc.times
+            ax.semilogy(t, wc.curve, color="k", lw=2.0, label="worst case ‖exp(−tA)‖_M")
+            if r.paper_rate > 0:
+                ax.semilogy(t, np.exp(-r.paper_rate * t), color="tab:red", ls=":", label="paper e^(−(c/γ)t)")
+            ax.semilogy(t, np.exp(np.clip(-wc.numerical_abscissa * t, -690.0, 690.0)), color="tab:green", ls="--",
+                        label="e^(−ωt), ω of this mesh")
+            ax.semilogy(t, np.exp(-t), color="tab:blue", lw=0.8, label="e^(−t), structural")
+            ax.set_title(f"{name}, γ = {g:g}: {r.verdict}", fontsize=8)
+            ax.grid(alpha=0.3, which="both")
+            if i == len(names) - 1:
+                ax.set_xlabel("t")
+    handles, labels = [], []
+    for ax in axs.ravel():
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
+    fig.suptitle("Worst-case decay of ∂V/∂t = TV − V on small meshes against the paper's e^(−(c/γ)t)")
     return save_figure(fig, path_stem)
 
 
@@ -467,6 +528,6 @@ def plot_rates_vs_gamma(results: list, constants: dict, path_stem) -> list:
     return save_figure(fig, path_stem)
 
 
-__all__ = ["ConvergenceStudyConfig", "WorstCase", "run_study", "summary_markdown", "verdict_table", "worst_case",
+__all__ = ["ConvergenceStudyConfig", "WorstCase", "run_study", "summary_markdown", "verdict_table", "worst_case", "plot_worst_case",
            "problem_statement", "plot_error", "plot_rates_vs_gamma", "draw_error_panel",
            "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES"]

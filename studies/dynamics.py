@@ -240,6 +240,10 @@ def plot_dynamics(pname: str, rows: list[dict], path_stem) -> list:
             ax_rate.loglog(dt[rate <= 0], np.abs(rate[rate <= 0]), color=color, marker=marker, ls="none", mfc="none")
         ax_bias.loglog(dt, [r["error_relative"] for r in sel], color=color, marker=marker, label=f"{name} relative")
         ax_bias.loglog(dt, [r["error_centred"] for r in sel], color=color, marker=marker, ls=":", mfc="none")
+    floor = sorted({(r["dt"], r["projection_relative"]) for r in rs})
+    if floor:
+        ax_bias.loglog([f[0] for f in floor], [f[1] for f in floor], color="0.6", lw=3, alpha=0.5,
+                       label="best in the span (L²(ν) projection)")
     ax_rate.set_xlabel("Δt")
     ax_rate.set_ylabel("rate of the expected flow (1/simulated time)")
     ax_rate.set_title("rate: min Re eig(G⁻¹A)/Δt (hollow: |rate| of an unstable flow)", fontsize=9)
@@ -249,6 +253,7 @@ def plot_dynamics(pname: str, rows: list[dict], path_stem) -> list:
     for ax in (ax_rate, ax_bias):
         ax.grid(alpha=0.3, which="both")
     ax_rate.legend(fontsize=7)
+    ax_bias.legend(fontsize=6)
     feats = rs[0]["features"] if rs else ""
     fig.suptitle(f"{pname}: expected dynamics of each critic loss ({feats}, ν = fit_value's states)")
     return save_figure(fig, path_stem)
@@ -273,14 +278,16 @@ def dynamics_markdown(rows: list[dict]) -> list[str]:
              "rate = min Re eig(G⁻¹A)/Δt, per unit of simulated time with one unit-step update per transition "
              "(loss in the paper's discrete units); eta_max = largest stable step of expected SGD on θ; "
              "contraction = e-folds per update at eta_max/2; errors of the fixed point against the P2 FEM V^π on ν; "
-             "null = dimension of A's null space (dTD: the level of V, which no gradient moves).", "",
-             "| problem | loss | Δt | rate | eta_max | contraction | relative | centred | h1 | null |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "null = dimension of A's null space (dTD: the level of V, which no gradient moves); floor = the "
+             "relative error of the L²(ν) projection of V^π onto the features (what no loss can beat).", "",
+             "| problem | loss | Δt | rate | eta_max | contraction | relative | centred | h1 | floor | null |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         beta = f" (β={r['beta']:g})" if r.get("beta") is not None else ""
         lines.append(f"| {r['problem']} | {r['loss']}{beta} | {_fmt(r['dt'])} | {_fmt(r['rate'])} | "
                      f"{_fmt(r['eta_max'])} | {_fmt(r['contraction'])} | {_fmt(r['error_relative'])} | "
-                     f"{_fmt(r['error_centred'])} | {_fmt(r['error_h1'])} | {r['null_dim']} |")
+                     f"{_fmt(r['error_centred'])} | {_fmt(r['error_h1'])} | {_fmt(r['projection_relative'])} | "
+                     f"{r['null_dim']} |")
     return lines + [""]
 
 

@@ -1,13 +1,16 @@
-"""``hjbtk rates PROBLEM``: the convergence rates of ∂V/∂t = TV − V for one problem (issue 3).
+"""``hjbtk rates PROBLEM``: the convergence rates of ∂V/∂t = TV − V for one problem (issues 3, 11).
 
 Writes ``DIR/rates.json`` (every field of :class:`pde_solvers.rates.ConvergenceRates`: the rates,
-spectra, trajectory and envelope) and ``DIR/rates.png``/``.pdf`` (log error against t with each
-bound as a line), and prints the scalar fields.
+spectra, trajectory and envelope; the verdict on the paper's bound, its tightness, the structural
+and shape rates; the discrete iteration's largest stable η; the worst-case decay curve
+‖exp(−tA)‖_M on a small mesh) and ``DIR/rates.png``/``.pdf`` (log error against t with each bound
+as a line), and prints the scalar fields.
 """
 
 from __future__ import annotations
 
 _DEFAULT_CELLS = {1: 128, 2: 32, 3: 12}
+_DEFAULT_WORST_CELLS = {1: 48, 2: 12, 3: 5}
 
 
 def register(subparsers) -> None:
@@ -26,6 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--steps", type=int, default=None, help="time steps of the L-stable SDIRK integrator (default: t_final/0.05, 200..6000)")
     p.add_argument("--n-random", type=int, default=8, help="random initial errors for the envelope (default 8)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random initial errors")
+    p.add_argument("--worst-cells", type=int, default=None,
+                   help="cells per axis of the small mesh of the worst-case curve (default by dimension: 48, 12, 5)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=run)
 
@@ -33,22 +38,35 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    import numpy as np
+
     from hjb_toolkit import problems
-    from pde_solvers.rates import convergence_rates
-    from studies.convergence import plot_error
     from hjb_toolkit.io import write_json
+    from pde_solvers.fem import assemble_fem
+    from pde_solvers.rates import convergence_rates, step_bound_from_matrices
+    from studies.convergence import plot_error, worst_case
 
     overrides = {} if args.discount_rate is None else {"discount_rate": args.discount_rate}
     problem = problems.get(args.problem, **overrides)
     cells = args.cells if args.cells is not None else _DEFAULT_CELLS[problem.dim]
     if cells < 1:
         raise ValueError(f"--cells must be >= 1, got {cells}")
+    w_cells = args.worst_cells if args.worst_cells is not None else _DEFAULT_WORST_CELLS[problem.dim]
+    if w_cells < 1:
+        raise ValueError(f"--worst-cells must be >= 1, got {w_cells}")
+    system = assemble_fem(problem, cells, args.order)
     r = convergence_rates(problem, cells, args.order, t_final=args.t_final, steps=args.steps,
-                          n_random=args.n_random, seed=args.seed)
+                          n_random=args.n_random, seed=args.seed, system=system)
+    eta = step_bound_from_matrices(system.K, system.M, problem.discount_rate).eta_max
+    wc = worst_case(assemble_fem(problem, w_cells, args.order), problem, problem.discount_rate, r.paper_rate,
+                    bool(r.paper_condition_holds), w_cells, np.linspace(0.0, 4.0, 41))
     out = Path(args.out)
-    write_json(out / "rates.json", r.to_dict())
+    extra = {"eta_max_iteration": eta, "worst_cells": wc.cells, "worst_dofs": wc.dofs,
+             "worst_numerical_abscissa": wc.numerical_abscissa, "worst_excess": wc.excess}
+    write_json(out / "rates.json", {**r.to_dict(), **extra,
+                                    "worst_case": {"t": wc.times, "curve": wc.curve}})
     plot_error(problem.name, [r], out / "rates")
-    for key, value in r.summary().items():
+    for key, value in {**r.summary(), **extra}.items():
         print(f"{key:26s} {value}")
     print(f"{'written':26s} {out / 'rates.json'}")
     return 0
