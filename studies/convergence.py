@@ -462,39 +462,34 @@ def plot_error(name: str, rs: list, path_stem) -> list:
 
 
 def plot_worst_case(results: list, extras: dict, path_stem) -> list:
-    """sup_{e(0)} ‖e(t)‖/‖e(0)‖ = ‖exp(−tA)‖_M on the small meshes against e^{−(c/γ)t}, e^{−ωt} and
-    e^{−t}: one row per problem, one column per γ."""
+    """sup_{e(0)} ‖e(t)‖/‖e(0)‖ = ‖exp(−tA)‖_M on the small meshes (solid, one colour per γ) against
+    the paper's e^{−(c/γ)t} where c > 0 (dotted) and the structural e^{−t} (grey): one panel per problem."""
     names = list(dict.fromkeys(r.problem for r in results))
     gammas = sorted({r.discount_rate for r in results})
-    fig, axs = plt.subplots(len(names), len(gammas), figsize=(3.2 * len(gammas), 2.4 * len(names)),
-                            squeeze=False, layout="constrained")
-    for i, name in enumerate(names):
-        for j, g in enumerate(gammas):
-            ax = axs[i, j]
+    colors = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, len(gammas)))
+    ncol = min(len(names), 4)
+    nrow = math.ceil(len(names) / ncol)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(4.0 * ncol, 3.2 * nrow), squeeze=False, layout="constrained")
+    for ax, name in zip(axs.ravel(), names):
+        for g, color in zip(gammas, colors):
             r = next((x for x in results if x.problem == name and x.discount_rate == g), None)
             wc = extras.get((name, g), {}).get("worst") if r is not None else None
             if wc is None:
-                ax.set_visible(False)
                 continue
-            t = wc.times
-            ax.semilogy(t, wc.curve, color="k", lw=2.0, label="worst case ‖exp(−tA)‖_M")
+            ax.semilogy(wc.times, wc.curve, color=color, lw=1.8, label=f"γ = {g:g}: {r.verdict}")
             if r.paper_rate > 0:
-                ax.semilogy(t, np.exp(-r.paper_rate * t), color="tab:red", ls=":", label="paper e^(−(c/γ)t)")
-            ax.semilogy(t, np.exp(np.clip(-wc.numerical_abscissa * t, -690.0, 690.0)), color="tab:green", ls="--",
-                        label="e^(−ωt), ω of this mesh")
-            ax.semilogy(t, np.exp(-t), color="tab:blue", lw=0.8, label="e^(−t), structural")
-            ax.set_title(f"{name}, γ = {g:g}: {r.verdict}", fontsize=8)
-            ax.grid(alpha=0.3, which="both")
-            if i == len(names) - 1:
-                ax.set_xlabel("t")
-    handles, labels = [], []
-    for ax in axs.ravel():
-        for h, lab in zip(*ax.get_legend_handles_labels()):
-            if lab not in labels:
-                handles.append(h)
-                labels.append(lab)
-    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
-    fig.suptitle("Worst-case decay of ∂V/∂t = TV − V on small meshes against the paper's e^(−(c/γ)t)")
+                ax.semilogy(wc.times, np.exp(-r.paper_rate * wc.times), color=color, ls=":", lw=1.2)
+        t = np.linspace(0.0, max(extras[k]["worst"].times[-1] for k in extras if k[0] == name), 50)
+        ax.semilogy(t, np.exp(-t), color="0.6", lw=0.8)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("t")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=6)
+    for ax in axs.ravel()[len(names):]:
+        ax.set_visible(False)
+    axs[0, 0].set_ylabel("worst case ‖exp(−tA)‖_M")
+    fig.suptitle("Worst-case decay of ∂V/∂t = TV − V on small meshes (solid) against the paper's e^(−(c/γ)t) "
+                 "(dotted, where c > 0) and e^(−t) (grey)", fontsize=10)
     return save_figure(fig, path_stem)
 
 
