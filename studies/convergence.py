@@ -107,7 +107,7 @@ class ConvergenceStudyConfig:
         """Small meshes, four γ per problem, the per-loss dynamics on ou1d: about 1.5 min on 2 cores."""
         kw = dict(discount_rates=QUICK_DISCOUNT_RATES, cells_1d=48, cells_2d=20, cells_3d=6, n_random=4,
                   step_size=0.2, n_eigs=4, trajectory_points=120, worst_cells_1d=32, worst_cells_2d=8,
-                  worst_cells_3d=4, worst_points=21, dynamics=dynamics.DynamicsConfig.quick(problems=("ou1d",)))
+                  worst_cells_3d=3, worst_points=11, dynamics=dynamics.DynamicsConfig.quick(problems=("ou1d",)))
         kw.update(changes)
         return cls(**kw)
 
