@@ -85,6 +85,9 @@ class DynamicsConfig:
     def degree_for(self, dim: int) -> int:
         return {1: self.degree_1d, 2: self.degree_2d, 3: self.degree_3d}[dim]
 
+    def truth_cells_for(self, dim: int) -> int:
+        return {1: self.truth_cells_1d, 2: self.truth_cells_2d, 3: self.truth_cells_3d}[dim]
+
     def validate(self) -> "DynamicsConfig":
         for name in self.problems:
             problems.spec(name)
@@ -146,8 +149,7 @@ def run_dynamics(config: DynamicsConfig, progress: Callable[[str], None] | None 
     rows = []
     for pname in config.problems:
         problem = problems.get(pname)
-        cells = {1: config.truth_cells_1d, 2: config.truth_cells_2d, 3: config.truth_cells_3d}[problem.dim]
-        exact, exact_grad = truth(problem, cells)
+        exact, exact_grad = truth(problem, config.truth_cells_for(problem.dim))
         features = E.polynomial_features(problem.domain, config.degree_for(problem.dim))
         for dt in config.dts:
             states = E.fit_states(problem, dt, seed=config.seed, max_points=config.max_points)

@@ -8,10 +8,6 @@ the fixed point's coefficients; writes ``DIR/expected.json`` with ``--out``.
 
 from __future__ import annotations
 
-_TRUTH_CELLS = {1: 256, 2: 48, 3: 12}
-_DEGREES = {1: 6, 2: 4, 3: 2}
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "expected", help="a critic loss's exact expected fixed point, bias and rate for one problem (rl.expected)",
@@ -23,7 +19,7 @@ def register(subparsers) -> None:
     p.add_argument("--loss", required=True, help="a registered critic loss (see rl.losses.LOSSES)")
     p.add_argument("--dt", type=float, required=True, help="time step dt > 0")
     p.add_argument("--beta", type=float, default=None, help="dTD weight of the beta-losses (default 0.5 for them)")
-    p.add_argument("--degree", type=int, default=None, help="polynomial degree (default by dimension: 6, 4, 2)")
+    p.add_argument("--degree", type=int, default=None, help="polynomial degree (default: the dynamics study's by dimension, 6, 4, 2)")
     p.add_argument("--fem-cells", type=int, default=None,
                    help="use the FEM basis of a tensor mesh with this many cells per axis instead of polynomials")
     p.add_argument("--order", type=int, default=1, choices=(1, 2), help="FEM basis order with --fem-cells (default 1)")
@@ -46,6 +42,7 @@ def run(args) -> int:
     from studies import dynamics
 
     jax.config.update("jax_enable_x64", True)
+    defaults = dynamics.DynamicsConfig()
     problem = problems.get(args.problem)
     spec = L.spec(args.loss)
     beta = (0.5 if args.beta is None else args.beta) if spec.takes_beta else args.beta
@@ -53,9 +50,9 @@ def run(args) -> int:
     if args.fem_cells is not None:
         features = dynamics.fem_features(problem.domain, args.fem_cells, args.order)
     else:
-        features = E.polynomial_features(problem.domain, args.degree or _DEGREES[problem.dim])
+        features = E.polynomial_features(problem.domain, args.degree or defaults.degree_for(problem.dim))
     states = E.fit_states(problem, args.dt, seed=args.seed, max_points=args.max_points)
-    exact, exact_grad = dynamics.truth(problem, _TRUTH_CELLS[problem.dim])
+    exact, exact_grad = dynamics.truth(problem, defaults.truth_cells_for(problem.dim))
     r = E.analyse(problem, args.loss, args.dt, features, beta=beta, states=states, exact=exact, exact_grad=exact_grad)
     summary = r.summary()
     for key, value in summary.items():
