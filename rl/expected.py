@@ -87,7 +87,7 @@ _NULL_RTOL = 1e-9
 _CACHE_SIZE = 64
 """Compiled row builders and chunk programs kept (per problem/loss/features; Δt is traced)."""
 _CHUNK_ENTRIES = 4_000_000
-"""Rows per jitted chunk ≈ this / p²: bounds the (rows, p, p) Jacobian held at once."""
+"""Rows per jitted chunk ≈ this / p²: bounds the (p + 1, rows, p) per-row gradients held at once."""
 
 
 # ---------------------------------------------------------------------------------------------
