@@ -262,3 +262,28 @@ def test_bad_input_names_the_parameter():
         E.StateDistribution(np.zeros((2, 1)), np.array([1.0, -1.0]))
     with pytest.raises(ValueError, match="nodes_per_axis"):
         E.gauss_hermite(1, 0)
+
+
+def oracle_standin(value_fn, params, batch, *, discount):
+    """γΔt·V(s) → r + ∇V̄·μ̄Δt + ½ DΔt:∇²V̄ from the batch's ``drift`` and ``diffusion`` keys (a TEST
+    stand-in for a needs="model" loss)."""
+    s = batch["obs"]
+    v = jax.vmap(value_fn, in_axes=(None, 0))(params, s)
+    grad = jax.vmap(jax.grad(value_fn, argnums=1), in_axes=(None, 0))(params, s)
+    hess = jax.vmap(jax.hessian(value_fn, argnums=1), in_axes=(None, 0))(params, s)
+    target = batch["reward"] + jnp.sum(grad * batch["drift"], -1) + 0.5 * jnp.einsum("bij,bij->b", batch["diffusion"], hess)
+    err = -jnp.log(discount) * v - jax.lax.stop_gradient(target)
+    return jnp.mean(err**2), {}
+
+
+ORACLE_STANDIN = L.LossSpec("oracle-standin", lambda beta: oracle_standin, False, "model", False, "test stand-in")
+
+
+@pytest.mark.parametrize("dt", [0.3, 0.01])
+def test_model_keys_give_the_exact_value_to_an_oracle(dt):
+    # With μ̄Δt and DΔt from the batch ("model" keys), γΔtV = ρ̄Δt + Δt·LV holds at V^π for any Δt.
+    problem = ou_whole_space(ALPHA, SIGMA2, W, K, GAMMA)
+    states = E.StateDistribution(np.linspace(-2.0, 2.0, 21)[:, None], np.ones(21))
+    r = E.analyse(problem, ORACLE_STANDIN, dt, E.polynomial_features(RealSpace(1), 2), states=states)
+    P = W / (2 * ALPHA - GAMMA)
+    np.testing.assert_allclose(_quadratic(r), (P, (SIGMA2 * P - K) / GAMMA), rtol=1e-10)
