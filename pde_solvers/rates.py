@@ -61,6 +61,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from hjb_toolkit.problem import check_discount_rate
+from hjb_toolkit.theory import coercivity as _coercivity
+from pde_solvers.fem import assemble_fem
 
 _DENSE_MAX_DOFS = 50
 """Systems up to this many DOFs use dense LAPACK. Kept tiny: on a loaded 2-core machine the
@@ -727,8 +729,6 @@ def mesh_size(problem, cells) -> float:
 
 
 def _assemble(problem, cells, order):
-    from pde_solvers.fem import assemble_fem
-
     return assemble_fem(problem, cells, order)
 
 
@@ -765,7 +765,6 @@ def convergence_rates(problem, cells, order: int = 1, *, t_final: float | None =
     K = system.K if g == problem.discount_rate else (system.K + (g - problem.discount_rate) * system.M)
     t_asm = time.perf_counter()
     if coercivity is None:
-        from hjb_toolkit.theory import coercivity as _coercivity
 
         coercivity = _coercivity(problem)
     coercivity = coercivity.at(g)

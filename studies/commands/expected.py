@@ -8,6 +8,18 @@ the fixed point's coefficients; writes ``DIR/expected.json`` with ``--out``.
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from hjb_toolkit import problems
+from hjb_toolkit.io import write_json
+from rl import expected as E
+from rl import losses as L
+from studies import dynamics
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "expected", help="a critic loss's exact expected fixed point, bias and rate for one problem (rl.expected)",
@@ -30,17 +42,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    import jax
-    import numpy as np
-
-    from hjb_toolkit import problems
-    from hjb_toolkit.io import write_json
-    from rl import expected as E
-    from rl import losses as L
-    from studies import dynamics
-
     jax.config.update("jax_enable_x64", True)
     defaults = dynamics.DynamicsConfig()
     problem = problems.get(args.problem)

@@ -9,6 +9,16 @@ as a line), and prints the scalar fields.
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
+
+from hjb_toolkit import problems
+from hjb_toolkit.io import write_json
+from pde_solvers.fem import assemble_fem
+from pde_solvers.rates import convergence_rates, step_bound_from_matrices
+from studies.convergence import plot_error, worst_case
+
 _DEFAULT_CELLS = {1: 128, 2: 32, 3: 12}
 _DEFAULT_WORST_CELLS = {1: 48, 2: 12, 3: 5}
 
@@ -36,16 +46,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    import numpy as np
-
-    from hjb_toolkit import problems
-    from hjb_toolkit.io import write_json
-    from pde_solvers.fem import assemble_fem
-    from pde_solvers.rates import convergence_rates, step_bound_from_matrices
-    from studies.convergence import plot_error, worst_case
-
     overrides = {} if args.discount_rate is None else {"discount_rate": args.discount_rate}
     problem = problems.get(args.problem, **overrides)
     cells = args.cells if args.cells is not None else _DEFAULT_CELLS[problem.dim]

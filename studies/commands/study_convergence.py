@@ -3,6 +3,10 @@ what each critic loss's expected dynamics do (rl.expected)."""
 
 from __future__ import annotations
 
+import dataclasses
+
+from studies.convergence import ConvergenceStudyConfig, run_study
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -29,10 +33,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    import dataclasses
-
-    from studies.convergence import ConvergenceStudyConfig, run_study
-
     changes = {}
     if args.problems:
         changes["problems"] = tuple(args.problems)
