@@ -164,14 +164,22 @@ def _num(x: str) -> float:
 
 def _convergence_headline(folder: Path) -> str:
     conv = _rows(folder / "rates.csv")
-    emp = [_num(r["empirical_rate"]) for r in conv]
     holds = [r for r in conv if r["paper_condition_holds"] == "True"]
-    ratios = [_num(r["ratio_empirical_to_paper"]) for r in holds]
-    return (f"- **Convergence.** Over {len({r['problem'] for r in conv})} problems × "
-            f"{len({r['discount_rate'] for r in conv})} discount rates the measured decay rate of ‖V(t) − V^π‖ is "
-            f"{min(emp):.4f}–{max(emp):.4f}. The paper's condition γ > b²/α holds in {len(holds)} of {len(conv)} "
-            f"cases; there its rate c/γ is {min(ratios):.3g}× to {max(ratios):.3g}× below the measured one, and "
-            "where it fails the paper gives no rate although the error still decays.")
+    fails = [r for r in conv if r["paper_condition_holds"] != "True"]
+    verdicts = {v: sum(r["verdict"] == v for r in conv) for v in ("bound holds", "bound fails")}
+    tight = [_num(r["tightness"]) for r in holds]
+    grow = [r for r in fails if _num(r["numerical_abscissa"]) < 0]
+    structural = [_num(r["structural_rate"]) for r in conv]
+    text = (f"- **Convergence.** Over {len({r['problem'] for r in conv})} problems × "
+            f"{len({r['discount_rate'] for r in conv})} discount rates, the paper's condition γ > b²/α holds in "
+            f"{len(holds)} of {len(conv)} cases; there its bound c/γ ≤ ω (ω the worst-case instantaneous L² rate) "
+            f"holds in {verdicts['bound holds']} and fails in {verdicts['bound fails']}")
+    if tight:
+        text += f", and is loose: ω/(c/γ) = {min(tight):.3g}–{max(tight):.3g}"
+    text += (f". Where the condition fails, ω < 0 in {len(grow)} of {len(fails)} cases: some errors grow before "
+             f"they decay. The asymptotic rate is {min(structural):.4f}–{max(structural):.4f} everywhere, "
+             "which is structural (the constant mode), not evidence for the paper.")
+    return text
 
 
 def _value_error_headline(folder: Path) -> str:
