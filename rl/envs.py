@@ -33,7 +33,8 @@ environment (plus the episode bookkeeping).
 This module is the one environment registry: :data:`ENVS` maps a name to an :class:`EnvSpec`
 (its family and maker); :func:`names`, :func:`spec` and :func:`check_env_args` are what presets,
 studies and the command line read. Brax's locomotion tasks are registered now; other families
-(e.g. ``sde:<problem>`` for the hjb_toolkit problems) register their own makers the same way.
+register their own makers the same way: the ``sde:<problem>`` entries (family "sde", `rl.sde_env`)
+are the hjb_toolkit problems' controlled SDEs.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rl import quiet  # noqa: F401  (first: MuJoCo/Brax without their known start-up messages)
+from rl import sde_env  # noqa: E402
 from brax import envs as brax_envs  # noqa: E402
 from brax.base import Q_WIDTHS  # noqa: E402
 from brax.envs.base import Wrapper  # noqa: E402
@@ -90,13 +92,21 @@ def register(env_spec: EnvSpec) -> EnvSpec:
     return env_spec
 
 
-def names() -> tuple[str, ...]:
-    """The environment names `make_env` accepts."""
-    return tuple(ENVS)
+def names(family: str | None = "brax") -> tuple[str, ...]:
+    """The registered environment names of ``family`` ("brax": the locomotion tasks, what the
+    locomotion study and ``hjbtk doctor`` iterate over; "sde"; None: every family). `make_env` also
+    accepts the parametrised SDE names ``sde:<problem>@dt=<Δt>`` (`rl.sde_env`)."""
+    return tuple(n for n, s in ENVS.items() if family is None or s.family == family)
 
 
 def spec(name: str) -> EnvSpec:
-    """The registered spec of ``name``; a ValueError listing the valid names otherwise."""
+    """The registered spec of ``name``; a ValueError listing the valid names otherwise.
+
+    An ``sde:<problem>@dt=<Δt>`` name is registered on first use (`rl.sde_env.parse_name` checks it)."""
+    if name not in ENVS and isinstance(name, str) and name.startswith(sde_env.PREFIX) and "@" in name:
+        problem, dt = sde_env.parse_name(name)
+        register(EnvSpec(name, "sde", _sde_maker(problem, dt, name), f"{ENVS[sde_env.env_name(problem)].summary}, "
+                                                                       f"Δt {dt:g}"))
     if name not in ENVS:
         raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENVS)}")
     return ENVS[name]
@@ -299,3 +309,19 @@ for _name, _summary in (("hopper", "Brax Hopper (obs 11, act 3, Δt 0.008)"),
                         ("ant", "Brax Ant (obs 27, act 8, Δt 0.05)"),
                         ("humanoid", "Brax Humanoid (obs 244, act 17, Δt 0.015)")):
     register(EnvSpec(_name, "brax", _brax_maker(_name), _summary))
+
+
+def _sde_maker(problem: str, dt: float, name: str) -> Callable[..., "sde_env.SDEEnv"]:
+    def make(noise: float, noise_target: str, backend: str, episode_length: int, **env_kwargs) -> sde_env.SDEEnv:
+        if noise != 0:
+            raise ValueError(f"env {name!r}: noise must be 0 (the process noise of an SDE env is the SDE's own), "
+                             f"got {noise}")
+        return sde_env.SDEEnv(problem, dt=dt, episode_length=episode_length, name=name, **env_kwargs)
+
+    return make
+
+
+for _problem in sde_env.problem_names():
+    _d = sde_env.DEFAULTS[_problem]
+    register(EnvSpec(sde_env.env_name(_problem), "sde", _sde_maker(_problem, _d.dt, sde_env.env_name(_problem)),
+                     f"controlled SDE {_problem} (Δt {_d.dt:g}, u = {_d.action_scale:g}·a)"))

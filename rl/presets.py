@@ -22,6 +22,15 @@ weight and β. What the table does not give comes from elsewhere, and is stated 
 - β-naive-dTD: the paper does not list its values. We use the β-dTD column (including its β) for
   each environment, so that the two dTD variants differ only in the critic loss.
 
+The ``sde:<problem>`` environments (`rl.sde_env`) are not in the paper; ``paper_preset`` gives
+them :data:`SDE_COMMON`, small settings chosen for 2-D/3-D problems with a known optimum: 16
+environments × 64 steps per update (1024 transitions), 4 epochs of 256-transition minibatches,
+Adam 1e-3 annealed, advantages normalised, GAE λ 0.95, clip 0.2, no entropy bonus (the action
+noise is a cost here: the optimum is deterministic), value weight 0.5, 64-64 tanh networks, no
+observation normalisation (the states are O(1)), 200k steps; β = 0.5 for the β critics; and from
+the environment: the discount γ_d = e^{−γΔt} of the problem's discount rate and episodes of
+10/γ time units (`rl.sde_env.default_episode_length`).
+
 This module depends on `rl.ppo` (PPOConfig) and never the other way: :func:`from_preset` is
 where a preset becomes a config.
 """
@@ -30,10 +39,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
+from hjb_toolkit import problems
 from rl import envs as rl_envs
 from rl import losses as rl_losses
+from rl import sde_env
 from rl.ppo import PPOConfig
 
 # Table 3 columns: (steps/update, epochs, minibatch, lr, normalize_advantage, gae_lambda,
@@ -69,17 +81,58 @@ COMMON = {
 }
 
 
+#: PPOConfig fields of every ``sde:`` environment (module doc); discount, episode_length and β
+#: are added per environment and critic by :func:`sde_preset`.
+SDE_COMMON = {
+    "num_envs": 16,
+    "num_steps": 64,
+    "num_epochs": 4,
+    "minibatch_size": 256,
+    "learning_rate": 1e-3,
+    "anneal_lr": True,
+    "normalize_advantage": True,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+    "hidden_sizes": (64, 64),
+    "activation": "tanh",
+    "normalize_obs": False,
+    "total_timesteps": 200_000,
+}
+SDE_BETA = 0.5
+"""β of the β critics on the ``sde:`` environments."""
+
+
+def sde_preset(env: str, critic: str) -> dict:
+    """PPOConfig fields for an ``sde:`` environment (module doc).
+
+    Raises:
+        ValueError: not an ``sde:`` env, or an unknown critic.
+    """
+    problem, dt = sde_env.parse_name(rl_envs.spec(env).name)
+    rl_losses.spec(critic, among=rl_losses.critic_names(), what="critic")
+    beta = SDE_BETA if rl_losses.LOSSES[critic].takes_beta else None
+    discount = math.exp(-problems.spec(problem).discount_rate * dt)
+    return {"env": env, "critic": critic, **SDE_COMMON, "beta": beta, "discount": discount,
+            "episode_length": sde_env.default_episode_length(problem, dt)}
+
+
 def _column(critic: str) -> str:
     """Table 3's column of a critic: TD's for td, β-dTD's for every critic that takes β."""
     return "beta-dtd" if rl_losses.LOSSES[critic].takes_beta else "td"
 
 
 def paper_preset(env: str, critic: str) -> dict:
-    """PPOConfig fields for ``env`` and ``critic`` from the paper's Table 3 (see module doc).
+    """PPOConfig fields for ``env`` and ``critic`` from the paper's Table 3 (see module doc); for an
+``sde:`` env, :func:`sde_preset`.
 
     Raises:
         ValueError: unknown env or critic (the message lists the valid names).
     """
+    if rl_envs.spec(env).family == "sde":
+        return sde_preset(env, critic)
     if rl_envs.spec(env).name not in _TABLE3["td"]:
         raise ValueError(f"the paper's Table 3 has no preset for env {env!r}; it has {', '.join(_TABLE3['td'])}")
     rl_losses.spec(critic, among=rl_losses.critic_names(), what="critic")
