@@ -208,7 +208,7 @@ def _non_finite(metrics: dict) -> list[str]:
 
 def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
                  max_chunks: int | None = None, checkpoint_interval_s: float = 60.0,
-                 log: str | None = None) -> TrainResult:
+                 log: str | None = None, on_chunk: Callable | None = None) -> TrainResult:
     """Train PPO per ``config``, writing results and checkpoints to ``out_dir``.
 
     Args:
@@ -222,6 +222,11 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
         checkpoint_interval_s: save a checkpoint after a chunk when this much time passed since the
             last one (and always after the last chunk of the call).
         log: None, or "tensorboard": write scalars of every chunk to ``out_dir/tensorboard``.
+        on_chunk: None, or ``on_chunk(trainer, state, chunks_done) -> {name: (num_seeds,) values}``,
+            called after every good chunk with the state (leading seed axis); its scalars are
+            recorded with the chunk's metrics (history, per-seed CSVs, TensorBoard) and its time is
+            reported as ``on_chunk_seconds`` (outside ``run_seconds``). E.g. an exact evaluation of
+            the current policy (`studies.control`).
 
     Returns:
         A `TrainResult`. If a chunk produced non-finite numbers the run stops before it,
@@ -269,7 +274,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     compiled, compile_s = _compiled_chunk(trainer, state)
     board = _TensorBoard(out_dir) if log == "tensorboard" else None
 
-    run_s, steps_done, diverged = 0.0, 0, None
+    run_s, hook_s, steps_done, diverged = 0.0, 0.0, 0, None
     last_save, saved_chunk = time.perf_counter(), start_chunk
     last_metrics: dict = {}
     try:
@@ -285,6 +290,12 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
                             f"kept the last good checkpoint (chunk {saved_chunk}) and results")
                 break
             state = new_state
+            if on_chunk is not None:
+                t_hook = time.perf_counter()
+                extra = {k: np.asarray(v, np.float64).reshape(config.num_seeds)
+                         for k, v in on_chunk(trainer, state, c + 1).items()}
+                hook_s += time.perf_counter() - t_hook
+                metrics.update({k: v[:, None] for k, v in extra.items()})
             run_s += dt
             steps_done += config.steps_per_chunk * config.num_seeds
             episodes = metrics["episodes"].sum(axis=1)
@@ -298,6 +309,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
                             "metrics": {k: [float(x) for x in v] for k, v in means.items()}})
             rate = steps_done / run_s if run_s > 0 else float("nan")
             totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
+                      "on_chunk_seconds": prior.get("on_chunk_seconds", 0.0) + hook_s,
                       "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
             is_last = c + 1 == end_chunk
             if is_last or time.perf_counter() - last_save >= checkpoint_interval_s:
@@ -319,6 +331,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
             board.close()
     rate = steps_done / run_s if run_s > 0 else float("nan")
     totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
+              "on_chunk_seconds": prior.get("on_chunk_seconds", 0.0) + hook_s,
               "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
     if diverged:
         if saved_chunk < len(history):  # checkpoint the last good state

@@ -1,0 +1,562 @@
+"""Model-free against model-based control on the same SDEs: PPO where V^π and the optimum are known.
+
+PPO trains on an ``sde:<problem>`` environment (`rl.sde_env`); after every chunk (K =
+``updates_per_chunk`` updates) :class:`ExactEvaluation`, the ``on_chunk`` hook of
+`rl.train_loop.run_training`, evaluates the learner's current policy π_k exactly:
+
+1. the actor becomes a `hjb_toolkit.GaussianPolicy` in the raw state coordinates (mean and std of
+   the network through the observation normaliser, in the agent's action units a; the env applies
+   u = scale·clip(a)), and the environment's SDE in those units (`rl.sde_env.action_sde`) is
+   averaged under it by Gauss–Hermite quadrature (``method="quadrature"``, exact for what the
+   simulator runs, clipping included);
+2. V^{π_k} is solved by FEM (`pde_solvers.solve_fem`, P1, ``cells`` per axis) and its gradient
+   taken by central differences of the nodal values;
+3. recorded per seed (columns of ``returns_seed<k>.csv``):
+   - ``critic_{relative,centred,h1}_{grid,onpolicy}``: the critic's error against V^{π_k}
+     (`hjb_toolkit.errors.value_errors`) on the FEM nodes of the inner half of the box (uniform)
+     and on the on-policy states (the states of Monte-Carlo episodes of π_k, drawn as PPO draws
+     its batches: episodes from the initial-state distribution, every step);
+   - ``J`` = E_{s0}[V^{π_k}(s0)] over fixed draws of the initial-state distribution,
+     ``J_star`` the optimum's (LQ: the discounted-LQR closed form ``spec.lq.optimal()``;
+     otherwise `pde_solvers.policy_iteration`), ``J_ratio`` = J/J* (≥ 1 for these cost problems,
+     1 = optimal), and ``J_mc`` ± ``J_mc_se``: the discounted Monte-Carlo return of the same
+     policy from the same initial states through the simulator (a consistency check of simulator
+     and FEM; it differs from J by O(Δt));
+   - ``action_gap``: the on-policy RMS ‖μ_k(s) − a*(s)‖ in control units u, and
+     ``action_gap_rel`` = that / RMS ‖a*(s)‖.
+
+The critic estimates the discrete value Σ_k γ_d^k r_k with r = ρΔt, which approximates V^π in
+continuous units to O(Δt): the two are compared directly.
+
+:func:`run_study` is ``hjbtk study control``: problems × critics × Δt, each run ``seeds`` seeds
+vmapped, resumable runs, a local or Ray executor (`studies.executor`), CSVs against environment
+steps, figures with 95 % bands and a summary with Welch intervals of each critic against TD
+(`studies.stats`).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from matplotlib.figure import Figure
+
+from hjb_toolkit import GaussianPolicy, problems
+from hjb_toolkit.errors import value_errors
+from hjb_toolkit.io import save_figure, write_csv, write_json, write_text
+from hjb_toolkit.simulate import discounted_return, make_kernel
+from pde_solvers import policy_iteration, solve_fem
+from pde_solvers.optimal import interpolator
+from rl import envs as rl_envs
+from rl import losses as rl_losses
+from rl import networks as nets
+from rl import sde_env, train_loop
+from rl.presets import from_preset
+from studies import outdir
+from studies.executor import make_executor
+from studies.stats import difference_interval, mean_interval
+
+STUDY = "control"
+DEFAULT_CRITICS = tuple(c for c in ("td", "beta-dtd", "beta-iv-dtd", "beta-naive-dtd") if c in rl_losses.critic_names())
+"""The critics of the study: td, beta-dtd, beta-iv-dtd (where registered), beta-naive-dtd."""
+FINAL_FRACTION = 0.1
+"""Final values are means over the last 10 % of a run's steps."""
+
+
+# ----------------------------------------------------------------------------- configuration
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """How the current policy is evaluated between chunks.
+
+    Fields:
+      cells: FEM cells per axis (P1) for V^{π_k}; 3-D problems use ``cells_3d``.
+      cells_3d: cells per axis in 3-D.
+      initial_states: fixed draws of the initial-state distribution for J.
+      mc_paths: Monte-Carlo episodes for J_mc and the on-policy states (one per initial state
+        draw, cycled).
+      reference_cells: cells per axis of the policy iteration for J* on non-LQ problems.
+      seed: seed of the initial-state draws and the Monte-Carlo noise.
+    """
+
+    cells: int = 32
+    cells_3d: int = 12
+    initial_states: int = 256
+    mc_paths: int = 256
+    reference_cells: int = 48
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("cells", "cells_3d", "initial_states", "mc_paths", "reference_cells"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 2:
+                raise ValueError(f"{name} must be an integer >= 2, got {value!r}")
+
+    def cells_for(self, dim: int) -> int:
+        return self.cells_3d if dim >= 3 else self.cells
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``hjbtk study control``: problems × critics × Δt, ``seeds`` seeds each (vmapped).
+
+    Fields:
+      problems: problems with an sde env (`rl.sde_env.problem_names()`).
+      critics: PPO critics (`rl.losses.critic_names()`).
+      dts: Δt values; None entries are the problem's default.
+      seeds: seeds per run (≥ 2 for intervals; the study's default is 5).
+      timesteps: environment steps per seed of every run.
+      eval_every: K, PPO updates between two exact evaluations (the chunk length).
+      evaluation: the :class:`EvaluationConfig`.
+      overrides: extra PPOConfig fields for every run, (name, value) pairs (hashable).
+    """
+
+    problems: tuple[str, ...] = ("lq2d", "pendulum")
+    critics: tuple[str, ...] = DEFAULT_CRITICS
+    dts: tuple[float | None, ...] = (None,)
+    seeds: int = 5
+    timesteps: int = 200_000
+    eval_every: int = 20
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
+
+    def __post_init__(self):
+        _check_names("problems", self.problems, sde_env.problem_names())
+        _check_names("critics", self.critics, rl_losses.critic_names())
+        if not self.dts:
+            raise ValueError("dts must name at least one Δt (None: the problem's default)")
+        for dt in self.dts:
+            if dt is not None and not (np.isfinite(dt) and dt > 0):
+                raise ValueError(f"dts must be finite and > 0 (or None), got {dt!r}")
+        for name in ("seeds", "timesteps", "eval_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if isinstance(self.evaluation, dict):
+            object.__setattr__(self, "evaluation", EvaluationConfig(**self.evaluation))
+
+    def runs(self) -> list["Run"]:
+        return [Run(p, c, sde_env.env_name(p, dt)) for p in self.problems for dt in self.dts for c in self.critics]
+
+    def shared(self) -> dict:
+        """Settings every run depends on: a rerun into the same folder must keep them."""
+        return {"seeds": int(self.seeds), "timesteps": int(self.timesteps), "eval_every": int(self.eval_every),
+                "evaluation": dataclasses.asdict(self.evaluation), "overrides": [list(kv) for kv in self.overrides]}
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _check_names(param: str, values, valid) -> None:
+    if not values:
+        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
+    for v in values:
+        if v not in valid:
+            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
+
+
+@dataclass(frozen=True)
+class Run:
+    problem: str
+    critic: str
+    env: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.env.removeprefix(sde_env.PREFIX).replace('@dt=', '-dt')}-{self.critic}"
+
+
+QUICK = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), seeds=3, timesteps=40_960, eval_every=10,
+                      evaluation=EvaluationConfig(cells=24, initial_states=128, mc_paths=128))
+"""One problem, two critics, three seeds: ≈ 1 min on 2 cores (the demo's share)."""
+
+
+# ----------------------------------------------------------------------------- the reference
+
+@dataclass(frozen=True)
+class Reference:
+    """The model-based optimum of an environment: J* on the fixed initial states and a*(s) (u units)."""
+
+    J_star: float
+    action: object  # jax function s (n,) -> (k,)
+    method: str
+    seconds: float
+
+
+@lru_cache(maxsize=8)
+def reference(env_name: str, initial_key: tuple, reference_cells: int) -> Reference:
+    """The optimum of ``env_name``'s problem (LQR closed form, or policy iteration), cached.
+
+    ``initial_key`` = (seed, count) of the initial-state draws J* averages over."""
+    t0 = time.perf_counter()
+    env = rl_envs.make_env(env_name)
+    s0 = initial_states(env, *initial_key)
+    ps = env.spec
+    if ps.lq is not None:
+        opt = ps.lq.optimal()
+        k_star = jnp.asarray(opt.K)
+        return Reference(float(np.mean(opt.value(s0))), lambda s: -k_star @ s, "lqr", time.perf_counter() - t0)
+    with jax.enable_x64(True):
+        result = policy_iteration(env.sde, ps.policy, env.domain, env.discount_rate, reference_cells, tol=1e-6)
+    table = np.asarray(result.actions)
+    feedback = interpolator(result.axes, table)
+    return Reference(float(np.mean(result.value(s0))), feedback, f"policy iteration ({result.iterations} evaluations)",
+                     time.perf_counter() - t0)
+
+
+def initial_states(env: sde_env.SDEEnv, seed: int, count: int) -> np.ndarray:
+    """``count`` fixed draws (float64) of the environment's initial-state distribution."""
+    box = env.initial_box
+    return np.random.default_rng(seed).uniform(box.lower, box.upper, size=(count, box.dim))
+
+
+def _grid(box, cells: int) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    axes = tuple(np.linspace(lo, hi, cells + 1) for lo, hi in zip(box.lower, box.upper))
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return axes, np.stack([m.ravel() for m in mesh], axis=-1)
+
+
+def _nodal_gradient(values: np.ndarray, axes: tuple[np.ndarray, ...]) -> np.ndarray:
+    """∇V (N, n) of nodal values (*nodes) by second-order differences."""
+    grads = np.gradient(values, *axes, edge_order=2)
+    grads = grads if isinstance(grads, (list, tuple)) else [grads]
+    return np.stack([g.ravel() for g in grads], axis=-1)
+
+
+# ----------------------------------------------------------------------------- exact evaluation
+
+def actor_policy(trainer, params: dict, normalizer) -> GaussianPolicy:
+    """PPO's actor of one seed as a GaussianPolicy of the raw state (agent's action units)."""
+    norm = normalizer if trainer.config.normalize_obs else None
+
+    def mean(s):
+        m, _ = trainer.actor.apply(params["actor"], nets.normalize(norm, s))
+        return m
+
+    def std(s):
+        _, log_std = trainer.actor.apply(params["actor"], nets.normalize(norm, s))
+        return jnp.exp(log_std) + 0.0 * s[0]
+
+    return GaussianPolicy(mean_fn=mean, std_fn=std)
+
+
+def _seed(tree, k: int):
+    return jax.tree.map(lambda x: x[k], tree)
+
+
+class ExactEvaluation:
+    """The ``on_chunk`` hook that evaluates the current policy of every seed exactly (module doc).
+
+    Args:
+      env_name: the run's ``sde:`` environment.
+      evaluation: an :class:`EvaluationConfig`.
+    """
+
+    def __init__(self, env_name: str, evaluation: EvaluationConfig = EvaluationConfig()):
+        self.env = rl_envs.make_env(env_name)
+        if not isinstance(self.env, sde_env.SDEEnv):
+            raise ValueError(f"the exact evaluation needs an {sde_env.PREFIX}<problem> env, got {env_name!r}")
+        self.config = evaluation
+        env = self.env
+        self.s0 = initial_states(env, evaluation.seed, evaluation.initial_states)
+        self.reference = reference(env_name, (evaluation.seed, evaluation.initial_states), evaluation.reference_cells)
+        self.cells = evaluation.cells_for(env.domain.dim)
+        self.axes, self.nodes = _grid(env.domain, self.cells)
+        self.inner = env.domain.shrink(0.5).contains(self.nodes)
+        self.seconds: dict[str, float] = {"fem": 0.0, "monte_carlo": 0.0, "other": 0.0}
+        self.evaluations = 0
+        self._mc = None
+
+    # -- Monte Carlo: episodes of the policy, jitted once with the parameters as arguments
+    def _monte_carlo(self, trainer):
+        if self._mc is None:
+            env = self.env
+            n_steps = env.episode_length
+
+            def run(params, normalizer, key, s0):
+                policy = actor_policy(trainer, params, normalizer)
+                kernel = make_kernel(env.agent_sde, n_steps, policy=policy, domain=env.domain)
+                tr = kernel(key, s0, env.dt, 1.0, static_dt=env.dt)
+                return discounted_return(tr, env.discount_rate), tr.obs
+
+            self._mc = jax.jit(run)
+        return self._mc
+
+    def __call__(self, trainer, state, chunk: int) -> dict[str, np.ndarray]:
+        out: dict[str, list[float]] = {}
+        for k in range(trainer.config.num_seeds):
+            for name, value in self.evaluate(trainer, _seed(state.params, k), _seed(state.normalizer, k)).items():
+                out.setdefault(name, []).append(value)
+        self.evaluations += 1
+        return {k: np.asarray(v) for k, v in out.items()}
+
+    def evaluate(self, trainer, params: dict, normalizer) -> dict[str, float]:
+        """Every recorded quantity (module doc) of one seed's policy."""
+        env, cfg = self.env, self.config
+        t0 = time.perf_counter()
+        policy = actor_policy(trainer, params, normalizer)
+        problem = env.agent_sde.averaged(policy, env.discount_rate, env.domain, method="quadrature",
+                                         name=f"{env.problem}-pi_k")
+        solution = solve_fem(problem, self.cells)
+        t1 = time.perf_counter()
+        key = jax.random.PRNGKey(cfg.seed)
+        s_mc = np.resize(self.s0, (cfg.mc_paths, env.domain.dim)).astype(np.float32)
+        returns, visited = self._monte_carlo(trainer)(params, normalizer, key, jnp.asarray(s_mc))
+        returns = np.asarray(returns, np.float64)
+        visited = np.asarray(visited, np.float64).reshape(-1, env.domain.dim)
+        visited = np.clip(visited, env.domain.lower, env.domain.upper)
+        t2 = time.perf_counter()
+
+        v_nodes = solution(self.nodes)
+        g_nodes = _nodal_gradient(v_nodes.reshape(tuple(len(a) for a in self.axes)), self.axes)
+        grad_at = jax.vmap(interpolator(self.axes, g_nodes.reshape(tuple(len(a) for a in self.axes) + (-1,))))
+        v_visited = solution(visited)
+        g_visited = np.asarray(grad_at(jnp.asarray(visited)), np.float64)
+
+        value_fn = _critic_fn(trainer, params, normalizer)
+        c_nodes, cg_nodes = value_fn(self.nodes[self.inner])
+        c_visited, cg_visited = value_fn(visited)
+        row: dict[str, float] = {}
+        for where, (v, g, cv, cg) in {"grid": (v_nodes[self.inner], g_nodes[self.inner], c_nodes, cg_nodes),
+                                      "onpolicy": (v_visited, g_visited, c_visited, cg_visited)}.items():
+            errs = value_errors(cv, v, value_grad=cg, exact_grad=g)
+            for metric, e in errs.items():
+                row[f"critic_{metric}_{where}"] = e
+        j = float(np.mean(solution(self.s0)))
+        row["J"] = j
+        row["J_star"] = self.reference.J_star
+        row["J_ratio"] = j / self.reference.J_star
+        mc_mean = float(returns.mean())
+        row["J_mc"] = mc_mean
+        row["J_mc_se"] = float(returns.std(ddof=1) / math.sqrt(returns.size))
+        mean_u = env.action_scale * np.clip(np.asarray(jax.vmap(policy.mean)(jnp.asarray(visited, jnp.float32))),
+                                            -1.0, 1.0)
+        a_star = np.asarray(jax.vmap(self.reference.action)(jnp.asarray(visited)), np.float64)
+        gap = math.sqrt(float(np.mean(np.sum((mean_u - a_star) ** 2, axis=1))))
+        row["action_gap"] = gap
+        row["action_gap_rel"] = gap / max(1e-12, math.sqrt(float(np.mean(np.sum(a_star ** 2, axis=1)))))
+        row["policy_std"] = float(np.mean(np.asarray(policy.std(jnp.zeros(env.domain.dim)))))
+        t3 = time.perf_counter()
+        self.seconds["fem"] += t1 - t0
+        self.seconds["monte_carlo"] += t2 - t1
+        self.seconds["other"] += t3 - t2
+        return row
+
+
+def _critic_fn(trainer, params: dict, normalizer):
+    """points (N, n) float64 → (V (N,), ∇V (N, n)) of the critic of one seed, raw coordinates."""
+    norm = normalizer if trainer.config.normalize_obs else None
+
+    def v(s):
+        return trainer.critic.apply(params["critic"], nets.normalize(norm, s))
+
+    f = jax.jit(jax.vmap(jax.value_and_grad(v)))
+
+    def call(points):
+        val, grad = f(jnp.asarray(points, jnp.float32))
+        return np.asarray(val, np.float64), np.asarray(grad, np.float64)
+
+    return call
+
+
+# ----------------------------------------------------------------------------- one run
+
+def run_config(task: dict):
+    """The `rl.ppo.PPOConfig` of a run task: the sde preset, the study's seeds/steps/K, overrides."""
+    return from_preset("paper", env=task["env"], critic=task["critic"], num_seeds=task["seeds"],
+                       total_timesteps=task["timesteps"], updates_per_chunk=task["eval_every"],
+                       **dict(task["overrides"]))
+
+
+def run_one(task: dict) -> dict:
+    """Train one run (its seeds vmapped) with the exact evaluation after every chunk; a
+    module-level function for Ray. Resumes from a checkpoint in ``task["dir"]``; writes
+    ``run.json`` last, which marks the run finished."""
+    d = Path(task["dir"])
+    cfg = run_config(task)
+    evaluation = EvaluationConfig(**task["evaluation"])
+    hook = ExactEvaluation(task["env"], evaluation)
+    resume = train_loop.has_checkpoint(d)
+    t0 = time.perf_counter()
+    result = train_loop.run_training(cfg, d, resume=resume, progress=task.get("progress", True), on_chunk=hook)
+    record = json.loads((d / "train.json").read_text())
+    curves = read_curves(d)
+    x = curves["x"]
+    last = x >= x[-1] - FINAL_FRACTION * (x[-1] - x[0])
+    final = {name: np.nanmean(values[:, last], axis=1).tolist() for name, values in curves.items() if name != "x"}
+    hook_s = float(record.get("on_chunk_seconds", float("nan")))
+    run_s = float(record.get("run_seconds", float("nan")))
+    summary = {"run": dataclasses.asdict(Run(task["problem"], task["critic"], task["env"])), "seeds": task["seeds"],
+               "timesteps": task["timesteps"], "final": final, "reference": hook.reference.method,
+               "J_star": hook.reference.J_star, "train_seconds": run_s, "evaluation_seconds": hook_s,
+               "evaluation_overhead": hook_s / run_s if run_s > 0 else float("nan"),
+               "evaluation_parts_seconds": dict(hook.seconds), "compile_seconds": result.compile_seconds,
+               "wall_seconds": time.perf_counter() - t0, "resumed": resume, "diverged": result.diverged}
+    write_json(d / "run.json", summary)
+    return summary
+
+
+def read_curves(d: Path) -> dict[str, np.ndarray]:
+    """{"x": (P,), column: (seeds, P)} of every column of a run's ``returns_seed<k>.csv``."""
+    files = sorted(Path(d).glob("returns_seed*.csv"), key=lambda p: int(p.stem.removeprefix("returns_seed")))
+    if not files:
+        raise ValueError(f"no returns_seed*.csv in {str(d)!r}")
+    columns = []
+    for f in files:
+        with open(f, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        columns.append({k: np.asarray([float(r[k]) for r in rows]) for k in rows[0]})
+    out = {"x": columns[0]["x"]}
+    for name in columns[0]:
+        if name != "x":
+            out[name] = np.stack([c[name] for c in columns])
+    return out
+
+
+# ----------------------------------------------------------------------------- the grid
+
+def run_study(config: ControlConfig, out: str | Path, *, executor: str = "local", ray_address: str | None = None,
+              progress: bool = True) -> Path:
+    """Run (or resume) the grid into ``out``; returns the path of ``summary.md``."""
+    claim = dict(must_match=("seeds", "timesteps", "eval_every", "evaluation", "overrides"))
+    outdir.claim(out, STUDY, config.to_dict(), dry_run=True, **claim)  # refuse a wrong folder first
+    with make_executor(executor, address=ray_address) as ex:
+        out = outdir.claim(out, STUDY, config.to_dict(), **claim)
+        runs = config.runs()
+        todo, done = [], {}
+        for r in runs:
+            marker = out / "runs" / r.key / "run.json"
+            if marker.exists():
+                done[r.key] = json.loads(marker.read_text())
+            else:
+                todo.append(r)
+        _log(progress, f"control: {len(runs)} runs, {len(done)} already finished, {len(todo)} to run "
+                       f"({config.seeds} seeds × {config.timesteps} steps, exact evaluation every "
+                       f"{config.eval_every} updates, executor={executor})")
+        tasks = [{**dataclasses.asdict(r), "dir": str(out / "runs" / r.key), **config.shared(),
+                  "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
+                 for r in todo]
+
+        def finished(i: int, summary: dict) -> None:
+            done[todo[i].key] = summary
+            ratio = mean_interval(summary["final"]["J_ratio"])
+            _log(progress, f"  [{len(done)}/{len(runs)}] {todo[i].key}: J/J* {ratio.format()}, evaluation "
+                           f"overhead {100 * summary['evaluation_overhead']:.0f} % ({summary['wall_seconds']:.0f} s)")
+
+        if tasks:
+            ex.map(run_one, tasks, on_result=finished, names=[r.key for r in todo])
+    return write_outputs(config, out, runs, done)
+
+
+def _log(on: bool, msg: str) -> None:
+    if on:
+        print(msg, flush=True)
+
+
+CURVES = (("critic_relative_onpolicy", "critic relative error vs V^{π_k} (on-policy)"),
+          ("critic_centred_onpolicy", "critic centred error vs V^{π_k} (on-policy)"),
+          ("J_ratio", "J(π_k) / J(π*)"),
+          ("action_gap", "‖μ_k − a*‖ (on-policy RMS)"))
+FINAL_COLUMNS = ("J_ratio", "critic_relative_onpolicy", "critic_centred_onpolicy", "critic_h1_onpolicy",
+                 "critic_relative_grid", "critic_centred_grid", "critic_h1_grid", "action_gap", "action_gap_rel",
+                 "J", "J_mc", "J_mc_se")
+
+
+def write_outputs(config: ControlConfig, out: Path, runs: list[Run], done: dict) -> Path:
+    """``curves.csv`` (x, mean, std, n_seeds per run and quantity), ``final.csv`` (per seed),
+    ``figure_<problem>.png/pdf`` and ``summary.md``."""
+    rows, finals = [], []
+    for r in runs:
+        curves = read_curves(out / "runs" / r.key)
+        for name, _ in CURVES:
+            values = curves[name]
+            for i, x in enumerate(curves["x"]):
+                col = values[:, i][np.isfinite(values[:, i])]
+                rows.append({"problem": r.problem, "env": r.env, "critic": r.critic, "quantity": name, "x": int(x),
+                             "mean": float(col.mean()) if col.size else math.nan,
+                             "std": float(col.std()) if col.size else math.nan, "n_seeds": int(col.size)})
+        s = done[r.key]
+        for k in range(s["seeds"]):
+            finals.append({"problem": r.problem, "env": r.env, "critic": r.critic, "seed": k,
+                           **{c: s["final"][c][k] for c in FINAL_COLUMNS}})
+    write_csv(out / "curves.csv", rows)
+    write_csv(out / "final.csv", finals)
+    for problem in config.problems:
+        figure(out, [r for r in runs if r.problem == problem], done, out / f"figure_{problem}", problem)
+    path = out / "summary.md"
+    write_text(path, summary_markdown(config, runs, done))
+    return path
+
+
+def _band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and 95 % half-width (Student t) across seeds, per point."""
+    intervals = [mean_interval(values[:, i]) for i in range(values.shape[1])]
+    return np.array([iv.mean for iv in intervals]), np.array([iv.half_width for iv in intervals])
+
+
+def figure(out: Path, runs: list[Run], done: dict, stem: Path, problem: str) -> None:
+    fig = Figure(figsize=(4.2 * (len(CURVES) + 1), 3.6))
+    axes = fig.subplots(1, len(CURVES) + 1)
+    for j, r in enumerate(runs):
+        curves = read_curves(out / "runs" / r.key)
+        label = r.critic if r.env == sde_env.env_name(r.problem) else f"{r.critic} ({r.env.split('@')[-1]})"
+        color = f"C{j % 10}"
+        for ax, (name, title) in zip(axes, CURVES):
+            mean, half = _band(curves[name])
+            ax.plot(curves["x"], mean, color=color, label=label)
+            ax.fill_between(curves["x"], mean - half, mean + half, color=color, alpha=0.2)
+            ax.set_title(title, fontsize=9)
+            ax.set_xlabel("environment steps per seed")
+        final = mean_interval(done[r.key]["final"]["action_gap"])
+        axes[-1].errorbar([j], [final.mean], yerr=[[final.mean - final.low], [final.high - final.mean]], fmt="o",
+                          color=color)
+    axes[-1].set_xticks(range(len(runs)), [r.critic for r in runs], rotation=30, fontsize=8)
+    axes[-1].set_title("final action gap ‖μ − a*‖ (95 %)", fontsize=9)
+    axes[2].axhline(1.0, color="k", lw=0.8, ls=":")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{problem}: PPO critics against the exact V^{{π_k}} and the optimum")
+    fig.tight_layout()
+    save_figure(fig, stem)
+
+
+def summary_markdown(config: ControlConfig, runs: list[Run], done: dict) -> str:
+    lines = ["# Model-free against model-based control (hjbtk study control)", "",
+             f"{config.seeds} seeds per run, {config.timesteps} environment steps per seed, exact evaluation every "
+             f"{config.eval_every} PPO updates (FEM P1, {config.evaluation.cells} cells per axis). Final values: "
+             f"means over the last {int(100 * FINAL_FRACTION)} % of steps, 95 % Student intervals over seeds; "
+             "Δ vs td: Welch 95 % intervals (negative = smaller than TD's).", "",
+             "| problem | env | critic | J/J* | critic rel. err (on-policy) | centred | H¹ | action gap | "
+             "J (FEM) | J (MC) | eval. overhead | Δ J/J* vs td | Δ rel. err vs td |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        s = done[r.key]["final"]
+        td = next((done[q.key]["final"] for q in runs if q.env == r.env and q.critic == "td"), None)
+        cells = [mean_interval(s[c]).format() for c in ("J_ratio", "critic_relative_onpolicy",
+                                                        "critic_centred_onpolicy", "critic_h1_onpolicy",
+                                                        "action_gap", "J", "J_mc")]
+        if td is not None and r.critic != "td":
+            delta = [difference_interval(s[c], td[c]) for c in ("J_ratio", "critic_relative_onpolicy")]
+            deltas = [f"{d.mean:+.3g} [{d.low:+.3g}, {d.high:+.3g}]" for d in delta]
+        else:
+            deltas = ["—", "—"]
+        overhead = f"{100 * done[r.key]['evaluation_overhead']:.0f} %"
+        lines.append(f"| {r.problem} | {r.env} | {r.critic} | " + " | ".join(cells) + f" | {overhead} | "
+                     + " | ".join(deltas) + " |")
+    refs = sorted({(r.problem, done[r.key]["reference"], done[r.key]["J_star"]) for r in runs})
+    lines += ["", "J* (the model-based optimum on the same initial states): "
+              + "; ".join(f"{p} {j:.4g} ({m})" for p, m, j in refs) + ".", ""]
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "ExactEvaluation", "QUICK", "Reference", "Run",
+           "actor_policy", "initial_states", "read_curves", "reference", "run_config", "run_one", "run_study",
+           "write_outputs"]
