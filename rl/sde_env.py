@@ -57,7 +57,7 @@ class SDEDefaults:
 
 #: The problems that are environments (each built from a ControlledSDE), with their defaults.
 DEFAULTS: dict[str, SDEDefaults] = {
-    "lq2d": SDEDefaults(dt=0.05, action_scale=2.0),
+    "lq2d": SDEDefaults(dt=0.05, action_scale=1.0),
     "lq3d": SDEDefaults(dt=0.05, action_scale=3.0),
     "ou1d": SDEDefaults(dt=0.05, action_scale=3.0),
     "pendulum": SDEDefaults(dt=0.05, action_scale=4.0),

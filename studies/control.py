@@ -50,7 +50,9 @@ import jax.numpy as jnp
 import numpy as np
 from matplotlib.figure import Figure
 
-from hjb_toolkit import GaussianPolicy, problems
+from scipy.interpolate import RegularGridInterpolator
+
+from hjb_toolkit import Coefficients, FixedPolicyProblem, GaussianPolicy
 from hjb_toolkit.errors import value_errors
 from hjb_toolkit.io import save_figure, write_csv, write_json, write_text
 from hjb_toolkit.simulate import discounted_return, make_kernel
@@ -84,6 +86,8 @@ class EvaluationConfig:
       initial_states: fixed draws of the initial-state distribution for J.
       mc_paths: Monte-Carlo episodes for J_mc and the on-policy states (one per initial state
         draw, cycled).
+      onpolicy_points: the on-policy states the errors and the action gap are weighted by: the
+        Monte-Carlo episodes' states, thinned evenly to at most this many.
       reference_cells: cells per axis of the policy iteration for J* on non-LQ problems.
       seed: seed of the initial-state draws and the Monte-Carlo noise.
     """
@@ -92,11 +96,12 @@ class EvaluationConfig:
     cells_3d: int = 12
     initial_states: int = 256
     mc_paths: int = 256
+    onpolicy_points: int = 2048
     reference_cells: int = 48
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("cells", "cells_3d", "initial_states", "mc_paths", "reference_cells"):
+        for name in ("cells", "cells_3d", "initial_states", "mc_paths", "onpolicy_points", "reference_cells"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 2:
                 raise ValueError(f"{name} must be an integer >= 2, got {value!r}")
@@ -124,8 +129,8 @@ class ControlConfig:
     critics: tuple[str, ...] = DEFAULT_CRITICS
     dts: tuple[float | None, ...] = (None,)
     seeds: int = 5
-    timesteps: int = 200_000
-    eval_every: int = 20
+    timesteps: int = 1_000_000
+    eval_every: int = 100
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
 
@@ -175,7 +180,7 @@ class Run:
         return f"{self.env.removeprefix(sde_env.PREFIX).replace('@dt=', '-dt')}-{self.critic}"
 
 
-QUICK = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), seeds=3, timesteps=40_960, eval_every=10,
+QUICK = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), seeds=3, timesteps=102_400, eval_every=25,
                       evaluation=EvaluationConfig(cells=24, initial_states=128, mc_paths=128))
 """One problem, two critics, three seeds: ≈ 1 min on 2 cores (the demo's share)."""
 
@@ -253,6 +258,39 @@ def _seed(tree, k: int):
     return jax.tree.map(lambda x: x[k], tree)
 
 
+class _Holder:
+    """The actor parameters that the coefficient functions of :class:`_PolicyProblem` read at trace
+    time: set inside the jitted evaluator, so one compilation serves every π_k of a run."""
+
+    def __init__(self, trainer, params, normalizer):
+        self.trainer = trainer
+        self.set(params, normalizer)
+
+    def set(self, params, normalizer) -> None:
+        self.policy = actor_policy(self.trainer, params, normalizer)
+
+
+class _PolicyProblem(FixedPolicyProblem):
+    """π_k's averaged problem: the coefficients of ``ControlledSDE.averaged`` under the actor,
+    evaluated by one jitted function of the actor's parameters (``fast(params, normalizer,
+    points)``), compiled once per run instead of once per evaluation."""
+
+    def __init__(self, averaged: FixedPolicyProblem, holder: _Holder, fast, params, normalizer):
+        self._fast, self._args = fast, (params, normalizer)
+        holder.set(params, normalizer)  # concrete parameters for the constructor's shape checks
+        super().__init__(averaged.domain, averaged.drift, averaged.diffusion, averaged.reward_rate,
+                         averaged.discount_rate, name=averaged.name)
+
+    def coefficients(self, points, check: bool = True) -> Coefficients:
+        p = np.asarray(points, dtype=np.float64)
+        with jax.enable_x64(True):
+            mu, d, div, rho = (np.asarray(a, dtype=np.float64) for a in self._fast(*self._args, jnp.asarray(p)))
+        c = Coefficients(points=p, drift=mu, diffusion=d, div_diffusion=div, reward_rate=rho)
+        if check and not all(np.all(np.isfinite(a)) for a in (mu, d, div, rho)):
+            raise FloatingPointError(f"{self.name}: non-finite averaged coefficients (the policy diverged?)")
+        return c
+
+
 class ExactEvaluation:
     """The ``on_chunk`` hook that evaluates the current policy of every seed exactly (module doc).
 
@@ -274,22 +312,46 @@ class ExactEvaluation:
         self.inner = env.domain.shrink(0.5).contains(self.nodes)
         self.seconds: dict[str, float] = {"fem": 0.0, "monte_carlo": 0.0, "other": 0.0}
         self.evaluations = 0
-        self._mc = None
+        self._trainer = None
 
-    # -- Monte Carlo: episodes of the policy, jitted once with the parameters as arguments
-    def _monte_carlo(self, trainer):
-        if self._mc is None:
-            env = self.env
-            n_steps = env.episode_length
+    def _build(self, trainer, params, normalizer) -> None:
+        """The jitted pieces of one run (its actor and critic modules): built at the first call."""
+        env, cfg = self.env, self.config
+        holder = _Holder(trainer, params, normalizer)
+        policy = GaussianPolicy(mean_fn=lambda s: holder.policy.mean(s), std_fn=lambda s: holder.policy.std(s))
+        averaged = env.agent_sde.averaged(policy, env.discount_rate, env.domain, method="quadrature",
+                                          name=f"{env.problem}-pi_k")
 
-            def run(params, normalizer, key, s0):
-                policy = actor_policy(trainer, params, normalizer)
-                kernel = make_kernel(env.agent_sde, n_steps, policy=policy, domain=env.domain)
-                tr = kernel(key, s0, env.dt, 1.0, static_dt=env.dt)
-                return discounted_return(tr, env.discount_rate), tr.obs
+        def pointwise(s):
+            jac = jax.jacfwd(averaged.diffusion)(s)
+            return averaged.drift(s), averaged.diffusion(s), jnp.einsum("iji->j", jac), averaged.reward_rate(s)
 
-            self._mc = jax.jit(run)
-        return self._mc
+        def coefficients(params, normalizer, points):
+            holder.set(params, normalizer)
+            return jax.vmap(pointwise)(points)
+
+        n_steps = env.episode_length
+
+        def monte_carlo(params, normalizer, key, s0):
+            kernel = make_kernel(env.agent_sde, n_steps, policy=actor_policy(trainer, params, normalizer),
+                                 domain=env.domain)
+            tr = kernel(key, s0, env.dt, 1.0, static_dt=env.dt)
+            return discounted_return(tr, env.discount_rate), tr.obs
+
+        def diagnostics(params, normalizer, grid, visited):
+            norm = normalizer if trainer.config.normalize_obs else None
+            value = jax.vmap(jax.value_and_grad(lambda s: trainer.critic.apply(params["critic"],
+                                                                                nets.normalize(norm, s))))
+            mean = jax.vmap(actor_policy(trainer, params, normalizer).mean)(visited)
+            return value(grid), value(visited), env.action_scale * jnp.clip(mean, -1.0, 1.0), \
+                jax.vmap(self.reference.action)(visited)
+
+        self._averaged, self._holder = averaged, holder
+        self._coefficients = jax.jit(coefficients)
+        self._monte_carlo = jax.jit(monte_carlo)
+        self._diagnostics = jax.jit(diagnostics)
+        self._s_mc = jnp.asarray(np.resize(self.s0, (cfg.mc_paths, env.domain.dim)), jnp.float32)
+        self._trainer = trainer
 
     def __call__(self, trainer, state, chunk: int) -> dict[str, np.ndarray]:
         out: dict[str, list[float]] = {}
@@ -301,71 +363,46 @@ class ExactEvaluation:
 
     def evaluate(self, trainer, params: dict, normalizer) -> dict[str, float]:
         """Every recorded quantity (module doc) of one seed's policy."""
+        if self._trainer is not trainer:
+            self._build(trainer, params, normalizer)
         env, cfg = self.env, self.config
         t0 = time.perf_counter()
-        policy = actor_policy(trainer, params, normalizer)
-        problem = env.agent_sde.averaged(policy, env.discount_rate, env.domain, method="quadrature",
-                                         name=f"{env.problem}-pi_k")
-        solution = solve_fem(problem, self.cells)
+        solution = solve_fem(_PolicyProblem(self._averaged, self._holder, self._coefficients, params, normalizer), self.cells)
         t1 = time.perf_counter()
-        key = jax.random.PRNGKey(cfg.seed)
-        s_mc = np.resize(self.s0, (cfg.mc_paths, env.domain.dim)).astype(np.float32)
-        returns, visited = self._monte_carlo(trainer)(params, normalizer, key, jnp.asarray(s_mc))
+        returns, visited = self._monte_carlo(params, normalizer, jax.random.PRNGKey(cfg.seed), self._s_mc)
         returns = np.asarray(returns, np.float64)
         visited = np.asarray(visited, np.float64).reshape(-1, env.domain.dim)
-        visited = np.clip(visited, env.domain.lower, env.domain.upper)
+        stride = max(1, math.ceil(visited.shape[0] / cfg.onpolicy_points))
+        visited = np.clip(visited[::stride], env.domain.lower, env.domain.upper)
         t2 = time.perf_counter()
 
+        shape = tuple(len(a) for a in self.axes)
         v_nodes = solution(self.nodes)
-        g_nodes = _nodal_gradient(v_nodes.reshape(tuple(len(a) for a in self.axes)), self.axes)
-        grad_at = jax.vmap(interpolator(self.axes, g_nodes.reshape(tuple(len(a) for a in self.axes) + (-1,))))
+        g_nodes = _nodal_gradient(v_nodes.reshape(shape), self.axes)
         v_visited = solution(visited)
-        g_visited = np.asarray(grad_at(jnp.asarray(visited)), np.float64)
-
-        value_fn = _critic_fn(trainer, params, normalizer)
-        c_nodes, cg_nodes = value_fn(self.nodes[self.inner])
-        c_visited, cg_visited = value_fn(visited)
+        g_visited = np.stack([RegularGridInterpolator(self.axes, g_nodes[:, i].reshape(shape))(visited)
+                              for i in range(env.domain.dim)], axis=-1)
+        (c_nodes, cg_nodes), (c_visited, cg_visited), mean_u, a_star = (
+            jax.tree.map(lambda x: np.asarray(x, np.float64), out) for out in self._diagnostics(
+                params, normalizer, jnp.asarray(self.nodes[self.inner], jnp.float32),
+                jnp.asarray(visited, jnp.float32)))
         row: dict[str, float] = {}
         for where, (v, g, cv, cg) in {"grid": (v_nodes[self.inner], g_nodes[self.inner], c_nodes, cg_nodes),
                                       "onpolicy": (v_visited, g_visited, c_visited, cg_visited)}.items():
-            errs = value_errors(cv, v, value_grad=cg, exact_grad=g)
-            for metric, e in errs.items():
+            for metric, e in value_errors(cv, v, value_grad=cg, exact_grad=g).items():
                 row[f"critic_{metric}_{where}"] = e
         j = float(np.mean(solution(self.s0)))
-        row["J"] = j
-        row["J_star"] = self.reference.J_star
-        row["J_ratio"] = j / self.reference.J_star
-        mc_mean = float(returns.mean())
-        row["J_mc"] = mc_mean
-        row["J_mc_se"] = float(returns.std(ddof=1) / math.sqrt(returns.size))
-        mean_u = env.action_scale * np.clip(np.asarray(jax.vmap(policy.mean)(jnp.asarray(visited, jnp.float32))),
-                                            -1.0, 1.0)
-        a_star = np.asarray(jax.vmap(self.reference.action)(jnp.asarray(visited)), np.float64)
+        row.update(J=j, J_star=self.reference.J_star, J_ratio=j / self.reference.J_star,
+                   J_mc=float(returns.mean()), J_mc_se=float(returns.std(ddof=1) / math.sqrt(returns.size)))
         gap = math.sqrt(float(np.mean(np.sum((mean_u - a_star) ** 2, axis=1))))
         row["action_gap"] = gap
         row["action_gap_rel"] = gap / max(1e-12, math.sqrt(float(np.mean(np.sum(a_star ** 2, axis=1)))))
-        row["policy_std"] = float(np.mean(np.asarray(policy.std(jnp.zeros(env.domain.dim)))))
+        row["policy_std"] = float(np.mean(np.exp(np.asarray(params["actor"]["params"]["log_std"]))))
         t3 = time.perf_counter()
         self.seconds["fem"] += t1 - t0
         self.seconds["monte_carlo"] += t2 - t1
         self.seconds["other"] += t3 - t2
         return row
-
-
-def _critic_fn(trainer, params: dict, normalizer):
-    """points (N, n) float64 → (V (N,), ∇V (N, n)) of the critic of one seed, raw coordinates."""
-    norm = normalizer if trainer.config.normalize_obs else None
-
-    def v(s):
-        return trainer.critic.apply(params["critic"], nets.normalize(norm, s))
-
-    f = jax.jit(jax.vmap(jax.value_and_grad(v)))
-
-    def call(points):
-        val, grad = f(jnp.asarray(points, jnp.float32))
-        return np.asarray(val, np.float64), np.asarray(grad, np.float64)
-
-    return call
 
 
 # ----------------------------------------------------------------------------- one run
