@@ -595,5 +595,18 @@ def summary_markdown(config: ControlConfig, runs: list[Run], done: dict) -> str:
 
 
 __all__ = ["ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "ExactEvaluation", "QUICK", "Reference", "Run",
-           "actor_policy", "initial_states", "read_curves", "reference", "run_config", "run_one", "run_study",
+           "actor_policy", "initial_states", "read_curves", "reference", "run_config", "run_one", "run_quick", "run_study",
            "write_outputs"]
+
+
+def run_quick(out: str | Path, progress: bool = False) -> dict:
+    """The :data:`QUICK` study into ``out`` (for ``hjbtk demo``): returns {"summary": path,
+    "seconds": wall time, "J_ratio": {critic: final mean over seeds}, "critic_relative_onpolicy":
+    {critic: final mean}}."""
+    t0 = time.perf_counter()
+    path = run_study(QUICK, out, progress=progress)
+    finals = {r.critic: json.loads((Path(out) / "runs" / r.key / "run.json").read_text())["final"]
+              for r in QUICK.runs()}
+    return {"summary": path, "seconds": time.perf_counter() - t0,
+            "J_ratio": {c: float(np.mean(f["J_ratio"])) for c, f in finals.items()},
+            "critic_relative_onpolicy": {c: float(np.mean(f["critic_relative_onpolicy"])) for c, f in finals.items()}}
