@@ -300,9 +300,9 @@ class ExactEvaluation:
     """
 
     def __init__(self, env_name: str, evaluation: EvaluationConfig = EvaluationConfig()):
-        self.env = rl_envs.make_env(env_name)
-        if not isinstance(self.env, sde_env.SDEEnv):
+        if rl_envs.spec(env_name).family != "sde":
             raise ValueError(f"the exact evaluation needs an {sde_env.PREFIX}<problem> env, got {env_name!r}")
+        self.env = rl_envs.make_env(env_name)
         self.config = evaluation
         env = self.env
         self.s0 = initial_states(env, evaluation.seed, evaluation.initial_states)

@@ -60,7 +60,8 @@ def test_flags_truncation_and_reset_follow_noisy_env():
 
 def test_step_is_the_sde_with_its_own_noise():
     """Mean and covariance of Δs over many vmapped steps from one state, against μΔt and σσᵀΔt;
-    the reward is exactly ρ(s, u)Δt with u = scale·clip(a). Tolerance: 5 standard errors of 20k draws."""
+    the reward is exactly ρ(s, u)Δt with u = scale·clip(a). Tolerance: 5 standard errors of 20k draws
+    (the O(Δt²) drift term in the covariance is ≈ 1e-7, far below)."""
     env = make_env("sde:lq2d")
     n = 20_000
     s = jnp.asarray([0.3, -0.2], jnp.float32)
@@ -75,7 +76,8 @@ def test_step_is_the_sde_with_its_own_noise():
     d = lq.sigma @ lq.sigma.T
     se = np.sqrt(np.diag(d) * env.dt / n)
     np.testing.assert_array_less(np.abs(ds.mean(0) - mu * env.dt), 5 * se)
-    np.testing.assert_allclose(np.cov(ds.T), d * env.dt, rtol=0.05, atol=1e-6)
+    cov_se = np.sqrt(np.outer(np.diag(d), np.diag(d)) / n) * env.dt  # standard error of each covariance entry
+    np.testing.assert_array_less(np.abs(np.cov(ds.T) - d * env.dt), 5 * cov_se)
     rho = -(s @ lq.Q @ s + u @ lq.R @ u)
     np.testing.assert_allclose(np.asarray(nxt.reward), float(rho) * env.dt, rtol=1e-5)
 
