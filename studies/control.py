@@ -65,6 +65,7 @@ from rl import sde_env, train_loop
 from rl.presets import from_preset
 from studies import outdir
 from studies.executor import make_executor
+from studies.locomotion import _check_names  # the studies' one grid-name check (one place for its message)
 from studies.stats import difference_interval, mean_interval
 
 STUDY = "control"
@@ -159,14 +160,6 @@ class ControlConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def _check_names(param: str, values, valid) -> None:
-    if not values:
-        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
-    for v in values:
-        if v not in valid:
-            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,17 @@
 """The sde:<problem> environments: registry, the NoisyEnv interface, and the simulator's own step."""
 
+import csv
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rl import envs, presets, sde_env
+from rl import envs, presets, sde_env, train_loop
 from rl.envs import make_env
+from rl.presets import from_preset
+from studies.cli import main
 
 
 def test_registry_lists_the_sde_family_and_resolves_dt_variants():
@@ -87,3 +92,32 @@ def test_sde_presets_derive_the_discount_and_horizon():
     assert p["discount"] == pytest.approx(np.exp(-1.0 * 0.02))
     assert p["episode_length"] == 500 and p["beta"] == presets.SDE_BETA
     assert presets.paper_preset("sde:lq2d", "td")["beta"] is None
+
+
+def test_on_chunk_hook_records_per_seed_scalars_and_survives_resume(tmp_path):
+    """The hook's scalars become per-seed CSV columns; a run resumed from its checkpoint keeps the
+    history (so the columns continue) and the hook's time is reported apart from training."""
+    cfg = from_preset("paper", env="sde:ou1d", critic="beta-dtd", num_seeds=2, total_timesteps=4096,
+                      updates_per_chunk=2)
+    calls = []
+
+    def hook(trainer, state, chunk):
+        calls.append(chunk)
+        return {"probe": [10.0 * chunk + k for k in range(trainer.config.num_seeds)]}
+
+    train_loop.run_training(cfg, tmp_path, progress=False, max_chunks=1, on_chunk=hook)
+    result = train_loop.run_training(cfg, tmp_path, resume=True, progress=False, on_chunk=hook)
+    assert result.completed and calls == [1, 2]
+    rows = list(csv.DictReader(open(tmp_path / "returns_seed1.csv")))
+    assert [float(r["probe"]) for r in rows] == [11.0, 21.0]
+    assert json.loads((tmp_path / "train.json").read_text())["on_chunk_seconds"] >= 0.0
+
+
+@pytest.mark.parametrize("critic", ["td", "beta-dtd"])
+def test_train_cli_trains_on_an_sde_env(critic, tmp_path, capsys):
+    out = tmp_path / critic
+    rc = main(["train", "--env", "sde:lq2d", "--critic", critic, "--timesteps", "4096", "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    record = json.loads((out / "train.json").read_text())
+    assert record["dt"] == pytest.approx(0.05) and record["discount_rate"] == pytest.approx(1.0)
+    assert np.isfinite(float(record["final_return"])) and (out / "returns.png").exists()
