@@ -21,9 +21,10 @@ so the autodiff structure check would wrongly pass) gives the exact averaged dyn
 simulator runs, which is what `studies.control` solves by FEM.
 
 Per-problem defaults (:data:`DEFAULTS`): Δt = 0.05 for all (γ = 1, so γ_d = e^{−0.05} ≈ 0.951 and
-the discount's horizon 1/(γΔt) = 20 steps); the action scale covers the optimal control on the
-box (LQ: |K*s| ≤ 1 on lq2d's inner half, ≤ 2.8 on lq3d's, ≤ 2 on ou1d's; the pendulum's torque
-2·tanh(u/2) saturates beyond |u| ≈ 4); an episode lasts 10/γ time units (200 steps at Δt = 0.05,
+the discount's horizon 1/(γΔt) = 20 steps); the action scale covers the optimal control where
+the policy spends its time (LQ: |K*s| ≤ 0.96 on lq2d's inner half, so scale 1 — a larger scale
+makes PPO's initial unit action noise cost more than the optimum's whole value; ≤ 2.8 on lq3d's,
+≤ 2 on ou1d's; the pendulum's torque 2·tanh(u/2) saturates beyond |u| ≈ 4); an episode lasts 10/γ time units (200 steps at Δt = 0.05,
 e^{−10} of the discounted weight left).
 """
 

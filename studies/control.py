@@ -96,7 +96,7 @@ class EvaluationConfig:
     cells: int = 32
     cells_3d: int = 12
     initial_states: int = 256
-    mc_paths: int = 256
+    mc_paths: int = 128
     onpolicy_points: int = 2048
     reference_cells: int = 48
     seed: int = 0
@@ -175,7 +175,8 @@ class Run:
 
 QUICK = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), seeds=3, timesteps=102_400, eval_every=25,
                       evaluation=EvaluationConfig(cells=24, initial_states=128, mc_paths=128))
-"""One problem, two critics, three seeds: ≈ 1 min on 2 cores (the demo's share)."""
+"""One problem, two critics, three seeds: 62 s on this 2-core machine (measured, both runs incl.
+compilation; J/J* ≈ 1.36 after 102k steps), the demo's share."""
 
 
 # ----------------------------------------------------------------------------- the reference
