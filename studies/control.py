@@ -324,7 +324,7 @@ class ExactEvaluation:
             holder.set(params, normalizer)
             return jax.vmap(pointwise)(points)
 
-        n_steps = env.episode_length
+        n_steps = trainer.env.episode_length  # the run's episodes, as PPO samples them
 
         def monte_carlo(params, normalizer, key, s0):
             kernel = make_kernel(env.agent_sde, n_steps, policy=actor_policy(trainer, params, normalizer),
