@@ -32,6 +32,17 @@ continuous units to O(Δt): the two are compared directly.
 vmapped, resumable runs, a local or Ray executor (`studies.executor`), CSVs against environment
 steps, figures with 95 % bands and a summary with Welch intervals of each critic against TD
 (`studies.stats`).
+
+Measured (this 2-core CPU machine, the full default: lq2d and pendulum × td, beta-dtd,
+beta-naive-dtd, 5 seeds × 1M steps, K = 100, 13 min): every critic reaches J/J* = 1.02–1.03
+(lq2d: td 1.025 ± 0.004, beta-dtd 1.028 ± 0.004, beta-naive-dtd 1.025 ± 0.004; pendulum: all
+1.02 ± 0.005 against policy iteration's J*); the critics' on-policy relative errors against
+V^{π_k} are 0.082–0.085 on both problems, with no Welch-significant difference from TD (e.g.
+beta-dtd − td on lq2d: +0.003 [−0.019, +0.024]); on lq2d's grid beta-dtd is lower (relative
+0.068 vs 0.093, H¹ 0.095 vs 0.128, means over seeds). beta-naive-dtd is TD to three digits: its
+dTD part is O(Δt²) against TD's O(Δt) (DESIGN.md §4.1). The exact evaluation at K = 100 costs
+20 % of the training time (lq2d, td: 10.4 s against 51.9 s; FEM 3.0 s, Monte Carlo 3.4 s, the
+rest 1.5 s, compilation included); K = 25 in :data:`QUICK` costs more than training itself.
 """
 
 from __future__ import annotations
