@@ -38,8 +38,9 @@ beta-naive-dtd, 5 seeds × 1M steps, K = 100, 13 min): every critic reaches J/J*
 (lq2d: td 1.025 ± 0.004, beta-dtd 1.028 ± 0.004, beta-naive-dtd 1.025 ± 0.004; pendulum: all
 1.02 ± 0.005 against policy iteration's J*); the critics' on-policy relative errors against
 V^{π_k} are 0.082–0.085 on both problems, with no Welch-significant difference from TD (e.g.
-beta-dtd − td on lq2d: +0.003 [−0.019, +0.024]); on lq2d's grid beta-dtd is lower (relative
-0.068 vs 0.093, H¹ 0.095 vs 0.128, means over seeds). beta-naive-dtd is TD to three digits: its
+beta-dtd − td on lq2d: +0.003 [−0.019, +0.024]); on lq2d's grid (inner half, uniform) beta-dtd is lower, just
+significantly (relative 0.068 vs 0.093: −0.025 [−0.049, −0.0005]; H¹ 0.095 vs 0.128: −0.033
+[−0.062, −0.004]); not on the pendulum's. beta-naive-dtd is TD to three digits: its
 dTD part is O(Δt²) against TD's O(Δt) (DESIGN.md §4.1). The exact evaluation at K = 100 costs
 20 % of the training time (lq2d, td: 10.4 s against 51.9 s; FEM 3.0 s, Monte Carlo 3.4 s, the
 rest 1.5 s, compilation included); K = 25 in :data:`QUICK` costs more than training itself.
