@@ -1,12 +1,14 @@
 """``hjbtk demo``: the toolkit's main job on a small embedded default, gathered into one report.
 
-Three parts, each a study run on its quick preset into a sub-folder of ``OUT``:
+Four parts, each a study run on its quick preset into a sub-folder of ``OUT``:
 
 1. ``convergence/`` — the paper's convergence rate c/γ against the discretised operator's
    numerical and spectral abscissae and the measured decay of ∂V/∂t = TV − V (model-based);
 2. ``value_error/`` — TD, dTD and β-dTD policy evaluation on SDE samples against the exact
    value (model-free against model-based);
-3. ``locomotion/`` — a short PPO run on Brax Hopper per critic (TD, β-naive-dTD, β-dTD).
+3. ``control/`` — PPO on an SDE whose optimum and exact values are known (lq2d), TD against
+   β-dTD: J(π)/J(π*) and the critic's error against the exact V^π of the current policy;
+4. ``locomotion/`` — a short PPO run on Brax Hopper per critic (TD, β-naive-dTD, β-dTD).
 
 ``OUT/report.md`` opens with what was run and how long it took, then each study's summary
 (tables and figures, linked from their sub-folders). Every part is resumable: rerunning the demo
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import platform
 import re
@@ -67,12 +70,18 @@ def _run_locomotion(folder: Path, log, progress: bool) -> Path:
                                      progress=progress))
 
 
+def _run_control(folder: Path, log, progress: bool) -> Path:
+    return Path(control.run_quick(folder, progress=progress)["summary"])
+
+
 def parts() -> tuple[Part, ...]:
     return (
         Part("convergence", "Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
              _run_convergence, _convergence_headline, "rates_vs_gamma.png"),
         Part("value_error", "Model-free vs exact: what do TD and dTD learn?", "value_error", _run_value_error,
              _value_error_headline, "value_ou1d.png"),
+        Part("control", "Model-free against model-based control: PPO where the optimum is known", "control",
+             _run_control, _control_headline, "figure_lq2d.png"),
         Part("locomotion", "Locomotion: PPO with TD, β-naive-dTD and β-dTD critics", "locomotion", _run_locomotion,
              _locomotion_headline, "figure1.png"),
     )
@@ -190,6 +199,18 @@ def _value_error_headline(folder: Path) -> str:
         by_loss.setdefault(label, []).append(f"{_num(r['error_mean']):.3g} at Δt={_num(r['dt']):g}")
     return ("- **Model-free evaluation** (relative L² error against the exact V, mean over seeds): "
             + "; ".join(f"{k}: {', '.join(v)}" for k, v in by_loss.items()) + ".")
+
+
+def _control_headline(folder: Path) -> str:
+    finals = {r.critic: json.loads((folder / "runs" / r.key / "run.json").read_text())["final"]
+              for r in control.QUICK.runs()}
+    problems = ", ".join(control.QUICK.problems)
+    parts = [f"{critic}: J/J* {sum(f['J_ratio']) / len(f['J_ratio']):.3g}, critic error "
+             f"{sum(f['critic_relative_onpolicy']) / len(f['critic_relative_onpolicy']):.3g}"
+             for critic, f in finals.items()]
+    return (f"- **PPO where the optimum is known** ({problems}, {control.QUICK.timesteps:,} steps, "
+            f"{control.QUICK.seeds} seeds; J/J* = 1 is the model-based optimum, the critic error is relative L² "
+            f"against the exact V of the current policy on the visited states): " + "; ".join(parts) + ".")
 
 
 def _locomotion_headline(folder: Path) -> str:
