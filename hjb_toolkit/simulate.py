@@ -48,6 +48,10 @@ class Transitions:
       action: (P, T, k) actions held over [t, t + Δt) (k = 0 for a fixed-policy problem).
       reward: (P, T) per-step rewards r = ρ(s_t, a_t)Δt (or ρ̄(s_t)Δt).
       next_obs: (P, T, n) states s_{t+Δt} (after reflection); next_obs[:, t] = obs[:, t + 1].
+      next_obs2, reward2: (P, T, n) and (P, T), a SECOND successor of obs[:, t] drawn with
+        independent noise (and, for a ControlledSDE, an independently sampled action) and its
+        reward; the path continues from next_obs. ``None`` unless simulated with ``branch=True``
+        (double-sampled losses, rl.losses "two-successors").
       dt: Δt (static, not a leaf).
     """
 
@@ -55,6 +59,8 @@ class Transitions:
     action: jax.Array
     reward: jax.Array
     next_obs: jax.Array
+    next_obs2: jax.Array | None = None
+    reward2: jax.Array | None = None
     dt: float = field(default=0.0, metadata=dict(static=True))
 
     @property
@@ -66,13 +72,27 @@ class Transitions:
         return int(self.obs.shape[-2])
 
     def as_batch(self) -> dict[str, jax.Array]:
-        """The flat batch rl.losses expects: obs (N, n), next_obs, reward (N,), terminal = 0 and
-        successor = 1 (every s′ is the true successor: no resets within a path), N = P·T."""
+        """The flat batch rl.losses expects, N = P·T rows in path-major order:
+
+        - obs (N, n), next_obs, reward (N,), terminal = 0 and successor = 1 (every s′ is the true
+          successor: no resets within a path);
+        - prev_obs (N, n) = s_{t−1} of the same path and prev_successor (N,) = 1, except at a
+          path's first step, where there is no previous state (prev_obs := obs, prev_successor = 0);
+        - with a second successor (``branch=True``): next_obs2, reward2 and successor2 = 1.
+        """
         n = self.obs.shape[-1]
         reward = self.reward.reshape(-1)
-        return {"obs": self.obs.reshape(-1, n), "next_obs": self.next_obs.reshape(-1, n),
-                "action": self.action.reshape(reward.shape[0], -1), "reward": reward,
-                "terminal": jnp.zeros_like(reward), "successor": jnp.ones_like(reward)}
+        prev = jnp.concatenate([self.obs[..., :1, :], self.obs[..., :-1, :]], axis=-2)
+        first = jnp.arange(self.obs.shape[-2]) == 0
+        prev_successor = jnp.broadcast_to(jnp.where(first, 0.0, 1.0).astype(reward.dtype), self.reward.shape)
+        batch = {"obs": self.obs.reshape(-1, n), "next_obs": self.next_obs.reshape(-1, n),
+                 "action": self.action.reshape(reward.shape[0], -1), "reward": reward,
+                 "terminal": jnp.zeros_like(reward), "successor": jnp.ones_like(reward),
+                 "prev_obs": prev.reshape(-1, n), "prev_successor": prev_successor.reshape(-1)}
+        if self.next_obs2 is not None:
+            batch.update(next_obs2=self.next_obs2.reshape(-1, n), reward2=self.reward2.reshape(-1),
+                         successor2=jnp.ones_like(reward))
+        return batch
 
 
 def reflect(x: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
@@ -144,12 +164,18 @@ def _resolve_domain(model, domain):
     return domain
 
 
-def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = None
+def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = None, branch: bool = False
                 ) -> Callable[..., Transitions]:
     """Like :func:`make_simulator`, with Δt and the noise level as (traceable) arguments:
     ``(key, initial_states (P, n), dt, noise=1.0) -> Transitions`` (``Transitions.dt`` is then 0:
-    the caller knows Δt). One compilation serves every Δt, e.g. under ``vmap`` over Δt."""
+    the caller knows Δt). One compilation serves every Δt, e.g. under ``vmap`` over Δt.
+
+    With ``branch`` every step also draws a second successor of the same state with independent
+    noise (``Transitions.next_obs2``/``reward2``); the first successor's stream is the same as
+    without ``branch``."""
     n_steps = _check_int("n_steps", n_steps)
+    if not isinstance(branch, bool):
+        raise TypeError(f"branch must be True or False, got {branch!r}")
     domain = _resolve_domain(model, domain)
     step = _step_fn(model, policy)
     bounded = isinstance(domain, Box)
@@ -164,23 +190,31 @@ def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = Non
         lo = jnp.asarray(lower, dtype) if bounded else None
         hi = jnp.asarray(upper, dtype) if bounded else None
 
-        def body(s, k):
-            keys = jax.random.split(k, s.shape[0])
+        def successor(keys, s):
             a, r, s_next = jax.vmap(step, in_axes=(0, 0, None, None))(keys, s, dt, noise)
             if bounded:
                 s_next = reflect(s_next, lo, hi)
-            return s_next, (s, a, r.astype(dtype), s_next)
+            return a, r.astype(dtype), s_next
 
-        _, (obs, act, rew, nxt) = jax.lax.scan(body, s0, jax.random.split(key, n_steps))
+        def body(s, k):
+            a, r, s_next = successor(jax.random.split(k, s.shape[0]), s)
+            if not branch:
+                return s_next, (s, a, r, s_next)
+            _, r2, s_next2 = successor(jax.random.split(jax.random.fold_in(k, 1), s.shape[0]), s)
+            return s_next, (s, a, r, s_next, s_next2, r2)
+
+        _, out = jax.lax.scan(body, s0, jax.random.split(key, n_steps))
         swap = lambda x: jnp.swapaxes(x, 0, 1)  # (T, P, ...) -> (P, T, ...)
+        obs, act, rew, nxt = out[:4]
+        second = dict(next_obs2=swap(out[4]), reward2=swap(out[5])) if branch else {}
         return Transitions(obs=swap(obs), action=swap(act.astype(dtype)), reward=swap(rew), next_obs=swap(nxt),
-                           dt=static_dt)
+                           dt=static_dt, **second)
 
     return run
 
 
-def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domain | None = None
-                   ) -> Callable[[jax.Array, jax.Array], Transitions]:
+def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domain | None = None,
+                   branch: bool = False) -> Callable[[jax.Array, jax.Array], Transitions]:
     """A pure function ``(key, initial_states (P, n)) -> Transitions`` (jit/vmap-able).
 
     Args:
@@ -190,9 +224,10 @@ def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domai
       n_steps: steps per path, ≥ 1.
       policy: for a ControlledSDE, a policy with ``.sample(key, s)``.
       domain: for a ControlledSDE, the Box or RealSpace (default: the problem's domain).
+      branch: also draw a second, independent successor of every state (:func:`make_kernel`).
     """
     dt = check_dt(dt)
-    kernel = make_kernel(model, n_steps, policy=policy, domain=domain)
+    kernel = make_kernel(model, n_steps, policy=policy, domain=domain, branch=branch)
 
     def run(key: jax.Array, initial_states: jax.Array) -> Transitions:
         return kernel(key, initial_states, dt, 1.0, static_dt=dt)
@@ -201,7 +236,7 @@ def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domai
 
 
 def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, policy=None,
-             domain: Domain | None = None, initial_states=None, dtype=jnp.float32) -> Transitions:
+             domain: Domain | None = None, initial_states=None, dtype=jnp.float32, branch: bool = False) -> Transitions:
     """Simulate ``n_paths`` Euler–Maruyama paths of ``n_steps`` steps of size ``dt``.
 
     Args:
@@ -213,6 +248,7 @@ def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, pol
       domain: for a ControlledSDE: Box (reflecting walls) or RealSpace.
       initial_states: (n_paths, n) or (n,) (broadcast); default uniform in the box (required on Rⁿ).
       dtype: ``jnp.float32`` (RL) or ``jnp.float64`` (run under ``jax.enable_x64``).
+      branch: also draw a second, independent successor of every state (``next_obs2``, ``reward2``).
 
     Returns:
       :class:`Transitions` with leading shape (n_paths, n_steps).
@@ -248,16 +284,8 @@ def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, pol
         # Problem coefficients hold float64 NumPy constants; in a float32 run JAX truncates them,
         # which is what is wanted here, and warns once per constant.
         warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
-        run = jax.jit(make_simulator(model, dt, n_steps, policy=policy, domain=domain))
+        run = jax.jit(make_simulator(model, dt, n_steps, policy=policy, domain=domain, branch=branch))
         return run(jax.random.PRNGKey(seed), jnp.asarray(s0, dtype=dtype))
-
-
-def discounted_return(transitions: Transitions, discount_rate: float) -> jax.Array:
-    """Σ_t e^{−γ t Δt} r_t along each path: (n_paths,), a Monte-Carlo estimate of V(s_0) (left
-    Riemann sum of ∫e^{−γt}ρ dt, truncated at n_steps·Δt)."""
-    t = jnp.arange(transitions.n_steps, dtype=transitions.reward.dtype)
-    w = jnp.exp(-discount_rate * transitions.dt * t)
-    return transitions.reward @ w
 
 
 def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: float, seed: int = 0, *,
@@ -308,5 +336,5 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
     return float(total.mean()), float(total.std(ddof=1) / np.sqrt(n_paths))
 
 
-__all__ = ["Transitions", "check_dt", "discounted_return", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
+__all__ = ["Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
            "simulate"]

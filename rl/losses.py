@@ -46,6 +46,8 @@ Batch = Mapping[str, jax.Array]
 Loss = Callable[..., tuple[jax.Array, dict]]
 
 _TARGET_STATES = ("next", "current")
+#: Where dTD bootstraps from: V̄(s′) ("next", the paper) or V̄(s) ("current", the public code).
+TARGET_STATES = _TARGET_STATES
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -236,6 +238,128 @@ def dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool
     return _regression(prediction, target, _row_mask(batch, "successor"))
 
 
+# ----------------------------------------------------------------------------- unbiased dTD variants
+
+def _require(batch: Batch, keys: Sequence[str], loss: str, needs: str) -> None:
+    """A clear error when a batch lacks the keys a loss needs (e.g. no second successor)."""
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise ValueError(f"loss {loss!r} needs batch key(s) {missing} ({needs}); the batch has {sorted(batch)}")
+
+
+def _residual(value_fn: ValueFn, params, s, ds, reward, discount, second_order: bool, mode: str):
+    """δ = r + ∇V(s)·Δs + ½ΔsᵀH(s)Δs + log(γ_d)·V(s), (B,): γΔt times eq. (dtd) (DESIGN.md §4.1).
+
+    Its conditional mean is Δt·((L − γ)V + ρ̄)(s) + O(Δt²); its noise ∇V·σΔB is O(√Δt). Δs is a
+    constant of the computation (:func:`_dtd_row`)."""
+    v, pred = _dtd_terms(value_fn, params, s, ds, second_order, mode)
+    return reward + pred + jnp.log(discount) * v
+
+
+def iv_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
+           mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
+    """Lagged-instrument dTD: the surrogate masked mean of sg(δ_t)·z_t (one trajectory, model-free).
+
+    - δ_t = r_t + ∇V(s_t)·Δs_t + ½Δs_tᵀH(s_t)Δs_t + log(γ_d)·V(s_t), held fixed (stop-gradient);
+    - z_t = ∇V(s_t)·Δs_{t−1} + ½Δs_{t−1}ᵀH(s_t)Δs_{t−1} + log(γ_d)·V(s_t), the same expression
+      built at s_t on the PREVIOUS increment Δs_{t−1} = s_t − s_{t−1} of the same path.
+
+    The gradient is δ_t·∂θz_t. Δs_{t−1} is independent of the noise in Δs_t, so its expectation is
+    Δt²·E[((L − γ)V + ρ̄)(s_t)·(L̃ − γ)∂θV(s_t)] + O(Δt³), with L̃ the generator built on the
+    backward increment's moments: a Petrov–Galerkin projection of the HJB, with no Dirichlet term
+    (dTD's bias, DESIGN.md §4.1) and exact whenever V^π lies in the function class. The trial and
+    test functions have the same sign structure ((L − γ)φ against (L̃ − γ)φ, both ≈ −γφ + O(D)),
+    which is why DEScent on sg(δ)·z (not on −sg(δ)·z) moves toward the fixed point; checked on
+    ou1d by the normal equations in tests/rl/test_fixed_points.py. Unlike ``dtd`` it learns the
+    level (∂θz carries log(γ_d)·∂θV).
+
+    Batch keys besides the transition: ``prev_obs (B, n)`` = s_{t−1}, ``prev_successor (B,)`` = 1
+    where s_t is the true successor of s_{t−1}. A row counts only where prev_successor·successor
+    = 1 (the first step of a path, of an episode and of a rollout has no Δs_{t−1}).
+
+    Returns (surrogate, metrics). The surrogate's value is not a loss to watch (it can be
+    negative); ``residual_sq`` (masked mean δ²) is.
+    """
+    _check_discount(discount)
+    _require(batch, ("prev_obs", "prev_successor"), "iv-dtd", "s_{t−1} of the same path")
+    s = batch["obs"]
+    mask = _row_mask(batch, "successor") * _row_mask(batch, "prev_successor")
+    ds = _successor_states(batch) - s
+    ds_prev = jnp.where(mask[:, None] > 0, s - batch["prev_obs"], 0.0)
+    delta = jax.lax.stop_gradient(_residual(value_fn, params, s, ds, batch["reward"], discount, second_order, mode))
+    z = _residual(value_fn, params, s, ds_prev, jnp.zeros_like(batch["reward"]), discount, second_order, mode)
+    delta = jnp.where(mask > 0, delta, 0.0)
+    loss = _masked_mean(delta * z, mask)
+    return loss, {"loss": loss, "residual_sq": _masked_mean(delta**2, mask), "residual_mean": _masked_mean(delta, mask),
+                  "valid_fraction": jnp.mean(mask)}
+
+
+def ds_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
+           mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
+    """Double-sampled dTD: masked mean of δ(s, s′₁)·δ(s, s′₂), gradients through both factors.
+
+    δ(s, s′) = r + ∇V(s)·Δs + ½ΔsᵀH(s)Δs + log(γ_d)·V(s) with Δs = s′ − s (:func:`iv_dtd`). The two
+    successors are independent given s, so E[δ₁δ₂ | s] = E[δ | s]² = Δt²((L − γ)V + ρ̄)² + O(Δt³):
+    an unbiased estimate of least-squares HJB, Δt²‖(γ − L)V − ρ̄‖²_ν (DESIGN.md §4.1), the
+    residual-gradient method without its double-sampling bias.
+
+    Batch keys besides the transition: ``next_obs2 (B, n)``, a second successor of ``obs`` drawn
+    with independent noise, ``reward2 (B,)`` its reward and ``successor2 (B,)``. A row counts only
+    where successor·successor2 = 1. Needs a simulator that can branch
+    (``hjb_toolkit.simulate(..., branch=True)``).
+    """
+    _check_discount(discount)
+    _require(batch, ("next_obs2", "reward2", "successor2"), "ds-dtd",
+             "a second, independent successor of the same state: a simulator that can branch")
+    s = batch["obs"]
+    mask = _row_mask(batch, "successor") * _row_mask(batch, "successor2")
+    s2 = jnp.where(mask[:, None] > 0, batch["next_obs2"], s)
+    d1 = _residual(value_fn, params, s, _successor_states(batch) - s, batch["reward"], discount, second_order, mode)
+    d2 = _residual(value_fn, params, s, s2 - s, batch["reward2"], discount, second_order, mode)
+    d1, d2 = jnp.where(mask > 0, d1, 0.0), jnp.where(mask > 0, d2, 0.0)
+    loss = _masked_mean(d1 * d2, mask)
+    return loss, {"loss": loss, "residual_sq": _masked_mean(0.5 * (d1**2 + d2**2), mask),
+                  "residual_mean": _masked_mean(0.5 * (d1 + d2), mask), "valid_fraction": jnp.mean(mask)}
+
+
+def _generator_row(value_fn: ValueFn, params, s, drift, diffusion):
+    """Δt·(LV)(s) = ∇V·(μ̄Δt) + ½(DΔt):∇²V for one state; ½D:H as Σ_k ½c_kᵀHc_k over the columns
+    c_k of the Cholesky factor of DΔt (n second directional derivatives: O(n²), a diagnostic)."""
+    f = lambda x: value_fn(params, x)  # noqa: E731
+    drift, diffusion = jax.lax.stop_gradient(drift), jax.lax.stop_gradient(diffusion)
+    _, first = jax.jvp(f, (s,), (drift,))
+    chol = jnp.linalg.cholesky(diffusion)
+
+    def second(c):
+        return jax.jvp(lambda x: jax.jvp(f, (x,), (c,))[1], (s,), (c,))[1]
+
+    return first + 0.5 * jnp.sum(jax.vmap(second)(chol.T))
+
+
+def oracle_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, target_state: str = "next"
+               ) -> tuple[jax.Array, dict]:
+    """A diagnostic, not a method: dTD with the prediction Δt·(LV)(s) from the known model.
+
+    Prediction ∇V(s)·μ̄(s)Δt + ½(D(s)Δt):∇²V(s), target −r − log(γ_d)·V̄(s′) (as :func:`dtd`). The
+    prediction holds no Itô noise, so the expected semi-gradient is
+    Δt²·E[((L − γ)V + ρ̄)·∂θLV] + O(Δt³): no Dirichlet term. It is still blind to the level
+    (∂θLV = 0 for a constant), which separates dTD's noise bias from its missing level.
+
+    Batch keys: ``drift (B, n)`` = μ̄(s)·Δt and ``diffusion (B, n, n)`` = D(s)·Δt (already times Δt,
+    so the loss stays in the discrete units of §6.1). Rows whose s′ is not a successor are masked.
+    """
+    _check_discount(discount)
+    _require(batch, ("drift", "diffusion"), "oracle-dtd", "the model's μ̄Δt and DΔt")
+    if target_state not in _TARGET_STATES:
+        raise ValueError(f"target_state must be one of {list(_TARGET_STATES)}, got {target_state!r}")
+    s, s_next = batch["obs"], _successor_states(batch)
+    prediction = jax.vmap(_generator_row, in_axes=(None, None, 0, 0, 0))(
+        value_fn, params, s, batch["drift"], batch["diffusion"])
+    bootstrap = s_next if target_state == "next" else s
+    target = -batch["reward"] - jnp.log(discount) * jax.lax.stop_gradient(_values(value_fn, params, bootstrap))
+    return _regression(prediction, target, _row_mask(batch, "successor"))
+
+
 # ----------------------------------------------------------------------------- combinators
 
 def _check_beta(beta) -> float:
@@ -351,6 +475,14 @@ register(LossSpec("beta-naive-dtd", lambda beta: mix(td, naive_dtd, beta), True,
                   "(1 − β)·TD + β·naive-dTD"))
 register(LossSpec("beta-dtd", lambda beta: mix(td, dtd, beta), True, "transition", True,
                   "(1 − β)·TD + β·dTD"))
+register(LossSpec("iv-dtd", lambda beta: iv_dtd, False, "previous", False,
+                  "sg(δ_t)·z_t, instrument z_t on the previous increment Δs_{t−1} (unbiased, learns the level)"))
+register(LossSpec("ds-dtd", lambda beta: ds_dtd, False, "two-successors", False,
+                  "δ(s, s′₁)·δ(s, s′₂), two independent successors (least-squares HJB, unbiased)"))
+register(LossSpec("oracle-dtd", lambda beta: oracle_dtd, False, "model", False,
+                  "Δt·LV(s) from the known μ̄, D → −r − log(γ_d)V̄(s′) (diagnostic: no noise bias, no level)"))
+register(LossSpec("beta-iv-dtd", lambda beta: mix(td, iv_dtd, beta), True, "previous", True,
+                  "(1 − β)·TD + β·iv-dTD"))
 
 
 def loss_names(*, needs: Sequence[str] | None = None) -> tuple[str, ...]:
@@ -397,5 +529,6 @@ def get(name: str, beta: float | None = None) -> Loss:
     return spec(name).build(check_beta_for(name, beta))
 
 
-__all__ = ["LOSSES", "LossSpec", "NEEDS", "beta_names", "check_beta_for", "critic_names", "dtd", "dtd_prediction",
-           "get", "loss_names", "mix", "naive_dtd", "register", "scaled", "spec", "td"]
+__all__ = ["LOSSES", "LossSpec", "NEEDS", "TARGET_STATES", "beta_names", "check_beta_for", "critic_names", "ds_dtd",
+           "dtd", "dtd_prediction", "get", "iv_dtd", "loss_names", "mix", "naive_dtd", "oracle_dtd", "register",
+           "scaled", "spec", "td"]
