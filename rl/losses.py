@@ -471,10 +471,10 @@ register(LossSpec("naive-dtd", lambda beta: naive_dtd, False, "transition", Fals
                   "−log(γ_d)V(s) → r + ∇V̄·Δs + ½ΔsᵀH̄Δs"))
 register(LossSpec("dtd", lambda beta: dtd, False, "transition", False,
                   "∇V·Δs + ½ΔsᵀHΔs → −r − log(γ_d)V̄(s′) (biased on SDE samples)"))
-register(LossSpec("beta-naive-dtd", lambda beta: mix(td, naive_dtd, beta), True, "transition", True,
-                  "(1 − β)·TD + β·naive-dTD"))
 register(LossSpec("beta-dtd", lambda beta: mix(td, dtd, beta), True, "transition", True,
                   "(1 − β)·TD + β·dTD"))
+register(LossSpec("beta-naive-dtd", lambda beta: mix(td, naive_dtd, beta), True, "transition", True,
+                  "(1 − β)·TD + β·naive-dTD"))
 register(LossSpec("iv-dtd", lambda beta: iv_dtd, False, "previous", False,
                   "sg(δ_t)·z_t, instrument z_t on the previous increment Δs_{t−1} (unbiased, learns the level)"))
 register(LossSpec("ds-dtd", lambda beta: ds_dtd, False, "two-successors", False,

@@ -254,3 +254,181 @@ def test_losses_jit_with_traced_discount():
     params, batch = _params("mlp"), _batch()
     f = jax.jit(lambda p, d: losses.dtd(mlp_v, p, batch, discount=d)[0])
     np.testing.assert_allclose(float(f(params, DISCOUNT)), float(losses.dtd(mlp_v, params, batch, discount=DISCOUNT)[0]), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- unbiased dTD variants
+
+def _hand_residual(params, s, ds, r, discount):
+    """δ = r + ∇V·Δs + ½ΔsᵀHΔs + log(γ_d)V(s) for the quadratic V = sᵀPs + q·s + c, by hand:
+    ∇V = (P + Pᵀ)s + q, H = P + Pᵀ (jnp so that it can be differentiated as a reference)."""
+    P, q, c = params["P"], params["q"], params["c"]
+    sym = P + P.T
+    v = jnp.einsum("bi,ij,bj->b", s, P, s) + s @ q + c
+    grad_ds = jnp.einsum("bi,ij,bj->b", ds, sym, s) + ds @ q
+    return r + grad_ds + 0.5 * jnp.einsum("bi,ij,bj->b", ds, sym, ds) + jnp.log(discount) * v
+
+
+def _full_batch(seed=1, **overrides):
+    r = np.random.default_rng(seed + 10)
+    batch = _batch(seed)
+    s = np.asarray(batch["obs"])
+    extra = {"prev_obs": s - 0.3 * r.normal(size=(B, N)), "prev_successor": np.ones(B),
+             "next_obs2": s + 0.3 * r.normal(size=(B, N)), "reward2": r.normal(size=B), "successor2": np.ones(B),
+             "drift": 0.1 * r.normal(size=(B, N))}
+    a = r.normal(size=(B, N, N))
+    extra["diffusion"] = 0.1 * (np.einsum("bij,bkj->bik", a, a) + np.eye(N))
+    batch.update({k: jnp.asarray(v) for k, v in extra.items()})
+    batch.update({k: jnp.asarray(v) for k, v in overrides.items()})
+    return batch
+
+
+def test_iv_dtd_value_and_gradient_by_hand():
+    params, batch = _params("quadratic"), _full_batch()
+    s, sn, sp, r = (batch[k] for k in ("obs", "next_obs", "prev_obs", "reward"))
+    delta = _hand_residual(params, s, sn - s, r, DISCOUNT)
+
+    def ref(p):
+        z = _hand_residual(p, s, s - sp, jnp.zeros(B), DISCOUNT)
+        return jnp.mean(jax.lax.stop_gradient(delta) * z)
+
+    loss, m = losses.iv_dtd(quadratic_v, params, batch, discount=DISCOUNT)
+    np.testing.assert_allclose(float(loss), float(ref(params)), rtol=1e-10)
+    np.testing.assert_allclose(float(m["residual_sq"]), float(jnp.mean(delta**2)), rtol=1e-10)
+    got = jax.grad(lambda p: losses.iv_dtd(quadratic_v, p, batch, discount=DISCOUNT)[0])(params)
+    want = jax.grad(ref)(params)
+    for k in params:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
+    # the level is learned: ∂θz carries log(γ_d)·∂θV, so the constant gets the gradient log(γ_d)·mean(δ)
+    np.testing.assert_allclose(float(got["c"]), np.log(DISCOUNT) * float(jnp.mean(delta)), rtol=1e-10)
+
+
+def test_ds_dtd_value_and_gradient_through_both_factors():
+    params, batch = _params("quadratic"), _full_batch()
+    s, sn, s2 = batch["obs"], batch["next_obs"], batch["next_obs2"]
+
+    def ref(p):
+        return jnp.mean(_hand_residual(p, s, sn - s, batch["reward"], DISCOUNT)
+                        * _hand_residual(p, s, s2 - s, batch["reward2"], DISCOUNT))
+
+    loss, _ = losses.ds_dtd(quadratic_v, params, batch, discount=DISCOUNT)
+    np.testing.assert_allclose(float(loss), float(ref(params)), rtol=1e-10)
+    got = jax.grad(lambda p: losses.ds_dtd(quadratic_v, p, batch, discount=DISCOUNT)[0])(params)
+    want = jax.grad(ref)(params)
+    for k in params:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+@pytest.mark.parametrize("kind,fn", [("quadratic", quadratic_v), ("mlp", mlp_v)])
+def test_oracle_dtd_is_the_generator_with_a_full_hessian(kind, fn):
+    params, batch = _params(kind), _full_batch()
+    s, sn, r = batch["obs"], batch["next_obs"], batch["reward"]
+
+    def ref(p):
+        def row(si, mu, dd):
+            return jax.grad(fn, argnums=1)(p, si) @ mu + 0.5 * jnp.sum(dd * jax.hessian(fn, argnums=1)(p, si))
+        pred = jax.vmap(row)(s, batch["drift"], batch["diffusion"])
+        target = -r - jnp.log(DISCOUNT) * jax.lax.stop_gradient(jax.vmap(lambda x: fn(p, x))(sn))
+        return jnp.mean((pred - target) ** 2)
+
+    loss, _ = losses.oracle_dtd(fn, params, batch, discount=DISCOUNT)
+    np.testing.assert_allclose(float(loss), float(ref(params)), rtol=1e-10)
+    got = jax.grad(lambda p: losses.oracle_dtd(fn, p, batch, discount=DISCOUNT)[0])(params)
+    want = jax.grad(ref)(params)
+    for k in params:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+@pytest.mark.parametrize("name,key", [("iv-dtd", "prev_obs"), ("ds-dtd", "next_obs2"), ("ds-dtd", "next_obs")])
+@pytest.mark.parametrize("mode", ["forward-over-forward", "forward-over-reverse"])
+def test_increments_are_constants(name, key, mode):
+    # The states s_{t−1}, s′₁, s′₂ enter only through Δs, which is data (stop_gradient): the loss
+    # has no derivative with respect to them, so the Hessian term is ΔsᵀHΔs (DESIGN.md §4, §6).
+    params, batch = _params("mlp"), _full_batch()
+    fn = losses.get(name)
+    g = jax.grad(lambda x: fn(mlp_v, params, dict(batch, **{key: x}), discount=DISCOUNT, mode=mode)[0])(batch[key])
+    np.testing.assert_array_equal(np.asarray(g), 0.0)
+
+
+@pytest.mark.parametrize("mode", ["forward-over-forward", "forward-over-reverse"])
+def test_iv_and_ds_dtd_agree_with_a_full_hessian_on_an_mlp(mode):
+    # The O(n) directional derivatives (one jvp-of-jvp or one HVP per row) against jax.hessian.
+    params, batch = _params("mlp"), _full_batch()
+    s = batch["obs"]
+    k = np.log(DISCOUNT)
+    v = np.array([float(mlp_v(params, x)) for x in s])
+
+    def resid(ds, r):
+        return r + _reference_prediction(mlp_v, params, s, ds) + k * v
+
+    d1 = resid(batch["next_obs"] - s, batch["reward"])
+    d2 = resid(batch["next_obs2"] - s, batch["reward2"])
+    z = resid(s - batch["prev_obs"], np.zeros(B))
+    np.testing.assert_allclose(float(losses.iv_dtd(mlp_v, params, batch, discount=DISCOUNT, mode=mode)[0]),
+                               np.mean(d1 * z), rtol=1e-10)
+    np.testing.assert_allclose(float(losses.ds_dtd(mlp_v, params, batch, discount=DISCOUNT, mode=mode)[0]),
+                               np.mean(d1 * d2), rtol=1e-10)
+
+
+@pytest.mark.parametrize("name,mask_key,poisoned", [
+    ("iv-dtd", "prev_successor", "prev_obs"), ("iv-dtd", "successor", "next_obs"),
+    ("ds-dtd", "successor2", "next_obs2"), ("ds-dtd", "successor", "next_obs"),
+    ("oracle-dtd", "successor", "next_obs"), ("beta-iv-dtd", "prev_successor", "prev_obs"),
+])
+def test_new_losses_mask_rows(name, mask_key, poisoned):
+    # Rows 2 and 5 have no valid pair: their partner state is NaN. The masked loss must equal the
+    # loss on the other rows alone, with a finite gradient.
+    params = _params("mlp")
+    batch = _full_batch()
+    mask = np.ones(B)
+    mask[[2, 5]] = 0.0
+    bad = np.asarray(batch[poisoned]).copy()
+    bad[[2, 5]] = np.nan
+    masked = dict(batch, **{mask_key: jnp.asarray(mask), poisoned: jnp.asarray(bad)})
+    if mask_key == "successor":
+        masked["terminal"] = jnp.zeros(B)
+    valid = {k: v[mask > 0] for k, v in batch.items()}
+    fn = losses.get(name, 0.4 if losses.spec(name).takes_beta else None)
+    if name == "beta-iv-dtd":
+        # TD still counts every row whose s′ is a successor; compare the iv part alone
+        got = fn(mlp_v, params, masked, discount=DISCOUNT)[1]["iv_dtd/loss"]
+        want = losses.iv_dtd(mlp_v, params, valid, discount=DISCOUNT)[0]
+    else:
+        got, want = fn(mlp_v, params, masked, discount=DISCOUNT)[0], fn(mlp_v, params, valid, discount=DISCOUNT)[0]
+    np.testing.assert_allclose(float(got), float(want), rtol=1e-10, err_msg=name)
+    g = jax.grad(lambda p: fn(mlp_v, p, masked, discount=DISCOUNT)[0])(params)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(g)), name
+    empty = dict(batch, **{mask_key: jnp.zeros(B)})
+    if name != "beta-iv-dtd":
+        assert float(fn(mlp_v, params, empty, discount=DISCOUNT)[0]) == 0.0
+
+
+def test_beta_iv_dtd_mixes_td_and_iv_dtd():
+    params, batch = _params("mlp"), _full_batch()
+    l_td = float(losses.td(mlp_v, params, batch, discount=DISCOUNT)[0])
+    l_iv = float(losses.iv_dtd(mlp_v, params, batch, discount=DISCOUNT)[0])
+    got, m = losses.get("beta-iv-dtd", 0.3)(mlp_v, params, batch, discount=DISCOUNT, second_order=True)
+    np.testing.assert_allclose(float(got), 0.7 * l_td + 0.3 * l_iv, rtol=1e-12)
+    assert {"td/loss", "iv_dtd/loss", "iv_dtd/residual_sq"} <= set(m)
+
+
+def test_registry_lists_the_new_losses():
+    want = {"iv-dtd": ("previous", False, False), "ds-dtd": ("two-successors", False, False),
+            "oracle-dtd": ("model", False, False), "beta-iv-dtd": ("previous", True, True)}
+    for name, (needs, takes_beta, ppo) in want.items():
+        s = losses.spec(name)
+        assert (s.needs, s.takes_beta, s.ppo_critic) == (needs, takes_beta, ppo), name
+    assert "beta-iv-dtd" in losses.critic_names() and "iv-dtd" not in losses.critic_names()
+    assert losses.TARGET_STATES == ("next", "current")
+
+
+@pytest.mark.parametrize("name,drop,match", [
+    ("iv-dtd", "prev_obs", "s_{t−1}"), ("ds-dtd", "next_obs2", "simulator that can branch"),
+    ("oracle-dtd", "diffusion", "μ̄Δt and DΔt"),
+])
+def test_missing_keys_are_named(name, drop, match):
+    params, batch = _params("mlp"), _full_batch()
+    batch.pop(drop)
+    with pytest.raises(ValueError, match=drop):
+        losses.get(name)(mlp_v, params, batch, discount=DISCOUNT)
+    with pytest.raises(ValueError, match=match):
+        losses.get(name)(mlp_v, params, batch, discount=DISCOUNT)
