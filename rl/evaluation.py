@@ -1,12 +1,16 @@
 """Model-free policy evaluation (Algorithm 1 of the paper, appendix B): learn V^π from simulated
-transitions with a critic loss (TD, naive-dTD, dTD, β-mixtures) and an MLP value network.
+transitions with any registered critic loss (rl.losses.LOSSES: TD, naive-dTD, dTD, β-mixtures,
+the unbiased iv-dTD and ds-dTD, the oracle-dTD diagnostic) and an MLP value network.
 
 Procedure (one seed):
 
 1. Collect. ``n_paths`` Euler–Maruyama paths of ``n_steps`` steps of size Δt under the fixed policy
    (``hjb_toolkit.simulate``), started uniformly in the box; the buffer is every transition
    (s, r = ρΔt, s′). The buffer is collected once, then trained on (the paper's outer loop with
-   one iteration: the policy is fixed, so re-collecting would only add data).
+   one iteration: the policy is fixed, so re-collecting would only add data). What else a loss
+   needs (``LossSpec.needs``) comes with it: s_{t−1} of the same path ("previous"), a second,
+   independent successor of every state ("two-successors": the simulator branches), or the
+   model's μ̄Δt and DΔt at s ("model").
 2. Train. ``n_updates`` Adam steps on minibatches of ``batch_size`` transitions drawn uniformly
    with replacement. The target is the current network under ``stop_gradient`` (no target
    network): V̄ = V_θ with θ held fixed inside each step, i.e. a semi-gradient.
@@ -18,25 +22,29 @@ Normalisation (so that one learning rate serves every Δt):
   are with respect to the raw state, rl.networks).
 - Value: V = scale·MLP, with scale = RMS(r/Δt)/γ from the collected rewards (V ≈ ρ/γ in size).
 - Loss: the losses of rl.losses are in the paper's discrete units (§6.1), whose expected
-  semi-gradients vanish as Δt → 0: TD's like Δt (E[δ | s] = Δt·γ(TV − V)), naive-dTD's and
-  dTD's like Δt² (residual O(Δt) times a prediction gradient O(Δt)). So TD is rescaled by 1/Δt and
-  naive-dTD and dTD by 1/Δt²: the expected update is O(1) in Δt (the continuous-time limit).
+  semi-gradients vanish as Δt → 0: TD's like Δt (E[δ | s] = Δt·γ(TV − V)), the dTD family's like
+  Δt² (residual O(Δt) times a prediction gradient O(Δt)). Each is rescaled by 1/Δt^order
+  (``rl.losses.dt_order``): the expected update is O(1) in Δt (the continuous-time limit).
   β-mixtures keep the paper's weighting — (1 − β)·TD + β·dTD of the discrete-unit losses, as in
   its PPO critic — times one global 1/Δt. (Adam is nearly invariant to a global scale, so for a
   single loss the rescaling mostly documents the units; for a mixture the relative weight is
   the paper's.)
 
-Caveat measured by the studies (studies.value_error): with noise, the dTD prediction
-∇V·Δs + ½ΔsᵀHΔs carries the Itô noise ∇V·σΔB = O(√Δt), so its semi-gradient is biased by
-∇_θ ½Δt E|σᵀ∇V|² (a Dirichlet energy, O(Δt) against a signal O(Δt²)) — the double-sampling
-problem of residual-gradient methods. And dTD's prediction has no V(s) term, so the level of V
-(e.g. the last bias) gets no gradient: dTD alone does not identify the constant part of V.
+Caveat measured by the studies (studies.value_error, tests/rl/test_fixed_points.py): with noise,
+the dTD prediction ∇V·Δs + ½ΔsᵀHΔs carries the Itô noise ∇V·σΔB = O(√Δt), so its semi-gradient
+is biased by ∇_θ ½Δt E|σᵀ∇V|² (a Dirichlet energy, O(Δt) against a signal O(Δt²)) — the
+double-sampling problem of residual-gradient methods. And dTD's prediction has no V(s) term, so
+the level of V (e.g. the last bias) gets no gradient: dTD alone does not identify the constant
+part of V. iv-dTD (lagged instrument) and ds-dTD (double sampling) remove the bias and learn the
+level; their gradient's signal-to-noise ratio per sample is O(Δt), so they need more samples as
+Δt falls (DESIGN.md §4.1).
 
 Seeds are vmapped: :func:`fit_values` trains several seeds in one jitted program.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 import warnings
@@ -89,8 +97,8 @@ class FitConfig:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise ValueError(f"learning_rate must be finite and > 0, got {self.learning_rate!r}")
-        if self.target_state not in ("next", "current"):
-            raise ValueError(f"target_state must be 'next' or 'current', got {self.target_state!r}")
+        if self.target_state not in L.TARGET_STATES:
+            raise ValueError(f"target_state must be one of {list(L.TARGET_STATES)}, got {self.target_state!r}")
 
     @property
     def n_transitions(self) -> int:
@@ -103,6 +111,9 @@ class FitResult:
 
     Fields:
       value: callable points (m, n) → (m,) float64 NumPy, the learned V.
+      gradient: callable points (m, n) → (m, n) float64 NumPy, ∇V of the learned V (autodiff).
+      states: (K, n) float64, a uniform sample (with replacement) of the states trained on, for
+        errors weighted by the training distribution (K = min(4096, transitions used)).
       params: the network parameters (float32 pytree); ``scale`` the fixed output scale.
       history: {"step": (K,), "loss": (K,), ...} one row per ``log_every`` updates (NumPy).
       loss, beta, dt, seed, config: what was trained.
@@ -110,6 +121,8 @@ class FitResult:
     """
 
     value: Callable[[np.ndarray], np.ndarray]
+    gradient: Callable[[np.ndarray], np.ndarray]
+    states: np.ndarray
     params: object
     scale: float
     history: dict
@@ -122,26 +135,41 @@ class FitResult:
 
 
 def make_loss(name: str, dt: float, beta: float | None = None, *, normalize: bool = True) -> L.Loss:
-    """The named loss of rl.losses, each component rescaled to O(1) in Δt (module docstring)."""
+    """The named loss of rl.losses, rescaled by 1/Δt^order to O(1) in Δt (module docstring).
+
+    β-mixtures keep the paper's weighting of the discrete-unit losses (as in its PPO critic) and
+    get one global 1/Δt: in discrete units TD's signal and dTD's noise-driven part are both O(Δt).
+    """
     dt = check_dt(dt)
-    L.get(name, beta)  # validates name and beta with the library's messages
+    loss = L.get(name, beta)  # validates name and beta with the library's messages
     if not normalize:
-        return L.get(name, beta)
-    if name.startswith("beta-"):
-        # The paper's mixture of the discrete-unit losses (as in its PPO critic), then one global
-        # 1/Δt: in discrete units TD's signal and dTD's noise-driven part are both O(Δt).
-        return L.scaled(L.get(name, beta), 1.0 / dt)
-    factor = {"td": 1.0 / dt, "dtd": 1.0 / dt**2, "naive-dtd": 1.0 / dt**2}[name]
-    return L.scaled(L.get(name), factor)
+        return loss
+    return L.scaled(loss, dt ** -L.dt_order(name))
 
 
-def _loss_options(name: str, config: FitConfig) -> dict:
-    opts = {}
-    if name != "td":
-        opts["second_order"] = config.second_order
-    if name in ("dtd", "beta-dtd"):
-        opts["target_state"] = config.target_state
-    return opts
+def _loss_options(loss: L.Loss, config: FitConfig) -> dict:
+    """The FitConfig options (second_order, target_state) that ``loss`` takes."""
+    accepted = inspect.signature(loss).parameters
+    opts = {"second_order": config.second_order, "target_state": config.target_state}
+    return {k: v for k, v in opts.items() if k in accepted}
+
+
+#: What the simulated data of :func:`fit_grid` can give a loss (rl.losses.NEEDS): the simulator
+#: keeps s_{t−1} of every path, can branch (a second successor of every state) and knows μ̄ and D.
+SIMULATOR_PROVIDES = ("transition", "previous", "two-successors", "model")
+
+_NEEDS_TEXT = {"previous": "the previous state s_{t−1} of the same path",
+               "two-successors": "a second, independent successor of the same state (a simulator that can branch)",
+               "model": "the model's drift μ̄ and diffusion D"}
+
+
+def check_needs(loss: str, provides: Sequence[str] = SIMULATOR_PROVIDES, source: str = "the simulator") -> None:
+    """Refuse loss ``loss`` with a clear message where the data source cannot give what it needs."""
+    need = L.spec(loss).needs
+    if need not in provides:
+        raise ValueError(f"loss {loss!r} needs {_NEEDS_TEXT.get(need, need)}, which {source} cannot provide "
+                         f"(it provides: {', '.join(provides)}); choose another loss, e.g. one of "
+                         f"{', '.join(L.loss_names(needs=provides))}")
 
 
 def _check_problem(problem) -> Box:
@@ -151,6 +179,9 @@ def _check_problem(problem) -> Box:
         raise ValueError("fit_value needs a problem on a Box (initial states are uniform in the box); "
                          "for an LQ problem use its registered box version")
     return problem.domain
+
+
+_STATE_SAMPLE = 4096  # training states kept per fit for distribution-weighted errors
 
 
 @dataclass(frozen=True)
@@ -164,14 +195,16 @@ class Cell:
 
 
 def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitConfig):
-    """A pure ``train(key, dt, noise, n_paths) -> (params, scale, history)``; Δt, noise and n_paths
+    """A pure ``train(key, dt, noise, n_paths) -> (params, scale, history, states)``; Δt, noise and n_paths
     are traced, so one compilation serves a whole grid of them (vmapped with the seeds)."""
     box = _check_problem(problem)
     loss_fn = L.get(loss_name, beta)
-    opts = _loss_options(loss_name, config)
-    power = 2.0 if loss_name in ("dtd", "naive-dtd") else 1.0  # module docstring: loss normalisation
+    opts = _loss_options(loss_fn, config)
+    power = float(L.dt_order(loss_name))  # module docstring: loss normalisation
+    needs = L.spec(loss_name).needs
     net = value_network(box.lower, box.upper, hidden=config.hidden, activation=config.activation)
-    kernel = make_kernel(problem, config.n_steps)
+    kernel = make_kernel(problem, config.n_steps, branch=needs == "two-successors")
+    n_states = min(_STATE_SAMPLE, config.n_transitions)
     n_chunks = -(-config.n_updates // config.log_every)
     total = n_chunks * config.log_every
     schedule = optax.cosine_decay_schedule(config.learning_rate, total, alpha=0.05)
@@ -185,8 +218,14 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
         s0 = lower + width * jax.random.uniform(k_init, (config.n_paths, box.dim), jnp.float32)
         data = kernel(k_data, s0, dt, noise).as_batch()
         data.pop("action")
+        if needs != "previous":
+            data.pop("prev_obs"), data.pop("prev_successor")
+        if needs == "model":  # already times Δt (rl.losses.oracle_dtd); D → noise²·D as in the simulator
+            data["drift"] = jax.vmap(problem.drift)(data["obs"]).astype(jnp.float32) * dt
+            data["diffusion"] = jax.vmap(problem.diffusion)(data["obs"]).astype(jnp.float32) * (noise**2 * dt)
         # Paths are stored path-major, so the first n_paths·n_steps rows are the first n_paths paths.
         n_data = n_paths * config.n_steps
+        states = data["obs"][jax.random.randint(jax.random.fold_in(k_batch, 1), (n_states,), 0, n_data)]
         used = (jnp.arange(data["reward"].shape[0]) < n_data).astype(jnp.float32)
         discount = jnp.exp(-gamma * dt)
         factor = dt ** (-power) if config.normalize_loss else 1.0
@@ -212,21 +251,30 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
             return carry, jnp.mean(losses)
 
         (params, _), history = jax.lax.scan(chunk, (params, opt_state), jax.random.split(k_batch, n_chunks))
-        return params, scale, history
+        return params, scale, history, states
 
     return train, net, n_chunks
 
 
-def _value_callable(net, params, scale) -> Callable[[np.ndarray], np.ndarray]:
-    apply = jax.jit(jax.vmap(lambda s: scale * net.apply(params, s)))
+def _on_points(net, fn) -> Callable[[np.ndarray], np.ndarray]:
+    """``fn`` of one state, vmapped and jitted, as a NumPy callable on points (m, n) (float64 out)."""
+    apply = jax.jit(jax.vmap(fn))
 
-    def value(points) -> np.ndarray:
+    def evaluate(points) -> np.ndarray:
         p = np.asarray(points, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != net.dim:
             raise ValueError(f"points must have shape (m, {net.dim}), got {p.shape}")
         return np.asarray(apply(jnp.asarray(p, jnp.float32)), dtype=np.float64)
 
-    return value
+    return evaluate
+
+
+def _value_callable(net, params, scale) -> Callable[[np.ndarray], np.ndarray]:
+    return _on_points(net, lambda s: scale * net.apply(params, s))
+
+
+def _gradient_callable(net, params, scale) -> Callable[[np.ndarray], np.ndarray]:
+    return _on_points(net, jax.grad(lambda s: scale * net.apply(params, s)))
 
 
 def _resolve(config: FitConfig | None, overrides: dict) -> FitConfig:
@@ -249,6 +297,7 @@ def fit_grid(problem: FixedPolicyProblem, loss: str, cells: Sequence[Cell], *, b
     """
     config = _resolve(config, overrides)
     L.get(loss, beta)  # validates the name and β with the library's messages
+    check_needs(loss)
     cells = list(cells)
     if not cells:
         raise ValueError("cells must contain at least one Cell")
@@ -273,15 +322,17 @@ def fit_grid(problem: FixedPolicyProblem, loss: str, cells: Sequence[Cell], *, b
         # float64 NumPy constants inside the problem's coefficients are truncated to float32 here
         # (training is float32 by design); JAX warns once per constant.
         warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
-        params, scale, history = jax.block_until_ready(jax.jit(jax.vmap(train))(keys, dts, noises, paths))
+        params, scale, history, states = jax.block_until_ready(jax.jit(jax.vmap(train))(keys, dts, noises, paths))
     seconds = time.perf_counter() - t0
     steps = np.arange(1, n_chunks + 1) * config.log_every
     out: list[list[FitResult]] = [[] for _ in cells]
     for i, (c, seed) in enumerate(pairs):
         p = jax.tree.map(lambda x: x[i], params)
         sc = float(scale[i])
-        out[cells.index(c)].append(FitResult(
-            value=_value_callable(net, p, sc), params=p, scale=sc,
+        # pairs are cell-major: pair i belongs to cell i // len(seeds) (equal cells stay apart)
+        out[i // len(seeds)].append(FitResult(
+            value=_value_callable(net, p, sc), gradient=_gradient_callable(net, p, sc),
+            states=np.asarray(states[i], np.float64), params=p, scale=sc,
             history={"step": steps, "loss": np.asarray(history[i], np.float64)}, loss=loss, beta=beta,
             dt=float(c.dt), seed=seed, config=config,
             seconds={"total": seconds, "per_fit": seconds / len(pairs)}))
@@ -300,7 +351,8 @@ def fit_value(problem: FixedPolicyProblem, loss: str, dt: float, *, beta: float 
 
     Args:
       problem: a FixedPolicyProblem on a Box.
-      loss: ``td``, ``naive-dtd``, ``dtd``, ``beta-dtd`` or ``beta-naive-dtd`` (rl.losses.get).
+      loss: any registered loss name (rl.losses.LOSSES, e.g. ``td``, ``dtd``, ``beta-dtd``,
+        ``iv-dtd``, ``ds-dtd``); what it needs besides transitions is simulated with it.
       dt: the time step Δt > 0 of the transitions.
       beta: the dTD weight for the ``beta-*`` losses (required there, None otherwise).
       seed: seed of the data and of the network initialisation.
@@ -316,12 +368,5 @@ def fit_value(problem: FixedPolicyProblem, loss: str, dt: float, *, beta: float 
     return fit_values(problem, loss, dt, beta=beta, seeds=(seed,), config=config, **overrides)[0]
 
 
-def relative_l2_error(value: Callable, exact: Callable, points: np.ndarray, weights: np.ndarray | None = None) -> float:
-    """‖V − V*‖ / ‖V*‖ in L² by quadrature: Σ w (V − V*)² / Σ w V*², on points (m, n)."""
-    v = np.asarray(value(points), np.float64)
-    e = np.asarray(exact(points), np.float64)
-    w = np.ones_like(e) if weights is None else np.asarray(weights, np.float64)
-    return float(np.sqrt(np.sum(w * (v - e) ** 2) / np.sum(w * e**2)))
-
-
-__all__ = ["Cell", "FitConfig", "FitResult", "fit_grid", "fit_value", "fit_values", "make_loss", "relative_l2_error"]
+__all__ = ["Cell", "FitConfig", "FitResult", "SIMULATOR_PROVIDES", "check_needs", "fit_grid", "fit_value", "fit_values",
+           "make_loss"]

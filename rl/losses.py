@@ -384,6 +384,19 @@ def _name(loss: Loss, default: str) -> str:
     return getattr(loss, "__name__", default) or default
 
 
+def _mixed_signature(loss_a: Loss, loss_b: Loss) -> inspect.Signature:
+    """The signature of a mixture: the common arguments, then every keyword option of either part
+    (so that callers can ask a mixture, like any loss, which options it takes)."""
+    base = list(inspect.signature(td).parameters.values())
+    names = {p.name for p in base}
+    options = {}
+    for loss in (loss_a, loss_b):
+        for p in inspect.signature(loss).parameters.values():
+            if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name not in names:
+                options.setdefault(p.name, p)
+    return inspect.Signature(base + list(options.values()))
+
+
 def mix(loss_a: Loss, loss_b: Loss, beta: float) -> Loss:
     """β-mixture (1 − β)·loss_a + β·loss_b (paper §5.2, "β-dTD", with a = TD, b = dTD).
 
@@ -409,6 +422,7 @@ def mix(loss_a: Loss, loss_b: Loss, beta: float) -> Loss:
         return loss, metrics
 
     mixed.__name__ = f"mix_{name_a}_{name_b}"
+    mixed.__signature__ = _mixed_signature(loss_a, loss_b)
     mixed.__doc__ = f"(1 − {b})·{name_a} + {b}·{name_b}; see rl.losses.mix."
     return mixed
 
@@ -485,6 +499,16 @@ register(LossSpec("beta-iv-dtd", lambda beta: mix(td, iv_dtd, beta), True, "prev
                   "(1 − β)·TD + β·iv-dTD"))
 
 
+def dt_order(name: str) -> int:
+    """The power of Δt in the expected semi-gradient of loss ``name`` in discrete units (§6.1).
+
+    1 for TD (E[δ | s] = Δt·γ(TV − V)) and for every β-mixture with TD (TD's O(Δt) term sets the
+    size); 2 for the dTD family (an O(Δt) residual times an O(Δt) prediction gradient). Dividing
+    a loss by Δt^order makes its expected update O(1) as Δt → 0 (rl.evaluation)."""
+    s = spec(name)
+    return 1 if s.name == "td" or s.takes_beta else 2
+
+
 def loss_names(*, needs: Sequence[str] | None = None) -> tuple[str, ...]:
     """Registered loss names, optionally only those whose ``needs`` is in ``needs``."""
     return tuple(n for n, s in LOSSES.items() if needs is None or s.needs in needs)
@@ -530,5 +554,5 @@ def get(name: str, beta: float | None = None) -> Loss:
 
 
 __all__ = ["LOSSES", "LossSpec", "NEEDS", "TARGET_STATES", "beta_names", "check_beta_for", "critic_names", "ds_dtd",
-           "dtd", "dtd_prediction", "get", "iv_dtd", "loss_names", "mix", "naive_dtd", "oracle_dtd", "register",
+           "dt_order", "dtd", "dtd_prediction", "get", "iv_dtd", "loss_names", "mix", "naive_dtd", "oracle_dtd", "register",
            "scaled", "spec", "td"]

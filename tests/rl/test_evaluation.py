@@ -84,3 +84,33 @@ def test_make_loss_scaling():
     assert float(make_loss("dtd", 0.1)(v, 2.0, batch, discount=d)[0]) == pytest.approx(raw / 0.01)
     raw_td = float(losses.td(v, 2.0, batch, discount=d)[0])
     assert float(make_loss("td", 0.1)(v, 2.0, batch, discount=d)[0]) == pytest.approx(raw_td / 0.1)
+
+
+def test_fit_grid_keeps_equal_cells_apart(ou1d):
+    # Two equal cells must each get their own results (the old out[cells.index(c)] put both
+    # cells' results into the first slot and left the second empty).
+    problem = ou1d[0]
+    cfg = FitConfig(n_paths=20, n_steps=5, n_updates=10, batch_size=16, hidden=(4,), log_every=10)
+    grid = fit_grid(problem, "td", [Cell(DT), Cell(DT)], seeds=[3], config=cfg)
+    assert [len(row) for row in grid] == [1, 1] and grid[1][0].seed == 3
+    assert grid[0][0].states.shape == (100, 1) and grid[0][0].gradient(np.zeros((2, 1))).shape == (2, 1)
+
+
+def test_every_registered_loss_fits(ou1d):
+    # fit_value takes every loss of the registry by name and simulates what it needs.
+    from rl import losses
+
+    problem = ou1d[0]
+    cfg = FitConfig(n_paths=20, n_steps=5, n_updates=4, batch_size=16, hidden=(4,), log_every=2)
+    for name in losses.loss_names():
+        beta = 0.5 if losses.spec(name).takes_beta else None
+        res = fit_value(problem, name, DT, beta=beta, config=cfg)
+        assert np.all(np.isfinite(res.history["loss"])), name
+
+
+def test_a_loss_the_data_cannot_feed_is_refused():
+    from rl.evaluation import check_needs
+
+    with pytest.raises(ValueError, match="second, independent successor.*cannot provide"):
+        check_needs("ds-dtd", provides=("transition", "previous"), source="a Brax rollout")
+    check_needs("ds-dtd")  # the simulator branches
