@@ -1,10 +1,12 @@
 """rl.evaluation.fit_value (Algorithm 1) on ou1d against the LQ closed form, with a small budget."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from hjb_toolkit import problems
-from rl.evaluation import Cell, FitConfig, fit_grid, fit_value, make_loss
+from rl import losses
+from rl.evaluation import Cell, FitConfig, check_needs, fit_grid, fit_value, make_loss
 
 # A small budget: ≈ 10 s per loss on 2 shared cores (compilation included).
 SMALL = FitConfig(n_paths=400, n_steps=50, n_updates=1500, batch_size=256, learning_rate=1e-2, hidden=(32, 32),
@@ -72,10 +74,6 @@ def test_bad_inputs(ou1d, kwargs, match):
 
 
 def test_make_loss_scaling():
-    import jax.numpy as jnp
-
-    from rl import losses
-
     batch = {"obs": jnp.ones((4, 1)), "next_obs": 1.1 * jnp.ones((4, 1)), "reward": jnp.ones(4),
              "terminal": jnp.zeros(4), "successor": jnp.ones(4)}
     v = lambda p, s: p * s[0] ** 2
@@ -96,10 +94,10 @@ def test_fit_grid_keeps_equal_cells_apart(ou1d):
     assert grid[0][0].states.shape == (100, 1) and grid[0][0].gradient(np.zeros((2, 1))).shape == (2, 1)
 
 
+@pytest.mark.slow
 def test_every_registered_loss_fits(ou1d):
-    # fit_value takes every loss of the registry by name and simulates what it needs.
-    from rl import losses
-
+    # fit_value takes every loss of the registry by name and simulates what it needs
+    # (≈ 10 s of compilation per loss here; the default suite fits oracle-dtd, iv-dtd, ds-dtd).
     problem = ou1d[0]
     cfg = FitConfig(n_paths=20, n_steps=5, n_updates=4, batch_size=16, hidden=(4,), log_every=2)
     for name in losses.loss_names():
@@ -108,9 +106,14 @@ def test_every_registered_loss_fits(ou1d):
         assert np.all(np.isfinite(res.history["loss"])), name
 
 
-def test_a_loss_the_data_cannot_feed_is_refused():
-    from rl.evaluation import check_needs
+def test_oracle_dtd_gets_the_model_keys(ou1d):
+    # needs="model": μ̄Δt and DΔt come from the problem (a KeyError-free fit is the check).
+    cfg = FitConfig(n_paths=20, n_steps=5, n_updates=4, batch_size=16, hidden=(4,), log_every=2)
+    res = fit_value(ou1d[0], "oracle-dtd", DT, config=cfg)
+    assert np.all(np.isfinite(res.history["loss"]))
 
+
+def test_a_loss_the_data_cannot_feed_is_refused():
     with pytest.raises(ValueError, match="second, independent successor.*cannot provide"):
         check_needs("ds-dtd", provides=("transition", "previous"), source="a Brax rollout")
     check_needs("ds-dtd")  # the simulator branches
