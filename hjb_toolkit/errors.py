@@ -13,6 +13,10 @@ optionally gradients) at points with weights w (normalised to sum to 1; uniform 
 Weights are the quadrature of the norm: uniform on an evaluation grid, or the empirical
 distribution of the states the learner was trained on (``weights=None`` with those states as
 ``points``).
+
+:func:`errors_on` evaluates callables (values and, optionally, gradients) on points first;
+:func:`finite_difference_gradient` gives a gradient callable for an exact value that has none
+(e.g. a FEM solution).
 """
 
 from __future__ import annotations
@@ -81,4 +85,49 @@ def value_errors(value, exact, weights=None, *, value_grad=None, exact_grad=None
     return out
 
 
-__all__ = ["METRICS", "value_errors"]
+def errors_on(value, exact, points, weights=None, *, value_grad=None, exact_grad=None) -> dict[str, float]:
+    """:func:`value_errors` of callables on ``points`` (m, n).
+
+    Args:
+      value, exact: callables points (m, n) → (m,).
+      weights: (m,) quadrature weights or ``None`` (uniform).
+      value_grad, exact_grad: optional callables points (m, n) → (m, n) (both or neither).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[0] == 0:
+        raise ValueError(f"points must have shape (m, n) with m >= 1, got {p.shape}")
+    if (value_grad is None) != (exact_grad is None):
+        raise ValueError("give both value_grad and exact_grad, or neither")
+    grads = {} if value_grad is None else {"value_grad": value_grad(p), "exact_grad": exact_grad(p)}
+    return value_errors(value(p), exact(p), weights, **grads)
+
+
+def finite_difference_gradient(value, step: float, lower=None, upper=None):
+    """A gradient callable points (m, n) → (m, n) for ``value``, by central differences of width
+    2·``step`` along each axis; one-sided where a central point would leave [lower, upper].
+
+    For a piecewise polynomial (FEM) value take ``step`` well below the cell width: the result is
+    then the derivative of the element the points lie in (averaged across an element face).
+    """
+    h = float(step)
+    if not (math.isfinite(h) and h > 0):
+        raise ValueError(f"step must be finite and > 0, got {step!r}")
+
+    def gradient(points) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)
+        if p.ndim != 2:
+            raise ValueError(f"points must have shape (m, n), got {p.shape}")
+        lo = np.full(p.shape[1], -np.inf) if lower is None else np.asarray(lower, np.float64)
+        hi = np.full(p.shape[1], np.inf) if upper is None else np.asarray(upper, np.float64)
+        out = np.empty_like(p)
+        for i in range(p.shape[1]):
+            plus, minus = p.copy(), p.copy()
+            plus[:, i] = np.minimum(p[:, i] + h, hi[i])
+            minus[:, i] = np.maximum(p[:, i] - h, lo[i])
+            out[:, i] = (value(plus) - value(minus)) / (plus[:, i] - minus[:, i])
+        return out
+
+    return gradient
+
+
+__all__ = ["METRICS", "errors_on", "finite_difference_gradient", "value_errors"]

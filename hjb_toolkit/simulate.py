@@ -36,6 +36,7 @@ import numpy as np
 
 from hjb_toolkit.domain import Box, Domain, RealSpace
 from hjb_toolkit.problem import FixedPolicyProblem
+from hjb_toolkit.sde import ControlledSDE
 
 
 @jax.tree_util.register_dataclass
@@ -135,8 +136,6 @@ def _step_fn(model, policy) -> Callable:
             s_next = s + model.drift(s) * dt + (noise * jnp.sqrt(dt)) * (chol @ xi)
             return jnp.zeros((0,), s.dtype), model.reward_rate(s) * dt, s_next
         return step
-
-    from hjb_toolkit.sde import ControlledSDE  # local: sde imports problem, not the other way round
 
     if not isinstance(model, ControlledSDE):
         raise TypeError(f"model must be a FixedPolicyProblem or a ControlledSDE, got {type(model).__name__}")

@@ -7,6 +7,7 @@ import pytest
 
 from hjb_toolkit import Box, FixedPolicyProblem, RealSpace, problems
 from hjb_toolkit.simulate import Transitions, make_simulator, monte_carlo_value, reflect, simulate
+from pde_solvers import solve_fem
 
 GAMMA, D = 1.0, 0.5
 S0 = 0.05  # near the wall, so that the reflection matters
@@ -44,11 +45,8 @@ def test_weak_order_one_against_closed_form():
 
 
 def test_weak_order_one_against_fem():
-    pde = pytest.importorskip("pde_solvers")
-    if not hasattr(pde, "solve_fem"):
-        pytest.skip("pde_solvers.solve_fem not available yet")
     problem = _reflected_bm(drift=1.5)
-    exact = float(pde.solve_fem(problem, 400, order=2)(np.array([[S0]]))[0])
+    exact = float(solve_fem(problem, 400, order=2)(np.array([[S0]]))[0])
     slope, errors = _weak_slope(problem, exact)
     assert 0.8 < slope < 1.2, (slope, errors)
 
@@ -126,3 +124,35 @@ def test_bad_domain_and_model():
         simulate(spec.sde, 0.01, 4, 3, policy=spec.policy, domain=RealSpace(1))
     with pytest.raises(TypeError, match="model"):
         make_simulator(object(), 0.01, 3, domain=RealSpace(1))
+
+
+def test_previous_state_keys_mark_each_path_start():
+    tr = simulate(problems.get("ou1d"), 0.01, 3, 4, seed=0)
+    batch = tr.as_batch()
+    prev, obs = np.asarray(batch["prev_obs"]).reshape(3, 4, 1), np.asarray(tr.obs)
+    np.testing.assert_array_equal(prev[:, 1:], obs[:, :-1])  # s_{t−1} of the same path
+    np.testing.assert_array_equal(np.asarray(batch["prev_successor"]).reshape(3, 4), [[0, 1, 1, 1]] * 3)
+    assert "next_obs2" not in batch and tr.next_obs2 is None
+
+
+def test_second_successor_is_an_independent_draw_from_the_same_state():
+    # One step from s = 1 with 100k paths: both successors have the one-step law (mean μ̄Δt, variance
+    # DΔt), the path continues from the first, and the two are uncorrelated given s.
+    p = problems.get("ou1d")
+    dt, n = 0.05, 100_000
+    with jax.enable_x64(True):
+        tr = simulate(p, dt, n, 2, seed=2, initial_states=np.array([1.0]), dtype=jnp.float64, branch=True)
+        plain = simulate(p, dt, n, 2, seed=2, initial_states=np.array([1.0]), dtype=jnp.float64)
+    np.testing.assert_array_equal(np.asarray(tr.next_obs), np.asarray(plain.next_obs))  # same first stream
+    d1 = np.asarray(tr.next_obs[:, 0, 0]) - 1.0
+    d2 = np.asarray(tr.next_obs2[:, 0, 0]) - 1.0
+    c = p.coefficients(np.array([[1.0]]))
+    mu, var = c.drift[0, 0] * dt, c.diffusion[0, 0, 0] * dt
+    for d in (d1, d2):
+        assert abs(d.mean() - mu) < 4 * np.sqrt(var / n)
+        assert abs(d.var() - var) < 4 * var * np.sqrt(2 / n)
+    assert abs(np.corrcoef(d1, d2)[0, 1]) < 4 / np.sqrt(n)
+    np.testing.assert_array_equal(np.asarray(tr.obs[:, 1]), np.asarray(tr.next_obs[:, 0]))
+    batch = tr.as_batch()
+    assert batch["next_obs2"].shape == (2 * n, 1) and float(batch["successor2"].min()) == 1.0
+    np.testing.assert_allclose(np.asarray(tr.reward2), np.asarray(tr.reward))  # ρ̄(s)Δt: the same state
