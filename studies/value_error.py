@@ -1,39 +1,62 @@
-"""Study: how close do model-free critics (TD, naive-dTD, dTD, β-dTD) get to the exact V^π?
+"""Study: how close do model-free critics get to the exact V^π, and which of them are unbiased?
 
-For each problem the learned value (rl.evaluation.fit_value, Algorithm 1) is compared with the
-exact value in relative L²: ‖V_θ − V^π‖/‖V^π‖ on a dense tensor grid (the trapezoid-free mean
-over equally spaced points, i.e. a midpoint-type quadrature of the box),
+Every registered critic loss can be swept (rl.losses.LOSSES; the default: TD, naive-dTD, dTD,
+β-dTD, the unbiased iv-dTD and ds-dTD, the oracle-dTD diagnostic and β-iv-dTD). For each problem
+the learned value (rl.evaluation.fit_grid, Algorithm 1) is compared with the exact value by
+hjb_toolkit.errors (the one error module):
 
-- linear-quadratic problems (``spec.lq`` present): V^π = the whole-space closed form sᵀPs + c,
+- ``relative``: ‖V_θ − V^π‖/‖V^π‖;
+- ``centred``: the error of the shape, each function's own mean removed, over the centred norm
+  ‖V^π − mean V^π‖ under the same weights (a flat V_θ scores 1; dTD cannot learn the level);
+- ``h1``: ‖∇V_θ − ∇V^π‖/‖∇V^π‖ (dTD claims to learn ∇V);
+
+each on the uniform evaluation grid (suffix ``_grid``) and weighted by the training-state
+distribution (``_train``: a sample of the states the fit was trained on, restricted to where the
+exact value is valid). Exact values:
+
+- linear-quadratic problems (``spec.lq`` present): the whole-space closed form sᵀPs + c (∇ = 2Ps),
   compared on the INNER HALF of the box, where the reflecting walls do not matter (DESIGN.md §3);
-- other problems: V^π = the P2 FEM solution on the box (pde_solvers.solve_fem), whole box.
-
-Besides the relative error, the *centred* error ‖(V_θ − mean V_θ) − (V^π − mean V^π)‖/‖V^π‖ is
-reported: dTD's prediction has no V(s) term, so it cannot learn the constant part of V, and the
-centred error separates that from the shape.
+- other problems: the P2 FEM solution on the box (pde_solvers.solve_fem), its gradient by central
+  differences well inside each element.
 
 Sweeps (each at the reference values of the others): Δt (10⁻¹ … 10⁻³), noise level c (D → c²D),
-β of β-dTD, and the number of transitions (paths). Every cell is ``seeds`` independent seeds,
-vmapped in one jitted program; intervals are two-sided 95 % Student-t intervals over seeds, and
-dTD-vs-TD differences use Welch intervals (studies.stats).
+β of β-dTD, and the number of transitions (paths). Every row reports its number of transitions:
+the dTD family's gradient signal-to-noise ratio per sample falls like Δt (against √Δt for TD),
+so compare losses at equal counts. Every cell is ``seeds`` independent seeds, vmapped in one
+jitted program; errors are summarised by their geometric mean with a 95 % t-interval computed on
+the log scale (so it stays positive), dTD-vs-TD differences by Welch intervals (studies.stats).
 
-Outputs in ``out_dir``: config.json, results.csv (one row per seed), summary.csv (one row per cell
-with mean and interval), figures (PNG + PDF) error_vs_dt_<problem>, error_vs_noise_<problem>,
-error_vs_beta_<problem>, error_vs_samples_<problem>, value_<problem>, and summary.md.
+Outputs in ``out_dir``: config.json, results.csv (one row per seed), summary.csv (one row per cell),
+figures (PNG + PDF) error_vs_dt_<problem> (relative and H¹ side by side, log-log),
+error_vs_noise_<problem>, error_vs_beta_<problem>, error_vs_samples_<problem>, value_<problem>, and
+summary.md (tables and the findings).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable
 
+import matplotlib.pyplot as plt
 import numpy as np
 
-LOSSES = ("td", "naive-dtd", "dtd", "beta-dtd", "beta-naive-dtd")
+from hjb_toolkit import LinearQuadraticProblem, io, problems
+from hjb_toolkit.errors import METRICS, errors_on, finite_difference_gradient
+from hjb_toolkit.simulate import check_dt
+from pde_solvers import solve_fem
+from rl import losses as L
+from rl.evaluation import Cell, FitConfig, fit_grid
+from studies import outdir
+from studies.figures import plot_value
+from studies.stats import Interval, difference_interval, mean_interval
+
+#: Metric columns of every row: each error of hjb_toolkit.errors, on the grid and training-weighted.
+WEIGHTINGS = ("grid", "train")
+COLUMNS = tuple(f"{m}_{w}" for w in WEIGHTINGS for m in METRICS)
+_FIT_FIELDS = tuple(f.name for f in fields(FitConfig))
 
 
 @dataclass(frozen=True)
@@ -42,8 +65,8 @@ class ValueErrorConfig:
 
     problems: tuple[str, ...] = ("ou1d", "doublewell1d")
     """Registered problem names (hjb_toolkit.problems)."""
-    losses: tuple[str, ...] = ("td", "naive-dtd", "dtd", "beta-dtd")
-    """Critic losses compared in every sweep but the β sweep."""
+    losses: tuple[str, ...] = ("td", "naive-dtd", "dtd", "beta-dtd", "iv-dtd", "ds-dtd", "oracle-dtd", "beta-iv-dtd")
+    """Critic losses (rl.losses.LOSSES) compared in every sweep but the β sweep."""
     beta: float = 0.5
     """β of the β-losses outside the β sweep."""
     dts: tuple[float, ...] = (0.1, 0.03, 0.01, 0.003, 0.001)
@@ -55,18 +78,12 @@ class ValueErrorConfig:
     betas: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
     """The β sweep (β-dTD)."""
     n_paths_sweep: tuple[int, ...] = (100, 300, 1000, 3000)
-    """Transitions sweep: number of paths (× n_steps transitions each)."""
+    """Transitions sweep: number of paths (× fit.n_steps transitions each)."""
     seeds: int = 5
     """Independent seeds per cell (≥ 2 for an interval; ≥ 5 for the full study)."""
-    n_paths: int = 1000
-    """Paths per fit (reference)."""
-    n_steps: int = 100
-    """Steps per path."""
-    n_updates: int = 6000
-    """Adam updates per fit."""
-    batch_size: int = 512
-    learning_rate: float = 3e-3
-    hidden: tuple[int, ...] = (64, 64)
+    fit: FitConfig = field(default_factory=FitConfig)
+    """The fit of every cell (rl.evaluation.FitConfig): ``fit.n_paths`` paths is the reference;
+    the transitions sweep simulates max(n_paths_sweep) and uses the first n of them."""
     grid_points: int = 401
     """Evaluation points per axis (tensor grid)."""
     fem_cells: int = 400
@@ -75,15 +92,11 @@ class ValueErrorConfig:
     """Which sweeps to run."""
 
     def __post_init__(self):
-        from hjb_toolkit import problems as _problems
-        from hjb_toolkit.simulate import check_dt
-
         for p in self.problems:
-            if p not in _problems.names():
-                raise ValueError(f"unknown problem {p!r}; valid names: {', '.join(_problems.names())}")
-        for l in self.losses:
-            if l not in LOSSES:
-                raise ValueError(f"unknown loss {l!r}; valid names: {', '.join(LOSSES)}")
+            if p not in problems.names():
+                raise ValueError(f"unknown problem {p!r}; valid names: {', '.join(problems.names())}")
+        for name in self.losses:
+            L.spec(name)  # "unknown loss ...; valid names: ..."
         for d in (*self.dts, self.dt):
             check_dt(d)
         for b in (*self.betas, self.beta):
@@ -92,69 +105,106 @@ class ValueErrorConfig:
         for c in self.noise_levels:
             if not (math.isfinite(c) and c > 0):
                 raise ValueError(f"noise levels must be finite and > 0, got {c!r}")
-        for name in ("seeds", "n_paths", "n_steps", "n_updates", "batch_size", "grid_points", "fem_cells"):
+        for name in ("seeds", "grid_points", "fem_cells"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.fit, FitConfig):
+            raise TypeError(f"fit must be a rl.evaluation.FitConfig, got {type(self.fit).__name__}")
         if any((not isinstance(n, (int, np.integer))) or n < 1 for n in self.n_paths_sweep):
             raise ValueError(f"n_paths_sweep must hold integers >= 1 (number of paths), got {self.n_paths_sweep}")
-        bad = set(self.sweeps) - {"dt", "noise", "beta", "samples"}
+        bad = set(self.sweeps) - set(_SWEEP_AXIS)
         if bad:
-            raise ValueError(f"unknown sweep(s) {sorted(bad)}; valid: dt, noise, beta, samples")
+            raise ValueError(f"unknown sweep(s) {sorted(bad)}; valid: {', '.join(_SWEEP_AXIS)}")
+
+    @classmethod
+    def create(cls, **overrides) -> "ValueErrorConfig":
+        """Like the constructor, with FitConfig's fields (n_updates, n_paths, ...) accepted as
+        overrides of ``fit`` as well (``fit=`` itself also works)."""
+        fit_kw = {k: overrides.pop(k) for k in list(overrides) if k in _FIT_FIELDS}
+        base = overrides.pop("fit", FitConfig())
+        return cls(fit=replace(base, **fit_kw), **overrides)
 
     @classmethod
     def quick(cls, **overrides) -> "ValueErrorConfig":
-        """A CI preset (≈ 1–2 min on 2 cores): ou1d, TD/dTD/β-dTD, two Δt, three seeds, short fits,
-        no β sweep (β-dTD at β = 0.5 is in the other sweeps)."""
-        kw = dict(problems=("ou1d",), losses=("td", "dtd", "beta-dtd"), dts=(0.1, 0.01), dt=0.01,
+        """A CI preset (runs inside ``hjbtk demo``; ≈ 1.5 min on 2 cores): ou1d, TD, dTD, β-dTD and
+        iv-dTD at two Δt, three seeds, short fits. FitConfig fields are accepted as overrides."""
+        kw = dict(problems=("ou1d",), losses=("td", "dtd", "beta-dtd", "iv-dtd"), dts=(0.1, 0.01), dt=0.01,
                   noise_levels=(0.5, 1.0), betas=(0.0, 1.0), n_paths_sweep=(100, 400), seeds=3,
-                  n_paths=400, n_steps=50, n_updates=600, batch_size=256, learning_rate=1e-2,
-                  hidden=(32, 32), grid_points=201, fem_cells=200, sweeps=("dt", "noise", "samples"))
+                  fit=FitConfig(n_paths=400, n_steps=50, n_updates=600, batch_size=256, learning_rate=1e-2,
+                                hidden=(32, 32)),
+                  grid_points=201, fem_cells=200, sweeps=("dt", "samples"))
         kw.update(overrides)
-        return cls(**kw)
+        return cls.create(**kw)
 
 
 # ----------------------------------------------------------------------------- exact values
 
 @dataclass
 class Reference:
-    """The problem at one noise level, its exact value and where the error is measured."""
+    """The problem at one noise level, its exact value and gradient, and where they are valid.
+
+    ``points``: the uniform evaluation grid; ``region``: the box where ``exact`` is the truth
+    (training states outside it get weight 0)."""
 
     problem: object
     exact: Callable[[np.ndarray], np.ndarray]
+    exact_grad: Callable[[np.ndarray], np.ndarray]
     points: np.ndarray
+    region: object
     method: str  # "lq closed form (inner half)" | "fem P2 (box)"
 
 
-def _reference(spec, noise: float, cells: int, grid_points: int) -> Reference:
+def reference(spec, noise: float, cells: int, grid_points: int) -> Reference:
     """The registered problem with D → c²D, and its exact value. (Training uses the registered
     problem with the simulator's noise multiplier c, which is the same dynamics.)"""
     base = spec.make()
     if spec.lq is not None:
-        from hjb_toolkit import LinearQuadraticProblem
-
         lq = spec.lq
         lq_c = LinearQuadraticProblem(lq.A, lq.B, lq.K, noise * lq.sigma, lq.action_cov, lq.Q, lq.R, lq.discount_rate)
-        return Reference(base, lq_c.value, base.domain.shrink(0.5).grid(grid_points), "lq closed form (inner half)")
+        sym = lq_c.P + lq_c.P.T
+        inner = base.domain.shrink(0.5)
+        return Reference(base, lq_c.value, lambda x: np.asarray(x, np.float64) @ sym.T, inner.grid(grid_points),
+                         inner, "lq closed form (inner half)")
     problem = base
     if noise != 1.0:
         d0 = base.diffusion
         problem = base.replace(diffusion=lambda s: noise**2 * d0(s), name=f"{spec.name}@noise{noise:g}")
-    try:
-        from pde_solvers import solve_fem
-    except ImportError as e:  # the ground-truth package is a sibling; say what is missing
-        raise RuntimeError(f"the exact value of {spec.name!r} needs pde_solvers.solve_fem: {e}") from None
     sol = solve_fem(problem, cells, order=2)
-    return Reference(base, sol, base.domain.grid(grid_points), "fem P2 (box)")
+    box = base.domain
+    # well inside a P2 element (width/cells): the derivative of the element the point lies in
+    step = 0.05 * float(np.min(np.asarray(box.widths))) / cells
+    grad = finite_difference_gradient(sol, step, box.lower, box.upper)
+    return Reference(base, sol, grad, box.grid(grid_points), box, "fem P2 (box)")
 
 
-def _errors(value, ref: Reference) -> tuple[float, float]:
-    v = np.asarray(value(ref.points), np.float64)
-    e = np.asarray(ref.exact(ref.points), np.float64)
-    norm = np.sqrt(np.mean(e**2))
-    rel = float(np.sqrt(np.mean((v - e) ** 2)) / norm)
-    centred = float(np.sqrt(np.mean(((v - v.mean()) - (e - e.mean())) ** 2)) / norm)
-    return rel, centred
+def value_metrics(result, ref: Reference) -> dict[str, float]:
+    """Every error of hjb_toolkit.errors for one fit (rl.evaluation.FitResult): on the uniform grid
+    (``<metric>_grid``) and weighted by the training states inside ``ref.region`` (``_train``)."""
+    out = {}
+    grid = errors_on(result.value, ref.exact, ref.points, value_grad=result.gradient, exact_grad=ref.exact_grad)
+    inside = np.asarray(ref.region.contains(result.states), np.float64)
+    if inside.sum() > 0:
+        train = errors_on(result.value, ref.exact, result.states, inside, value_grad=result.gradient,
+                          exact_grad=ref.exact_grad)
+    else:  # no training state where the exact value is valid
+        train = {m: math.nan for m in METRICS}
+    for m in METRICS:
+        out[f"{m}_grid"] = float(grid[m])
+        out[f"{m}_train"] = float(train[m])
+    return out
+
+
+def log_interval(values, level: float = 0.95) -> Interval:
+    """Geometric mean of positive errors with a t-interval computed on the log scale (positive).
+
+    Non-finite and non-positive values are dropped (an error of exactly 0 has no logarithm)."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x) & (x > 0)]
+    if x.size == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, level)
+    i = mean_interval(np.log(x), level)
+    return Interval(math.exp(i.mean), math.exp(i.low), math.exp(i.high), i.n, level)
 
 
 # ----------------------------------------------------------------------------- the study
@@ -163,10 +213,10 @@ def _cells(config: ValueErrorConfig) -> list[dict]:
     """Every (problem, sweep, loss, β, Δt, noise, n_paths) cell, deduplicated across sweeps."""
     cells = []
     for prob in config.problems:
-        base = dict(problem=prob, dt=config.dt, noise=1.0, n_paths=config.n_paths)
+        base = dict(problem=prob, dt=config.dt, noise=1.0, n_paths=config.fit.n_paths)
 
         def with_beta(loss):
-            return config.beta if loss.startswith("beta-") else None
+            return config.beta if L.spec(loss).takes_beta else None
 
         if "dt" in config.sweeps:
             cells += [dict(base, sweep="dt", loss=l, beta=with_beta(l), dt=d) for d in config.dts for l in config.losses]
@@ -187,12 +237,6 @@ def _key(cell: dict) -> tuple:
 
 def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[[str], None] | None = print) -> dict:
     """Run the study; returns {"rows": per-seed rows, "summary": per-cell rows, "files": [...]}."""
-    from hjb_toolkit import problems
-    from rl.evaluation import Cell, FitConfig, fit_grid
-    from hjb_toolkit import io
-
-    from studies import outdir
-
     out = outdir.claim(out_dir, "value-error", asdict(config))
     t_start = time.perf_counter()
     refs: dict[tuple, Reference] = {}
@@ -204,14 +248,12 @@ def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[
     for key in unique:  # one compiled, vmapped program per (problem, loss, β)
         groups.setdefault(key[:3], []).append(key)
     seeds = list(range(config.seeds))
-    max_paths = max((config.n_paths, *config.n_paths_sweep))
-    fc = FitConfig(n_paths=max_paths, n_steps=config.n_steps, n_updates=config.n_updates,
-                   batch_size=config.batch_size, learning_rate=config.learning_rate, hidden=config.hidden,
-                   log_every=min(200, config.n_updates))
+    max_paths = max((config.fit.n_paths, *config.n_paths_sweep))
+    fc = replace(config.fit, n_paths=max_paths, log_every=min(config.fit.log_every, config.fit.n_updates))
     for g, ((prob, loss, beta), keys) in enumerate(groups.items()):
         for key in keys:
             if (prob, key[4]) not in refs:
-                refs[(prob, key[4])] = _reference(problems.spec(prob), key[4], config.fem_cells, config.grid_points)
+                refs[(prob, key[4])] = reference(problems.spec(prob), key[4], config.fem_cells, config.grid_points)
         problem = refs[(prob, keys[0][4])].problem
         grid = [Cell(dt=k[3], noise=k[4], n_paths=k[5]) for k in keys]
         t0 = time.perf_counter()
@@ -221,11 +263,9 @@ def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[
             fits[key] = res
             ref = refs[(prob, key[4])]
             for r in res:
-                rel, centred = _errors(r.value, ref)
                 rows.append(dict(problem=prob, loss=loss, beta=beta if beta is not None else "", dt=key[3],
-                                 noise=key[4], n_paths=key[5], n_transitions=key[5] * config.n_steps, seed=r.seed,
-                                 relative_l2_error=rel, centred_l2_error=centred,
-                                 final_loss=float(r.history["loss"][-1]),
+                                 noise=key[4], n_paths=key[5], n_transitions=key[5] * config.fit.n_steps, seed=r.seed,
+                                 **value_metrics(r, ref), final_loss=float(r.history["loss"][-1]),
                                  seconds_per_fit=seconds / (len(keys) * len(seeds)), exact=ref.method))
         if progress:
             progress(f"[{g + 1}/{len(groups)}] {prob} {loss}{'' if beta is None else f' β={beta:g}'}: "
@@ -240,8 +280,6 @@ def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[
 
 
 def _summarise(cells: list[dict], rows: list[dict]) -> list[dict]:
-    from studies.stats import mean_interval
-
     by_key: dict[tuple, list[dict]] = {}
     for r in rows:
         by_key.setdefault((r["problem"], r["loss"], r["beta"] if r["beta"] != "" else None, r["dt"], r["noise"],
@@ -249,13 +287,16 @@ def _summarise(cells: list[dict], rows: list[dict]) -> list[dict]:
     out = []
     for c in cells:
         rs = by_key[_key(c)]
-        rel = mean_interval([r["relative_l2_error"] for r in rs])
-        cen = mean_interval([r["centred_l2_error"] for r in rs])
-        out.append(dict(problem=c["problem"], sweep=c["sweep"], loss=c["loss"],
-                        beta=c["beta"] if c["beta"] is not None else "", dt=c["dt"], noise=c["noise"],
-                        n_paths=c["n_paths"], n_transitions=rs[0]["n_transitions"], n_seeds=rel.n,
-                        error_mean=rel.mean, error_low=rel.low, error_high=rel.high,
-                        centred_mean=cen.mean, centred_low=cen.low, centred_high=cen.high))
+        row = dict(problem=c["problem"], sweep=c["sweep"], loss=c["loss"],
+                   beta=c["beta"] if c["beta"] is not None else "", dt=c["dt"], noise=c["noise"],
+                   n_paths=c["n_paths"], n_transitions=rs[0]["n_transitions"], n_seeds=len(rs))
+        for col in COLUMNS:
+            i = log_interval([r[col] for r in rs])
+            row.update({f"{col}_gmean": i.mean, f"{col}_low": i.low, f"{col}_high": i.high})
+        # error_* is the headline (relative error on the grid), kept under its old name for the demo
+        row.update(error_mean=row["relative_grid_gmean"], error_low=row["relative_grid_low"],
+                   error_high=row["relative_grid_high"])
+        out.append(row)
     return out
 
 
@@ -265,14 +306,11 @@ def _label(row) -> str:
 
 _SWEEP_AXIS = {"dt": ("dt", "Δt", True), "noise": ("noise", "noise level c (D → c²D)", True),
                "beta": ("beta", "β", False), "samples": ("n_transitions", "transitions", True)}
+_STEMS = {"dt": "error_vs_dt", "noise": "error_vs_noise", "beta": "error_vs_beta", "samples": "error_vs_samples"}
+_PANELS = (("relative_grid", "relative L² error"), ("h1_grid", "relative H¹-seminorm error"))
 
 
 def _figures(config, summary, fits, refs, out: Path) -> list[Path]:
-    import matplotlib.pyplot as plt
-
-    from hjb_toolkit.io import save_figure
-    from studies.figures import plot_value
-
     written = []
     for prob in config.problems:
         for sweep in config.sweeps:
@@ -280,40 +318,37 @@ def _figures(config, summary, fits, refs, out: Path) -> list[Path]:
             if not rows:
                 continue
             xkey, xlabel, logx = _SWEEP_AXIS[sweep]
-            fig, ax = plt.subplots(figsize=(5.5, 4))
-            for label in dict.fromkeys(_label(r) if sweep != "beta" else r["loss"] for r in rows):
-                rs = [r for r in rows if (_label(r) if sweep != "beta" else r["loss"]) == label]
-                x = np.array([r[xkey] for r in rs], float)
-                y = np.array([r["error_mean"] for r in rs])
-                lo = np.array([r["error_low"] for r in rs])
-                hi = np.array([r["error_high"] for r in rs])
-                order = np.argsort(x)
-                ax.errorbar(x[order], y[order], yerr=[(y - lo)[order], (hi - y)[order]], marker="o", capsize=3,
-                            label=label)
-            if logx:
-                ax.set_xscale("log")
-            ax.set_yscale("log")
-            ax.set_xlabel(xlabel)
-            ax.set_ylabel("relative L² error")
-            ax.set_title(f"{prob}: error vs {xlabel} (95 % CI, {config.seeds} seeds)")
-            ax.grid(True, which="both", alpha=0.3)
-            ax.legend(fontsize=8)
-            stem = {"dt": "error_vs_dt", "noise": "error_vs_noise", "beta": "error_vs_beta",
-                    "samples": "error_vs_samples"}[sweep]
-            written += save_figure(fig, out / f"{stem}_{prob}")
+            fig, axes = plt.subplots(1, len(_PANELS), figsize=(11, 4))
+            for ax, (col, ylabel) in zip(axes, _PANELS):
+                for label in dict.fromkeys(_label(r) if sweep != "beta" else r["loss"] for r in rows):
+                    rs = [r for r in rows if (_label(r) if sweep != "beta" else r["loss"]) == label]
+                    x = np.array([r[xkey] for r in rs], float)
+                    y = np.array([r[f"{col}_gmean"] for r in rs])
+                    lo = np.array([r[f"{col}_low"] for r in rs])
+                    hi = np.array([r[f"{col}_high"] for r in rs])
+                    order = np.argsort(x)
+                    ax.errorbar(x[order], y[order], yerr=[(y - lo)[order], (hi - y)[order]], marker="o", capsize=3,
+                                label=label)
+                if logx:
+                    ax.set_xscale("log")
+                ax.set_yscale("log")
+                ax.set_xlabel(xlabel)
+                ax.set_ylabel(ylabel)
+                ax.grid(True, which="both", alpha=0.3)
+            axes[0].legend(fontsize=8)
+            fig.suptitle(f"{prob}: error vs {xlabel} (geometric mean, 95 % log-scale CI, {config.seeds} seeds)")
+            written += io.save_figure(fig, out / f"{_STEMS[sweep]}_{prob}")
         # Learned against exact V at the reference cell, seed 0, one curve per loss.
         ref = refs.get((prob, 1.0))
         if ref is not None:
             fns = {f"exact ({ref.method})": ref.exact}
             for loss in config.losses:
-                beta = config.beta if loss.startswith("beta-") else None
-                key = (prob, loss, beta, config.dt, 1.0, config.n_paths)
+                beta = config.beta if L.spec(loss).takes_beta else None
+                key = (prob, loss, beta, config.dt, 1.0, config.fit.n_paths)
                 if key in fits:
                     fns[loss if beta is None else f"{loss} (β={beta:g})"] = fits[key][0].value
-            domain = ref.problem.domain
-            if "inner half" in ref.method:
-                domain = domain.shrink(0.5)
-            written += plot_value(fns, domain, out / f"value_{prob}", title=f"{prob}: learned vs exact V (Δt={config.dt:g}, seed 0)") or []
+            written += plot_value(fns, ref.region, out / f"value_{prob}",
+                                  title=f"{prob}: learned vs exact V (Δt={config.dt:g}, seed 0)") or []
     return [Path(p) for p in written]
 
 
@@ -321,44 +356,92 @@ def _fmt(m, lo, hi) -> str:
     return f"{m:.3g} [{lo:.3g}, {hi:.3g}]"
 
 
-def _markdown(config, summary, rows, seconds: float) -> str:
-    from studies.stats import difference_interval
+_TABLES = (("relative_grid", "Relative L² error on the evaluation grid"),
+           ("centred_grid", "Centred error (each function's mean removed, over the centred norm), grid"),
+           ("h1_grid", "H¹-seminorm error ‖∇V_θ − ∇V^π‖/‖∇V^π‖, grid"),
+           ("relative_train", "Relative L² error weighted by the training states"),
+           ("centred_train", "Centred error weighted by the training states"),
+           ("h1_train", "H¹-seminorm error weighted by the training states"))
 
+#: What the normal equations say (tests/rl/test_fixed_points.py: ou1d, features (s², s, 1),
+#: stationary states, 3 seeds × 10⁶–2·10⁶ transitions; a/P is the learned curvature over the true one).
+FIXED_POINTS = """Fixed points of the expected updates (exact least squares on simulated transitions, ou1d with
+features (s², s, 1), so V^π is in the class; tests/rl/test_fixed_points.py):
+
+- **dTD is biased, and more so as Δt falls**: its curvature a/P is 0.063, 0.0060, 0.0006 at
+  Δt = 0.1, 0.01, 0.001 (level fixed at its true value; the level gets no gradient at all). The
+  Dirichlet term ½Δt·E|σᵀ∇V|² of its semi-gradient flattens V in proportion to Δt.
+- **β-dTD (β = 0.5) is biased by an amount that does not depend on Δt**: a/P ≈ 0.81, 0.76, 0.76
+  and level ≈ −0.84 instead of −0.51.
+- **naive-dTD is unbiased to O(Δt)**: a/P = 1.0007 ± 0.0012 at Δt = 0.1 against the closed form
+  1 − α²Δt/(2α − γ) = 1.0008 (Galerkin TD in another form); TD: 1.06 at Δt = 0.1, 1.00 at 0.01.
+- **iv-dTD and ds-dTD are unbiased** (a/P = 0.997 ± 0.004 and 1.002 ± 0.006 at Δt = 0.1,
+  0.97 ± 0.04 and 1.01 ± 0.05 per 2·10⁶ transitions at Δt = 0.01, levels −0.52/−0.51 vs −0.51),
+  and learn the level; their seed spread at a fixed sample count grows like 1/Δt.
+- **oracle-dTD** (the model's Δt·LV as prediction) has no noise bias: a/P = 1.017, 1.0016, 1.0002:
+  the bias of dTD is the Itô noise in its prediction, not the target.
+"""
+
+
+def _table(rs, col, xkey, xlabel) -> list[str]:
+    labels = list(dict.fromkeys(_label(r) for r in rs))
+    xs = list(dict.fromkeys(r[xkey] for r in rs))
+    lines = ["| " + xlabel + " | transitions | " + " | ".join(labels) + " |", "|---:|---:|" + "---:|" * len(labels)]
+    for x in xs:
+        cells, counts = [], set()
+        for lab in labels:
+            m = [r for r in rs if r[xkey] == x and _label(r) == lab]
+            if m:
+                counts.add(m[0]["n_transitions"])
+            cells.append(_fmt(m[0][f"{col}_gmean"], m[0][f"{col}_low"], m[0][f"{col}_high"]) if m else "")
+        lines.append(f"| {x:g} | {', '.join(str(c) for c in sorted(counts))} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _findings(config, summary) -> list[str]:
+    """Per problem: each loss's relative and H¹ error at the largest and smallest Δt of the sweep."""
+    rows = [r for r in summary if r["sweep"] == "dt"]
+    if not rows:
+        return []
+    lines = ["## Findings", "", FIXED_POINTS, "Measured here (relative / H¹ error on the grid, geometric mean over "
+             f"{config.seeds} seeds, at the largest and the smallest Δt of the sweep, with the transitions used):", ""]
+    for prob in config.problems:
+        rs = [r for r in rows if r["problem"] == prob]
+        if not rs:
+            continue
+        lo, hi = min(r["dt"] for r in rs), max(r["dt"] for r in rs)
+        parts = []
+        for lab in dict.fromkeys(_label(r) for r in rs):
+            a = [r for r in rs if _label(r) == lab and r["dt"] == hi][0]
+            b = [r for r in rs if _label(r) == lab and r["dt"] == lo][0]
+            parts.append(f"{lab} {a['relative_grid_gmean']:.3g} / {a['h1_grid_gmean']:.3g} at Δt={hi:g} → "
+                         f"{b['relative_grid_gmean']:.3g} / {b['h1_grid_gmean']:.3g} at Δt={lo:g}")
+        lines.append(f"- **{prob}** ({rs[0]['n_transitions']} transitions per fit): " + "; ".join(parts) + ".")
+    return lines + [""]
+
+
+def _markdown(config, summary, rows, seconds: float) -> str:
+    fc = config.fit
     lines = ["# Value-error study: learned critics against the exact V^π", "",
-             f"Relative L² error ‖V_θ − V^π‖/‖V^π‖ (mean over {config.seeds} seeds, 95 % t-interval in brackets); "
-             "LQ problems against the closed form on the inner half of the box, others against P2 FEM on the box. "
-             f"Fits: {config.n_updates} Adam updates, batch {config.batch_size}, {config.n_paths} paths × "
-             f"{config.n_steps} steps (reference), MLP {config.hidden} tanh. Total {seconds:.0f} s.", ""]
+             f"Errors by hjb_toolkit.errors: geometric mean over {config.seeds} seeds with a **95 % t-interval "
+             "computed on the log scale** in brackets (so it stays positive). LQ problems against the closed form on "
+             "the inner half of the box, others against P2 FEM on the box. Fits: "
+             f"{fc.n_updates} Adam updates, batch {fc.batch_size}, {fc.n_paths} paths × {fc.n_steps} steps "
+             f"(reference), MLP {fc.hidden} {fc.activation}. Every table gives the transitions per fit. "
+             f"Total {seconds:.0f} s.", ""]
+    lines += _findings(config, summary)
     for prob in config.problems:
         for sweep in config.sweeps:
             rs = [r for r in summary if r["problem"] == prob and r["sweep"] == sweep]
             if not rs:
                 continue
             xkey, xlabel, _ = _SWEEP_AXIS[sweep]
-            labels = list(dict.fromkeys(_label(r) for r in rs))
-            xs = list(dict.fromkeys(r[xkey] for r in rs))
-            lines += [f"## {prob}: {xlabel} sweep", "", "| " + xlabel + " | " + " | ".join(labels) + " |",
-                      "|---:|" + "---:|" * len(labels)]
-            for x in xs:
-                cells = []
-                for lab in labels:
-                    m = [r for r in rs if r[xkey] == x and _label(r) == lab]
-                    cells.append(_fmt(m[0]["error_mean"], m[0]["error_low"], m[0]["error_high"]) if m else "")
-                lines.append(f"| {x:g} | " + " | ".join(cells) + " |")
-            lines.append("")
-            if sweep != "beta":
-                lines += ["Centred error (constant part removed):", "",
-                          "| " + xlabel + " | " + " | ".join(labels) + " |", "|---:|" + "---:|" * len(labels)]
-                for x in xs:
-                    cells = []
-                    for lab in labels:
-                        m = [r for r in rs if r[xkey] == x and _label(r) == lab]
-                        cells.append(_fmt(m[0]["centred_mean"], m[0]["centred_low"], m[0]["centred_high"]) if m else "")
-                    lines.append(f"| {x:g} | " + " | ".join(cells) + " |")
-                lines.append("")
-    # Where does dTD (or β-dTD, naive-dTD) beat TD? Welch intervals of the difference per cell.
+            lines += [f"## {prob}: {xlabel} sweep", ""]
+            for col, title in _TABLES:
+                lines += [f"{title}:", ""] + _table(rs, col, xkey, xlabel)
+    # Where does a dTD variant beat TD? Welch intervals of the difference per cell.
     lines += ["## Where does a dTD variant beat TD?", "",
-              "Difference of mean relative L² error (variant − TD), 95 % Welch interval; "
+              "Difference of mean relative L² error on the grid (variant − TD), 95 % Welch interval; "
               "'better' / 'worse' when the interval excludes 0, else 'no difference resolved'.", "",
               "| problem | sweep | setting | variant | variant − TD | verdict |", "|---|---|---|---|---:|---|"]
     tally = {"better": 0, "worse": 0, "no difference resolved": 0}
@@ -372,7 +455,7 @@ def _markdown(config, summary, rows, seconds: float) -> str:
         seen.add(k)
 
         def errs(loss, beta):
-            return [x["relative_l2_error"] for x in rows if x["problem"] == r["problem"] and x["loss"] == loss
+            return [x["relative_grid"] for x in rows if x["problem"] == r["problem"] and x["loss"] == loss
                     and x["beta"] == beta and x["dt"] == r["dt"] and x["noise"] == r["noise"]
                     and x["n_paths"] == r["n_paths"]]
 
@@ -382,11 +465,12 @@ def _markdown(config, summary, rows, seconds: float) -> str:
         d = difference_interval(errs(r["loss"], r["beta"]), td)
         verdict = "better" if d.high < 0 else "worse" if d.low > 0 else "no difference resolved"
         tally[verdict] += 1
-        setting = f"Δt={r['dt']:g}, noise={r['noise']:g}, paths={r['n_paths']}"
+        setting = f"Δt={r['dt']:g}, noise={r['noise']:g}, transitions={r['n_transitions']}"
         lines.append(f"| {r['problem']} | {r['sweep']} | {setting} | {_label(r)} | {_fmt(d.mean, d.low, d.high)} | {verdict} |")
     lines += ["", f"Verdicts over all compared cells: {tally['better']} better, {tally['worse']} worse, "
               f"{tally['no difference resolved']} not resolved.", ""]
     return "\n".join(lines)
 
 
-__all__ = ["LOSSES", "Reference", "ValueErrorConfig", "run_study"]
+__all__ = ["COLUMNS", "FIXED_POINTS", "Reference", "ValueErrorConfig", "log_interval", "reference", "run_study",
+           "value_metrics"]

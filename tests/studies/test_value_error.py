@@ -4,8 +4,11 @@ import json
 
 import pytest
 
+import numpy as np
+
 from studies.cli import main
-from studies.value_error import ValueErrorConfig, run_study
+from studies.stats import mean_interval
+from studies.value_error import COLUMNS, ValueErrorConfig, log_interval, run_study
 
 
 def test_tiny_study_end_to_end(tmp_path):
@@ -42,6 +45,8 @@ def test_evaluate_command(tmp_path, capsys):
     record = json.loads((out / "evaluation.json").read_text())
     assert 0.0 < record["relative_l2_error"] < 1.0 and record["loss"] == "td"
     assert (out / "value.png").is_file()
+    assert set(record["errors"]) == set(COLUMNS) and record["errors"]["relative_grid"] == record["relative_l2_error"]
+    assert all(0.0 < record["errors"][c] < 10.0 for c in COLUMNS)
 
 
 @pytest.mark.parametrize("argv,match", [
@@ -52,3 +57,28 @@ def test_evaluate_command(tmp_path, capsys):
 def test_evaluate_bad_input(tmp_path, capsys, argv, match):
     assert main(argv + ["--out", str(tmp_path)]) == 2
     assert match in capsys.readouterr().err
+
+
+def test_study_reports_every_metric_with_positive_log_intervals(tmp_path):
+    config = ValueErrorConfig.quick(losses=("ds-dtd",), dts=(0.1, 0.01), n_paths=100, n_steps=20, n_updates=100,
+                                    seeds=2, sweeps=("dt",))
+    assert config.fit.n_updates == 100 and config.fit.hidden == (32, 32)  # FitConfig nested, overridable
+    result = run_study(config, tmp_path, progress=None)
+    for row in result["rows"]:
+        assert set(COLUMNS) <= set(row) and row["n_transitions"] == 2000
+    for row in result["summary"]:
+        for c in COLUMNS:
+            assert 0.0 < row[f"{c}_low"] <= row[f"{c}_gmean"] <= row[f"{c}_high"], (c, row)
+    text = (tmp_path / "summary.md").read_text()
+    assert "computed on the log scale" in text and "## Findings" in text and "H¹-seminorm" in text
+    assert "| Δt | transitions |" in text
+    assert json.loads((tmp_path / "config.json").read_text())["fit"]["n_updates"] == 100
+
+
+def test_log_interval_stays_positive_where_a_t_interval_does_not():
+    # Three seeds of a positive error with a large spread: the t-interval of the mean runs below 0
+    # (as the old demo report's 0.0596 [-0.0345, 0.154] did), the log-scale interval does not.
+    errors = [0.012, 0.05, 0.117]
+    assert mean_interval(errors).low < 0
+    i = log_interval(errors)
+    assert 0 < i.low < i.mean < i.high and i.mean == pytest.approx(np.exp(np.mean(np.log(errors))))
