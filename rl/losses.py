@@ -1,4 +1,5 @@
-"""Critic losses: TD(0), naive-dTD, dTD and their β-mixtures, as small pure functions.
+"""Critic losses: TD(0), naive-dTD, dTD, their β-mixtures, and the unbiased dTD variants
+(iv-dTD, ds-dTD; the oracle-dTD diagnostic), as small pure functions.
 
 Every loss has the signature ::
 
@@ -20,7 +21,19 @@ discrete scaling (§6.1, "Modification for discrete environment compatibility") 
 γ = −log(γ_d)/Δt, so every dTD quantity below is the paper's continuous expression multiplied by
 Δt. Targets are held fixed with ``jax.lax.stop_gradient`` (a semi-gradient, Table 1's "target").
 
+Losses that need more than one transition (``LossSpec.needs``) read more keys:
+
+- ``prev_obs (B, n)`` = s_{t−1} and ``prev_successor (B,)`` (iv-dtd, beta-iv-dtd: "previous");
+- ``next_obs2 (B, n)``, ``reward2 (B,)``, ``successor2 (B,)``: a second, independent successor of
+  ``obs`` (ds-dtd: "two-successors");
+- ``drift (B, n)`` = μ̄(s)·Δt and ``diffusion (B, n, n)`` = D(s)·Δt (oracle-dtd: "model").
+
 Masked means are Σ mask·err² / max(Σ mask, 1): a batch with no valid row gives loss 0.
+
+What each converges to on SDE samples (DESIGN.md §4.1; the fixed points are pinned by
+tests/rl/test_fixed_points.py): dtd is biased by a Dirichlet term that flattens V like Δt and
+never learns the level; beta-dtd's bias does not depend on Δt; naive-dtd, iv-dtd and ds-dtd are
+unbiased (to O(Δt)) and learn the level; oracle-dtd has no noise bias but no level either.
 
 The losses are in the paper's discrete units and are NOT rescaled by Δt (they do not know Δt).
 Callers that want a Δt-independent learning rate wrap them with :func:`scaled` (see
