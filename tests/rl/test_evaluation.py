@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from hjb_toolkit import problems
+from hjb_toolkit.errors import value_errors
 from rl import losses
 from rl.evaluation import Cell, FitConfig, check_needs, fit_grid, fit_value, make_loss
 
@@ -44,10 +45,16 @@ def test_dtd_learns_the_shape_but_not_the_level(ou1d):
     rel, centred = _errors(result.value, exact, points)
     # dTD's prediction has no V(s) term, so the constant part of V is never trained, and its
     # semi-gradient carries the Itô-noise bias Δt·E|σᵀ∇V|² (rl.evaluation docstring). Measured
-    # at this budget: centred error ≈ 0.3–0.55, relative error > 1. The stated threshold is on
-    # the centred error: < 0.7 (a network that learned nothing, V ≡ const, scores 1.0).
+    # at this budget: this file's centred error ≈ 0.45–0.48 (seeds 0–4), relative error ≈ 5.5.
+    # NOTE: this file's _errors divides the centred error by the UNcentred norm, under which a
+    # network that learned nothing (V ≡ const) scores 0.57 on ou1d, not 1.0 — so the threshold
+    # 0.7 below does not separate dTD from a flat V. The assertion after it uses the error module.
     assert centred < 0.7, (rel, centred)
     assert np.isfinite(rel)
+    # hjb_toolkit.errors: centred error over the CENTRED norm (a flat V scores exactly 1). dTD is
+    # barely better than flat: measured 0.78–0.84 over seeds 0–4 (seed std ≈ 0.02).
+    proper = value_errors(result.value(points), exact(points))["centred"]
+    assert 0.7 < proper < 0.95, proper
 
 
 def test_fit_grid_trains_cells_and_seeds_in_one_program(ou1d):
