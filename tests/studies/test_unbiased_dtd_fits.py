@@ -9,17 +9,20 @@ of the relative error on the grid, 5 seeds, 2 shared CPU cores):
 | problem | loss | 10⁵ transitions, batch 512 | 2·10⁶ transitions, batch 1024 |
 |---|---|---|---|
 | ou1d | iv-dtd | 0.40 [0.13, 1.26] | 0.14 [0.035, 0.55] |
-| ou1d | ds-dtd | 0.22 [0.089, 0.53] | 0.106 [0.092, 0.122] |
+| ou1d | ds-dtd | 0.22 [0.089, 0.53] | 0.106 [0.092, 0.122]; 18000 updates: 0.091 [0.074, 0.112] |
 | ou1d | td (reference) | 0.056 [0.031, 0.10] | |
 | doublewell1d | iv-dtd | 0.13 [0.088, 0.19] | 0.072 [0.049, 0.11] |
 | doublewell1d | ds-dtd | 0.070 [0.025, 0.20] | 0.024 [0.015, 0.038] |
 | doublewell1d | td (reference) | 0.029 [0.017, 0.049] | |
 
 (centred and H¹ errors at 2·10⁶: ou1d iv 0.23 / 0.17, ds 0.14 / 0.12; doublewell1d iv 0.10 /
-0.19, ds 0.030 / 0.074.) At 2·10⁶ transitions doublewell1d meets the goal with both losses; on
-ou1d neither does yet (iv-dtd: seed spread; ds-dtd: a seed-consistent 0.09–0.12). These checks
-take 2–4 min per (problem, loss) here, hence ``slow``; the ou1d cases are expected to fail at
-this budget and are marked so, with the numbers above, instead of loosening the goal.
+0.19, ds 0.030 / 0.074; ou1d ds-dtd at 18000 updates 0.12 / 0.12.) At 2·10⁶ transitions
+doublewell1d meets the goal with both losses. On ou1d ds-dtd's error is seed-consistent
+(0.09–0.12 at 6000 updates) and falls with more updates (optimisation-limited: least-squares
+HJB is ill-conditioned): 18000 updates reach 0.091. For iv-dtd on ou1d (seed spread 0.02–0.44)
+the budget that reaches 0.1 was not found in the time available; that case is marked xfail with
+its numbers instead of loosening the goal. These checks take 2–13 min per (problem, loss) on 2
+shared cores, hence ``slow``.
 """
 
 import pytest
@@ -29,19 +32,20 @@ from rl.evaluation import FitConfig, fit_values
 from studies.value_error import log_interval, reference, value_metrics
 
 BUDGET = FitConfig(n_paths=20_000, batch_size=1024)  # 2·10⁶ transitions (100 steps per path)
+LONG = FitConfig(n_paths=20_000, batch_size=1024, n_updates=18_000)
 GOAL = 0.1
-_OU1D_SHORT = pytest.mark.xfail(reason="measured 0.14 (iv-dtd) and 0.106 (ds-dtd) at 2·10⁶ transitions: the budget "
-                                       "that reaches 0.1 on ou1d was not found", strict=False)
+_NOT_FOUND = pytest.mark.xfail(reason="measured 0.14 [0.035, 0.55] at 2·10⁶ transitions, batch 1024: the budget that "
+                                      "reaches 0.1 for iv-dtd on ou1d was not found", strict=False)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("problem,loss", [
-    pytest.param("ou1d", "iv-dtd", marks=_OU1D_SHORT), pytest.param("ou1d", "ds-dtd", marks=_OU1D_SHORT),
-    ("doublewell1d", "iv-dtd"), ("doublewell1d", "ds-dtd"),
+@pytest.mark.parametrize("problem,loss,config", [
+    pytest.param("ou1d", "iv-dtd", BUDGET, marks=_NOT_FOUND), ("ou1d", "ds-dtd", LONG),
+    ("doublewell1d", "iv-dtd", BUDGET), ("doublewell1d", "ds-dtd", BUDGET),
 ])
-def test_unbiased_dtd_learns_the_value_at_dt_0_01(problem, loss):
+def test_unbiased_dtd_learns_the_value_at_dt_0_01(problem, loss, config):
     ref = reference(problems.spec(problem), 1.0, 400, 401)
-    results = fit_values(ref.problem, loss, 0.01, seeds=range(5), config=BUDGET)
+    results = fit_values(ref.problem, loss, 0.01, seeds=range(5), config=config)
     metrics = [value_metrics(r, ref) for r in results]
     report = {k: log_interval([m[k] for m in metrics]) for k in ("relative_grid", "centred_grid", "h1_grid",
                                                                   "relative_train", "h1_train")}
