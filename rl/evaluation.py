@@ -256,25 +256,27 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
     return train, net, n_chunks
 
 
-def _on_points(net, fn) -> Callable[[np.ndarray], np.ndarray]:
-    """``fn`` of one state, vmapped and jitted, as a NumPy callable on points (m, n) (float64 out)."""
-    apply = jax.jit(jax.vmap(fn))
+def _callables(net):
+    """``(params, scale) -> (value, gradient)`` NumPy callables on points (m, n) (float64 out).
 
-    def evaluate(points) -> np.ndarray:
-        p = np.asarray(points, dtype=np.float64)
-        if p.ndim != 2 or p.shape[1] != net.dim:
-            raise ValueError(f"points must have shape (m, {net.dim}), got {p.shape}")
-        return np.asarray(apply(jnp.asarray(p, jnp.float32)), dtype=np.float64)
+    The jitted programs take the parameters as arguments, so every fit of one network shares
+    them (one compilation per points shape, not one per fit)."""
+    def v(p, scale, s):
+        return scale * net.apply(p, s)
 
-    return evaluate
+    apply_v = jax.jit(jax.vmap(v, in_axes=(None, None, 0)))
+    apply_g = jax.jit(jax.vmap(jax.grad(v, argnums=2), in_axes=(None, None, 0)))
 
+    def on_points(apply, p, scale):
+        def evaluate(points) -> np.ndarray:
+            x = np.asarray(points, dtype=np.float64)
+            if x.ndim != 2 or x.shape[1] != net.dim:
+                raise ValueError(f"points must have shape (m, {net.dim}), got {x.shape}")
+            return np.asarray(apply(p, jnp.float32(scale), jnp.asarray(x, jnp.float32)), dtype=np.float64)
 
-def _value_callable(net, params, scale) -> Callable[[np.ndarray], np.ndarray]:
-    return _on_points(net, lambda s: scale * net.apply(params, s))
+        return evaluate
 
-
-def _gradient_callable(net, params, scale) -> Callable[[np.ndarray], np.ndarray]:
-    return _on_points(net, jax.grad(lambda s: scale * net.apply(params, s)))
+    return lambda p, scale: (on_points(apply_v, p, scale), on_points(apply_g, p, scale))
 
 
 def _resolve(config: FitConfig | None, overrides: dict) -> FitConfig:
@@ -326,12 +328,14 @@ def fit_grid(problem: FixedPolicyProblem, loss: str, cells: Sequence[Cell], *, b
     seconds = time.perf_counter() - t0
     steps = np.arange(1, n_chunks + 1) * config.log_every
     out: list[list[FitResult]] = [[] for _ in cells]
+    callables = _callables(net)
     for i, (c, seed) in enumerate(pairs):
         p = jax.tree.map(lambda x: x[i], params)
         sc = float(scale[i])
         # pairs are cell-major: pair i belongs to cell i // len(seeds) (equal cells stay apart)
+        value, gradient = callables(p, sc)
         out[i // len(seeds)].append(FitResult(
-            value=_value_callable(net, p, sc), gradient=_gradient_callable(net, p, sc),
+            value=value, gradient=gradient,
             states=np.asarray(states[i], np.float64), params=p, scale=sc,
             history={"step": steps, "loss": np.asarray(history[i], np.float64)}, loss=loss, beta=beta,
             dt=float(c.dt), seed=seed, config=config,

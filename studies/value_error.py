@@ -380,6 +380,13 @@ features (s², s, 1), so V^π is in the class; tests/rl/test_fixed_points.py):
   and learn the level; their seed spread at a fixed sample count grows like 1/Δt.
 - **oracle-dTD** (the model's Δt·LV as prediction) has no noise bias: a/P = 1.017, 1.0016, 1.0002:
   the bias of dTD is the Itô noise in its prediction, not the target.
+
+With an MLP (fit_value, Δt = 0.01, 5 seeds, relative error on the grid, geometric mean and 95 %
+log-scale interval; tests/studies/test_unbiased_dtd_fits.py): at the default 10⁵ transitions
+iv-dTD/ds-dTD reach 0.40/0.22 on ou1d and 0.13/0.070 on doublewell1d (TD: 0.056, 0.029); at
+2·10⁶ transitions (batch 1024) 0.14/0.106 on ou1d and 0.072/0.024 on doublewell1d; ds-dTD on
+ou1d reaches 0.091 [0.074, 0.112] with 18000 updates. The unbiased losses need 10–100× TD's
+samples at Δt = 0.01, as their O(Δt) signal-to-noise ratio per sample predicts.
 """
 
 
