@@ -282,6 +282,16 @@ def _full_batch(seed=1, **overrides):
     return batch
 
 
+def _assert_loss_and_gradient(loss_fn, fn, params, batch, ref):
+    """loss_fn's value and parameter gradient equal those of the reference ``ref(params)``."""
+    np.testing.assert_allclose(float(loss_fn(fn, params, batch, discount=DISCOUNT)[0]), float(ref(params)), rtol=1e-10)
+    got = jax.grad(lambda p: loss_fn(fn, p, batch, discount=DISCOUNT)[0])(params)
+    want = jax.grad(ref)(params)
+    for k in params:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
+    return got
+
+
 def test_iv_dtd_value_and_gradient_by_hand():
     params, batch = _params("quadratic"), _full_batch()
     s, sn, sp, r = (batch[k] for k in ("obs", "next_obs", "prev_obs", "reward"))
@@ -291,13 +301,9 @@ def test_iv_dtd_value_and_gradient_by_hand():
         z = _hand_residual(p, s, s - sp, jnp.zeros(B), DISCOUNT)
         return jnp.mean(jax.lax.stop_gradient(delta) * z)
 
-    loss, m = losses.iv_dtd(quadratic_v, params, batch, discount=DISCOUNT)
-    np.testing.assert_allclose(float(loss), float(ref(params)), rtol=1e-10)
+    got = _assert_loss_and_gradient(losses.iv_dtd, quadratic_v, params, batch, ref)
+    _, m = losses.iv_dtd(quadratic_v, params, batch, discount=DISCOUNT)
     np.testing.assert_allclose(float(m["residual_sq"]), float(jnp.mean(delta**2)), rtol=1e-10)
-    got = jax.grad(lambda p: losses.iv_dtd(quadratic_v, p, batch, discount=DISCOUNT)[0])(params)
-    want = jax.grad(ref)(params)
-    for k in params:
-        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
     # the level is learned: ∂θz carries log(γ_d)·∂θV, so the constant gets the gradient log(γ_d)·mean(δ)
     np.testing.assert_allclose(float(got["c"]), np.log(DISCOUNT) * float(jnp.mean(delta)), rtol=1e-10)
 
@@ -310,12 +316,7 @@ def test_ds_dtd_value_and_gradient_through_both_factors():
         return jnp.mean(_hand_residual(p, s, sn - s, batch["reward"], DISCOUNT)
                         * _hand_residual(p, s, s2 - s, batch["reward2"], DISCOUNT))
 
-    loss, _ = losses.ds_dtd(quadratic_v, params, batch, discount=DISCOUNT)
-    np.testing.assert_allclose(float(loss), float(ref(params)), rtol=1e-10)
-    got = jax.grad(lambda p: losses.ds_dtd(quadratic_v, p, batch, discount=DISCOUNT)[0])(params)
-    want = jax.grad(ref)(params)
-    for k in params:
-        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
+    _assert_loss_and_gradient(losses.ds_dtd, quadratic_v, params, batch, ref)
 
 
 @pytest.mark.parametrize("kind,fn", [("quadratic", quadratic_v), ("mlp", mlp_v)])
@@ -330,12 +331,7 @@ def test_oracle_dtd_is_the_generator_with_a_full_hessian(kind, fn):
         target = -r - jnp.log(DISCOUNT) * jax.lax.stop_gradient(jax.vmap(lambda x: fn(p, x))(sn))
         return jnp.mean((pred - target) ** 2)
 
-    loss, _ = losses.oracle_dtd(fn, params, batch, discount=DISCOUNT)
-    np.testing.assert_allclose(float(loss), float(ref(params)), rtol=1e-10)
-    got = jax.grad(lambda p: losses.oracle_dtd(fn, p, batch, discount=DISCOUNT)[0])(params)
-    want = jax.grad(ref)(params)
-    for k in params:
-        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-9, atol=1e-12, err_msg=k)
+    _assert_loss_and_gradient(losses.oracle_dtd, fn, params, batch, ref)
 
 
 @pytest.mark.parametrize("name,key", [("iv-dtd", "prev_obs"), ("ds-dtd", "next_obs2"), ("ds-dtd", "next_obs")])
