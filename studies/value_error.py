@@ -376,8 +376,9 @@ features (s², s, 1), so V^π is in the class; tests/rl/test_fixed_points.py):
 - **naive-dTD is unbiased to O(Δt)**: a/P = 1.0007 ± 0.0012 at Δt = 0.1 against the closed form
   1 − α²Δt/(2α − γ) = 1.0008 (Galerkin TD in another form); TD: 1.06 at Δt = 0.1, 1.00 at 0.01.
 - **iv-dTD and ds-dTD are unbiased** (a/P = 0.997 ± 0.004 and 1.002 ± 0.006 at Δt = 0.1,
-  0.97 ± 0.04 and 1.01 ± 0.05 per 2·10⁶ transitions at Δt = 0.01, levels −0.52/−0.51 vs −0.51),
-  and learn the level; their seed spread at a fixed sample count grows like 1/Δt.
+  and, pooled over 2·10⁷ transitions at Δt = 0.01, 1.0008 and 0.9994 with levels −0.503 and
+  −0.506 against −0.510), and learn the level; their seed spread at a fixed sample count grows
+  like 1/Δt (at Δt = 0.01 the seed std of a/P is 0.04–0.05 per 2·10⁶ transitions).
 - **oracle-dTD** (the model's Δt·LV as prediction) has no noise bias: a/P = 1.017, 1.0016, 1.0002:
   the bias of dTD is the Itô noise in its prediction, not the target.
 

@@ -26,6 +26,10 @@ Measured (3 seeds of 2·10⁶ transitions each, mean ± seed std of a/P; c is th
 | ds-dtd | 1.002 ± 0.006 | 1.012 ± 0.054 | 1.4 ± 1.0 |
 | oracle-dtd (level fixed) | 1.0169 ± 0.0001 | 1.0016 ± 0.0000 | 1.0002 ± 0.0000 |
 
+Pooled over 5 × 4·10⁶ = 2·10⁷ transitions at Δt = 0.01 (the slow test): a/P = 1.0008 (iv-dtd,
+level −0.503), 0.9994 (ds-dtd, −0.506), 0.9957 (naive-dtd), 1.0015 (td), 0.0062 (dtd), 0.752
+(beta-dtd, level −0.838); exact level −0.510.
+
 iv-dtd and ds-dtd are unbiased, but their seed spread at a fixed sample count grows like 1/Δt
 (the gradient's signal is O(Δt²) against an O(Δt) noise per sample, DESIGN.md §4.1).
 """
