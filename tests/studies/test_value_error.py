@@ -49,6 +49,15 @@ def test_evaluate_command(tmp_path, capsys):
     assert all(0.0 < record["errors"][c] < 10.0 for c in COLUMNS)
 
 
+def test_evaluate_takes_a_registered_loss_that_needs_a_second_successor(tmp_path):
+    out = tmp_path / "ds"
+    assert main(["evaluate", "ou1d", "--loss", "ds-dtd", "--dt", "0.05", "--updates", "50", "--paths", "20",
+                 "--out", str(out)]) == 0
+    record = json.loads((out / "evaluation.json").read_text())
+    assert record["loss"] == "ds-dtd" and record["n_transitions"] == 20 * 100
+    assert all(np.isfinite(record["errors"][c]) for c in COLUMNS)
+
+
 @pytest.mark.parametrize("argv,match", [
     (["evaluate", "ou1d", "--loss", "beta-dtd", "--dt", "0.01"], "--beta is required"),
     (["evaluate", "ou1d", "--loss", "td", "--beta", "0.5", "--dt", "0.01"], "applies only"),
