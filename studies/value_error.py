@@ -387,7 +387,9 @@ log-scale interval; tests/studies/test_unbiased_dtd_fits.py): at the default 10�
 iv-dTD/ds-dTD reach 0.40/0.22 on ou1d and 0.13/0.070 on doublewell1d (TD: 0.056, 0.029); at
 2·10⁶ transitions (batch 1024) 0.14/0.106 on ou1d and 0.072/0.024 on doublewell1d; ds-dTD on
 ou1d reaches 0.091 [0.074, 0.112] with 18000 updates. The unbiased losses need 10–100× TD's
-samples at Δt = 0.01, as their O(Δt) signal-to-noise ratio per sample predicts.
+samples at Δt = 0.01, as their O(Δt) signal-to-noise ratio per sample predicts. iv-dTD on ou1d
+did not reach 0.1, and a larger batch (4096) made it worse (1.47): with an MLP its
+Petrov–Galerkin update is not a gradient and can misbehave under Adam.
 """
 
 

@@ -20,8 +20,13 @@ of the relative error on the grid, 5 seeds, 2 shared CPU cores):
 doublewell1d meets the goal with both losses. On ou1d ds-dtd's error is seed-consistent
 (0.09–0.12 at 6000 updates) and falls with more updates (optimisation-limited: least-squares
 HJB is ill-conditioned): 18000 updates reach 0.091. For iv-dtd on ou1d (seed spread 0.02–0.44)
-the budget that reaches 0.1 was not found in the time available; that case is marked xfail with
-its numbers instead of loosening the goal. These checks take 2–13 min per (problem, loss) on 2
+the budget that reaches 0.1 was not found; a LARGER batch made it worse, not better (2·10⁶
+transitions, batch 4096: 1.47 [0.58, 3.75], seeds 0.63–4.96), so the limit is not minibatch
+noise. A likely cause (not verified): iv-dtd's expected update is a Petrov–Galerkin field, not a
+gradient — the test function is built on the backward increment, whose drift differs from μ̄ —
+and for an MLP it need not be stable under Adam even where the linear-feature fixed point is
+(tests/rl/test_fixed_points.py checks the linear case only). That case is marked xfail with its
+numbers instead of loosening the goal. These checks take 2–13 min per (problem, loss) on 2
 shared cores, hence ``slow``.
 """
 
@@ -34,8 +39,8 @@ from studies.value_error import log_interval, reference, value_metrics
 BUDGET = FitConfig(n_paths=20_000, batch_size=1024)  # 2·10⁶ transitions (100 steps per path)
 LONG = FitConfig(n_paths=20_000, batch_size=1024, n_updates=18_000)
 GOAL = 0.1
-_NOT_FOUND = pytest.mark.xfail(reason="measured 0.14 [0.035, 0.55] at 2·10⁶ transitions, batch 1024: the budget that "
-                                      "reaches 0.1 for iv-dtd on ou1d was not found", strict=False)
+_NOT_FOUND = pytest.mark.xfail(reason="measured 0.14 [0.035, 0.55] at 2·10⁶ transitions, batch 1024 (batch 4096: 1.47): "
+                                      "the budget that reaches 0.1 for iv-dtd on ou1d was not found", strict=False)
 
 
 @pytest.mark.slow
