@@ -1,10 +1,13 @@
 """rl.evaluation.fit_value (Algorithm 1) on ou1d against the LQ closed form, with a small budget."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from hjb_toolkit import problems
-from rl.evaluation import Cell, FitConfig, fit_grid, fit_value, make_loss
+from hjb_toolkit.errors import value_errors
+from rl import losses
+from rl.evaluation import Cell, FitConfig, check_needs, fit_grid, fit_value, make_loss
 
 # A small budget: ≈ 10 s per loss on 2 shared cores (compilation included).
 SMALL = FitConfig(n_paths=400, n_steps=50, n_updates=1500, batch_size=256, learning_rate=1e-2, hidden=(32, 32),
@@ -42,10 +45,16 @@ def test_dtd_learns_the_shape_but_not_the_level(ou1d):
     rel, centred = _errors(result.value, exact, points)
     # dTD's prediction has no V(s) term, so the constant part of V is never trained, and its
     # semi-gradient carries the Itô-noise bias Δt·E|σᵀ∇V|² (rl.evaluation docstring). Measured
-    # at this budget: centred error ≈ 0.3–0.55, relative error > 1. The stated threshold is on
-    # the centred error: < 0.7 (a network that learned nothing, V ≡ const, scores 1.0).
+    # at this budget: this file's centred error ≈ 0.45–0.48 (seeds 0–4), relative error ≈ 5.5.
+    # NOTE: this file's _errors divides the centred error by the UNcentred norm, under which a
+    # network that learned nothing (V ≡ const) scores 0.57 on ou1d, not 1.0 — so the threshold
+    # 0.7 below does not separate dTD from a flat V. The assertion after it uses the error module.
     assert centred < 0.7, (rel, centred)
     assert np.isfinite(rel)
+    # hjb_toolkit.errors: centred error over the CENTRED norm (a flat V scores exactly 1). dTD is
+    # barely better than flat: measured 0.78–0.84 over seeds 0–4 (seed std ≈ 0.02).
+    proper = value_errors(result.value(points), exact(points))["centred"]
+    assert 0.7 < proper < 0.95, proper
 
 
 def test_fit_grid_trains_cells_and_seeds_in_one_program(ou1d):
@@ -72,10 +81,6 @@ def test_bad_inputs(ou1d, kwargs, match):
 
 
 def test_make_loss_scaling():
-    import jax.numpy as jnp
-
-    from rl import losses
-
     batch = {"obs": jnp.ones((4, 1)), "next_obs": 1.1 * jnp.ones((4, 1)), "reward": jnp.ones(4),
              "terminal": jnp.zeros(4), "successor": jnp.ones(4)}
     v = lambda p, s: p * s[0] ** 2
@@ -84,3 +89,38 @@ def test_make_loss_scaling():
     assert float(make_loss("dtd", 0.1)(v, 2.0, batch, discount=d)[0]) == pytest.approx(raw / 0.01)
     raw_td = float(losses.td(v, 2.0, batch, discount=d)[0])
     assert float(make_loss("td", 0.1)(v, 2.0, batch, discount=d)[0]) == pytest.approx(raw_td / 0.1)
+
+
+def test_fit_grid_keeps_equal_cells_apart(ou1d):
+    # Two equal cells must each get their own results (the old out[cells.index(c)] put both
+    # cells' results into the first slot and left the second empty).
+    problem = ou1d[0]
+    cfg = FitConfig(n_paths=20, n_steps=5, n_updates=10, batch_size=16, hidden=(4,), log_every=10)
+    grid = fit_grid(problem, "td", [Cell(DT), Cell(DT)], seeds=[3], config=cfg)
+    assert [len(row) for row in grid] == [1, 1] and grid[1][0].seed == 3
+    assert grid[0][0].states.shape == (100, 1) and grid[0][0].gradient(np.zeros((2, 1))).shape == (2, 1)
+
+
+@pytest.mark.slow
+def test_every_registered_loss_fits(ou1d):
+    # fit_value takes every loss of the registry by name and simulates what it needs
+    # (≈ 10 s of compilation per loss here; the default suite fits oracle-dtd, iv-dtd, ds-dtd).
+    problem = ou1d[0]
+    cfg = FitConfig(n_paths=20, n_steps=5, n_updates=4, batch_size=16, hidden=(4,), log_every=2)
+    for name in losses.loss_names():
+        beta = 0.5 if losses.spec(name).takes_beta else None
+        res = fit_value(problem, name, DT, beta=beta, config=cfg)
+        assert np.all(np.isfinite(res.history["loss"])), name
+
+
+def test_oracle_dtd_gets_the_model_keys(ou1d):
+    # needs="model": μ̄Δt and DΔt come from the problem (a KeyError-free fit is the check).
+    cfg = FitConfig(n_paths=20, n_steps=5, n_updates=4, batch_size=16, hidden=(4,), log_every=2)
+    res = fit_value(ou1d[0], "oracle-dtd", DT, config=cfg)
+    assert np.all(np.isfinite(res.history["loss"]))
+
+
+def test_a_loss_the_data_cannot_feed_is_refused():
+    with pytest.raises(ValueError, match="second, independent successor.*cannot provide"):
+        check_needs("ds-dtd", provides=("transition", "previous"), source="a Brax rollout")
+    check_needs("ds-dtd")  # the simulator branches
