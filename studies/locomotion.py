@@ -48,6 +48,9 @@ from studies.stats import difference_interval, mean_interval
 
 STUDY = "locomotion"
 FIGURE1_CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
+#: The default grid: the paper's three critics plus the lagged-instrument β-mixture (issue 10),
+#: whose dTD half is unbiased on SDE samples where plain dTD's is not (DESIGN §4.1).
+GRID_CRITICS = FIGURE1_CRITICS + ("beta-iv-dtd",)
 """The critics of the paper's Figure 1 (the default grid); any PPO critic of rl.losses can be chosen."""
 CRITIC_COLORS = {"td": "tab:blue", "beta-naive-dtd": "tab:orange", "beta-dtd": "tab:green"}
 FINAL_FRACTION = 0.1
@@ -80,7 +83,7 @@ class LocomotionConfig:
 
     envs: tuple[str, ...] = field(default_factory=rl_envs.names)
     noise_levels: tuple[float, ...] = (0.0, 0.01, 0.05)
-    critics: tuple[str, ...] = FIGURE1_CRITICS
+    critics: tuple[str, ...] = GRID_CRITICS
     seeds: int = 5
     timesteps: int = 2_500_000
     budget: float = 1.0

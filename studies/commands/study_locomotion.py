@@ -26,7 +26,7 @@ def register(sub) -> None:
     p.add_argument("--noise", nargs="+",
                    help=f"noise coefficients (default: {' '.join(f'{x:g}' for x in DEFAULTS.noise_levels)})")
     p.add_argument("--critics", nargs="+", help=f"critics among {' '.join(rl_losses.critic_names())} "
-                                                f"(default: {' '.join(locomotion.FIGURE1_CRITICS)})")
+                                                f"(default: {' '.join(locomotion.GRID_CRITICS)})")
     p.add_argument("--seeds", type=int, help=f"seeds per grid entry (default {DEFAULTS.seeds})")
     p.add_argument("--timesteps", type=int,
                    help=f"environment steps per seed at budget 1 (default {DEFAULTS.timesteps})")

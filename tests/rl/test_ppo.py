@@ -64,13 +64,13 @@ def random_return() -> float:
 def trained(tmp_path_factory) -> dict:
     """One short training run per critic (2 seeds each)."""
     out = {}
-    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5)):
+    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5), ("beta-iv-dtd", 0.5)):
         cfg = small_config(critic, beta=beta)
         out[critic] = (cfg, run_training(cfg, tmp_path_factory.mktemp(critic), progress=False))
     return out
 
 
-@pytest.mark.parametrize("critic", ["td", "beta-naive-dtd", "beta-dtd"])
+@pytest.mark.parametrize("critic", ["td", "beta-naive-dtd", "beta-dtd", "beta-iv-dtd"])
 def test_each_critic_beats_random_policy(trained, random_return, critic):
     cfg, result = trained[critic]
     assert result.completed and result.diverged is None
@@ -354,7 +354,7 @@ def test_previous_states_mask_episode_and_rollout_starts():
 
 def test_critic_options_go_to_the_critics_that_take_them():
     # beta-naive-dtd takes second_order but no target_state; td takes neither: no TypeError
-    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5)):
+    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5), ("beta-iv-dtd", 0.5)):
         loss = critic_loss_fn(small_config(critic, beta=beta, dtd_target_state="current", dtd_second_order=False))
         critic_net = nets.Critic((8,), "tanh")
         p = critic_net.init(jax.random.PRNGKey(0), jnp.zeros(11))
