@@ -126,7 +126,7 @@ def check_dt(dt) -> float:
     return d
 
 
-def _step_fn(model, policy) -> Callable:
+def step_fn(model, policy) -> Callable:
     """One-path step ``(key, s, dt, noise) -> (a, r, s′ before reflection)``; ``noise`` scales the
     diffusion factor (D → noise²·D). dt and noise may be traced."""
     if isinstance(model, FixedPolicyProblem):
@@ -176,7 +176,7 @@ def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = Non
     if not isinstance(branch, bool):
         raise TypeError(f"branch must be True or False, got {branch!r}")
     domain = _resolve_domain(model, domain)
-    step = _step_fn(model, policy)
+    step = step_fn(model, policy)
     bounded = isinstance(domain, Box)
     lower = np.asarray(domain.lower) if bounded else None
     upper = np.asarray(domain.upper) if bounded else None
@@ -287,6 +287,15 @@ def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, pol
         return run(jax.random.PRNGKey(seed), jnp.asarray(s0, dtype=dtype))
 
 
+def discounted_return(transitions: Transitions, discount_rate: float) -> jax.Array:
+    """Σ_t e^{−γ t Δt} r_t along each path: (n_paths,), a Monte-Carlo estimate of V(s_0) (left
+    Riemann sum of ∫e^{−γt}ρ dt, truncated at n_steps·Δt). Used by ``studies.control`` for the
+    Monte-Carlo return of PPO's current policy."""
+    t = jnp.arange(transitions.n_steps, dtype=transitions.reward.dtype)
+    w = jnp.exp(-discount_rate * transitions.dt * t)
+    return transitions.reward @ w
+
+
 def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: float, seed: int = 0, *,
                       policy=None, domain: Domain | None = None, dtype=jnp.float64) -> tuple[float, float]:
     """Monte-Carlo estimate of the discrete-time value Σ_k e^{−γkΔt} r_k from one state.
@@ -308,7 +317,7 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
     if gamma <= 0:
         raise ValueError("monte_carlo_value needs a FixedPolicyProblem (it carries the discount rate)")
     n_steps = _check_int("horizon/dt", max(1, int(round(float(horizon) / dt))))
-    step = _step_fn(model, policy)
+    step = step_fn(model, policy)
     s_init = np.broadcast_to(np.asarray(initial_state, np.float64), (n_paths, domain.dim))
     bounded = isinstance(domain, Box)
     x64 = jnp.dtype(dtype) == jnp.float64
@@ -335,5 +344,5 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
     return float(total.mean()), float(total.std(ddof=1) / np.sqrt(n_paths))
 
 
-__all__ = ["Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
+__all__ = ["discounted_return", "step_fn", "Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
            "simulate"]

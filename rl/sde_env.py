@@ -40,7 +40,7 @@ from flax import struct
 
 from hjb_toolkit import ControlledSDE, problems
 from hjb_toolkit.domain import Box
-from hjb_toolkit.simulate import _step_fn, check_dt, reflect
+from hjb_toolkit.simulate import step_fn, check_dt, reflect
 
 PREFIX = "sde:"
 """Environment names of this family start with it: ``sde:<problem>``."""
@@ -138,7 +138,7 @@ def default_episode_length(problem: str, dt: float) -> int:
 
 
 class _HeldAction:
-    """The "policy" of one step: the agent's action, held over Δt (what `_step_fn` samples)."""
+    """The "policy" of one step: the agent's action, held over Δt (what `step_fn` samples)."""
 
     def __init__(self, action):
         self.action = action
@@ -240,7 +240,7 @@ class SDEEnv:
         rng, key_step, key_reset = jax.random.split(info["rng"], 3)
         s = state.obs
         a = jnp.asarray(action, s.dtype)
-        _, r, s_next = _step_fn(self.agent_sde, _HeldAction(a))(key_step, s, self._dt, 1.0)
+        _, r, s_next = step_fn(self.agent_sde, _HeldAction(a))(key_step, s, self._dt, 1.0)
         s_next = reflect(s_next, jnp.asarray(self.domain.lower, s.dtype), jnp.asarray(self.domain.upper, s.dtype))
         reward = jnp.asarray(r, jnp.float32)
         steps = info["steps"] + 1.0

@@ -100,4 +100,14 @@ def config_overrides(args: argparse.Namespace, cls: type, *, skip: Sequence[str]
     return out
 
 
-__all__ = ["add_config_arguments", "config_overrides", "field_docs"]
+def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None:
+    """A study grid's list of names: not empty, every entry among ``valid`` (ValueError naming
+    ``param`` and the valid names otherwise)."""
+    if not values:
+        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
+    for v in values:
+        if v not in valid:
+            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
+
+
+__all__ = ["add_config_arguments", "check_names", "config_overrides", "field_docs"]

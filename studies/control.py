@@ -76,8 +76,8 @@ from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
 from studies import outdir
+from studies.configargs import check_names
 from studies.executor import make_executor
-from studies.locomotion import _check_names  # the studies' one grid-name check (one place for its message)
 from studies.stats import difference_interval, mean_interval
 
 STUDY = "control"
@@ -148,8 +148,8 @@ class ControlConfig:
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
 
     def __post_init__(self):
-        _check_names("problems", self.problems, sde_env.problem_names())
-        _check_names("critics", self.critics, rl_losses.critic_names())
+        check_names("problems", self.problems, sde_env.problem_names())
+        check_names("critics", self.critics, rl_losses.critic_names())
         if not self.dts:
             raise ValueError("dts must name at least one Δt (None: the problem's default)")
         for dt in self.dts:

@@ -43,6 +43,7 @@ from rl import losses as rl_losses
 from rl.presets import from_preset
 from rl import train_loop
 from studies import outdir
+from studies.configargs import check_names
 from studies.executor import make_executor
 from studies.stats import difference_interval, mean_interval
 
@@ -93,10 +94,10 @@ class LocomotionConfig:
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
 
     def __post_init__(self):
-        _check_names("envs", self.envs, rl_envs.names())
-        _check_names("critics", self.critics, rl_losses.critic_names())
-        _check_names("noise_targets", self.noise_targets, rl_envs.NOISE_TARGETS)
-        _check_names("dtd_targets", self.dtd_targets, rl_losses.TARGET_STATES)
+        check_names("envs", self.envs, rl_envs.names())
+        check_names("critics", self.critics, rl_losses.critic_names())
+        check_names("noise_targets", self.noise_targets, rl_envs.NOISE_TARGETS)
+        check_names("dtd_targets", self.dtd_targets, rl_losses.TARGET_STATES)
         if not self.noise_levels:
             raise ValueError("noise_levels must name at least one noise coefficient (the grid would be empty)")
         for x in self.noise_levels:
@@ -139,14 +140,6 @@ class LocomotionConfig:
         d = dataclasses.asdict(self)
         d["steps"] = self.steps
         return d
-
-
-def _check_names(param: str, values, valid) -> None:
-    if not values:
-        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
-    for v in values:
-        if v not in valid:
-            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
 
 
 @dataclass(frozen=True)
