@@ -195,6 +195,13 @@ def policy_iteration(sde: ControlledSDE, initial_policy, domain: Box, discount_r
     Returns:
       A :class:`PolicyIterationResult`.
     """
+    with jax.enable_x64(True):  # ground truth: float64 throughout, whatever the caller's setting
+        return _policy_iteration(sde, initial_policy, domain, discount_rate, cells, action_bounds, tol,
+                                 max_iterations, search_points, newton_steps, order, progress)
+
+
+def _policy_iteration(sde, initial_policy, domain, discount_rate, cells, action_bounds, tol, max_iterations,
+                      search_points, newton_steps, order, progress) -> PolicyIterationResult:
     check_discount_rate(discount_rate)
     if not isinstance(domain, Box):
         raise TypeError(f"domain must be a Box (policy iteration runs on a mesh), got {type(domain).__name__}")

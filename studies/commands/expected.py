@@ -42,7 +42,11 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    jax.config.update("jax_enable_x64", True)
+    with jax.enable_x64(True):  # ground truth and the analyser in float64, without a global switch
+        return _run(args)
+
+
+def _run(args) -> int:
     defaults = dynamics.DynamicsConfig()
     problem = problems.get(args.problem)
     spec = L.spec(args.loss)

@@ -10,7 +10,14 @@ from hjb_toolkit import RealSpace, problems
 from pde_solvers.optimal import policy_iteration
 from studies.cli import main
 
-jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Ground truth in float64 for this module's tests only (a global switch would turn the rest of
+    the session's float32 RL programs into float64 ones)."""
+    with jax.enable_x64(True):
+        yield
 
 
 @pytest.mark.parametrize("name", ["ou1d", "lq2d", "lq3d"])

@@ -17,7 +17,14 @@ from hjb_toolkit.simulate import simulate
 from rl import expected as E
 from rl import losses as L
 
-jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Ground truth in float64 for this module's tests only (a global switch would turn the rest of
+    the session's float32 RL programs into float64 ones)."""
+    with jax.enable_x64(True):
+        yield
 
 
 def ou_whole_space(alpha: float, sigma2: float, w: float, k: float, gamma: float) -> FixedPolicyProblem:

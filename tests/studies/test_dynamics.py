@@ -17,7 +17,14 @@ from rl import losses as L
 from studies import dynamics as D
 from studies.cli import main
 
-jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Ground truth in float64 for this module's tests only (a global switch would turn the rest of
+    the session's float32 RL programs into float64 ones)."""
+    with jax.enable_x64(True):
+        yield
 
 
 @pytest.mark.parametrize("order", [1, 2])
