@@ -141,7 +141,9 @@ def _critic_batch(key, n=11, b=64):
     done = (jax.random.uniform(ks[1], (b,)) < 0.2).astype(jnp.float32)
     return {"obs": obs, "next_obs": obs + 0.05 * jax.random.normal(ks[2], (b, n)),
             "reward": jax.random.normal(ks[3], (b,)), "terminal": done, "successor": 1.0 - done,
-            "target": jax.random.normal(ks[1], (b,))}
+            "target": jax.random.normal(ks[1], (b,)),
+            # s_{t−1} for the critics that need it (beta-iv-dtd); the others ignore these keys
+            "prev_obs": obs - 0.05 * jax.random.normal(ks[3], (b, n)), "prev_successor": 1.0 - done}
 
 
 def test_beta_zero_critic_equals_td_critic():

@@ -66,7 +66,8 @@ def test_quick_study_writes_table_csv_and_figures(tmp_path):
         dyn = list(csv.DictReader(f))
     assert {d["loss"] for d in dyn} == set(loss_names()) and {d["problem"] for d in dyn} == {"ou1d", "statediff2d"}
     assert {float(d["dt"]) for d in dyn} == {0.1, 0.01, 0.001}
-    assert all(d["null_dim"] == ("1" if d["loss"] == "dtd" else "0") for d in dyn)
+    # the losses whose prediction holds no V(s) (dTD, and its model-based oracle) leave the level free
+    assert all(d["null_dim"] == ("1" if d["loss"] in ("dtd", "oracle-dtd") else "0") for d in dyn)
     for stem in ("dynamics_ou1d", "dynamics_statediff2d"):
         _valid_png(tmp_path / f"{stem}.png")
     assert "## Per-loss expected dynamics" in summary
