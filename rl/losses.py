@@ -400,3 +400,80 @@ def get(name: str, beta: float | None = None) -> Loss:
 
 __all__ = ["LOSSES", "LossSpec", "NEEDS", "beta_names", "check_beta_for", "critic_names", "dtd", "dtd_prediction",
            "get", "loss_names", "mix", "naive_dtd", "register", "scaled", "spec", "td"]
+
+
+# ----------------------------------------------------------------------------- fused PPO critics (issue 14)
+#
+# The β-mixtures of the registry, computed with one forward pass for both halves and with β and the
+# discount allowed to be traced (rl.ppo passes them as runtime hyperparameters). Each equals its
+# registry loss in value and gradient (tests/rl/test_ppo_speed.py). Options as for the unfused
+# losses; a batch may also hold ``bootstrap_value``: V̄ of the dTD target state, precomputed (PPO's
+# rollout values, frozen per update), which replaces the forward pass on that state.
+
+def _fused_parts(value_fn: ValueFn, params, batch: Batch, discount, second_order: bool, mode: str, need_next: bool):
+    """(V(s) (the jvp's primal), dTD prediction, s′ (successor or s), stop-gradient V̄(s′) or None)."""
+    s, s_next = batch["obs"], _successor_states(batch)
+    v, prediction = _dtd_terms(value_fn, params, s, s_next - s, second_order, mode)
+    next_v = jax.lax.stop_gradient(_values(value_fn, params, s_next)) if need_next else None
+    return v, prediction, next_v
+
+
+def _fused_td_half(v, batch: Batch, discount, next_v) -> tuple[jax.Array, dict]:
+    """rl.losses.td from the primal V(s) (and V̄(s′) when the batch has no target)."""
+    if "target" in batch:
+        return _regression(v, jnp.asarray(batch["target"]), jnp.ones_like(v))
+    terminal = _row_mask(batch, "terminal")
+    target = batch["reward"] + discount * (1.0 - terminal) * next_v
+    return _regression(v, target, jnp.maximum(_row_mask(batch, "successor"), terminal))
+
+
+def _fused_mix(la, ma, lb, mb, beta, one_minus_beta, name_b: str) -> tuple[jax.Array, dict]:
+    w = 1.0 - beta if one_minus_beta is None else one_minus_beta
+    loss = w * la + beta * lb
+    metrics = {"loss": loss, "beta": jnp.asarray(beta)}
+    metrics.update({f"td/{k}": x for k, x in ma.items()})
+    metrics.update({f"{name_b}/{k}": x for k, x in mb.items()})
+    return loss, metrics
+
+
+def fused_td(value_fn: ValueFn, params, batch: Batch, *, discount) -> tuple[jax.Array, dict]:
+    """rl.losses.td (it already takes a traced discount): the "td" entry of rl.ppo.FUSED_CRITICS."""
+    return td(value_fn, params, batch, discount=discount)
+
+
+def fused_beta_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, beta, one_minus_beta=None,
+                   second_order: bool = True, target_state: str = "next",
+                   mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
+    """mix(td, dtd, β) with one forward pass: the TD half regresses the dTD jvp's primal V(s).
+
+    V̄(s′) (dTD target, and TD's when the batch has no target) is one forward pass shared by both
+    halves, or ``batch["bootstrap_value"]``; with ``target_state="current"`` V̄(s) is the primal.
+    ``one_minus_beta``: 1 − β rounded once by the caller (as the registry's Python-float β is).
+    """
+    _check_discount(discount)
+    if target_state not in _TARGET_STATES:
+        raise ValueError(f"target_state must be one of {list(_TARGET_STATES)}, got {target_state!r}")
+    frozen = "bootstrap_value" in batch
+    need_next = ("target" not in batch) or (target_state == "next" and not frozen)
+    v, prediction, next_v = _fused_parts(value_fn, params, batch, discount, second_order, mode, need_next)
+    if frozen:
+        bootstrap = jax.lax.stop_gradient(jnp.asarray(batch["bootstrap_value"]))
+    else:
+        bootstrap = next_v if target_state == "next" else jax.lax.stop_gradient(v)
+    la, ma = _fused_td_half(v, batch, discount, next_v)
+    lb, mb = _regression(prediction, -batch["reward"] - jnp.log(discount) * bootstrap, _row_mask(batch, "successor"))
+    return _fused_mix(la, ma, lb, mb, beta, one_minus_beta, "dtd")
+
+
+def fused_beta_naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, beta, one_minus_beta=None,
+                         second_order: bool = True, mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
+    """mix(td, naive_dtd, β) with one forward pass (both halves use the jvp's primal V(s))."""
+    _check_discount(discount)
+    v, prediction, next_v = _fused_parts(value_fn, params, batch, discount, second_order, mode, "target" not in batch)
+    la, ma = _fused_td_half(v, batch, discount, next_v)
+    target = batch["reward"] + jax.lax.stop_gradient(prediction)
+    lb, mb = _regression(-jnp.log(discount) * v, target, _row_mask(batch, "successor"))
+    return _fused_mix(la, ma, lb, mb, beta, one_minus_beta, "naive_dtd")
+
+
+__all__ += ["fused_beta_dtd", "fused_beta_naive_dtd", "fused_td"]

@@ -54,6 +54,19 @@ from rl import networks as nets
 #: PPOConfig fields passed to the critic loss as options (config field → loss keyword), to every
 #: critic whose loss accepts the keyword.
 CRITIC_OPTIONS = {"dtd_second_order": "second_order", "dtd_target_state": "target_state"}
+#: Values of PPOConfig.dtd_target_values.
+TARGET_VALUES = ("live", "rollout")
+#: Critics with a fused implementation (rl.losses, appended functions) that takes β and the
+#: discount as traced inputs and shares one forward pass between the TD and dTD halves. Each
+#: equals ``rl.losses.get(name, beta)`` in loss and gradient (tests/rl/test_ppo_speed.py).
+FUSED_CRITICS = {"td": rl_losses.fused_td, "beta-dtd": rl_losses.fused_beta_dtd,
+                 "beta-naive-dtd": rl_losses.fused_beta_naive_dtd}
+#: PPOConfig fields that are traced inputs of the compiled chunk (:func:`hyperparameters`), so
+#: runs differing only in them share one compiled program. β and the discount only for the
+#: critics of :data:`FUSED_CRITICS` (the others bake them in); total_timesteps enters through the
+#: learning-rate schedule's length and through chunk_updates, which stays a shape.
+RUNTIME_FIELDS = ("learning_rate", "clip_range", "ent_coef", "vf_coef", "gae_lambda", "discount", "max_grad_norm",
+                  "normalize_advantage", "beta")
 
 
 @dataclass(frozen=True)
@@ -112,6 +125,10 @@ class PPOConfig:
     """Include ½ΔsᵀHΔs in the dTD terms (False: the ODE variant)."""
     dtd_target_state: str = "next"
     """dTD target V̄(s′) ("next", the paper) or V̄(s) ("current", the public code)."""
+    dtd_target_values: str = "live"
+    """V̄ in the dTD target: "live" (the critic being trained, one forward pass per SGD step, the
+    paper's code) or "rollout" (frozen per update at the critic values the rollout computed for
+    GAE, as the GAE return is); "rollout" applies to the critics of ppo.FUSED_CRITICS only."""
     seed: int = 0
     """Base seed; seed k of num_seeds uses fold_in(PRNGKey(seed), k)."""
     num_seeds: int = 1
@@ -148,6 +165,11 @@ class PPOConfig:
         if self.dtd_target_state not in rl_losses.TARGET_STATES:
             raise ValueError(f"unknown dtd_target_state {self.dtd_target_state!r}; "
                              f"valid: {', '.join(rl_losses.TARGET_STATES)}")
+        if self.dtd_target_values not in TARGET_VALUES:
+            raise ValueError(f"unknown dtd_target_values {self.dtd_target_values!r}; valid: {', '.join(TARGET_VALUES)}")
+        if self.dtd_target_values == "rollout" and self.critic not in FUSED_CRITICS:
+            raise ValueError(f"dtd_target_values='rollout' applies only to the critics {sorted(FUSED_CRITICS)}, "
+                             f"not {self.critic!r}")
 
     # -- derived sizes ---------------------------------------------------------------------
     @property
@@ -213,7 +235,9 @@ class Trainer:
         dt: seconds per environment step Δt.
         obs_size, action_size: sizes of s and a.
         init: keys (num_seeds, 2) → TrainState with leading seed axis (jitted).
-        chunk: TrainState → (TrainState, metrics dict of (num_seeds, chunk_updates) arrays) (jitted).
+        chunk: (TrainState, hyperparameters(config)) → (TrainState, metrics dict of
+            (num_seeds, chunk_updates) arrays) (jitted; the hyperparameters are traced, shared by
+            the seeds).
         actor, critic: the flax modules.
     """
 
@@ -235,6 +259,42 @@ class Trainer:
     def discount_rate(self) -> float:
         """γ = −log(γ_d)/Δt, the continuous discount rate the dTD terms assume (paper §6.1)."""
         return -math.log(self.config.discount) / self.dt
+
+
+# ----------------------------------------------------------------------------- runtime hyperparameters
+
+def runtime_fields(config: PPOConfig) -> tuple[str, ...]:
+    """The fields of :data:`RUNTIME_FIELDS` that are traced for ``config``'s critic."""
+    if config.critic in FUSED_CRITICS:
+        return RUNTIME_FIELDS
+    return tuple(f for f in RUNTIME_FIELDS if f not in ("beta", "discount"))
+
+
+def hyperparameters(config: PPOConfig) -> dict:
+    """The chunk's runtime inputs: a flat dict of numpy scalars (float32; the flag bool; the
+    schedule length int32). Derived values (1 ± ε, 1 − β, γ_d·λ) are rounded once from Python
+    floats, exactly as the constants they replace were, so a seeded run keeps its numbers."""
+    cfg = config
+    beta = 0.0 if cfg.beta is None else float(cfg.beta)
+    f32 = np.float32
+    return {"learning_rate": f32(cfg.learning_rate),
+            "lr_steps": np.int32(cfg.num_updates * cfg.num_epochs * cfg.num_minibatches),
+            "clip_low": f32(1.0 - cfg.clip_range), "clip_high": f32(1.0 + cfg.clip_range),
+            "ent_coef": f32(cfg.ent_coef), "vf_coef": f32(cfg.vf_coef), "max_grad_norm": f32(cfg.max_grad_norm),
+            "normalize_advantage": np.bool_(cfg.normalize_advantage),
+            "discount": f32(cfg.discount), "discount_lambda": f32(cfg.discount * cfg.gae_lambda),
+            "beta": f32(beta), "one_minus_beta": f32(1.0 - beta)}
+
+
+def compile_key(config: PPOConfig) -> PPOConfig:
+    """The configuration that determines the compiled chunk: ``config`` with the seed and the
+    runtime fields (:func:`runtime_fields`) at fixed values and total_timesteps reduced to one
+    chunk of the same length. Runs with equal keys share one trainer and one compiled program."""
+    defaults = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
+    fixed = {name: defaults[name] for name in runtime_fields(config)}
+    if "beta" in fixed and rl_losses.LOSSES[config.critic].takes_beta:
+        fixed["beta"] = 0.5
+    return config.replace(seed=0, total_timesteps=config.chunk_updates * config.batch_size, **fixed)
 
 
 # ----------------------------------------------------------------------------- the critic loss
@@ -270,16 +330,25 @@ def _accepts(loss: rl_losses.Loss, option: str, value, needs: str) -> bool:
 def critic_loss_fn(config: PPOConfig) -> Callable:
     """The critic loss of ``config`` with its options bound: loss(value_fn, params, batch) -> (l, m).
 
-    The loss is ``rl.losses.get(config.critic, config.beta)``; each of :data:`CRITIC_OPTIONS`
-    whose keyword the loss accepts is passed from its config field.
+    The loss is ``rl.losses.get(config.critic, config.beta)``, or its fused equivalent of
+    :data:`FUSED_CRITICS`; each of :data:`CRITIC_OPTIONS` whose keyword the loss accepts is passed
+    from its config field: ``bound(value_fn, params, batch, hparams=None)``.
+
+    With ``hparams`` (:func:`hyperparameters`, traced) the critics of :data:`FUSED_CRITICS` take β
+    and the discount from it; without, from ``config``. Other critics always use ``config``'s.
     """
-    loss = rl_losses.get(config.critic, config.beta)
+    fused = FUSED_CRITICS.get(config.critic)
+    loss = fused if fused is not None else rl_losses.get(config.critic, config.beta)
     needs = rl_losses.LOSSES[config.critic].needs
     opts = {option: getattr(config, field) for field, option in CRITIC_OPTIONS.items()
             if _accepts(loss, option, getattr(config, field), needs)}
 
-    def bound(value_fn, params, batch):
-        return loss(value_fn, params, batch, discount=config.discount, **opts)
+    def bound(value_fn, params, batch, hparams=None):
+        if fused is None:
+            return loss(value_fn, params, batch, discount=config.discount, **opts)
+        hp = hyperparameters(config) if hparams is None else hparams
+        mixing = {} if config.critic == "td" else {"beta": hp["beta"], "one_minus_beta": hp["one_minus_beta"]}
+        return loss(value_fn, params, batch, discount=hp["discount"], **mixing, **opts)
 
     return bound
 
@@ -341,21 +410,22 @@ def previous_states(obs: jax.Array, done: jax.Array) -> tuple[jax.Array, jax.Arr
 
 # ----------------------------------------------------------------------------- advantages
 
-def gae(reward, value, next_value, terminated, done, discount: float, lam: float):
+def gae(reward, value, next_value, terminated, done, discount: float, lam: float, *, discount_lambda=None):
     """Generalised advantage estimation over a rollout, time-major (T, E) arrays.
 
     δ_t = r_t + γ_d (1 − terminated_t) V(s′_t) − V(s_t);  A_t = δ_t + γ_d λ (1 − done_t) A_{t+1},
     with s′_t the successor of s_t before any auto-reset (so a truncated step bootstraps from its
-    true final state), A_T = 0.
+    true final state), A_T = 0. ``discount_lambda`` (traced) replaces the product γ_d·λ.
 
     Returns:
         (advantages (T, E), returns = advantages + value (T, E)).
     """
     delta = reward + discount * (1.0 - terminated) * next_value - value
+    decay = discount * lam if discount_lambda is None else discount_lambda
 
     def backward(carry, x):
         d, end = x
-        adv = d + discount * lam * (1.0 - end) * carry
+        adv = d + decay * (1.0 - end) * carry
         return adv, adv
 
     _, adv = jax.lax.scan(backward, jnp.zeros_like(delta[0]), (delta, done), reverse=True)
@@ -366,7 +436,12 @@ def gae(reward, value, next_value, terminated, done, discount: float, lam: float
 
 def clipped_surrogate_loss(ratio: jax.Array, advantage: jax.Array, clip_range: float) -> jax.Array:
     """PPO's policy loss −E[min(ρA, clip(ρ, 1 − ε, 1 + ε)A)] over a minibatch (B,) (Schulman et al. eq. 7)."""
-    surrogate = jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip_range, 1.0 + clip_range) * advantage)
+    return clipped_surrogate_between(ratio, advantage, 1.0 - clip_range, 1.0 + clip_range)
+
+
+def clipped_surrogate_between(ratio: jax.Array, advantage: jax.Array, low, high) -> jax.Array:
+    """:func:`clipped_surrogate_loss` with the clip bounds given: −E[min(ρA, clip(ρ, low, high)A)]."""
+    surrogate = jnp.minimum(ratio * advantage, jnp.clip(ratio, low, high) * advantage)
     return -jnp.mean(surrogate)
 
 
@@ -382,18 +457,20 @@ def ppo_objective(policy_loss, value_loss, entropy, vf_coef: float, ent_coef: fl
 
 def critic_batch(minibatch: dict) -> dict:
     """The critic loss's batch (rl.losses keys) from PPO's minibatch: s, s′, r, terminal,
-    successor = 1 − done, target = the GAE return, and prev_obs/prev_successor when present."""
+    successor = 1 − done, target = the GAE return, and prev_obs/prev_successor and bootstrap_value
+    (the rollout's V̄ of the dTD target state, ``dtd_target_values="rollout"``) when present."""
     batch = {"obs": minibatch["obs"], "next_obs": minibatch["final_obs"], "reward": minibatch["reward"],
              "terminal": minibatch["terminated"], "successor": 1.0 - minibatch["done"],
              "target": minibatch["return"]}
-    for key in ("prev_obs", "prev_successor"):
+    for key in ("prev_obs", "prev_successor", "bootstrap_value"):
         if key in minibatch:
             batch[key] = minibatch[key]
     return batch
 
 
 def ppo_loss(params: dict, normalizer: nets.NormalizerState | None, minibatch: dict, *, actor: nets.Actor,
-             critic: nets.Critic, critic_loss: Callable, config: PPOConfig) -> tuple[jax.Array, dict]:
+             critic: nets.Critic, critic_loss: Callable, config: PPOConfig,
+             hparams: dict | None = None) -> tuple[jax.Array, dict]:
     """PPO's loss on one minibatch: clipped surrogate − c_ent·entropy + c_vf·critic loss.
 
     Args:
@@ -402,7 +479,8 @@ def ppo_loss(params: dict, normalizer: nets.NormalizerState | None, minibatch: d
         minibatch: (B, ...) arrays obs, action, logp (of the behaviour policy), advantage, return,
             final_obs, reward, terminated, done (and prev_obs, prev_successor if collected).
         critic_loss: ``loss(value_fn, params, batch) -> (loss, metrics)`` (`critic_loss_fn`).
-        config: supplies clip_range, ent_coef, vf_coef, normalize_advantage.
+        config: supplies clip_range, ent_coef, vf_coef, normalize_advantage, unless ``hparams``
+            (:func:`hyperparameters`, possibly traced) is given.
 
     Returns:
         (total, metrics: policy_loss, value_loss, entropy, approx_kl, loss).
@@ -412,13 +490,14 @@ def ppo_loss(params: dict, normalizer: nets.NormalizerState | None, minibatch: d
     logp = nets.gaussian_log_prob(mean, log_std, minibatch["action"])
     log_ratio = logp - minibatch["logp"]
     ratio = jnp.exp(log_ratio)
+    hp = hyperparameters(config) if hparams is None else hparams
     adv = minibatch["advantage"]
-    if config.normalize_advantage:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    policy_loss = clipped_surrogate_loss(ratio, adv, config.clip_range)
+    adv = jnp.where(hp["normalize_advantage"], (adv - adv.mean()) / (adv.std() + 1e-8), adv)
+    policy_loss = clipped_surrogate_between(ratio, adv, hp["clip_low"], hp["clip_high"])
     entropy = jnp.mean(nets.gaussian_entropy(log_std))
-    value_loss, _ = critic_loss(value_function(critic, normalizer), params["critic"], critic_batch(minibatch))
-    total = ppo_objective(policy_loss, value_loss, entropy, config.vf_coef, config.ent_coef)
+    value_loss, _ = critic_loss(value_function(critic, normalizer), params["critic"], critic_batch(minibatch),
+                                hparams=hp)
+    total = ppo_objective(policy_loss, value_loss, entropy, hp["vf_coef"], hp["ent_coef"])
     return total, {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
                    "approx_kl": approx_kl(log_ratio), "loss": total}
 
@@ -447,13 +526,21 @@ def sgd_epoch(carry: tuple, key: jax.Array, *, batch: dict, loss_fn: Callable, t
 
 
 def update(ts: TrainState, _=None, *, env, actor: nets.Actor, critic: nets.Critic, critic_loss: Callable,
-           tx: optax.GradientTransformation, config: PPOConfig) -> tuple[TrainState, dict]:
+           tx: optax.GradientTransformation | None, config: PPOConfig,
+           hparams: dict | None = None) -> tuple[TrainState, dict]:
     """One PPO update of one seed: collect, normalise, advantages, ``num_epochs`` SGD epochs.
+
+    ``hparams`` (:func:`hyperparameters`, traced in the trainer's chunk) supplies the runtime
+    hyperparameters, and then ``tx`` may be None (it is built by ``optimizer(config, hparams)``);
+    without it they are ``config``'s.
 
     Returns (the next TrainState, metrics averaged over the update's minibatches, plus episodes,
     return_sum, value_mean, value_std (of V over the rollout) and params_finite).
     """
     cfg = config
+    hp = hyperparameters(cfg) if hparams is None else hparams
+    if tx is None:
+        tx = optimizer(cfg, hp)
     rng, k_roll, k_sgd = jax.random.split(ts.rng, 3)
 
     def used(normalizer):
@@ -475,12 +562,15 @@ def update(ts: TrainState, _=None, *, env, actor: nets.Actor, critic: nets.Criti
 
     # -- advantages
     advantage, returns = gae(traj["reward"], values, next_values, traj["terminated"], traj["done"],
-                             cfg.discount, cfg.gae_lambda)
+                             hp["discount"], None, discount_lambda=hp["discount_lambda"])
     traj["advantage"], traj["return"] = advantage, returns
+    if cfg.dtd_target_values == "rollout":
+        traj["bootstrap_value"] = next_values if cfg.dtd_target_state == "next" else values
 
     # -- update
     flat = {k: v.reshape((cfg.batch_size,) + v.shape[2:]) for k, v in traj.items() if k != "episode_return"}
-    loss_fn = functools.partial(ppo_loss, actor=actor, critic=critic, critic_loss=critic_loss, config=cfg)
+    loss_fn = functools.partial(ppo_loss, actor=actor, critic=critic, critic_loss=critic_loss, config=cfg,
+                                hparams=hp)
     epoch = functools.partial(sgd_epoch, batch=flat, loss_fn=loss_fn, tx=tx, normalizer=norm, config=cfg)
     (params, opt_state), metrics = jax.lax.scan(epoch, (ts.params, ts.opt_state),
                                                 jax.random.split(k_sgd, cfg.num_epochs))
@@ -497,14 +587,31 @@ def update(ts: TrainState, _=None, *, env, actor: nets.Actor, critic: nets.Criti
     return new_ts, metrics
 
 
-def optimizer(config: PPOConfig) -> optax.GradientTransformation:
-    """Global-norm clipping, then Adam (eps 1e-5), its step size annealed linearly to 0 if anneal_lr."""
-    steps_per_update = config.num_epochs * config.num_minibatches
+def optimizer(config: PPOConfig, hparams: dict | None = None) -> optax.GradientTransformation:
+    """Global-norm clipping, then Adam (eps 1e-5), its step size annealed linearly to 0 if anneal_lr.
+
+    With ``hparams`` (:func:`hyperparameters`, possibly traced) the step size, the schedule's
+    length and the clipping norm come from it; the state's structure depends on anneal_lr only.
+    """
+    if hparams is None:
+        hparams = hyperparameters(config)
     if config.anneal_lr:
-        lr = optax.linear_schedule(config.learning_rate, 0.0, config.num_updates * steps_per_update)
+        lr = linear_decay(hparams["learning_rate"], hparams["lr_steps"])
     else:
-        lr = config.learning_rate
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(lr, eps=1e-5))
+        lr = hparams["learning_rate"]
+    return optax.chain(optax.clip_by_global_norm(hparams["max_grad_norm"]), optax.adam(lr, eps=1e-5))
+
+
+def linear_decay(init_value, steps) -> Callable:
+    """``optax.linear_schedule(init_value, 0, steps)`` (steps > 0) with traceable arguments, the
+    same arithmetic: init·(1 − clip(count, 0, steps)/steps)."""
+
+    def schedule(count):
+        count = jnp.clip(count, 0, steps)
+        frac = 1 - count / steps
+        return (init_value - 0.0) * (frac**1) + 0.0
+
+    return schedule
 
 
 def make_trainer(config: PPOConfig) -> Trainer:
@@ -515,7 +622,7 @@ def make_trainer(config: PPOConfig) -> Trainer:
     obs_size, action_size, dt = env.observation_size, env.action_size, env.dt
     actor = nets.Actor(action_size, cfg.hidden_sizes, cfg.activation)
     critic = nets.Critic(cfg.hidden_sizes, cfg.activation)
-    tx = optimizer(cfg)
+    tx = optimizer(cfg)  # for its state's structure; the chunk builds its own from the hyperparameters
 
     def init_one(key) -> TrainState:
         k_actor, k_critic, k_env, k_rng = jax.random.split(key, 4)
@@ -525,12 +632,13 @@ def make_trainer(config: PPOConfig) -> Trainer:
         return TrainState(params=params, opt_state=tx.init(params), normalizer=nets.normalizer_init(obs_size),
                           env_state=env_state, rng=k_rng, update=jnp.zeros((), jnp.int32))
 
-    step = functools.partial(update, env=env, actor=actor, critic=critic, critic_loss=critic_loss_fn(cfg), tx=tx,
-                             config=cfg)
+    loss = critic_loss_fn(cfg)
 
-    def chunk_one(ts: TrainState):
+    def chunk_one(ts: TrainState, hparams: dict):
+        step = functools.partial(update, env=env, actor=actor, critic=critic, critic_loss=loss, tx=None, config=cfg,
+                                 hparams=hparams)
         return jax.lax.scan(step, ts, None, cfg.chunk_updates)
 
     return Trainer(config=cfg, env=env, dt=dt, obs_size=obs_size, action_size=action_size,
-                   init=jax.jit(jax.vmap(init_one)), chunk=jax.jit(jax.vmap(chunk_one)),
+                   init=jax.jit(jax.vmap(init_one)), chunk=jax.jit(jax.vmap(chunk_one, in_axes=(0, None))),
                    actor=actor, critic=critic)

@@ -9,8 +9,12 @@ in the checkpoint's metadata, so on CPU a resumed run ends with the same numbers
 uninterrupted one.
 
 Trainers and their compiled chunks are kept in a bounded least-recently-used cache
-(:data:`CACHE_SIZE` configurations, the seed excluded), so a long tuning run does not keep every
-compiled program alive.
+(:data:`CACHE_SIZE` entries), so a long tuning run does not keep every compiled program alive. The
+cache keys on `rl.ppo.compile_key`: the seed, the run length beyond one chunk and the runtime
+hyperparameters (`rl.ppo.RUNTIME_FIELDS`: learning rate, clip range, entropy and value
+coefficients, β, GAE λ, discount, ...) are left out, because the chunk takes them as traced
+inputs (`rl.ppo.hyperparameters`); runs that share shapes share one compiled program.
+:func:`compile_count` counts the chunk compilations of this process.
 
 Outputs in ``out_dir``: see `rl.results`; ``checkpoints/`` (the last two are kept);
 ``tensorboard/`` with ``log="tensorboard"`` (scalars per chunk at x = environment steps per seed:
@@ -37,11 +41,11 @@ from tensorboardX.proto import event_pb2
 
 from rl import checkpoints
 from rl.checkpoints import has_checkpoint, load_config
-from rl.ppo import PPOConfig, Trainer, make_trainer
+from rl.ppo import PPOConfig, Trainer, compile_key, hyperparameters, make_trainer
 from rl.results import curves, final_return, write_results
 
 CACHE_SIZE = 4
-"""Configurations (seed excluded) whose trainer and compiled chunk stay cached in this process."""
+"""Compile keys (`rl.ppo.compile_key`) whose trainer and compiled chunk stay cached in this process."""
 LOGGERS = ("tensorboard",)
 """What ``log`` accepts besides None."""
 
@@ -83,6 +87,12 @@ class _Entry:
 
 
 _CACHE = LRUCache(CACHE_SIZE)
+_COMPILES = [0]
+
+
+def compile_count() -> int:
+    """How many times this process has compiled a PPO chunk (`run_training`'s ahead-of-time compile)."""
+    return _COMPILES[0]
 
 
 @dataclass(frozen=True)
@@ -114,22 +124,25 @@ class TrainResult:
 
 
 def _entry(config: PPOConfig) -> _Entry:
-    key = config.replace(seed=0)  # the seed does not change the compiled code
+    key = compile_key(config)  # neither the seed nor the runtime hyperparameters change the compiled code
     return _CACHE.get(key, lambda: _Entry(make_trainer(key)))
 
 
 def get_trainer(config: PPOConfig) -> Trainer:
-    """`make_trainer(config)`, cached (LRU, :data:`CACHE_SIZE` configurations, seed excluded)."""
+    """`make_trainer(config)`, cached (LRU, :data:`CACHE_SIZE` compile keys, `rl.ppo.compile_key`).
+
+    The trainer's chunk takes ``rl.ppo.hyperparameters(config)`` as its second argument."""
     trainer = _entry(config).trainer
-    return trainer if config.seed == 0 else dataclasses.replace(trainer, config=config)
+    return trainer if trainer.config == config else dataclasses.replace(trainer, config=config)
 
 
-def _compiled_chunk(trainer: Trainer, state) -> tuple[object, float]:
+def _compiled_chunk(trainer: Trainer, state, hparams) -> tuple[object, float]:
     entry = _entry(trainer.config)
     if entry.compiled is not None:
         return entry.compiled, 0.0
     t0 = time.perf_counter()
-    entry.compiled = trainer.chunk.lower(state).compile()
+    entry.compiled = trainer.chunk.lower(state, hparams).compile()
+    _COMPILES[0] += 1
     return entry.compiled, time.perf_counter() - t0
 
 
@@ -266,7 +279,8 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
                            steps_per_second=float("nan"), wall_seconds=time.perf_counter() - t_call,
                            compile_seconds=0.0, out_dir=out_dir, completed=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    compiled, compile_s = _compiled_chunk(trainer, state)
+    hparams = hyperparameters(config)
+    compiled, compile_s = _compiled_chunk(trainer, state, hparams)
     board = _TensorBoard(out_dir) if log == "tensorboard" else None
 
     run_s, steps_done, diverged = 0.0, 0, None
@@ -275,7 +289,7 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
     try:
         for c in range(start_chunk, end_chunk):
             t0 = time.perf_counter()
-            new_state, metrics = compiled(state)
+            new_state, metrics = compiled(state, hparams)
             metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
             dt = time.perf_counter() - t0
             bad = _non_finite(metrics)
@@ -354,5 +368,5 @@ def _summary(config: PPOConfig, chunks_done: int, rate: float, compile_s: float,
     }
 
 
-__all__ = ["CACHE_SIZE", "LOGGERS", "LRUCache", "TrainResult", "get_trainer", "has_checkpoint", "load_config",
+__all__ = ["CACHE_SIZE", "LOGGERS", "LRUCache", "TrainResult", "compile_count", "get_trainer", "has_checkpoint", "load_config",
            "read_tensorboard", "run_training"]

@@ -34,9 +34,13 @@ controls ``seed``, ``num_seeds`` and ``updates_per_chunk``, with ``total_timeste
 ``result.json`` (which trial is the incumbent, its fitness and numbers), ``trials/<id>/`` (each
 trial's run folder) and ``dehb/`` (DEHB's own state). Every file is written atomically.
 
-Cost: at present `rl.ppo` bakes every hyperparameter (and the run length) into the compiled
-program, so every trial compiles its own, about a minute for hopper on a 2-core CPU, whatever its
-(steps/update, minibatch, epochs) shape. On a multi-node Ray cluster ``out`` must be on a shared
+Cost: the continuous hyperparameters (learning rate, GAE λ, clip range, entropy and value
+weights, β) and the normalise-advantage flag are runtime inputs of the compiled PPO chunk
+(`rl.ppo.RUNTIME_FIELDS`), and the trainer cache keys on the shapes only (`rl.ppo.compile_key`),
+so in one process trials compile once per (steps/update, minibatch, epochs) shape and fidelity
+shorter than one chunk; the rest reuse the program (``compile_seconds`` 0 in trials.csv). Fix
+those three with ``--set`` and a tuning run compiles once (tests/studies/test_tune.py counts
+it). Ray workers are separate processes, each with its own cache. On a multi-node Ray cluster ``out`` must be on a shared
 filesystem for the trials' run folders to land there (trials.csv and the preset are written by
 this process either way).
 

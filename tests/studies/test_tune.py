@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from rl.presets import from_preset, load_preset
+from rl import train_loop
 from studies import tune
 from studies.cli import main
 from studies.executor import make_executor
@@ -115,6 +116,24 @@ def test_hjbtk_tune_runs_a_real_hopper_trial(tmp_path, capsys):
     assert (cfg.num_envs, cfg.num_steps, cfg.hidden_sizes, cfg.total_timesteps) == (8, 8, (16, 16), 384)
     assert cfg.beta == pytest.approx(float(rows[0]["beta"]))
     assert "incumbent: trial 0 (of 1 trials)" in capsys.readouterr().out
+
+
+def test_ten_real_trials_compile_the_chunk_once(tmp_path):
+    """Issue 14: the searched continuous hyperparameters (learning rate, λ, clip range, entropy and
+    value weights, β, the advantage flag) are runtime inputs of the compiled chunk, so 10 trials of
+    one architecture compile once. Tiny settings: positional backend, 8 envs × 8 steps, 16-16 nets,
+    fidelities 640 and 1920 steps (both ≥ one 10-update chunk, so the chunk has one shape)."""
+    train_loop._CACHE.clear()
+    before = train_loop.compile_count()
+    config = tune.TuneConfig(env="hopper", critic="beta-dtd", budget_min=640, budget_max=1920, fevals=10,
+                             overrides={"num_envs": 8, "num_steps": 8, "minibatch_size": 64, "num_epochs": 1,
+                                        "hidden_sizes": [16, 16], "episode_length": 10, "backend": "positional"})
+    tune.tune(config, tmp_path / "t", progress=False)
+    rows = _rows(tmp_path / "t" / "trials.csv")
+    assert len(rows) == 10
+    assert len({r["learning_rate"] for r in rows}) > 1 and len({r["beta"] for r in rows}) > 1
+    assert train_loop.compile_count() - before == 1
+    assert sum(float(r["compile_seconds"]) > 0 for r in rows) == 1
 
 
 @pytest.mark.slow
