@@ -130,6 +130,7 @@ def main(argv=None) -> int:
     ap.add_argument("--brax-updates-per-report", type=int, default=20)
     ap.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 4, 8])
     ap.add_argument("--skip-brax", action="store_true")
+    ap.add_argument("--skip-frozen-td", action="store_true", help="leave out β-dTD at TD settings with V̄ frozen")
     ap.add_argument("--out", default="benchmarks/results/ppo.md")
     args = ap.parse_args(argv)
     if args.worker:
@@ -149,6 +150,8 @@ def main(argv=None) -> int:
                                                               extra={"dtd_target_values": "rollout"})}
     trees = {"now": ROOT} | ({"before": args.baseline_tree.resolve()} if args.baseline_tree else {})
     res: dict = {}
+    if args.skip_frozen_td:
+        del variants["beta-dtd, TD settings, V̄ frozen"]
     for name, spec in variants.items():
         for label, tree in trees.items():
             if label == "before" and "extra" in spec:
@@ -156,7 +159,8 @@ def main(argv=None) -> int:
             res[(name, label)] = run(spec, tree)
     brax = None if args.skip_brax else run({"kind": "brax", "reports": args.brax_reports,
                                            "updates_per_report": args.brax_updates_per_report}, ROOT)
-    seeds = {s: run(dict(base, critic="td", preset="td", num_seeds=s), ROOT) for s in args.seeds}
+    seeds = {s: res[("td", "now")] if s == 1 else run(dict(base, critic="td", preset="td", num_seeds=s), ROOT)
+             for s in args.seeds}
     load1 = os.getloadavg()
     td_now = res[("td", "now")]["sps"]
     lines = [

@@ -8,7 +8,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 SECTIONS = (("fem", "FEM ground truth: assemble + solve time against DOFs"),
             ("losses", "Critic losses: one dTD gradient step against one TD step"),
+            ("update", "One PPO update on CPU: rollout, advantages, SGD"),
             ("ppo", "PPO on Brax hopper: training throughput"),
+            ("tune", "Tuning: per-trial overhead"),
             ("main_job", "The main job (hjbtk demo) and the test suite"))
 HEADER = """# Benchmarks
 
@@ -23,7 +25,10 @@ from `benchmarks/results/*.md` by `python benchmarks/collect.py`.
 def main() -> None:
     parts = [HEADER]
     for name, title in SECTIONS:
-        lines = (ROOT / "benchmarks" / "results" / f"{name}.md").read_text().strip().splitlines()
+        path = ROOT / "benchmarks" / "results" / f"{name}.md"
+        if not path.exists():
+            continue
+        lines = path.read_text().strip().splitlines()
         if lines and lines[0].startswith("# "):
             lines = lines[1:]  # the section title replaces the file's own
         body = "\n".join("#" + l if l.startswith("#") else l for l in lines).strip()
