@@ -32,7 +32,7 @@ from rl.presets import from_preset
 from rl.results import cpu_name
 
 
-def phases(cfg: ppo.PPOConfig):
+def phases(cfg: ppo.PPOConfig, fused_update: bool):
     """Jitted (rollout, advantages, sgd, whole update) of one seed, and a starting state."""
     tr = ppo.make_trainer(cfg)
     hp = ppo.hyperparameters(cfg)
@@ -75,14 +75,18 @@ def phases(cfg: ppo.PPOConfig):
     _, traj = jax.block_until_ready(roll(ts))
     flat = jax.block_until_ready(advantages(ts, traj))
     jax.block_until_ready(sgd(ts, flat))
-    jax.block_until_ready(whole(ts))
-    return {"rollout": lambda: roll(ts), "advantages": lambda: advantages(ts, traj), "sgd": lambda: sgd(ts, flat),
-            "update": lambda: whole(ts)}
+    fns = {"rollout": lambda: roll(ts), "advantages": lambda: advantages(ts, traj), "sgd": lambda: sgd(ts, flat)}
+    if fused_update:
+        jax.block_until_ready(whole(ts))
+        fns["update"] = lambda: whole(ts)
+    return fns
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--fused-update", action="store_true", help="also time the whole update as one program")
+    ap.add_argument("--frozen", action="store_true", help="also the β-dTD preset with V̄ frozen")
     ap.add_argument("--out", default="benchmarks/results/update.md")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
@@ -92,9 +96,11 @@ def main(argv=None) -> int:
         "beta-dtd (paper β-dTD preset), V̄ frozen": from_preset("paper", env="hopper", critic="beta-dtd",
                                                               dtd_target_values="rollout"),
     }
+    if not args.frozen:
+        del presets["beta-dtd (paper β-dTD preset), V̄ frozen"]
     fns = {}
     for name, cfg in presets.items():
-        fns[name] = phases(cfg)
+        fns[name] = phases(cfg, args.fused_update)
         print("compiled", name, flush=True)
     times = {name: {k: [] for k in f} for name, f in fns.items()}
     for _ in range(args.repeats):
@@ -123,9 +129,10 @@ def main(argv=None) -> int:
     for name, cfg in presets.items():
         m = {k: 1e3 * statistics.median(v) for k, v in times[name].items()}
         total = m["rollout"] + m["advantages"] + m["sgd"]
+        fused = f"{m['update']:.0f}" if "update" in m else "–"
         lines.append(f"| {name} | {cfg.num_steps} × {cfg.num_epochs} × {cfg.num_minibatches} ({cfg.minibatch_size}) "
-                     f"| {m['rollout']:.0f} | {m['advantages']:.0f} | {m['sgd']:.0f} | {total:.0f} | "
-                     f"{m['update']:.0f} | {100 * m['rollout'] / total:.0f} | {100 * m['sgd'] / total:.0f} |")
+                     f"| {m['rollout']:.0f} | {m['advantages']:.0f} | {m['sgd']:.0f} | {total:.0f} | {fused} | "
+                     f"{100 * m['rollout'] / total:.0f} | {100 * m['sgd'] / total:.0f} |")
     lines.append("")
     text = "\n".join(lines)
     print(text)

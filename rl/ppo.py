@@ -273,7 +273,8 @@ def runtime_fields(config: PPOConfig) -> tuple[str, ...]:
 def hyperparameters(config: PPOConfig) -> dict:
     """The chunk's runtime inputs: a flat dict of numpy scalars (float32; the flag bool; the
     schedule length int32). Derived values (1 ± ε, 1 − β, γ_d·λ) are rounded once from Python
-    floats, exactly as the constants they replace were, so a seeded run keeps its numbers."""
+    floats, as the constants they replace were; a seeded run matches the baked-in program to
+    float32 round-off, not bit for bit (XLA folded those constants; docs/DESIGN.md §8)."""
     cfg = config
     beta = 0.0 if cfg.beta is None else float(cfg.beta)
     f32 = np.float32
