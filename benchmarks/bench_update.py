@@ -32,12 +32,23 @@ from rl.presets import from_preset
 from rl.results import cpu_name
 
 
-def phases(cfg: ppo.PPOConfig, fused_update: bool):
+def registry_loss(cfg: ppo.PPOConfig):
+    """The unfused critic, ``rl.losses.get(critic, β)`` with β and the discount baked in (before issue 14)."""
+    loss = rl_losses.get(cfg.critic, cfg.beta)
+
+    def bound(value_fn, params, batch, hparams=None):
+        return loss(value_fn, params, batch, discount=cfg.discount, second_order=cfg.dtd_second_order,
+                    target_state=cfg.dtd_target_state)
+
+    return bound
+
+
+def phases(cfg: ppo.PPOConfig, fused_update: bool, unfused: bool = False):
     """Jitted (rollout, advantages, sgd, whole update) of one seed, and a starting state."""
     tr = ppo.make_trainer(cfg)
     hp = ppo.hyperparameters(cfg)
     ts = jax.tree.map(lambda x: x[0], tr.init(tr.seed_keys()))
-    loss = ppo.critic_loss_fn(cfg)
+    loss = registry_loss(cfg) if unfused else ppo.critic_loss_fn(cfg)
     needs_prev = rl_losses.LOSSES[cfg.critic].needs == "previous"
 
     @jax.jit
@@ -87,6 +98,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--fused-update", action="store_true", help="also time the whole update as one program")
     ap.add_argument("--frozen", action="store_true", help="also the β-dTD preset with V̄ frozen")
+    ap.add_argument("--unfused", action="store_true", help="also the β-dTD preset with the registry's unfused mixture")
     ap.add_argument("--out", default="benchmarks/results/update.md")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
@@ -101,6 +113,10 @@ def main(argv=None) -> int:
     fns = {}
     for name, cfg in presets.items():
         fns[name] = phases(cfg, args.fused_update)
+    if args.unfused:
+        presets["beta-dtd (paper β-dTD preset), unfused registry mixture"] = presets["beta-dtd (paper β-dTD preset)"]
+        fns["beta-dtd (paper β-dTD preset), unfused registry mixture"] = phases(
+            presets["beta-dtd (paper β-dTD preset)"], args.fused_update, unfused=True)
         print("compiled", name, flush=True)
     times = {name: {k: [] for k in f} for name, f in fns.items()}
     for _ in range(args.repeats):
