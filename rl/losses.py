@@ -410,7 +410,7 @@ __all__ = ["LOSSES", "LossSpec", "NEEDS", "beta_names", "check_beta_for", "criti
 # losses; a batch may also hold ``bootstrap_value``: V̄ of the dTD target state, precomputed (PPO's
 # rollout values, frozen per update), which replaces the forward pass on that state.
 
-def _fused_parts(value_fn: ValueFn, params, batch: Batch, discount, second_order: bool, mode: str, need_next: bool):
+def _fused_parts(value_fn: ValueFn, params, batch: Batch, second_order: bool, mode: str, need_next: bool):
     """(V(s) (the jvp's primal), dTD prediction, s′ (successor or s), stop-gradient V̄(s′) or None)."""
     s, s_next = batch["obs"], _successor_states(batch)
     v, prediction = _dtd_terms(value_fn, params, s, s_next - s, second_order, mode)
@@ -455,7 +455,7 @@ def fused_beta_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, beta, o
         raise ValueError(f"target_state must be one of {list(_TARGET_STATES)}, got {target_state!r}")
     frozen = "bootstrap_value" in batch
     need_next = ("target" not in batch) or (target_state == "next" and not frozen)
-    v, prediction, next_v = _fused_parts(value_fn, params, batch, discount, second_order, mode, need_next)
+    v, prediction, next_v = _fused_parts(value_fn, params, batch, second_order, mode, need_next)
     if frozen:
         bootstrap = jax.lax.stop_gradient(jnp.asarray(batch["bootstrap_value"]))
     else:
@@ -469,7 +469,7 @@ def fused_beta_naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, b
                          second_order: bool = True, mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
     """mix(td, naive_dtd, β) with one forward pass (both halves use the jvp's primal V(s))."""
     _check_discount(discount)
-    v, prediction, next_v = _fused_parts(value_fn, params, batch, discount, second_order, mode, "target" not in batch)
+    v, prediction, next_v = _fused_parts(value_fn, params, batch, second_order, mode, "target" not in batch)
     la, ma = _fused_td_half(v, batch, discount, next_v)
     target = batch["reward"] + jax.lax.stop_gradient(prediction)
     lb, mb = _regression(-jnp.log(discount) * v, target, _row_mask(batch, "successor"))
