@@ -37,7 +37,7 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="output folder")
     fields = p.add_argument_group("PPOConfig fields (default: the preset's value)")
     # The registries name the valid choices (checked with one-line errors, not argparse's choices).
-    fields.add_argument("--env", help=f"environment (rl.envs): {', '.join(rl_envs.names())}")
+    fields.add_argument("--env", help=f"environment (rl.envs): {', '.join(rl_envs.names(None))}, or sde:<problem>@dt=<Δt>")
     fields.add_argument("--critic", help=f"critic loss (rl.losses): {', '.join(rl_losses.critic_names())}")
     add_config_arguments(fields, PPOConfig, skip=("env", "critic"), aliases=ALIASES, note=presets.paper_values)
     p.set_defaults(func=run)
