@@ -75,6 +75,7 @@ import numpy as np
 from hjb_toolkit.domain import Box, RealSpace
 from hjb_toolkit.errors import value_errors
 from hjb_toolkit.problem import FixedPolicyProblem
+from hjb_toolkit.sde import gauss_hermite
 from hjb_toolkit.simulate import check_dt, make_kernel, reflect
 from rl import losses as L
 from rl.evaluation import FitConfig
@@ -235,17 +236,6 @@ def uniform_states(domain: Box, points_per_axis: int) -> StateDistribution:
 # Quadrature rows
 
 
-def gauss_hermite(dim: int, nodes_per_axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """Tensor Gauss–Hermite rule for ξ ~ N(0, I_dim): nodes (q^dim, dim), weights (q^dim,) summing to 1."""
-    if isinstance(nodes_per_axis, bool) or not isinstance(nodes_per_axis, (int, np.integer)) or nodes_per_axis < 1:
-        raise ValueError(f"nodes_per_axis must be an integer >= 1, got {nodes_per_axis!r}")
-    x, w = np.polynomial.hermite_e.hermegauss(int(nodes_per_axis))
-    w = w / w.sum()
-    grids = np.meshgrid(*([x] * dim), indexing="ij")
-    wgrids = np.meshgrid(*([w] * dim), indexing="ij")
-    return np.stack([g.reshape(-1) for g in grids], axis=1), np.prod([g.reshape(-1) for g in wgrids], axis=0)
-
-
 def _step(problem: FixedPolicyProblem, s, xi, dt):
     """One Euler–Maruyama step of the simulator (hjb_toolkit.simulate), reflected on a box."""
     chol = jnp.linalg.cholesky(problem.diffusion(s))
@@ -290,7 +280,7 @@ def build_rows(problem: FixedPolicyProblem, needs: str, states: StateDistributio
     dt = check_dt(dt)
     n = problem.dim
     q = _nodes(n, nodes_per_axis)
-    xi, wq = gauss_hermite(n, q)
+    xi, wq = gauss_hermite(q, n)  # the averaging's tensor rule (hjb_toolkit.sde), in the increment
     k = increments_per_row(needs)
     combos = list(itertools.product(range(len(wq)), repeat=k))
     xis = np.stack([np.stack([xi[c] for c in combo]) for combo in combos])  # (Q^k, k, n)
@@ -566,7 +556,11 @@ def analyse(problem: FixedPolicyProblem, loss, dt: float, features: FeatureMap, 
 
 
 def _nodes(dim: int, nodes_per_axis: int | None) -> int:
-    return _DEFAULT_NODES.get(dim, 3) if nodes_per_axis is None else int(nodes_per_axis)
+    if nodes_per_axis is None:
+        return _DEFAULT_NODES.get(dim, 3)
+    if isinstance(nodes_per_axis, bool) or not isinstance(nodes_per_axis, (int, np.integer)) or nodes_per_axis < 1:
+        raise ValueError(f"nodes_per_axis must be an integer >= 1, got {nodes_per_axis!r}")
+    return int(nodes_per_axis)
 
 
 def _sorted(lam: np.ndarray) -> np.ndarray:
@@ -594,5 +588,5 @@ def _check_points(points, dim: int, name: str) -> np.ndarray:
 
 
 __all__ = ["ExpectedDynamics", "FeatureMap", "StateDistribution", "analyse", "build_rows", "expected_system",
-           "fit_states", "gauss_hermite", "increments_per_row", "largest_stable_step", "polynomial_features",
+           "fit_states", "increments_per_row", "largest_stable_step", "polynomial_features",
            "uniform_states"]

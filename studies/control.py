@@ -77,13 +77,13 @@ from rl import sde_env, train_loop
 from rl.presets import from_preset
 from studies import outdir
 from studies.configargs import check_names
+from studies.locomotion import FINAL_FRACTION
 from studies.executor import make_executor
 from studies.stats import difference_interval, mean_interval
 
 STUDY = "control"
 DEFAULT_CRITICS = tuple(c for c in ("td", "beta-dtd", "beta-iv-dtd", "beta-naive-dtd") if c in rl_losses.critic_names())
 """The critics of the study: td, beta-dtd, beta-iv-dtd (where registered), beta-naive-dtd."""
-FINAL_FRACTION = 0.1
 """Final values are means over the last 10 % of a run's steps."""
 
 

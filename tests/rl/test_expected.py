@@ -268,7 +268,7 @@ def test_bad_input_names_the_parameter():
     with pytest.raises(ValueError, match="weights"):
         E.StateDistribution(np.zeros((2, 1)), np.array([1.0, -1.0]))
     with pytest.raises(ValueError, match="nodes_per_axis"):
-        E.gauss_hermite(1, 0)
+        E.expected_system(problem, "td", 0.1, E.polynomial_features(problem.domain, 2), states, nodes_per_axis=0)
 
 
 def oracle_standin(value_fn, params, batch, *, discount):
