@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Callable
 
 from hjb_toolkit.io import write_text
-from studies import convergence, locomotion, outdir, value_error
+from studies import control, convergence, locomotion, outdir, value_error
 
 STUDY = "demo"
 
