@@ -119,18 +119,29 @@ def sde_preset(env: str, critic: str) -> dict:
             "episode_length": sde_env.default_episode_length(problem, dt)}
 
 
+PPO_SETTINGS = ("own", "td")
+"""Which Table-3 column gives a critic's PPO settings: ``own`` (the paper's: β-dTD's column for every
+critic that takes β, TD's for td) or ``td`` (TD's column for every critic, β still from the β-dTD
+column): the ablation that separates the loss from the tuning."""
+
+
 def _column(critic: str) -> str:
     """Table 3's column of a critic: TD's for td, β-dTD's for every critic that takes β."""
     return "beta-dtd" if rl_losses.LOSSES[critic].takes_beta else "td"
 
 
-def paper_preset(env: str, critic: str) -> dict:
+def paper_preset(env: str, critic: str, ppo_settings: str = "own") -> dict:
     """PPOConfig fields for ``env`` and ``critic`` from the paper's Table 3 (see module doc); for an
 ``sde:`` env, :func:`sde_preset`.
 
+    ``ppo_settings="td"`` takes every PPO setting from Table 3's TD column and only β from the
+    critic's own column (:data:`PPO_SETTINGS`); for td it changes nothing.
+
     Raises:
-        ValueError: unknown env or critic (the message lists the valid names).
+        ValueError: unknown env, critic or ppo_settings (the message lists the valid names).
     """
+    if ppo_settings not in PPO_SETTINGS:
+        raise ValueError(f"ppo_settings must be one of {', '.join(PPO_SETTINGS)}, got {ppo_settings!r}")
     if rl_envs.spec(env).family == "sde":
         return sde_preset(env, critic)
     if rl_envs.spec(env).name not in _TABLE3["td"]:
@@ -138,6 +149,8 @@ def paper_preset(env: str, critic: str) -> dict:
     rl_losses.spec(critic, among=rl_losses.critic_names(), what="critic")
     column = _column(critic)
     values = dict(zip(_FIELDS, _TABLE3[column][env]))
+    if ppo_settings == "td":
+        values = {**dict(zip(_FIELDS, _TABLE3["td"][env])), "beta": values["beta"]}
     return {"env": env, "critic": critic, **COMMON, **values}
 
 
@@ -163,13 +176,14 @@ def load_preset(path: str | Path) -> dict:
     return data
 
 
-def from_preset(preset: str = "paper", *, env: str = "hopper", critic: str = "td", **overrides) -> PPOConfig:
+def from_preset(preset: str = "paper", *, env: str = "hopper", critic: str = "td", ppo_settings: str = "own",
+                **overrides) -> PPOConfig:
     """A config from ``preset`` ("paper": Table 3 via `paper_preset`, or the path of a JSON file of
-    fields, applied over the paper preset for env/critic), then ``overrides``.
+    fields, applied over the paper preset for env/critic/ppo_settings), then ``overrides``.
 
     ``overrides`` with value None are ignored (convenient for optional CLI flags).
     """
-    fields = paper_preset(env, critic)
+    fields = paper_preset(env, critic, ppo_settings)
     if preset != "paper":
         fields.update(load_preset(preset))
     fields.update({k: v for k, v in overrides.items() if v is not None})

@@ -21,8 +21,11 @@ Summary statistics, per run and over seeds (95 % Student-t intervals, :mod:`stud
 - *β-dTD − TD*: the Welch interval of the difference of the two critics' per-seed values.
 
 Ablations the paper does not report (grid options): the process noise on the physical state (the
-paper) or on the observation only (the public code), and the dTD target at s′ (the paper) or at s
-(the public code). Both apply to the dTD critics' runs; the TD runs are shared.
+paper) or on the observation only (the public code); the dTD target at s′ (the paper) or at s
+(the public code); and the PPO settings of a β critic, its own Table-3 column (the paper) or TD's
+column with only β its own (``ppo_settings="td"``), which separates the loss from the tuning: at
+TD's settings, β-dTD − TD is the effect of the critic loss alone. The dTD-target and PPO-settings
+ablations apply to the β critics' runs; the TD runs are shared.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ import numpy as np
 from hjb_toolkit.io import save_figure, write_csv, write_json, write_text
 from rl import envs as rl_envs
 from rl import losses as rl_losses
-from rl.presets import from_preset
+from rl.presets import PPO_SETTINGS, from_preset
 from rl import train_loop
 from studies import outdir
 from studies.configargs import check_names
@@ -78,6 +81,10 @@ class LocomotionConfig:
       preset: "paper" (Table 3) or the path of a preset JSON file (e.g. from ``hjbtk tune``).
       noise_targets: "state" (the paper) and/or "obs" (the public code): the noise ablation.
       dtd_targets: "next" (the paper) and/or "current" (the public code): the dTD-target ablation.
+      ppo_settings: "own" (the paper: each critic its Table-3 column) and/or "td" (TD's column for the
+        β critics, β their own): the ablation that separates the loss from the tuning.
+      ablation_critics: the β critics that get the dTD-target and PPO-settings variants (each
+        variant is a full run: restricting them keeps a grid affordable); empty = every β critic.
       overrides: extra PPOConfig fields applied to every run (e.g. smaller ``num_envs``), as a
         tuple of (name, value) pairs so that the config stays hashable.
     """
@@ -91,6 +98,8 @@ class LocomotionConfig:
     preset: str = "paper"
     noise_targets: tuple[str, ...] = ("state",)
     dtd_targets: tuple[str, ...] = ("next",)
+    ppo_settings: tuple[str, ...] = ("own",)
+    ablation_critics: tuple[str, ...] = ()
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
 
     def __post_init__(self):
@@ -98,6 +107,9 @@ class LocomotionConfig:
         check_names("critics", self.critics, rl_losses.critic_names())
         check_names("noise_targets", self.noise_targets, rl_envs.NOISE_TARGETS)
         check_names("dtd_targets", self.dtd_targets, rl_losses.TARGET_STATES)
+        check_names("ppo_settings", self.ppo_settings, PPO_SETTINGS)
+        if self.ablation_critics:
+            check_names("ablation_critics", self.ablation_critics, self.critics)
         if not self.noise_levels:
             raise ValueError("noise_levels must name at least one noise coefficient (the grid would be empty)")
         for x in self.noise_levels:
@@ -122,13 +134,18 @@ class LocomotionConfig:
             for noise in self.noise_levels:
                 for critic in self.critics:
                     for nt in self.noise_targets:
-                        # The dTD target exists only for the β-critics: one TD run per noise target.
+                        # The dTD target and the PPO-settings column exist only for the β-critics:
+                        # one TD run per noise target.
                         takes = rl_losses.LOSSES[critic].takes_beta
-                        for dt in (self.dtd_targets if takes else rl_losses.TARGET_STATES[:1]):
-                            run = Run(env, float(noise), critic, nt, dt)
-                            if run.key not in seen:
-                                seen.add(run.key)
-                                out.append(run)
+                        n = None if not self.ablation_critics or critic in self.ablation_critics else 1
+                        dts = self.dtd_targets[:n] if takes else rl_losses.TARGET_STATES[:1]
+                        pss = self.ppo_settings[:n] if takes else PPO_SETTINGS[:1]
+                        for dt in dts:
+                            for ps in pss:
+                                run = Run(env, float(noise), critic, nt, dt, ps)
+                                if run.key not in seen:
+                                    seen.add(run.key)
+                                    out.append(run)
         return out
 
     def shared(self) -> dict:
@@ -149,10 +166,29 @@ class Run:
     critic: str
     noise_target: str = "state"
     dtd_target: str = "next"
+    ppo_settings: str = "own"
 
     @property
     def key(self) -> str:
-        return f"{self.env}-noise{self.noise:g}-{self.critic}-{self.noise_target}-{self.dtd_target}"
+        key = f"{self.env}-noise{self.noise:g}-{self.critic}-{self.noise_target}-{self.dtd_target}"
+        return key if self.ppo_settings == "own" else f"{key}-{self.ppo_settings}settings"
+
+    @property
+    def is_paper(self) -> bool:
+        """The paper's variant on every ablation axis (the runs of the main figure)."""
+        return all(getattr(self, attr) == paper for attr, (paper, _, _) in ABLATIONS.items())
+
+    @property
+    def label(self) -> str:
+        return self.critic if self.ppo_settings == "own" else f"{self.critic} ({self.ppo_settings} settings)"
+
+
+#: Ablation axes: Run attribute -> (the paper's value, the alternative, what the comparison shows).
+ABLATIONS = {
+    "noise_target": ("state", "obs", "noise on the state (paper) vs on the observation only (public code)"),
+    "dtd_target": ("next", "current", "dTD target at s′ (paper) vs at s (public code)"),
+    "ppo_settings": ("own", "td", "a β critic's own Table-3 PPO settings (paper) vs TD's settings"),
+}
 
 
 QUICK = LocomotionConfig(
@@ -178,7 +214,8 @@ def train_run(task: dict) -> dict:
     result = train_loop.run_training(cfg, d, resume=resume, progress=task.get("progress", True))
     x, per_seed = read_seed_curves(d)
     final, auc = curve_statistics(x, per_seed)
-    summary = {"run": {k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
+    summary = {"run": {**{k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
+                       "ppo_settings": task.get("ppo_settings", "own")},
                "seeds": task["seeds"], "steps": task["steps"], "final_return": final.tolist(),
                "auc": auc.tolist(), "steps_per_second": float(result.steps_per_second),
                "wall_seconds": time.perf_counter() - t0, "resumed": resume,
@@ -192,6 +229,7 @@ def run_config(task: dict):
     return from_preset(
         task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
         noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
+        ppo_settings=task.get("ppo_settings", "own"),
         num_seeds=task["seeds"], total_timesteps=task["steps"], **dict(task["overrides"]))
 
 
@@ -272,13 +310,11 @@ def write_outputs(config: LocomotionConfig, out: Path, runs: list[Run], done: di
         for i, (f, a) in enumerate(zip(s["final_return"], s["auc"])):
             rows.append({**dataclasses.asdict(run), "seed": i, "final_return": f, "auc": a})
     write_csv(out / "runs.csv", rows)
-    main = [c for c in runs if c.noise_target == "state" and c.dtd_target == "next"] or runs
+    main = [c for c in runs if c.is_paper] or runs
     figure_grid(out, main, config, out / "figure1", title="PPO critics under process noise (cf. paper Figure 1)")
-    ablations = []
-    if len(config.noise_targets) > 1:
-        ablations.append(("noise_target", "noise on the state (paper) vs on the observation only (public code)"))
-    if len(config.dtd_targets) > 1:
-        ablations.append(("dtd_target", "dTD target at s′ (paper) vs at s (public code)"))
+    grid_axes = {"noise_target": config.noise_targets, "dtd_target": config.dtd_targets,
+                 "ppo_settings": config.ppo_settings}
+    ablations = [(attr, ABLATIONS[attr][2]) for attr, values in grid_axes.items() if len(values) > 1]
     for attr, _ in ablations:
         figure_ablation(out, runs, attr, out / f"ablation_{attr}")
     path = out / "summary.md"
@@ -303,7 +339,7 @@ def figure_grid(out: Path, runs: list[Run], config: LocomotionConfig, stem: Path
                 if run.env == env and run.noise == noise:
                     x, m, s = _curve(out, run)
                     color = critic_color(run.critic)
-                    ax.plot(x, m, color=color, label=run.critic)
+                    ax.plot(x, m, color=color, label=run.label)
                     ax.fill_between(x, m - s, m + s, color=color, alpha=0.2, linewidth=0)
             if r == 0:
                 ax.set_title(f"noise coef = {noise:g}")
@@ -318,16 +354,24 @@ def figure_grid(out: Path, runs: list[Run], config: LocomotionConfig, stem: Path
     save_figure(fig, stem)
 
 
+def _paper_elsewhere(run: Run, attr: str) -> bool:
+    """Whether ``run`` has the paper's value on every ablation axis except ``attr``."""
+    return all(getattr(run, a) == paper for a, (paper, _, _) in ABLATIONS.items() if a != attr)
+
+
 def figure_ablation(out: Path, runs: list[Run], attr: str, stem: Path) -> None:
-    groups = sorted({(c.env, c.noise, c.critic) for c in runs if c.critic != "td"})
+    """One panel per (env, noise, β critic) that has the alternative of ``attr``: both variants, and
+    the TD run(s) of the same cell as reference (not for the dTD target, which TD does not have)."""
+    other = ABLATIONS[attr][1]
+    groups = sorted({(c.env, c.noise, c.critic) for c in runs if c.critic != "td" and getattr(c, attr) == other})
     fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(3.8 * max(1, len(groups)), 3), squeeze=False)
     for ax, (env, noise, critic) in zip(axes[0], groups):
         for run in runs:
-            if (run.env, run.noise, run.critic) == (env, noise, critic) or (
-                    run.critic == "td" and (run.env, run.noise) == (env, noise) and attr == "noise_target"):
+            if (run.env, run.noise) != (env, noise) or not _paper_elsewhere(run, attr):
+                continue
+            if run.critic == critic or (run.critic == "td" and attr != "dtd_target"):
                 x, m, s = _curve(out, run)
-                label = f"{run.critic}, {attr}={getattr(run, attr)}"
-                ax.plot(x, m, label=label)
+                ax.plot(x, m, label=f"{run.critic}, {attr}={getattr(run, attr)}")
                 ax.fill_between(x, m - s, m + s, alpha=0.15, linewidth=0)
         ax.set_title(f"{env}, noise {noise:g}, {critic}", fontsize=9)
         ax.set_xlabel("environment steps")
@@ -337,6 +381,13 @@ def figure_ablation(out: Path, runs: list[Run], attr: str, stem: Path) -> None:
     save_figure(fig, stem)
 
 
+def _difference_row(prefix: str, a: dict, b: dict, verdict: bool = False) -> str:
+    dfin = difference_interval(a["final_return"], b["final_return"])
+    dauc = difference_interval(a["auc"], b["auc"])
+    row = f"{prefix} | {dfin.format()} | {dauc.format()} |"
+    return row + f" {_verdict(dauc)} |" if verdict else row
+
+
 def summary_markdown(config: LocomotionConfig, runs: list[Run], done: dict, ablations) -> str:
     lines = [f"# Locomotion study: {len(runs)} runs, {config.seeds} seeds × {config.steps} environment steps",
              "",
@@ -344,37 +395,45 @@ def summary_markdown(config: LocomotionConfig, runs: list[Run], done: dict, abla
              "AUC = mean return over training (area under the curve / steps). Intervals: 95 % Student t over "
              "seeds; differences: Welch.",
              "", "![Figure 1](figure1.png)", "",
-             "| env | noise | noise target | critic | dTD target | final return | AUC |",
-             "|---|---|---|---|---|---|---|"]
+             "| env | noise | noise target | critic | dTD target | PPO settings | final return | AUC | steps/s |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for c in runs:
         s = done[c.key]
+        beta = c.critic != "td"
         lines.append(f"| {c.env} | {c.noise:g} | {c.noise_target} | {c.critic} | "
-                     f"{c.dtd_target if c.critic != 'td' else '—'} | {mean_interval(s['final_return']).format()} | "
-                     f"{mean_interval(s['auc']).format()} |")
-    lines += ["", "## β-dTD − TD", "",
-              "| env | noise | noise target | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
+                     f"{c.dtd_target if beta else '—'} | {c.ppo_settings if beta else '—'} | "
+                     f"{mean_interval(s['final_return']).format()} | {mean_interval(s['auc']).format()} | "
+                     f"{s.get('steps_per_second', float('nan')):.0f} |")
+    lines += ["", "## β critics − TD (each at its own Table-3 settings)", "",
+              "| env | noise | noise target | critic | Δ final return | Δ AUC | verdict (AUC) |",
+              "|---|---|---|---|---|---|---|"]
     for c in runs:
-        if c.critic != "beta-dtd" or c.dtd_target != "next":
+        if c.critic == "td" or not _paper_elsewhere(c, "noise_target"):
             continue
-        td = Run(c.env, c.noise, "td", c.noise_target, "next")
-        if td.key not in done:
-            continue
-        dfin = difference_interval(done[c.key]["final_return"], done[td.key]["final_return"])
-        dauc = difference_interval(done[c.key]["auc"], done[td.key]["auc"])
-        lines.append(f"| {c.env} | {c.noise:g} | {c.noise_target} | {dfin.format()} | {dauc.format()} | "
-                     f"{_verdict(dauc)} |")
+        td = Run(c.env, c.noise, "td", c.noise_target)
+        if td.key in done:
+            lines.append(_difference_row(f"| {c.env} | {c.noise:g} | {c.noise_target} | {c.critic}",
+                                         done[c.key], done[td.key], verdict=True))
     for attr, text in ablations:
+        paper, other, _ = ABLATIONS[attr]
         lines += ["", f"## Ablation: {text}", "", f"![ablation](ablation_{attr}.png)", "",
-                  "| env | noise | critic | Δ final return (paper − public code) | Δ AUC |", "|---|---|---|---|---|"]
+                  f"| env | noise | critic | Δ final return ({paper} − {other}) | Δ AUC |", "|---|---|---|---|---|"]
+        pairs = []
         for c in runs:
-            if (c.critic == "td" and attr == "dtd_target") or getattr(c, attr) != ("state" if attr == "noise_target" else "next"):
+            if getattr(c, attr) != paper or not _paper_elsewhere(c, attr) or (c.critic == "td" and attr != "noise_target"):
                 continue
-            other = dataclasses.replace(c, **{attr: "obs" if attr == "noise_target" else "current"})
-            if other.key not in done:
-                continue
-            dfin = difference_interval(done[c.key]["final_return"], done[other.key]["final_return"])
-            dauc = difference_interval(done[c.key]["auc"], done[other.key]["auc"])
-            lines.append(f"| {c.env} | {c.noise:g} | {c.critic} | {dfin.format()} | {dauc.format()} |")
+            alt = dataclasses.replace(c, **{attr: other})
+            if alt.key in done:
+                pairs.append(alt)
+                lines.append(_difference_row(f"| {c.env} | {c.noise:g} | {c.critic}", done[c.key], done[alt.key]))
+        if attr == "ppo_settings":
+            lines += ["", "The loss alone, every critic at TD's PPO settings (β critic − TD):", "",
+                      "| env | noise | critic | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
+            for alt in pairs:
+                td = Run(alt.env, alt.noise, "td", alt.noise_target)
+                if td.key in done:
+                    lines.append(_difference_row(f"| {alt.env} | {alt.noise:g} | {alt.critic}",
+                                                 done[alt.key], done[td.key], verdict=True))
     return "\n".join(lines) + "\n"
 
 
@@ -382,7 +441,7 @@ def _verdict(iv) -> str:
     if iv.n < 2:
         return "one seed: no interval"
     if iv.low > 0:
-        return "β-dTD better"
+        return "better than TD"
     if iv.high < 0:
-        return "TD better"
+        return "worse than TD"
     return "no significant difference"

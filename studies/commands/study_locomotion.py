@@ -6,6 +6,7 @@ import dataclasses
 
 from rl import envs as rl_envs
 from rl import losses as rl_losses
+from rl.presets import PPO_SETTINGS
 from studies import locomotion
 
 DEFAULTS = locomotion.LocomotionConfig()
@@ -36,6 +37,11 @@ def register(sub) -> None:
                    help=f"ablation: any of {' '.join(rl_envs.NOISE_TARGETS)} (default: state)")
     p.add_argument("--dtd-targets", nargs="+",
                    help=f"ablation: any of {' '.join(rl_losses.TARGET_STATES)} (default: next)")
+    p.add_argument("--ppo-settings", nargs="+",
+                   help=f"ablation: any of {' '.join(PPO_SETTINGS)} — a β critic's own Table-3 PPO settings "
+                        f"(the paper) or TD's, which separates the loss from the tuning (default: own)")
+    p.add_argument("--ablation-critics", nargs="+",
+                   help="the β critics that get the --dtd-targets/--ppo-settings variants (default: all)")
     p.add_argument("--executor", default="local", help="local (default) or ray")
     p.add_argument("--ray-address", help="Ray head address host:port (default: start a local Ray instance)")
     p.add_argument("--out", required=True, help="output folder")
@@ -49,7 +55,9 @@ def run(args) -> int:
                                     ("noise_levels", "--noise", args.noise, _floats),
                                     ("critics", "--critics", args.critics, _names),
                                     ("noise_targets", "--noise-targets", args.noise_targets, _names),
-                                    ("dtd_targets", "--dtd-targets", args.dtd_targets, _names)):
+                                    ("dtd_targets", "--dtd-targets", args.dtd_targets, _names),
+                                    ("ppo_settings", "--ppo-settings", args.ppo_settings, _names),
+                                    ("ablation_critics", "--ablation-critics", args.ablation_critics, _names)):
         if value is not None:
             try:
                 changes[name] = conv(" ".join(value))

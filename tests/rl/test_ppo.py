@@ -250,6 +250,14 @@ def test_presets_table3_and_json(tmp_path):
     bd = paper_preset("humanoid", "beta-dtd")
     assert (bd["gae_lambda"], bd["clip_range"], bd["beta"]) == (0.888, 0.713, 0.332)
     assert paper_preset("ant", "beta-naive-dtd")["beta"] == 0.241
+    # The PPO-settings ablation: TD's column for everything but β.
+    at_td = paper_preset("hopper", "beta-dtd", "td")
+    assert {k: v for k, v in at_td.items() if k not in ("critic", "beta")} == \
+        {k: v for k, v in td.items() if k not in ("critic", "beta")}
+    assert (at_td["critic"], at_td["beta"]) == ("beta-dtd", 0.572)
+    assert paper_preset("hopper", "td", "td") == td
+    with pytest.raises(ValueError, match="ppo_settings must be one of own, td"):
+        paper_preset("hopper", "td", "tuned")
     cfg = from_preset("paper", env="halfcheetah", critic="td")
     assert cfg.num_envs == 64 and cfg.vf_coef == 0.513 and cfg.beta is None
     f = tmp_path / "p.json"

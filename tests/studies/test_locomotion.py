@@ -37,7 +37,7 @@ def test_quick_grid_writes_every_output(quick_grid):
     rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * locomotion.QUICK.seeds
     text = summary.read_text()
-    assert "β-dTD − TD" in text and "| hopper | 0 | state | beta-dtd |" in text
+    assert "β critics − TD" in text and "| hopper | 0 | state | beta-dtd |" in text
 
 
 def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
@@ -115,3 +115,31 @@ def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--ray-address" in err[0]
     assert not out.exists()
+
+
+def test_ppo_settings_ablation_runs_and_summary():
+    """The PPO-settings axis adds one run per β critic (TD's is shared) and two difference tables."""
+    config = dataclasses.replace(locomotion.QUICK, critics=("td", "beta-dtd"), ppo_settings=("own", "td"))
+    runs = config.runs()
+    keys = [r.key for r in runs]
+    assert keys == ["hopper-noise0-td-state-next", "hopper-noise0-beta-dtd-state-next",
+                    "hopper-noise0-beta-dtd-state-next-tdsettings"]  # the paper's keys are unchanged
+    assert [r.is_paper for r in runs] == [True, True, False]
+    rng = np.random.default_rng(0)
+    done = {k: {"final_return": list(rng.normal(m, 1.0, 3)), "auc": list(rng.normal(m, 1.0, 3)),
+                "steps_per_second": 1000.0} for k, m in zip(keys, (100.0, 100.0, 200.0))}
+    text = locomotion.summary_markdown(config, runs, done, [("ppo_settings", "x")])
+    assert "| hopper | 0 | state | beta-dtd | next | td |" in text
+    own_minus_td = text.split("(own − td)")[1].splitlines()[2]
+    assert own_minus_td.startswith("| hopper | 0 | beta-dtd | ")
+    delta = float(own_minus_td.split("|")[4].split("±")[0])
+    assert -110 < delta < -90  # own (≈100) − TD settings (≈200)
+    loss_alone = text.split("The loss alone")[1]
+    assert "| better than TD |" in loss_alone  # 200 vs 100 at TD's settings
+    with pytest.raises(ValueError, match="ppo_settings"):
+        dataclasses.replace(locomotion.QUICK, ppo_settings=("tuned",))
+    # Ablation variants only for the critics named: beta-naive-dtd keeps the paper's settings alone.
+    some = dataclasses.replace(config, critics=("td", "beta-dtd", "beta-naive-dtd"), ablation_critics=("beta-dtd",))
+    assert [r.key for r in some.runs()] == keys + ["hopper-noise0-beta-naive-dtd-state-next"]
+    with pytest.raises(ValueError, match="ablation_critics"):
+        dataclasses.replace(config, ablation_critics=("beta-iv-dtd",))

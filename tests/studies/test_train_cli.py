@@ -110,6 +110,10 @@ def test_generated_flags_override_the_preset(tmp_path, capsys):
     cfg = train._config(args)
     assert (cfg.num_epochs, cfg.hidden_sizes, cfg.anneal_lr, cfg.num_seeds) == (3, (32, 16), False, 2)
     assert cfg.beta == 0.572 and cfg.minibatch_size == 256  # the rest from Table 3 (hopper, β-dTD)
+    # --ppo-settings td: TD's column, β still the critic's own.
+    argv = ["train", "--env", "hopper", "--critic", "beta-dtd", "--ppo-settings", "td", "--out", str(tmp_path)]
+    cfg = train._config(build_parser(argv).parse_args(argv))
+    assert (cfg.beta, cfg.num_epochs, cfg.minibatch_size, cfg.learning_rate) == (0.572, 7, 512, 1.18e-3)
 
 
 def test_train_writes_tensorboard_scalars(tmp_path, capsys):
