@@ -43,8 +43,8 @@ import numpy as np
 from hjb_toolkit.io import save_figure, write_csv, write_json, write_text
 from rl import envs as rl_envs
 from rl import losses as rl_losses
-from rl.presets import PPO_SETTINGS, from_preset
 from rl import train_loop
+from rl.presets import PPO_SETTINGS, from_preset
 from studies import outdir
 from studies.configargs import check_names
 from studies.executor import make_executor
