@@ -344,7 +344,6 @@ def expected_system(problem: FixedPolicyProblem, loss, dt: float, features: Feat
     opts = tuple(sorted(dict(options or {}).items()))
     p = features.size
     run = _chunk_fn(loss if isinstance(loss, L.LossSpec) else L.spec(loss), beta, features, opts)
-    discount = jnp.asarray(math.exp(-problem.discount_rate * dt))
     size = max(1, min(len(weights), _CHUNK_ENTRIES // (p * p)))
     n_chunks = -(-len(weights) // size)
     pad = n_chunks * size - len(weights)
@@ -355,6 +354,8 @@ def expected_system(problem: FixedPolicyProblem, loss, dt: float, features: Feat
     g0 = np.zeros(p)
     G = np.zeros((p, p))
     with jax.enable_x64(True):
+        # γ_d in float64 whatever the caller's setting (a float32 γ_d moves TD's fixed point by ~1e-7/(1 − γ_d))
+        discount = jnp.asarray(math.exp(-problem.discount_rate * dt))
         for c in range(n_chunks):
             sl = slice(c * size, (c + 1) * size)
             a, g, gram = run({key: jnp.asarray(v[sl]) for key, v in rows.items()}, jnp.asarray(weights[sl]), discount)
