@@ -147,8 +147,9 @@ def make_loss(name: str, dt: float, beta: float | None = None, *, normalize: boo
     return L.scaled(loss, dt ** -L.dt_order(name))
 
 
-def _loss_options(loss: L.Loss, config: FitConfig) -> dict:
-    """The FitConfig options (second_order, target_state) that ``loss`` takes."""
+def loss_options(loss: L.Loss, config: FitConfig) -> dict:
+    """The FitConfig options (second_order, target_state) that ``loss`` takes (what fit_value passes
+    it; ``rl.expected.analyse(options=...)`` takes the same to analyse the same loss)."""
     accepted = inspect.signature(loss).parameters
     opts = {"second_order": config.second_order, "target_state": config.target_state}
     return {k: v for k, v in opts.items() if k in accepted}
@@ -199,7 +200,7 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
     are traced, so one compilation serves a whole grid of them (vmapped with the seeds)."""
     box = _check_problem(problem)
     loss_fn = L.get(loss_name, beta)
-    opts = _loss_options(loss_fn, config)
+    opts = loss_options(loss_fn, config)
     power = float(L.dt_order(loss_name))  # module docstring: loss normalisation
     needs = L.spec(loss_name).needs
     net = value_network(box.lower, box.upper, hidden=config.hidden, activation=config.activation)
@@ -373,4 +374,4 @@ def fit_value(problem: FixedPolicyProblem, loss: str, dt: float, *, beta: float 
 
 
 __all__ = ["Cell", "FitConfig", "FitResult", "SIMULATOR_PROVIDES", "check_needs", "fit_grid", "fit_value", "fit_values",
-           "make_loss"]
+           "loss_options", "make_loss"]

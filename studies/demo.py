@@ -197,8 +197,14 @@ def _value_error_headline(folder: Path) -> str:
     for r in ve:
         label = r["loss"] + (f" (β={_num(r['beta']):g})" if r["beta"] else "")
         by_loss.setdefault(label, []).append(f"{_num(r['error_mean']):.3g} at Δt={_num(r['dt']):g}")
-    return ("- **Model-free evaluation** (relative L² error against the exact V, mean over seeds): "
+    text = ("- **Model-free evaluation** (relative L² error against the exact V, mean over seeds): "
             + "; ".join(f"{k}: {', '.join(v)}" for k, v in by_loss.items()) + ".")
+    if (folder / "comparison.csv").is_file():
+        rows = [r for r in _rows(folder / "comparison.csv") if r["metric"] == "relative_grid" and r["sweep"] == "dt"]
+        agree = sum(r["verdict"] == "agrees" for r in rows)
+        text += (f" Against the exact expected-dynamics prediction for linear features (rl.expected), the network's "
+                 f"error agrees (prediction inside its 95 % interval) in {agree} of these {len(rows)} settings.")
+    return text
 
 
 def _control_headline(folder: Path) -> str:

@@ -26,10 +26,27 @@ so compare losses at equal counts. Every cell is ``seeds`` independent seeds, vm
 jitted program; errors are summarised by their geometric mean with a 95 % t-interval computed on
 the log scale (so it stays positive), dTD-vs-TD differences by Welch intervals (studies.stats).
 
+Measured against predicted (issue 11, item 4): every cell is also PREDICTED by the exact
+expected-dynamics analyser (:func:`rl.expected.analyse`): the fixed point of the same loss's
+expected semi-gradient (same β, Δt and noise level, the options fit_value passes it) with
+polynomial features, ν = the states fit_value trains on (seed 0, thinned), and infinite samples.
+Its fixed point V_θ* is measured exactly as a fit is (:func:`value_metrics`, the same exact value,
+grid and training weighting), so predicted and measured numbers differ only by what differs
+between the two learners: a network instead of a linear class, finite samples and a finite
+optimisation. :func:`disagreement` says by how much (measured/predicted, and whether the
+prediction lies inside the measured 95 % interval). The comparison is a step of this study, not a
+separate one reading two CSVs, because only here are the cell's exact value, metric and ν at hand:
+a comparison rebuilt from files could silently compare different references. The analyser is
+cheap (well under a second per cell after one compilation per loss).
+
 Outputs in ``out_dir``: config.json, results.csv (one row per seed), summary.csv (one row per cell),
 figures (PNG + PDF) error_vs_dt_<problem> (relative and H¹ side by side, log-log),
 error_vs_noise_<problem>, error_vs_beta_<problem>, error_vs_samples_<problem>, value_<problem>, and
-summary.md (tables and the findings).
+summary.md (tables and the findings); with ``predict``: predicted.csv (one row per distinct
+problem × loss × β × Δt × noise: the analyser's rate, largest stable step, null space and the
+errors of its fixed point), comparison.csv (one row per cell and metric: predicted, measured with
+its interval, ratio, verdict), predicted_vs_dt_<problem> (measured points with intervals over the
+predicted lines) and a "Measured against predicted" section of summary.md.
 """
 
 from __future__ import annotations
@@ -38,6 +55,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Callable
 
 import matplotlib.pyplot as plt
@@ -47,15 +65,19 @@ from hjb_toolkit import LinearQuadraticProblem, io, problems
 from hjb_toolkit.errors import METRICS, errors_on, finite_difference_gradient
 from hjb_toolkit.simulate import check_dt
 from pde_solvers import solve_fem
+from rl import expected as E
 from rl import losses as L
-from rl.evaluation import Cell, FitConfig, fit_grid
+from rl.evaluation import Cell, FitConfig, fit_grid, loss_options
 from studies import outdir
+from studies.dynamics import DynamicsConfig
 from studies.figures import plot_value
 from studies.stats import Interval, difference_interval, mean_interval
 
 #: Metric columns of every row: each error of hjb_toolkit.errors, on the grid and training-weighted.
 WEIGHTINGS = ("grid", "train")
 COLUMNS = tuple(f"{m}_{w}" for w in WEIGHTINGS for m in METRICS)
+#: The sweeps a study can run (``ValueErrorConfig.sweeps``).
+SWEEPS = ("dt", "noise", "beta", "samples")
 _FIT_FIELDS = tuple(f.name for f in fields(FitConfig))
 
 
@@ -88,8 +110,16 @@ class ValueErrorConfig:
     """Evaluation points per axis (tensor grid)."""
     fem_cells: int = 400
     """FEM cells per axis for the exact value (P2)."""
-    sweeps: tuple[str, ...] = ("dt", "noise", "beta", "samples")
+    sweeps: tuple[str, ...] = SWEEPS
     """Which sweeps to run."""
+    predict: bool = True
+    """Also predict every cell with rl.expected (linear features, infinite samples) and compare the
+    prediction with the measured errors (module docstring: measured against predicted)."""
+    predicted_degree: int | None = None
+    """Total degree of the analyser's polynomial features; None: studies.dynamics.DynamicsConfig's
+    degree for the problem's dimension (6 / 4 / 2 in 1-D / 2-D / 3-D)."""
+    predicted_points: int = 1000
+    """States of the analyser's ν (fit_value's training states for seed 0, thinned to this many)."""
 
     def __post_init__(self):
         for p in self.problems:
@@ -105,17 +135,20 @@ class ValueErrorConfig:
         for c in self.noise_levels:
             if not (math.isfinite(c) and c > 0):
                 raise ValueError(f"noise levels must be finite and > 0, got {c!r}")
-        for name in ("seeds", "grid_points", "fem_cells"):
+        for name in ("seeds", "grid_points", "fem_cells", "predicted_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        d = self.predicted_degree
+        if d is not None and (isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 1):
+            raise ValueError(f"predicted_degree must be None or an integer >= 1, got {d!r}")
         if not isinstance(self.fit, FitConfig):
             raise TypeError(f"fit must be a rl.evaluation.FitConfig, got {type(self.fit).__name__}")
         if any((not isinstance(n, (int, np.integer))) or n < 1 for n in self.n_paths_sweep):
             raise ValueError(f"n_paths_sweep must hold integers >= 1 (number of paths), got {self.n_paths_sweep}")
-        bad = set(self.sweeps) - set(_SWEEP_AXIS)
+        bad = set(self.sweeps) - set(SWEEPS)
         if bad:
-            raise ValueError(f"unknown sweep(s) {sorted(bad)}; valid: {', '.join(_SWEEP_AXIS)}")
+            raise ValueError(f"unknown sweep(s) {sorted(bad)}; valid: {', '.join(SWEEPS)}")
 
     @classmethod
     def create(cls, **overrides) -> "ValueErrorConfig":
@@ -127,13 +160,14 @@ class ValueErrorConfig:
 
     @classmethod
     def quick(cls, **overrides) -> "ValueErrorConfig":
-        """A CI preset (runs inside ``hjbtk demo``; ≈ 1.5 min on 2 cores): ou1d, TD, dTD, β-dTD and
-        iv-dTD at two Δt, three seeds, short fits. FitConfig fields are accepted as overrides."""
+        """A CI preset (runs inside ``hjbtk demo``; 20–60 s on 2 cores): ou1d, TD, dTD, β-dTD and
+        iv-dTD at two Δt, three seeds, short fits, each cell predicted on 400 states. FitConfig
+        fields are accepted as overrides."""
         kw = dict(problems=("ou1d",), losses=("td", "dtd", "beta-dtd", "iv-dtd"), dts=(0.1, 0.01), dt=0.01,
                   noise_levels=(0.5, 1.0), betas=(0.0, 1.0), n_paths_sweep=(100, 400), seeds=3,
                   fit=FitConfig(n_paths=400, n_steps=50, n_updates=600, batch_size=256, learning_rate=1e-2,
                                 hidden=(32, 32)),
-                  grid_points=201, fem_cells=200, sweeps=("dt", "samples"))
+                  grid_points=201, fem_cells=200, sweeps=("dt", "samples"), predicted_points=400)
         kw.update(overrides)
         return cls.create(**kw)
 
@@ -155,6 +189,15 @@ class Reference:
     method: str  # "lq closed form (inner half)" | "fem P2 (box)"
 
 
+def with_noise(problem, noise: float):
+    """The problem with D → c²D (what the simulator's noise level c does to the dynamics); c = 1
+    returns the problem itself."""
+    if noise == 1.0:
+        return problem
+    d0 = problem.diffusion
+    return problem.replace(diffusion=lambda s: noise**2 * d0(s), name=f"{problem.name}@noise{noise:g}")
+
+
 def reference(spec, noise: float, cells: int, grid_points: int) -> Reference:
     """The registered problem with D → c²D, and its exact value. (Training uses the registered
     problem with the simulator's noise multiplier c, which is the same dynamics.)"""
@@ -166,11 +209,7 @@ def reference(spec, noise: float, cells: int, grid_points: int) -> Reference:
         inner = base.domain.shrink(0.5)
         return Reference(base, lq_c.value, lambda x: np.asarray(x, np.float64) @ sym.T, inner.grid(grid_points),
                          inner, "lq closed form (inner half)")
-    problem = base
-    if noise != 1.0:
-        d0 = base.diffusion
-        problem = base.replace(diffusion=lambda s: noise**2 * d0(s), name=f"{spec.name}@noise{noise:g}")
-    sol = solve_fem(problem, cells, order=2)
+    sol = solve_fem(with_noise(base, noise), cells, order=2)
     box = base.domain
     # well inside a P2 element (width/cells): the derivative of the element the point lies in
     step = 0.05 * float(np.min(np.asarray(box.widths))) / cells
@@ -179,8 +218,9 @@ def reference(spec, noise: float, cells: int, grid_points: int) -> Reference:
 
 
 def value_metrics(result, ref: Reference) -> dict[str, float]:
-    """Every error of hjb_toolkit.errors for one fit (rl.evaluation.FitResult): on the uniform grid
-    (``<metric>_grid``) and weighted by the training states inside ``ref.region`` (``_train``)."""
+    """Every error of hjb_toolkit.errors for one fit (rl.evaluation.FitResult, or anything with its
+    ``value``, ``gradient`` and ``states``): on the uniform grid (``<metric>_grid``) and weighted
+    equally over the training states inside ``ref.region`` (``_train``)."""
     out = {}
     grid = errors_on(result.value, ref.exact, ref.points, value_grad=result.gradient, exact_grad=ref.exact_grad)
     inside = np.asarray(ref.region.contains(result.states), np.float64)
@@ -274,9 +314,16 @@ def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Callable[
     summary = _summarise(cells, rows)
     io.write_csv(out / "summary.csv", summary)
     files = _figures(config, summary, fits, refs, out)
-    text = _markdown(config, summary, rows, time.perf_counter() - t_start)
+    predicted, comparison = [], []
+    if config.predict:
+        predicted = predict_cells(config, cells, refs, progress)
+        comparison = compare(summary, predicted)
+        io.write_csv(out / "predicted.csv", predicted)
+        io.write_csv(out / "comparison.csv", comparison)
+        files += _comparison_figures(config, comparison, out)
+    text = _markdown(config, summary, rows, time.perf_counter() - t_start, comparison)
     io.write_text(out / "summary.md", text)
-    return {"rows": rows, "summary": summary, "files": files}
+    return {"rows": rows, "summary": summary, "predicted": predicted, "comparison": comparison, "files": files}
 
 
 def _summarise(cells: list[dict], rows: list[dict]) -> list[dict]:
@@ -430,7 +477,211 @@ def _findings(config, summary) -> list[str]:
     return lines + [""]
 
 
-def _markdown(config, summary, rows, seconds: float) -> str:
+# ----------------------------------------------------------------------------- measured against predicted
+
+#: The metrics of the markdown comparison table (comparison.csv has every COLUMNS metric).
+COMPARED = ("relative_grid", "centred_grid")
+VERDICTS = ("agrees", "measured above", "measured below", "not compared")
+
+
+def predicted_degree(config: ValueErrorConfig, dim: int) -> int:
+    """The analyser's feature degree for a problem of dimension ``dim``."""
+    return config.predicted_degree if config.predicted_degree is not None else DynamicsConfig().degree_for(dim)
+
+
+def predict(problem, loss: str, dt: float, ref: Reference, features: E.FeatureMap, states: E.StateDistribution, *,
+            beta: float | None = None, fit: FitConfig | None = None) -> dict:
+    """The analyser's prediction of one cell, measured as a fit is.
+
+    :func:`rl.expected.analyse` of ``loss`` (with the options ``fit`` gives fit_value: second_order,
+    target_state) with linear ``features`` on ν = ``states``; its fixed point V_θ* (the one the
+    expected flow reaches from θ = 0) goes through :func:`value_metrics` against ``ref``, so each
+    ``<metric>_<weighting>`` of COLUMNS means what it means for a fit. ``states`` must be equally
+    weighted (as :func:`rl.expected.fit_states` gives them): value_metrics weights training states
+    equally.
+
+    Returns the analyser's rate (per unit of simulated time; < 0: the expected flow is unstable and
+    does not reach the fixed point), eta_max, contraction, stable, null_dim, residual, the features
+    and every COLUMNS error of V_θ*.
+    """
+    if np.ptp(states.weights) > 1e-12 * states.weights.max():
+        raise ValueError("predict needs equally weighted states (value_metrics weights training states equally)")
+    fit = FitConfig() if fit is None else fit
+    r = E.analyse(problem, loss, dt, features, beta=beta, states=states, options=loss_options(L.get(loss, beta), fit))
+    # value_metrics reads a fit's value, gradient and states; the fixed point has all three.
+    fixed_point = SimpleNamespace(value=r.value, gradient=r.value_grad, states=r.states.points)
+    summary = r.summary()
+    return {**{k: summary[k] for k in ("features", "p", "rate", "stable", "eta_max", "contraction", "null_dim",
+                                       "residual")},
+            "n_states": int(states.points.shape[0]), **value_metrics(fixed_point, ref)}
+
+
+def predict_cells(config: ValueErrorConfig, cells: list[dict], refs: dict, progress=None) -> list[dict]:
+    """One prediction per distinct (problem, loss, β, Δt, noise) of ``cells`` (the number of paths
+    does not enter: a prediction is the infinite-sample limit); ``refs`` as built by run_study."""
+    rows = []
+    bases, features, states = {}, {}, {}
+    for prob, loss, beta, dt, noise in dict.fromkeys(_key(c)[:5] for c in cells):
+        t0 = time.perf_counter()
+        ref = refs[(prob, noise)]
+        base = bases.setdefault(prob, ref.problem)  # one object per problem: rl.expected caches per problem
+        problem = bases.setdefault((prob, noise), with_noise(base, noise))
+        if prob not in features:
+            features[prob] = E.polynomial_features(base.domain, predicted_degree(config, base.dim))
+        if (prob, noise, dt) not in states:
+            states[(prob, noise, dt)] = E.fit_states(problem, dt, seed=0, config=config.fit,
+                                                     max_points=config.predicted_points)
+        p = predict(problem, loss, dt, ref, features[prob], states[(prob, noise, dt)], beta=beta, fit=config.fit)
+        rows.append(dict(problem=prob, loss=loss, beta=beta if beta is not None else "", dt=dt, noise=noise, **p,
+                         seconds=time.perf_counter() - t0))
+    if progress and rows:
+        progress(f"predicted {len(rows)} settings with rl.expected in {sum(r['seconds'] for r in rows):.1f} s")
+    return rows
+
+
+def disagreement(predicted: float, measured: float, low: float, high: float) -> dict:
+    """How a measured error (geometric mean, 95 % interval [low, high]) stands against a prediction.
+
+    Returns ``ratio`` = measured/predicted, ``inside`` (low ≤ predicted ≤ high) and ``verdict``:
+    "agrees" (inside), "measured above" (low > predicted), "measured below" (high < predicted), or
+    "not compared" when a number is missing (NaN, or no interval: fewer than two seeds).
+    """
+    values = (predicted, measured, low, high)
+    if not all(isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) for v in values):
+        return {"ratio": math.nan, "inside": False, "verdict": "not compared"}
+    ratio = measured / predicted if predicted > 0 else (math.inf if measured > 0 else math.nan)
+    inside = low <= predicted <= high
+    verdict = "agrees" if inside else "measured above" if low > predicted else "measured below"
+    return {"ratio": float(ratio), "inside": bool(inside), "verdict": verdict}
+
+
+def compare(summary: list[dict], predicted: list[dict]) -> list[dict]:
+    """One row per cell of ``summary`` and metric of COLUMNS: the prediction (``predicted``, as
+    :func:`predict_cells` gives it) next to the measured geometric mean and interval, with
+    :func:`disagreement` and the analyser's rate, eta_max, stable and null_dim."""
+    by_key = {(p["problem"], p["loss"], p["beta"], p["dt"], p["noise"]): p for p in predicted}
+    out = []
+    for s in summary:
+        p = by_key[(s["problem"], s["loss"], s["beta"], s["dt"], s["noise"])]
+        cell = {k: s[k] for k in ("problem", "sweep", "loss", "beta", "dt", "noise", "n_paths", "n_transitions",
+                                  "n_seeds")}
+        for col in COLUMNS:
+            m, lo, hi = s[f"{col}_gmean"], s[f"{col}_low"], s[f"{col}_high"]
+            out.append(dict(cell, metric=col, predicted=p[col], measured=m, measured_low=lo, measured_high=hi,
+                            **disagreement(p[col], m, lo, hi),
+                            **{k: p[k] for k in ("rate", "eta_max", "stable", "null_dim", "features")}))
+    return out
+
+
+def _comparison_figures(config, comparison, out: Path) -> list[Path]:
+    """Per problem: measured errors (points, 95 % interval bars) over the predicted ones (lines)
+    against Δt, one colour per loss; hollow markers where the predicted flow is unstable."""
+    written = []
+    panels = (("relative_grid", "relative L² error"), ("centred_grid", "centred error"), ("h1_grid", "H¹ error"))
+    for prob in config.problems:
+        rows = [r for r in comparison if r["problem"] == prob and r["sweep"] == "dt"]
+        if not rows:
+            continue
+        fig, axes = plt.subplots(1, len(panels), figsize=(15, 4.2), layout="constrained")
+        for ax, (col, ylabel) in zip(axes, panels):
+            rs = [r for r in rows if r["metric"] == col]
+            for i, label in enumerate(dict.fromkeys(_label(r) for r in rs)):
+                sel = sorted((r for r in rs if _label(r) == label), key=lambda r: r["dt"])
+                x = np.array([r["dt"] for r in sel])
+                pred = np.array([r["predicted"] for r in sel], float)
+                m = np.array([r["measured"] for r in sel], float)
+                lo = np.array([r["measured_low"] for r in sel], float)
+                hi = np.array([r["measured_high"] for r in sel], float)
+                stable = np.array([bool(r["stable"]) for r in sel])
+                color = f"C{i % 10}"
+                ax.plot(x, pred, color=color, lw=1.5, label=f"{label}")
+                ax.plot(x[~stable], pred[~stable], color=color, marker="s", mfc="none", ls="none")
+                ax.errorbar(x * 1.04, m, yerr=[m - lo, hi - m], color=color, marker="o", ls="none", capsize=3)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("Δt")
+            ax.set_ylabel(ylabel + " (grid)")
+            ax.grid(True, which="both", alpha=0.3)
+        axes[0].plot([], [], color="0.4", lw=1.5, label="line: predicted (rl.expected)")
+        axes[0].errorbar([], [], yerr=[], color="0.4", marker="o", ls="none", capsize=3,
+                         label=f"points: measured (network, {config.seeds} seeds, 95 % CI)")
+        axes[0].plot([], [], color="0.4", marker="s", mfc="none", ls="none", label="predicted flow unstable")
+        axes[0].legend(fontsize=7)
+        feats = rows[0]["features"]
+        fig.suptitle(f"{prob}: measured (MLP {config.fit.hidden}) against predicted ({feats}, ν = fit_value's states)")
+        written += io.save_figure(fig, out / f"predicted_vs_dt_{prob}")
+    return [Path(p) for p in written]
+
+
+_METRIC_NAMES = {"relative_grid": "relative error", "centred_grid": "centred error"}
+
+
+def _comparison_markdown(config, comparison) -> list[str]:
+    """The per-loss, per-Δt table, one sentence per disagreement, and the verdict tally."""
+    if not comparison:
+        return []
+    fc = config.fit
+    feats = comparison[0]["features"]
+    lines = ["## Measured against predicted", "",
+             f"Predicted (rl.expected): the fixed point of each loss's exact expected semi-gradient with linear "
+             f"features ({feats}), ν = the states fit_value trains on (seed 0, {config.predicted_points} states), "
+             "infinite samples; its errors are measured exactly as a fit's (same exact value, grid and weighting). "
+             "rate: the analyser's rate of the expected flow per unit of simulated time (negative: unstable, the "
+             "flow does not reach the fixed point); η_max: its largest stable step; null: dimension of its null "
+             "space (dTD: the level of V, which no gradient moves; the prediction keeps θ = 0's level, so compare "
+             f"the centred error there). Measured: the network (MLP {fc.hidden}, {fc.n_updates} updates), "
+             f"geometric mean over {config.seeds} seeds [95 % log-scale interval]. ratio = measured/predicted; "
+             "verdict: **agrees** when the prediction lies inside the measured interval, else **measured above** "
+             "/ **measured below**. What can separate them: finite samples and a finite optimisation (measured "
+             "above, shrinking with transitions), and the network not being a linear class (a semi-gradient "
+             "method's fixed point depends on the class; it can fall either side).", ""]
+    dt_rows = [r for r in comparison if r["sweep"] == "dt"]
+    for prob in config.problems:
+        rs = [r for r in dt_rows if r["problem"] == prob]
+        if not rs:
+            continue
+        head = " | ".join(f"{_METRIC_NAMES[c]}: predicted | measured | ratio | verdict" for c in COMPARED)
+        lines += [f"### {prob}: Δt sweep", "", f"| loss | Δt | transitions | rate | η_max | null | {head} |",
+                  "|---|---:|---:|---:|---:|---:|" + "---:|---:|---:|---|" * len(COMPARED)]
+        for r in (r for r in rs if r["metric"] == COMPARED[0]):
+            cells = []
+            for col in COMPARED:
+                c = _match(rs, r, col)
+                cells.append(f"{c['predicted']:.3g} | {_fmt(c['measured'], c['measured_low'], c['measured_high'])} | "
+                             f"{c['ratio']:.3g} | {c['verdict']}")
+            lines.append(f"| {_label(r)} | {r['dt']:g} | {r['n_transitions']} | {r['rate']:.3g} | {r['eta_max']:.3g} | "
+                         f"{r['null_dim']} | " + " | ".join(cells) + " |")
+        lines.append("")
+    sentences = [_sentence(r) for r in dt_rows if r["metric"] in COMPARED and r["verdict"] in VERDICTS[1:3]]
+    if sentences:
+        lines += ["Where they disagree (Δt sweep):", ""] + sentences + [""]
+    lines.append("Verdicts over every compared setting (all sweeps, each setting once; comparison.csv has every "
+                 "metric):")
+    lines.append("")
+    for col in COMPARED:
+        # a setting shared by two sweeps (the reference Δt and paths) is one row of each: count it once
+        rs = list({_key(r): r for r in comparison if r["metric"] == col}.values())
+        tally = {v: sum(r["verdict"] == v for r in rs) for v in VERDICTS}
+        lines.append(f"- {_METRIC_NAMES[col]}: " + ", ".join(f"{n} {v}" for v, n in tally.items() if n)
+                     + f" (of {len(rs)}).")
+    return lines + [""]
+
+
+def _match(rows, r, metric) -> dict:
+    return next(x for x in rows if x["metric"] == metric and x["loss"] == r["loss"] and x["beta"] == r["beta"]
+                and x["dt"] == r["dt"] and x["noise"] == r["noise"] and x["n_paths"] == r["n_paths"])
+
+
+def _sentence(r) -> str:
+    side = "below" if r["verdict"] == "measured above" else "above"
+    unstable = "" if r["stable"] else "; the predicted flow is unstable: expected SGD would not reach that fixed point"
+    return (f"- {r['problem']}, {_label(r)}, Δt={r['dt']:g} ({r['n_transitions']} transitions): the network's "
+            f"{_METRIC_NAMES[r['metric']]} {_fmt(r['measured'], r['measured_low'], r['measured_high'])} is "
+            f"{r['ratio']:.3g}× the predicted {r['predicted']:.3g} (the prediction lies {side} the interval"
+            f"{unstable}).")
+
+
+def _markdown(config, summary, rows, seconds: float, comparison: list[dict] | None = None) -> str:
     fc = config.fit
     lines = ["# Value-error study: learned critics against the exact V^π", "",
              f"Errors by hjb_toolkit.errors: geometric mean over {config.seeds} seeds with a **95 % t-interval "
@@ -440,6 +691,7 @@ def _markdown(config, summary, rows, seconds: float) -> str:
              f"(reference), MLP {fc.hidden} {fc.activation}. Every table gives the transitions per fit. "
              f"Total {seconds:.0f} s.", ""]
     lines += _findings(config, summary)
+    lines += _comparison_markdown(config, comparison)
     for prob in config.problems:
         for sweep in config.sweeps:
             rs = [r for r in summary if r["problem"] == prob and r["sweep"] == sweep]
@@ -482,5 +734,6 @@ def _markdown(config, summary, rows, seconds: float) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["COLUMNS", "FIXED_POINTS", "Reference", "ValueErrorConfig", "log_interval", "reference", "run_study",
-           "value_metrics"]
+__all__ = ["COLUMNS", "COMPARED", "FIXED_POINTS", "Reference", "SWEEPS", "VERDICTS", "ValueErrorConfig", "compare",
+           "disagreement", "log_interval", "predict", "predict_cells", "predicted_degree", "reference", "run_study",
+           "value_metrics", "with_noise"]

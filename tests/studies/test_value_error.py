@@ -13,9 +13,12 @@ from studies.value_error import COLUMNS, ValueErrorConfig, log_interval, run_stu
 
 def test_tiny_study_end_to_end(tmp_path):
     # The quick preset's structure with a smaller budget (the full --quick run is the CI job).
+    # Without the prediction (tests/studies/test_value_error_predicted.py runs it).
     config = ValueErrorConfig.quick(losses=("td", "dtd"), dts=(0.1, 0.01), noise_levels=(1.0,), n_paths_sweep=(50,),
-                                    n_paths=100, n_steps=20, n_updates=100, seeds=2, sweeps=("dt", "samples"))
+                                    n_paths=100, n_steps=20, n_updates=100, seeds=2, sweeps=("dt", "samples"),
+                                    predict=False)
     result = run_study(config, tmp_path, progress=None)
+    assert not (tmp_path / "predicted.csv").exists() and result["comparison"] == []
     assert len(result["rows"]) == 2 * (2 * 2 + 2)  # (losses × dts + losses × one sample size) × seeds
     for name in ("config.json", "results.csv", "summary.csv", "summary.md", "error_vs_dt_ou1d.png",
                  "error_vs_dt_ou1d.pdf", "error_vs_samples_ou1d.png", "value_ou1d.png"):
@@ -31,6 +34,7 @@ def test_tiny_study_end_to_end(tmp_path):
     (dict(problems=("nope",)), "unknown problem"), (dict(losses=("gae",)), "unknown loss"),
     (dict(dts=(0.0,)), "dt"), (dict(betas=(1.5,)), "beta"), (dict(seeds=0), "seeds"),
     (dict(n_paths_sweep=(0,)), "n_paths_sweep"), (dict(sweeps=("time",)), "sweep"), (dict(noise_levels=(-1.0,)), "noise"),
+    (dict(predicted_degree=0), "predicted_degree"), (dict(predicted_points=0), "predicted_points"),
 ])
 def test_bad_config(kwargs, match):
     with pytest.raises(ValueError, match=match):
