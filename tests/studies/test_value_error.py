@@ -74,7 +74,7 @@ def test_evaluate_bad_input(tmp_path, capsys, argv, match):
 
 def test_study_reports_every_metric_with_positive_log_intervals(tmp_path):
     config = ValueErrorConfig.quick(losses=("ds-dtd",), dts=(0.1, 0.01), n_paths=100, n_steps=20, n_updates=100,
-                                    seeds=2, sweeps=("dt",))
+                                    seeds=2, sweeps=("dt",), predict=False)
     assert config.fit.n_updates == 100 and config.fit.hidden == (32, 32)  # FitConfig nested, overridable
     result = run_study(config, tmp_path, progress=None)
     for row in result["rows"]:
