@@ -60,17 +60,29 @@ def random_return() -> float:
     return float(mean)
 
 
+class _Trained(dict):
+    """One short training run per critic (2 seeds each), trained when first asked for: each critic
+    is its own compiled program, so a run of a subset of the tests trains only what it uses."""
+
+    def __init__(self, tmp_path_factory):
+        super().__init__()
+        self._tmp = tmp_path_factory
+
+    def __missing__(self, critic):
+        cfg = small_config(critic, beta=None if critic == "td" else 0.5)
+        self[critic] = (cfg, run_training(cfg, self._tmp.mktemp(critic), progress=False))
+        return self[critic]
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> dict:
-    """One short training run per critic (2 seeds each)."""
-    out = {}
-    for critic, beta in (("td", None), ("beta-naive-dtd", 0.5), ("beta-dtd", 0.5), ("beta-iv-dtd", 0.5)):
-        cfg = small_config(critic, beta=beta)
-        out[critic] = (cfg, run_training(cfg, tmp_path_factory.mktemp(critic), progress=False))
-    return out
+    return _Trained(tmp_path_factory)
 
 
-@pytest.mark.parametrize("critic", ["td", "beta-naive-dtd", "beta-dtd", "beta-iv-dtd"])
+# td and beta-dtd (the paper's pair) in the default run; the other two β-mixtures share every code
+# path but the critic loss, whose gradients tests/rl/test_losses.py checks: slow (a compile each).
+@pytest.mark.parametrize("critic", ["td", pytest.param("beta-naive-dtd", marks=pytest.mark.slow), "beta-dtd",
+                                    pytest.param("beta-iv-dtd", marks=pytest.mark.slow)])
 def test_each_critic_beats_random_policy(trained, random_return, critic):
     cfg, result = trained[critic]
     assert result.completed and result.diverged is None

@@ -81,6 +81,7 @@ def test_compile_key_drops_the_runtime_hyperparameters_only():
         PPOConfig(critic="td", dtd_target_values="frozen")
 
 
+@pytest.mark.slow  # the same property through hjbtk tune: tests/studies/test_tune.py::test_ten_real_trials_compile_the_chunk_once
 def test_runs_that_differ_in_runtime_hyperparameters_share_one_compile(tmp_path):
     base = PPOConfig(critic="beta-dtd", beta=0.5, num_seeds=1, **TINY)
     before = compile_count()

@@ -8,7 +8,6 @@ import json
 import matplotlib.image as mpimg
 import pytest
 
-from rl.losses import loss_names
 from studies.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -23,7 +22,10 @@ def _valid_png(path) -> None:
 def test_quick_study_writes_table_csv_and_figures(tmp_path):
     # Two problems (1-D with the paper's condition holding at γ ≥ 1, 2-D with div D ≠ 0 where it
     # fails below γ ≈ 33) over the quick γ sweep; the full --quick run covers all eight.
-    rc = main(["study", "convergence", "--quick", "--problems", "ou1d", "statediff2d", "--out", str(tmp_path)])
+    # The dynamics sweep on three losses (every registered one: tests/studies/test_dynamics.py).
+    losses = ("td", "dtd", "oracle-dtd")
+    rc = main(["study", "convergence", "--quick", "--problems", "ou1d", "statediff2d", "--losses", *losses,
+               "--out", str(tmp_path)])
     assert rc == 0
     for stem in ("error_ou1d", "error_statediff2d", "rates_vs_gamma"):
         _valid_png(tmp_path / f"{stem}.png")
@@ -64,7 +66,7 @@ def test_quick_study_writes_table_csv_and_figures(tmp_path):
     # The per-loss expected dynamics: every registered loss × Δt on the study's problems.
     with open(tmp_path / "dynamics.csv") as f:
         dyn = list(csv.DictReader(f))
-    assert {d["loss"] for d in dyn} == set(loss_names()) and {d["problem"] for d in dyn} == {"ou1d", "statediff2d"}
+    assert {d["loss"] for d in dyn} == set(losses) and {d["problem"] for d in dyn} == {"ou1d", "statediff2d"}
     assert {float(d["dt"]) for d in dyn} == {0.1, 0.01, 0.001}
     # the losses whose prediction holds no V(s) (dTD, and its model-based oracle) leave the level free
     assert all(d["null_dim"] == ("1" if d["loss"] in ("dtd", "oracle-dtd") else "0") for d in dyn)
