@@ -395,7 +395,7 @@ def summary_markdown(config: LocomotionConfig, runs: list[Run], done: dict, abla
              "AUC = mean return over training (area under the curve / steps). Intervals: 95 % Student t over "
              "seeds; differences: Welch.",
              "", "![Figure 1](figure1.png)", "",
-             "| env | noise | noise target | critic | dTD target | PPO settings | final return | AUC | steps/s |",
+             "| env | noise | noise target | critic | dTD target | PPO settings | final return | AUC | steps/s (all seeds) |",
              "|---|---|---|---|---|---|---|---|---|"]
     for c in runs:
         s = done[c.key]
