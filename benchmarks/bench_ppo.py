@@ -147,15 +147,17 @@ def main(argv=None) -> int:
                                                        extra={"dtd_target_values": "rollout"}),
                 "beta-dtd, paper β-dTD preset": dict(base, critic="beta-dtd", preset="beta-dtd"),
                 "beta-dtd, paper β-dTD preset, V̄ frozen": dict(base, critic="beta-dtd", preset="beta-dtd",
-                                                              extra={"dtd_target_values": "rollout"})}
+                                                              extra={"dtd_target_values": "rollout"}),
+                "beta-iv-dtd, TD settings": dict(base, critic="beta-iv-dtd", preset="td", new=True),
+                "beta-iv-dtd, paper β-dTD preset": dict(base, critic="beta-iv-dtd", preset="beta-iv-dtd", new=True)}
     trees = {"now": ROOT} | ({"before": args.baseline_tree.resolve()} if args.baseline_tree else {})
     res: dict = {}
     if args.skip_frozen_td:
         del variants["beta-dtd, TD settings, V̄ frozen"]
     for name, spec in variants.items():
         for label, tree in trees.items():
-            if label == "before" and "extra" in spec:
-                continue  # the option did not exist
+            if label == "before" and ("extra" in spec or spec.get("new")):
+                continue  # the option (or the critic) did not exist
             res[(name, label)] = run(spec, tree)
     brax = None if args.skip_brax else run({"kind": "brax", "reports": args.brax_reports,
                                            "updates_per_report": args.brax_updates_per_report}, ROOT)

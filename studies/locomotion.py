@@ -371,7 +371,8 @@ def figure_ablation(out: Path, runs: list[Run], attr: str, stem: Path) -> None:
                 continue
             if run.critic == critic or (run.critic == "td" and attr != "dtd_target"):
                 x, m, s = _curve(out, run)
-                ax.plot(x, m, label=f"{run.critic}, {attr}={getattr(run, attr)}")
+                label = run.label if attr == "ppo_settings" else f"{run.critic}, {attr}={getattr(run, attr)}"
+                ax.plot(x, m, label=label)
                 ax.fill_between(x, m - s, m + s, alpha=0.15, linewidth=0)
         ax.set_title(f"{env}, noise {noise:g}, {critic}", fontsize=9)
         ax.set_xlabel("environment steps")
