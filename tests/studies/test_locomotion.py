@@ -68,6 +68,7 @@ def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
     np.testing.assert_allclose(info["final_return"], done["final_return"], rtol=1e-5)
 
 
+@pytest.mark.slow  # Ray against local for any task: tests/studies/test_executor.py (default run)
 def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
     import ray  # noqa: F401  (the distributed extra is part of the test install: fail, don't skip)
     config = dataclasses.replace(locomotion.QUICK, critics=("td",))
