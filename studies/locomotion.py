@@ -214,8 +214,7 @@ def train_run(task: dict) -> dict:
     result = train_loop.run_training(cfg, d, resume=resume, progress=task.get("progress", True))
     x, per_seed = read_seed_curves(d)
     final, auc = curve_statistics(x, per_seed)
-    summary = {"run": {**{k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target")},
-                       "ppo_settings": task.get("ppo_settings", "own")},
+    summary = {"run": {k: task[k] for k in ("env", "noise", "critic", "noise_target", "dtd_target", "ppo_settings")},
                "seeds": task["seeds"], "steps": task["steps"], "final_return": final.tolist(),
                "auc": auc.tolist(), "steps_per_second": float(result.steps_per_second),
                "wall_seconds": time.perf_counter() - t0, "resumed": resume,
@@ -229,7 +228,7 @@ def run_config(task: dict):
     return from_preset(
         task["preset"], env=task["env"], critic=task["critic"], noise=task["noise"],
         noise_target=task["noise_target"], dtd_target_state=task["dtd_target"],
-        ppo_settings=task.get("ppo_settings", "own"),
+        ppo_settings=task["ppo_settings"],
         num_seeds=task["seeds"], total_timesteps=task["steps"], **dict(task["overrides"]))
 
 
