@@ -9,6 +9,10 @@
 - :func:`assemble_fem`: the FEM matrices ``K``, ``M``, ``F`` (:class:`FEMSystem`) for the dynamics
   ``M dV/dt = −(1/γ)(K V − F)``.
 
+- :func:`exact_reference` (:mod:`pde_solvers.reference`): the exact V^π and ∇V^π a learned value is
+  scored against (:class:`ExactReference`: the LQ closed form or the P2 FEM solution, where it is
+  valid, and the metric weights).
+
 - :func:`policy_iteration`: the optimal value V* and feedback a*(s) of a controlled SDE, by
   Howard's algorithm with FEM policy evaluations (:mod:`pde_solvers.optimal`).
 
@@ -28,3 +32,6 @@ __all__ += ["ConvergenceRates", "convergence_rates", "demonstrate_step_bound", "
 from pde_solvers.optimal import PolicyIterationResult, policy_iteration
 
 __all__ += ["PolicyIterationResult", "policy_iteration"]
+from pde_solvers.reference import ExactReference, exact_reference
+
+__all__ += ["ExactReference", "exact_reference"]

@@ -26,19 +26,20 @@ from dataclasses import dataclass
 from typing import Callable
 
 import jax.numpy as jnp
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # files only, as studies.figures
+import studies.figures  # noqa: F401  (sets the Agg backend before pyplot is imported)
 
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from hjb_toolkit import problems  # noqa: E402
 from hjb_toolkit.domain import Box  # noqa: E402
 from hjb_toolkit.io import save_figure  # noqa: E402
-from pde_solvers.fem import solve_fem, tensor_mesh  # noqa: E402
+from pde_solvers.fem import tensor_mesh  # noqa: E402
+from pde_solvers.reference import ExactReference, exact_reference  # noqa: E402
 from rl import expected as E  # noqa: E402
 from rl import losses as L  # noqa: E402
+from studies.contract import format_value  # noqa: E402
 
 QUICK_PROBLEMS = ("ou1d", "statediff1d")
 FULL_PROBLEMS = ("ou1d", "statediff1d", "doublewell1d", "doublewell2d")
@@ -112,28 +113,16 @@ def beta_for(name: str, beta: float) -> float | None:
     return beta if L.LOSSES[name].takes_beta else None
 
 
-def fd_gradient(fn: Callable, box: Box, rel_step: float = 1e-6) -> Callable:
-    """∇fn by central differences, one-sided at the walls (fn is only defined in the box)."""
-    h = rel_step * np.asarray(box.widths)
-
-    def grad(points):
-        p = np.asarray(points, np.float64)
-        out = np.empty_like(p)
-        for d in range(p.shape[1]):
-            lo = p.copy()
-            hi = p.copy()
-            hi[:, d] = np.minimum(p[:, d] + h[d], box.upper[d])
-            lo[:, d] = np.maximum(p[:, d] - h[d], box.lower[d])
-            out[:, d] = (fn(hi) - fn(lo)) / (hi[:, d] - lo[:, d])
-        return out
-
-    return grad
+#: Half-width of truth()'s central differences, relative to the box's width per axis (far below a
+#: cell: the derivative of the element a point lies in).
+TRUTH_REL_STEP = 1e-6
 
 
-def truth(problem, cells: int):
-    """V^π (P2 FEM) and its gradient (central differences of it)."""
-    sol = solve_fem(problem, cells, 2)
-    return sol, fd_gradient(sol, problem.domain)
+def truth(problem, cells: int) -> ExactReference:
+    """V^π (P2 FEM on the box) and its gradient (central differences of it, one-sided at the walls),
+    as a :class:`pde_solvers.reference.ExactReference` (``exact``, ``exact_grad``)."""
+    step = TRUTH_REL_STEP * np.asarray(problem.domain.widths, np.float64)
+    return exact_reference(problem, cells, gradient_step=step)
 
 
 def analyse_loss(problem, name: str, dt: float, features: E.FeatureMap, states: E.StateDistribution, beta: float,
@@ -149,13 +138,13 @@ def run_dynamics(config: DynamicsConfig, progress: Callable[[str], None] | None 
     rows = []
     for pname in config.problems:
         problem = problems.get(pname)
-        exact, exact_grad = truth(problem, config.truth_cells_for(problem.dim))
+        ref = truth(problem, config.truth_cells_for(problem.dim))
         features = E.polynomial_features(problem.domain, config.degree_for(problem.dim))
         for dt in config.dts:
             states = E.fit_states(problem, dt, seed=config.seed, max_points=config.max_points)
             for name in config.loss_names():
                 t0 = time.perf_counter()
-                r = analyse_loss(problem, name, dt, features, states, config.beta, exact, exact_grad)
+                r = analyse_loss(problem, name, dt, features, states, config.beta, ref.exact, ref.exact_grad)
                 rows.append(dict(r.summary(), seconds=time.perf_counter() - t0))
                 if progress:
                     progress(f"{pname:13s} {name:15s} Δt={dt:<6g} rate {r.rate:+.4g}  eta_max {r.eta_max:.3g}  "
@@ -261,15 +250,8 @@ def plot_dynamics(pname: str, rows: list[dict], path_stem) -> list:
     return save_figure(fig, path_stem)
 
 
-def _fmt(x, digits: int = 3) -> str:
-    if x is None:
-        return "–"
-    if isinstance(x, (bool, np.bool_)):
-        return "yes" if x else "no"
-    if isinstance(x, str):
-        return x
-    x = float(x)
-    return f"{x:.{digits}g}" if math.isfinite(x) else "–"
+def _cell(x) -> str:
+    return format_value(x if isinstance(x, (str, bool)) else float(x), 3)
 
 
 def dynamics_markdown(rows: list[dict]) -> list[str]:
@@ -286,12 +268,12 @@ def dynamics_markdown(rows: list[dict]) -> list[str]:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         beta = f" (β={r['beta']:g})" if r.get("beta") is not None else ""
-        lines.append(f"| {r['problem']} | {r['loss']}{beta} | {_fmt(r['dt'])} | {_fmt(r['rate'])} | "
-                     f"{_fmt(r['eta_max'])} | {_fmt(r['contraction'])} | {_fmt(r['error_relative'])} | "
-                     f"{_fmt(r['error_centred'])} | {_fmt(r['error_h1'])} | {_fmt(r['projection_relative'])} | "
+        lines.append(f"| {r['problem']} | {r['loss']}{beta} | {_cell(r['dt'])} | {_cell(r['rate'])} | "
+                     f"{_cell(r['eta_max'])} | {_cell(r['contraction'])} | {_cell(r['error_relative'])} | "
+                     f"{_cell(r['error_centred'])} | {_cell(r['error_h1'])} | {_cell(r['projection_relative'])} | "
                      f"{r['null_dim']} |")
     return lines + [""]
 
 
-__all__ = ["DTS", "DynamicsConfig", "analyse_loss", "beta_for", "dynamics_markdown", "fd_gradient", "fem_features",
-           "plot_dynamics", "run_dynamics", "truth"]
+__all__ = ["DTS", "DynamicsConfig", "analyse_loss", "beta_for", "dynamics_markdown", "fem_features",
+           "plot_dynamics", "run_dynamics", "TRUTH_REL_STEP", "truth"]

@@ -92,8 +92,9 @@ def _run(args) -> int:
     if args.out:
         outdir.hold(args.out, "expected", outdir.command_settings(args))
     states = E.fit_states(problem, args.dt, seed=args.seed, max_points=args.max_points)
-    exact, exact_grad = dynamics.truth(problem, defaults.truth_cells_for(problem.dim))
-    r = E.analyse(problem, args.loss, args.dt, features, beta=beta, states=states, exact=exact, exact_grad=exact_grad)
+    ref = dynamics.truth(problem, defaults.truth_cells_for(problem.dim))
+    r = E.analyse(problem, args.loss, args.dt, features, beta=beta, states=states, exact=ref.exact,
+                  exact_grad=ref.exact_grad)
     summary = r.summary()
     for key, value in summary.items():
         print(f"{key:18s} {value}")

@@ -1,33 +1,107 @@
-"""studies.value_error and its CLI commands, end to end with tiny budgets."""
+"""studies.value_error and its CLI commands, end to end with tiny budgets; the tables against the
+ones the code before the study contract wrote (golden/value_error/, SAME OUTPUTS)."""
 
+import csv
 import json
-
-import pytest
+import math
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 from studies.cli import main
+from studies.contract import StudyResult
 from studies.stats import mean_interval
-from studies.value_error import COLUMNS, ValueErrorConfig, log_interval, run_study
+from studies.value_error import COLUMNS, TIMING_COLUMNS, ValueErrorConfig, headline, log_interval, run
+
+
+GOLDEN = Path(__file__).parent / "golden" / "value_error"
+#: Alias columns of summary.csv dropped on the study contract (the headline replaces them).
+REMOVED = ("error_mean", "error_low", "error_high")
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _same(a: str, b: str, rtol: float) -> bool:
+    if a == b:
+        return True
+    try:
+        x, y = float(a), float(b)
+    except ValueError:
+        return False
+    if math.isnan(x) and math.isnan(y):
+        return True
+    return math.isclose(x, y, rel_tol=rtol, abs_tol=0.0)
+
+
+def assert_same_tables(out: Path, case: str, tables, timing=TIMING_COLUMNS, rtol: float = 1e-9):
+    """Every golden CSV of ``case`` against ``out``'s: same columns (less REMOVED and timing), same
+    rows in the same order, strings and ints exact, floats to ``rtol``."""
+    for golden in sorted((GOLDEN / case).glob("*.csv")):
+        want, got = read_csv(golden), read_csv(out / golden.name)
+        assert len(got) == len(want), golden.name
+        drop = set(REMOVED) | set(timing)
+        cols = [c for c in want[0] if c not in drop]
+        assert [c for c in got[0] if c not in drop] == cols, (golden.name, list(got[0]), cols)
+        for i, (w, g) in enumerate(zip(want, got)):
+            bad = {c: (w[c], g[c]) for c in cols if not _same(w[c], g[c], rtol)}
+            assert not bad, (golden.name, i, bad)
+        assert len(tables[golden.stem]) == len(got)  # the returned table is the CSV's rows
+
+
+def tiny_config(**changes) -> ValueErrorConfig:
+    """test_tiny_study_end_to_end's grid (golden/value_error/tiny)."""
+    kw = dict(losses=("td", "dtd"), dts=(0.1, 0.01), noise_levels=(1.0,), n_paths_sweep=(50,), n_paths=100,
+              n_steps=20, n_updates=100, seeds=2, sweeps=("dt", "samples"), predict=False)
+    kw.update(changes)
+    return ValueErrorConfig.quick(**kw)
 
 
 def test_tiny_study_end_to_end(tmp_path):
-    # The quick preset's structure with a smaller budget (the full --quick run is the CI job).
+    # The quick preset's structure with a smaller budget (the full --quick run is the slow test below).
     # Without the prediction (tests/studies/test_value_error_predicted.py runs it).
-    config = ValueErrorConfig.quick(losses=("td", "dtd"), dts=(0.1, 0.01), noise_levels=(1.0,), n_paths_sweep=(50,),
-                                    n_paths=100, n_steps=20, n_updates=100, seeds=2, sweeps=("dt", "samples"),
-                                    predict=False)
-    result = run_study(config, tmp_path, progress=None)
-    assert not (tmp_path / "predicted.csv").exists() and result["comparison"] == []
-    assert len(result["rows"]) == 2 * (2 * 2 + 2)  # (losses × dts + losses × one sample size) × seeds
-    for name in ("config.json", "results.csv", "summary.csv", "summary.md", "error_vs_dt_ou1d.png",
+    result = run(tiny_config(), tmp_path)
+    assert isinstance(result, StudyResult) and result.study == "value-error" and result.summary == tmp_path / "summary.md"
+    assert not (tmp_path / "predicted.csv").exists() and "comparison" not in result.tables
+    assert_same_tables(tmp_path, "tiny", result.tables)
+    rows, summary = result.tables["results"], result.tables["summary"]
+    assert len(rows) == 2 * (2 * 2 + 2)  # (losses × dts + losses × one sample size) × seeds
+    for name in ("config.json", "results.csv", "summary.csv", "values.csv", "summary.md", "error_vs_dt_ou1d.png",
                  "error_vs_dt_ou1d.pdf", "error_vs_samples_ou1d.png", "value_ou1d.png"):
         assert (tmp_path / name).is_file(), name
-    text = (tmp_path / "summary.md").read_text()
-    assert "Where does a dTD variant beat TD?" in text and "| 0.01 |" in text
-    for row in result["summary"]:
-        assert row["n_seeds"] == 2 and row["error_low"] <= row["error_mean"] <= row["error_high"]
+    assert {tmp_path / n for n in ("error_vs_dt_ou1d.png", "value_ou1d.png")} <= set(result.figures)
+    for row in summary:
+        assert row["n_seeds"] == 2 and row["relative_grid_low"] <= row["relative_grid_gmean"] <= row["relative_grid_high"]
+        assert "error_mean" not in row
     assert json.loads((tmp_path / "config.json").read_text())["seeds"] == 2
+    # the value figure's curves: the exact value and each loss's seed-0 fit on the same 401 points
+    values = result.tables["values"]
+    assert [c for c in dict.fromkeys(r["curve"] for r in values)] == ["exact (lq closed form (inner half))", "td", "dtd"]
+    assert len(values) == 3 * 401 and {"problem", "s1", "value"} <= set(values[0])
+    # the headline: the Δt sweep's relative error per loss and Δt, from the summary table
+    dt_rows = [r for r in summary if r["sweep"] == "dt"]
+    assert result.headline == {f"ou1d {r['loss']} Δt={r['dt']:g}": r["relative_grid_gmean"] for r in dt_rows}
+    assert result.headline == headline(result.tables)
+
+
+def test_headline_counts_agreement_with_the_prediction():
+    summary = [dict(problem="p", sweep="dt", loss="beta-dtd", beta=0.5, dt=0.1, relative_grid_gmean=0.2),
+               dict(problem="p", sweep="samples", loss="td", beta="", dt=0.1, relative_grid_gmean=0.3)]
+    comparison = [dict(metric="relative_grid", sweep="dt", verdict="agrees"),
+                  dict(metric="relative_grid", sweep="dt", verdict="measured above"),
+                  dict(metric="h1_grid", sweep="dt", verdict="agrees"),
+                  dict(metric="relative_grid", sweep="samples", verdict="agrees")]
+    assert headline({"summary": summary, "comparison": comparison}) == {
+        "p beta-dtd (β=0.5) Δt=0.1": 0.2, "prediction agrees (Δt sweep)": 1, "prediction compared (Δt sweep)": 2}
+
+
+@pytest.mark.slow  # about 6 min on a loaded 2-core machine
+def test_quick_preset_writes_the_golden_tables(tmp_path):
+    result = run(ValueErrorConfig.quick(), tmp_path)
+    assert_same_tables(tmp_path, "quick", result.tables)
 
 
 @pytest.mark.parametrize("kwargs,match", [
@@ -76,15 +150,13 @@ def test_study_reports_every_metric_with_positive_log_intervals(tmp_path):
     config = ValueErrorConfig.quick(losses=("ds-dtd",), dts=(0.1, 0.01), n_paths=100, n_steps=20, n_updates=100,
                                     seeds=2, sweeps=("dt",), predict=False)
     assert config.fit.n_updates == 100 and config.fit.hidden == (32, 32)  # FitConfig nested, overridable
-    result = run_study(config, tmp_path, progress=None)
-    for row in result["rows"]:
+    result = run(config, tmp_path)
+    for row in result.tables["results"]:
         assert set(COLUMNS) <= set(row) and row["n_transitions"] == 2000
-    for row in result["summary"]:
+    for row in result.tables["summary"]:
         for c in COLUMNS:
             assert 0.0 < row[f"{c}_low"] <= row[f"{c}_gmean"] <= row[f"{c}_high"], (c, row)
-    text = (tmp_path / "summary.md").read_text()
-    assert "computed on the log scale" in text and "## Findings" in text and "H¹-seminorm" in text
-    assert "| Δt | transitions |" in text
+    assert (tmp_path / "summary.md").is_file()
     assert json.loads((tmp_path / "config.json").read_text())["fit"]["n_updates"] == 100
 
 

@@ -14,8 +14,10 @@ from hjb_toolkit import Box, FixedPolicyProblem, RealSpace
 from rl import expected as E
 from studies.cli import main
 from studies.commands import study_value_error
-from studies.value_error import (COLUMNS, VERDICTS, Reference, ValueErrorConfig, compare, disagreement, predict,
-                                 run_study, with_noise)
+from pde_solvers import ExactReference
+from studies.value_error import (AGREEMENT_VERDICTS, COLUMNS, ValueErrorConfig, compare, disagreement, predict, run,
+                                 with_noise)
+from test_value_error import assert_same_tables
 
 # --- the disagreement measure, on given numbers ---------------------------------------------------
 
@@ -46,13 +48,13 @@ P = W / (2 * ALPHA - GAMMA)  # V^π = P s² + c
 C = (SIGMA2 * P - K) / GAMMA
 
 
-def _ou_reference() -> Reference:
+def _ou_reference() -> ExactReference:
     """ds = αs dt + σ dB on R, ρ̄ = −(w s² + k), with its closed form, compared on a grid of [−2, 2]."""
     problem = FixedPolicyProblem(RealSpace(1), drift=lambda s: ALPHA * s,
                                  diffusion=lambda s: jnp.full((1, 1), SIGMA2) + 0.0 * s[0],
                                  reward_rate=lambda s: -(W * s[0] ** 2 + K), discount_rate=GAMMA, name="ou-R")
     region = Box([-2.0], [2.0])
-    return Reference(problem, lambda x: P * x[:, 0] ** 2 + C, lambda x: 2.0 * P * x, region.grid(101), region,
+    return ExactReference(problem, lambda x: P * x[:, 0] ** 2 + C, lambda x: 2.0 * P * x, region.grid(101), region,
                      "closed form")
 
 
@@ -121,8 +123,9 @@ def test_study_compares_every_cell_with_the_analyser(tmp_path):
     config = ValueErrorConfig.quick(losses=("td", "dtd"), dts=(0.1, 0.01), n_paths_sweep=(50,), n_paths=100,
                                     n_steps=20, n_updates=100, seeds=2, sweeps=("dt", "samples"),
                                     predicted_points=100)
-    result = run_study(config, tmp_path, progress=None)
-    summary, predicted, comparison = result["summary"], result["predicted"], result["comparison"]
+    result = run(config, tmp_path)
+    assert_same_tables(tmp_path, "tiny_predicted", result.tables)
+    summary, predicted, comparison = (result.tables[k] for k in ("summary", "predicted", "comparison"))
     # 2 losses × 2 Δt; the samples cells (Δt = 0.01, another n_paths) reuse the Δt = 0.01 prediction
     assert len(summary) == 6 and len(predicted) == 4
     assert len(comparison) == len(summary) * len(COLUMNS)
@@ -134,7 +137,7 @@ def test_study_compares_every_cell_with_the_analyser(tmp_path):
         p = by_key[(s["loss"], s["dt"])]
         for r in rows:
             assert r["predicted"] == p[r["metric"]] and r["rate"] == p["rate"]
-            assert r["measured"] == s[f"{r['metric']}_gmean"] and r["verdict"] in VERDICTS
+            assert r["measured"] == s[f"{r['metric']}_gmean"] and r["verdict"] in AGREEMENT_VERDICTS
             assert r["verdict"] == disagreement(r["predicted"], r["measured"], r["measured_low"],
                                                 r["measured_high"])["verdict"]
     # what the analyser knows about these losses: dTD's level is a null direction, TD's flow is stable
@@ -147,22 +150,34 @@ def test_study_compares_every_cell_with_the_analyser(tmp_path):
         assert sum(1 for _ in csv.DictReader(f)) == len(comparison)
     for name in ("predicted.csv", "predicted_vs_dt_ou1d.png", "predicted_vs_dt_ou1d.pdf"):
         assert (tmp_path / name).is_file(), name
-    text = (tmp_path / "summary.md").read_text()
-    assert "## Measured against predicted" in text and "| td | 0.1 | 2000 |" in text and "Verdicts over" in text
+    assert (tmp_path / "summary.md").is_file()
+    assert result.headline["prediction compared (Δt sweep)"] == 4  # 2 losses × 2 Δt
+    agree = sum(r["verdict"] == "agrees" for r in comparison if r["metric"] == "relative_grid" and r["sweep"] == "dt")
+    assert result.headline["prediction agrees (Δt sweep)"] == agree
 
 
 def test_cli_passes_the_sweep_and_prediction_flags(monkeypatch, tmp_path, capsys):
+    from studies.contract import StudyResult
+
     seen = {}
 
-    def fake_run_study(config, out):
+    def fake_run(config, out, *, progress=None, executor=None):
         seen["config"] = config
-        return {"rows": [], "files": []}
+        return StudyResult("value-error", tmp_path, tables={"results": []}, headline={"ou1d td Δt=0.1": 0.25})
 
-    monkeypatch.setattr(study_value_error, "run_study", fake_run_study)
+    monkeypatch.setattr(study_value_error, "run", fake_run)
     argv = ["study", "value-error", "--dts", "0.1", "0.02", "--sweeps", "dt", "--out", str(tmp_path)]
     assert main(argv) == 0
     assert seen["config"].dts == (0.1, 0.02) and seen["config"].sweeps == ("dt",) and seen["config"].predict
+    assert "ou1d td Δt=0.1: 0.25" in capsys.readouterr().out  # the headline is printed
     assert main(argv + ["--no-prediction"]) == 0 and not seen["config"].predict
+    # the older flags and the generated ones: --updates is --n-updates, a FitConfig field is a flag
+    assert main(argv + ["--updates", "77", "--hidden", "8", "8", "--seeds", "4", "--problems", "ou1d"]) == 0
+    c = seen["config"]
+    assert c.fit.n_updates == 77 and c.fit.hidden == (8, 8) and c.seeds == 4 and c.problems == ("ou1d",)
+    assert main(argv + ["--quick", "--n-updates", "55", "--losses", "td"]) == 0
+    c = seen["config"]
+    assert c.fit.n_updates == 55 and c.fit.n_paths == 400 and c.losses == ("td",)  # quick's fit, one field changed
     with pytest.raises(SystemExit) as e:  # argparse's choices: one line naming --sweeps, status 2
         main(["study", "value-error", "--sweeps", "time", "--out", str(tmp_path)])
     assert e.value.code == 2 and "--sweeps" in capsys.readouterr().err
