@@ -12,10 +12,10 @@ mesh (:mod:`pde_solvers.rates`):
   — and the **tightness** ω/λ;
 - the **worst-case decay curve** sup_{e(0)} ‖e(t)‖/‖e(0)‖ = ‖exp(−tA)‖_M on a small mesh, plotted
   against e^{−λt} (figure ``worst_case``); its peak > 1 shows an error that really grows;
-- the asymptotic rate (spectral abscissa), labelled **structural**: it is 1 for every γ because the
-  constant mode decays at exactly rate 1 (L1 = 0 under Neumann; K1 = γM1), so measuring it checks
-  the discretisation, not the paper; the **shape rate**, the second eigenvalue, is the rate of
-  every error without a component along that mode;
+- the asymptotic rate (spectral abscissa), labelled **structural**: by construction the constant
+  mode decays at exactly rate 1 (L1 = 0 under Neumann; K1 = γM1), so measuring it checks the
+  discretisation, not the paper; the **shape rate**, the second eigenvalue, is the rate of every
+  error without a component along that mode;
 - the empirical decay rate of ‖V(t) − V^π‖_M from V(0) = 0, and the largest stable step η of the
   discrete iteration V ← V + η(TV − V) on the row's mesh (:func:`pde_solvers.rates.step_bound_from_matrices`).
 
@@ -25,11 +25,15 @@ through γ∫Vv, so K at another γ is K + (γ − γ₀)M exactly, and α, b do
 Part 2, per-algorithm dynamics (:mod:`studies.dynamics`, :mod:`rl.expected`): every registered
 critic loss × Δt, the exact expected semi-gradient's rate, largest stable step and fixed-point bias.
 
-Outputs in ``out_dir``: ``config.json``, ``rates.csv`` (one row per problem × γ, with ``verdict``,
-``tightness``, ``structural_rate``, ``shape_rate``, ``worst_*``, ``eta_max_iteration``),
-``worst_case.csv`` (problem, γ, t, worst case, e^{−λt}, e^{−ωt}), ``trajectories.csv``,
-``dynamics.csv`` (one row per problem × loss × Δt), ``summary.md`` and figures (PNG + PDF):
-``error_<problem>``, ``rates_vs_gamma``, ``worst_case``, ``dynamics_<problem>``.
+:func:`run` follows the study contract (:mod:`studies.contract`). Its tables, written as CSV in
+``out``: ``rates`` (one row per problem × γ, with ``verdict``, ``tightness``, ``structural_rate``,
+``shape_rate``, ``worst_*``, ``eta_max_iteration``), ``trajectories``, ``worst_case`` (problem, γ, t,
+worst case, e^{−λt}, e^{−ωt}) and ``dynamics`` (one row per problem × loss × Δt); besides them
+``config.json``, ``cells/`` (one file per finished problem × γ cell and one for the dynamics sweep:
+a rerun resumes) and, from the tables alone (:mod:`studies.convergence_render`), ``summary.md`` and
+the figures (PNG + PDF) ``error_<problem>``, ``rates_vs_gamma``, ``worst_case``, ``dynamics_<problem>``.
+Timings and measured results are not quoted in this module: they are in the output folder (summary.md) and,
+where recorded, under docs/results/.
 """
 
 from __future__ import annotations
@@ -40,71 +44,111 @@ import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # files only, as studies.figures
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from hjb_toolkit import check_discount_rate, problems, theory  # noqa: E402
-from hjb_toolkit.io import save_figure, write_csv, write_text  # noqa: E402
-from pde_solvers.fem import assemble_fem  # noqa: E402
-from pde_solvers.rates import (VERDICTS, convergence_rates, step_bound_from_matrices,  # noqa: E402
+from hjb_toolkit import check_discount_rate, problems, theory
+from hjb_toolkit.io import write_csv
+from pde_solvers.fem import assemble_fem
+from pde_solvers.rates import (_WORST_CASE_MAX_DOFS, VERDICTS, convergence_rates, step_bound_from_matrices,
                                symmetric_spectrum, worst_case_decay)
-from studies import dynamics, outdir  # noqa: E402
+from studies import dynamics, outdir, resources
+from studies.contract import Progress, StudyResult, resolve_progress
+
+STUDY = "convergence"
+#: The tables of :func:`run`, each written as ``<name>.csv`` (worst_case and dynamics only when not empty).
+TABLES = ("rates", "trajectories", "worst_case", "dynamics")
 
 FULL_DISCOUNT_RATES = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
 QUICK_DISCOUNT_RATES = (0.3, 1.0, 10.0, 1000.0)
 
+_POSITIVE_INTS = ("cells_1d", "cells_2d", "cells_3d", "n_random", "n_eigs", "trajectory_points", "worst_cells_1d",
+                  "worst_cells_2d", "worst_cells_3d", "worst_points")
+
 
 @dataclass(frozen=True)
 class ConvergenceStudyConfig:
-    """What the convergence study runs.
-
-    Fields:
-      problems: registry names (empty: every registered problem).
-      discount_rates: the γ sweep; it should reach below the smallest and above the largest
-        threshold b²/α so that the paper's condition both fails and holds for every problem.
-      cells_1d, cells_2d, cells_3d: cells per axis by problem dimension.
-      order: finite-element order (1 or 2).
-      n_random: random initial errors per case for the worst-case envelope.
-      seed: their seed.
-      step_size: target time step τ of the SDIRK integrator (the fitted rate is bias-corrected for τ).
-      n_eigs: eigenvalues per spectrum.
-      trajectory_points: at most this many points per case in ``trajectories.csv``.
-      worst_cells_1d, worst_cells_2d, worst_cells_3d: the small meshes of the worst-case decay
-        curve ‖exp(−tA)‖_M (dense).
-      worst_t_final, worst_points: its time grid, ``worst_points`` equally spaced times in [0, worst_t_final].
-      step_bound: compute the discrete iteration's largest stable η on each row's mesh.
-      dynamics: the per-loss expected-dynamics sweep (:class:`studies.dynamics.DynamicsConfig`), or
-        None to skip it.
-    """
+    """What the convergence study runs (field by field; validated on construction)."""
 
     problems: tuple[str, ...] = ()
+    """Registry names or module:function / file.py:function references to your own factories (empty: every
+    registered problem); on the command line the per-loss dynamics then run on these too."""
     discount_rates: tuple[float, ...] = FULL_DISCOUNT_RATES
+    """The γ sweep (default: 0.1 ... 3000; --quick: 0.3 1 10 1000); it should reach below the smallest and
+    above the largest threshold b²/α so that the paper's condition both fails and holds for every problem."""
     cells_1d: int = 128
+    """Cells of the 1-D meshes."""
     cells_2d: int = 32
+    """Cells per axis of the 2-D meshes."""
     cells_3d: int = 12
+    """Cells per axis of the 3-D meshes."""
     order: int = 1
+    """Finite-element order (1 or 2)."""
     n_random: int = 8
+    """Random initial errors per case for the sampled envelope (0: none)."""
     seed: int = 0
+    """Seed of the random initial errors."""
     step_size: float = 0.05
+    """Target time step τ of the SDIRK integrator (the fitted rate is bias-corrected for τ)."""
     n_eigs: int = 6
+    """Eigenvalues per spectrum."""
     trajectory_points: int = 200
+    """At most this many points per case in trajectories.csv."""
     worst_cells_1d: int = 48
+    """Cells of the small 1-D mesh of the (dense) worst-case decay curve ‖exp(−tA)‖_M."""
     worst_cells_2d: int = 12
+    """... per axis in 2-D."""
     worst_cells_3d: int = 5
+    """... per axis in 3-D."""
     worst_t_final: float = 4.0
+    """End of the worst-case curve's time grid [0, worst_t_final]."""
     worst_points: int = 41
+    """Equally spaced times of the worst-case curve (>= 2)."""
     step_bound: bool = True
+    """Compute the discrete iteration's largest stable η on each row's mesh."""
     dynamics: dynamics.DynamicsConfig | None = field(default_factory=dynamics.DynamicsConfig)
+    """The per-loss expected-dynamics sweep (studies.dynamics.DynamicsConfig), or None to skip it."""
+
+    def __post_init__(self):
+        for name in self.problems:
+            problems.spec(name)  # ValueError listing the valid names
+        if not self.discount_rates:
+            raise ValueError("discount_rates must hold at least one γ > 0")
+        for g in self.discount_rates:
+            check_discount_rate(g)
+        for fname in _POSITIVE_INTS:
+            v = getattr(self, fname)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if fname == "n_random" else 1):
+                raise ValueError(f"{fname} must be a positive integer, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if self.order not in (1, 2):
+            raise ValueError(f"order must be 1 or 2, got {self.order!r}")
+        if not (math.isfinite(self.step_size) and self.step_size > 0):
+            raise ValueError(f"step_size must be > 0, got {self.step_size!r}")
+        if not (math.isfinite(self.worst_t_final) and self.worst_t_final > 0):
+            raise ValueError(f"worst_t_final must be > 0, got {self.worst_t_final!r}")
+        if self.worst_points < 2:
+            raise ValueError(f"worst_points must be >= 2, got {self.worst_points!r}")
+        self._check_meshes()
+        if self.dynamics is not None:
+            self.dynamics.validate()
+
+    def _check_meshes(self) -> None:
+        """Refuse, before any work, a mesh of the problems' dimensions that would not fit in memory, and a
+        small mesh too large for the dense worst-case curve."""
+        for dim in sorted({problems.spec(name).dim for name in (self.problems or problems.names())}):
+            resources.check_mesh(self.cells_for(dim), dim, self.order, what="rates", flag=f"--cells-{dim}d")
+            w_dofs = resources.mesh_dofs(self.worst_cells_for(dim), dim, self.order)
+            if w_dofs > _WORST_CASE_MAX_DOFS:
+                best = resources.largest(lambda c: resources.mesh_dofs(c, dim, self.order) <= _WORST_CASE_MAX_DOFS)
+                raise ValueError(f"worst_cells_{dim}d={self.worst_cells_for(dim)} gives {w_dofs} unknowns; the "
+                                 f"worst-case curve is dense and takes at most {_WORST_CASE_MAX_DOFS}: the largest "
+                                 f"worst_cells_{dim}d is {best}")
 
     @classmethod
     def quick(cls, **changes) -> "ConvergenceStudyConfig":
-        """Small meshes, four γ per problem, the per-loss dynamics on ou1d: about 1.5 min on 2 cores."""
+        """The demo/CI preset: small meshes, four γ per problem, the per-loss dynamics on ou1d only."""
         kw = dict(discount_rates=QUICK_DISCOUNT_RATES, cells_1d=48, cells_2d=20, cells_3d=6, n_random=4,
                   step_size=0.2, n_eigs=4, trajectory_points=120, worst_cells_1d=32, worst_cells_2d=8,
                   worst_cells_3d=3, worst_points=11, dynamics=dynamics.DynamicsConfig.quick(problems=("ou1d",)))
@@ -119,30 +163,6 @@ class ConvergenceStudyConfig:
 
     def cells_for(self, dim: int) -> int:
         return {1: self.cells_1d, 2: self.cells_2d, 3: self.cells_3d}[dim]
-
-    def validate(self) -> "ConvergenceStudyConfig":
-        for name in self.problems:
-            problems.spec(name)  # ValueError listing the valid names
-        if not self.discount_rates:
-            raise ValueError("discount_rates must hold at least one γ > 0")
-        for g in self.discount_rates:
-            check_discount_rate(g)
-        for fname in ("cells_1d", "cells_2d", "cells_3d", "n_random", "n_eigs", "trajectory_points",
-                      "worst_cells_1d", "worst_cells_2d", "worst_cells_3d", "worst_points"):
-            v = getattr(self, fname)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if fname == "n_random" else 1):
-                raise ValueError(f"{fname} must be a positive integer, got {v!r}")
-        if self.order not in (1, 2):
-            raise ValueError(f"order must be 1 or 2, got {self.order!r}")
-        if not (math.isfinite(self.step_size) and self.step_size > 0):
-            raise ValueError(f"step_size must be > 0, got {self.step_size!r}")
-        if not (math.isfinite(self.worst_t_final) and self.worst_t_final > 0):
-            raise ValueError(f"worst_t_final must be > 0, got {self.worst_t_final!r}")
-        if self.worst_points < 2:
-            raise ValueError(f"worst_points must be >= 2, got {self.worst_points!r}")
-        if self.dynamics is not None:
-            self.dynamics.validate()
-        return self
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,71 +198,152 @@ def worst_case(system, problem, discount_rate: float, paper_rate: float, conditi
                      excess=excess)
 
 
-def run_study(config: ConvergenceStudyConfig, out_dir, progress: Callable[[str], None] | None = print) -> list:
-    """Run the study and write its files into ``out_dir``; returns the :class:`ConvergenceRates`.
+# ---------------------------------------------------------------------------------------------
+# The study
 
-    Each problem × γ cell (and the dynamics sweep, as one cell) is recorded in ``out_dir/cells``
-    as it finishes (:class:`studies.outdir.Cells`); a rerun with the same settings skips the
-    finished cells and writes the same tables.
+
+def run(config: ConvergenceStudyConfig, out: str | Path, *, progress: Progress | bool | None = None,
+        executor=None) -> StudyResult:
+    """Run the study into ``out`` and render it; returns its tables, figures and headline.
+
+    Each problem × γ cell (and the dynamics sweep, as one cell) is recorded in ``out/cells`` as it
+    finishes (:class:`studies.outdir.Cells`); a rerun with the same settings skips the finished
+    cells and writes the same tables; another grid into the same folder is refused. ``executor`` is
+    accepted for the study contract; the cells run here one after another.
     """
-    config = config.validate()
+    return _run(config, out, resolve_progress(progress))[0]
+
+
+def run_study(config: ConvergenceStudyConfig, out_dir, progress: Progress | None = print) -> list:
+    """Deprecated, use :func:`run`: the same run; returns the :class:`pde_solvers.rates.ConvergenceRates`
+    (kept for studies.demo and scripts written against it)."""
+    return _run(config, out_dir, resolve_progress(progress))[1]
+
+
+def _run(config: ConvergenceStudyConfig, out, log: Progress) -> tuple[StudyResult, list]:
+    from studies import convergence_render as render  # pyplot only when something is drawn
+
     names = list(config.problems) or problems.names()
     t_start = time.perf_counter()
     settings = {**dataclasses.asdict(config), "problems": names}
     info = {"machine": platform.platform(), "python": platform.python_version(),
             "started": time.strftime("%Y-%m-%d %H:%M:%S")}
-    with outdir.claim(out_dir, "convergence", settings, info=info) as out:
+    with outdir.claim(out, STUDY, settings, info=info) as out:
         cells = outdir.Cells(out)
         grid = [(name, g) for name in names for g in config.discount_rates]
         finished = sum(key in cells for key in grid)
-        if progress and finished:
-            progress(f"convergence: {finished} of {len(grid)} problem × γ cells already finished in {out}, skipped")
+        if finished:
+            log(f"convergence: {finished} of {len(grid)} problem × γ cells already finished in {out}, skipped")
         results, constants, extras = [], {}, {}
         for name in names:
-            base = problems.get(name)
-            co = theory.coercivity(base)
-            constants[name] = co
-            todo = [g for g in config.discount_rates if (name, g) not in cells]
-            cells_n, w_cells = config.cells_for(base.dim), config.worst_cells_for(base.dim)
-            if todo:
-                system = assemble_fem(base, cells_n, config.order)
-                small = assemble_fem(base, w_cells, config.order)
-            for g in config.discount_rates:
-                if (name, g) in cells:
-                    r, extra = cells.read((name, g))
-                    results.append(r)
-                    extras[(name, g)] = extra
-                    continue
-                r = convergence_rates(base, cells_n, config.order, discount_rate=g, step_size=config.step_size,
-                                      n_random=config.n_random, seed=config.seed, n_eigs=config.n_eigs,
-                                      system=system, coercivity=co)
+            constants[name], done = _problem_cells(name, config, cells, log)
+            for r, extra in done:
                 results.append(r)
-                wc = worst_case(small, base, g, r.paper_rate, bool(r.paper_condition_holds), w_cells,
-                                config.worst_times())
-                eta = (step_bound_from_matrices(system.K + (g - base.discount_rate) * system.M, system.M, g).eta_max
-                       if config.step_bound else float("nan"))
-                extras[(name, g)] = {"worst": wc, "eta_max_iteration": eta}
-                cells.write_object((name, g), (r, extras[(name, g)]))
-                if progress:
-                    progress(f"{name:13s} γ={g:<7g} paper {r.paper_rate:+.4g}  ω {r.numerical_abscissa:+.4g}  "
-                             f"{r.verdict:15s} tightness {r.tightness:.3g}  structural {r.spectral_abscissa:.4f}  "
-                             f"shape {r.shape_rate:.4g}  η_max {eta:.3g}  ({r.seconds['total']:.1f} s)")
-        dyn_rows = []
-        if config.dynamics is not None:
-            if "dynamics" in cells:
-                dyn_rows = cells.read("dynamics")
-                if progress:
-                    progress("convergence: the per-loss dynamics already finished, skipped")
-            else:
-                dyn_rows = dynamics.run_dynamics(config.dynamics, progress=progress)
-                cells.write_object("dynamics", dyn_rows)
-        write_outputs(results, constants, config, out, seconds=time.perf_counter() - t_start, extras=extras,
-                      dynamics_rows=dyn_rows)
-    return results
+                extras[(r.problem, r.discount_rate)] = extra
+        tables = make_tables(results, constants, extras, _dynamics_cell(config, cells, log), config.trajectory_points)
+        for name, rows in tables.items():
+            write_csv(out / f"{name}.csv", rows)
+        figures = render.render(tables, out, config=config, seconds=time.perf_counter() - t_start)
+    result = StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
+                         summary=out / "summary.md")
+    return result, results
+
+
+def _problem_cells(name: str, config: ConvergenceStudyConfig, cells: outdir.Cells, log: Progress):
+    """The coercivity constants of problem ``name`` and its (ConvergenceRates, extra) per γ, measuring
+    the cells not finished earlier (each recorded before its progress line)."""
+    base = problems.get(name)
+    co = theory.coercivity(base)
+    cells_n, w_cells = config.cells_for(base.dim), config.worst_cells_for(base.dim)
+    system = small = None
+    if any((name, g) not in cells for g in config.discount_rates):
+        system = assemble_fem(base, cells_n, config.order)
+        small = assemble_fem(base, w_cells, config.order)
+    done = []
+    for g in config.discount_rates:
+        if (name, g) in cells:
+            r, extra = cells.read((name, g))
+            done.append((r, extra))
+            continue
+        r = convergence_rates(base, cells_n, config.order, discount_rate=g, step_size=config.step_size,
+                              n_random=config.n_random, seed=config.seed, n_eigs=config.n_eigs,
+                              system=system, coercivity=co)
+        wc = worst_case(small, base, g, r.paper_rate, bool(r.paper_condition_holds), w_cells, config.worst_times())
+        eta = (step_bound_from_matrices(system.K + (g - base.discount_rate) * system.M, system.M, g).eta_max
+               if config.step_bound else float("nan"))
+        extra = {"worst": wc, "eta_max_iteration": eta}
+        cells.write_object((name, g), (r, extra))
+        log(f"{name:13s} γ={g:<7g} paper {r.paper_rate:+.4g}  ω {r.numerical_abscissa:+.4g}  "
+            f"{r.verdict:15s} tightness {r.tightness:.3g}  structural {r.spectral_abscissa:.4f}  "
+            f"shape {r.shape_rate:.4g}  η_max {eta:.3g}  ({r.seconds['total']:.1f} s)")
+        done.append((r, extra))
+    return co, done
+
+
+def _dynamics_cell(config: ConvergenceStudyConfig, cells: outdir.Cells, log: Progress) -> list[dict]:
+    """The per-loss dynamics rows: recorded as one cell, read back on a rerun."""
+    if config.dynamics is None:
+        return []
+    if "dynamics" in cells:
+        log("convergence: the per-loss dynamics already finished, skipped")
+        return cells.read("dynamics")
+    rows = dynamics.run_dynamics(config.dynamics, progress=log)
+    cells.write_object("dynamics", rows)
+    return rows
 
 
 # ---------------------------------------------------------------------------------------------
-# Outputs
+# Tables (pure functions of the measurements)
+
+
+def _plain(value):
+    """A NumPy scalar as the Python scalar (NaN stays a float), anything else as it is."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def _plain_rows(rows) -> list[dict]:
+    return [{k: _plain(v) for k, v in row.items()} for row in rows]
+
+
+def make_tables(results: list, constants: dict, extras: dict, dynamics_rows: list, trajectory_points: int
+                ) -> dict[str, list[dict]]:
+    """The study's tables from its measurements: the rows of rates.csv, trajectories.csv and, where
+    not empty, worst_case.csv and dynamics.csv."""
+    tables = {
+        "rates": [_row(r, constants[r.problem], extras.get((r.problem, r.discount_rate))) for r in results],
+        "trajectories": [row for r in results for row in _trajectory_rows(r, trajectory_points)],
+        "worst_case": [row for r in results if (r.problem, r.discount_rate) in extras
+                       for row in _worst_rows(r, extras[(r.problem, r.discount_rate)]["worst"])],
+        "dynamics": list(dynamics_rows or ()),
+    }
+    return {name: _plain_rows(rows) for name, rows in tables.items() if rows or name in ("rates", "trajectories")}
+
+
+def headline(tables) -> dict[str, object]:
+    """The numbers the demo quotes, from the ``rates`` table: how many problems, γ and rows; in how many
+    the paper's condition holds; the verdict counts; the range of the tightness ω/(c/γ) where the
+    condition holds; in how many rows where it fails some error grows (ω < 0); the range of the
+    structural (asymptotic) rate."""
+    rows = list(tables.get("rates", ()))
+    holds = [r for r in rows if r["paper_condition_holds"] is True]
+    fails = [r for r in rows if r["paper_condition_holds"] is not True]
+    tight = [float(r["tightness"]) for r in holds]
+    structural = [float(r["structural_rate"]) for r in rows]
+    out: dict[str, object] = {
+        "problems": len({r["problem"] for r in rows}),
+        "discount_rates": len({r["discount_rate"] for r in rows}),
+        "rows": len(rows),
+        "condition_holds": len(holds),
+    }
+    out.update({v.replace(" ", "_"): sum(r["verdict"] == v for r in rows) for v in VERDICTS})
+    out.update({
+        "tightness_min": min(tight, default=math.nan),
+        "tightness_max": max(tight, default=math.nan),
+        "errors_grow_where_condition_fails": sum(float(r["numerical_abscissa"]) < 0 for r in fails),
+        "structural_rate_min": min(structural, default=math.nan),
+        "structural_rate_max": max(structural, default=math.nan),
+    })
+    return out
 
 
 def _row(r, co, extra: dict | None = None) -> dict:
@@ -304,257 +405,12 @@ def _trajectory_rows(r, max_points: int) -> list[dict]:
              "error_relative": float(r.error[i] / e0), "envelope": float(r.envelope[i])} for i in idx]
 
 
-def _fmt(x, digits: int = 4) -> str:
-    if x is None:
-        return "–"
-    if isinstance(x, (bool, np.bool_)):
-        return "yes" if x else "no"
-    x = float(x)
-    if not math.isfinite(x):
-        return "–"
-    return f"{x:.{digits}g}"
-
-
-def verdict_table(results: list, extras: dict) -> list[str]:
-    """Per problem and γ: the paper's λ = c/γ, ω, the verdict and the tightness ω/λ."""
-    lines = ["## The paper's bound judged by the numerical abscissa", "",
-             "The bound ‖e(t)‖ ≤ e^{−λt}‖e(0)‖ (λ = c/γ) has prefactor 1 and holds for all t, so it holds for every "
-             "initial error iff λ ≤ ω, the numerical abscissa (worst-case instantaneous L²(M) rate). Verdict: "
-             "*condition fails* where γ ≤ b²/α (the paper claims nothing), else *bound holds* iff λ ≤ ω, else "
-             "*bound fails*. Tightness = ω/λ (1 = tight). ω < 0: some error grows at first. The structural rate "
-             "(spectral abscissa) is the constant mode's rate 1 (L1 = 0), evidence of nothing; the shape rate is the "
-             "second eigenvalue, the rate of every error orthogonal to the slowest mode. worst excess = "
-             "max_t ‖exp(−tA)‖_M·e^{λt} on the small mesh (≤ 1 iff the bound holds there); worst peak = "
-             "max_t ‖exp(−tA)‖_M (> 1: some error really grows for a while; figure `worst_case`). η_max = the largest "
-             "stable step of V ← V + η(TV − V) on the row's mesh (→ 0 like h²). On a Galerkin subspace ω_h ≥ ω of "
-             "the operator, so ω_h < 0 proves that some error grows, *bound fails* would refute the theorem, and "
-             "*bound holds* is what it predicts (a finer mesh can only lower ω_h).", "",
-             "| problem | γ | b²/α | λ = c/γ | ω | verdict | tightness ω/λ | ω < 0 | structural | shape | "
-             "worst excess | worst peak | η_max iteration |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in results:
-        ex = extras.get((r.problem, r.discount_rate), {})
-        wc = ex.get("worst")
-        lines.append(f"| {r.problem} | {_fmt(r.discount_rate)} | {_fmt(r.threshold)} | {_fmt(r.paper_rate)} | "
-                     f"{_fmt(r.numerical_abscissa)} | {r.verdict} | {_fmt(r.tightness, 3)} | {_fmt(r.errors_grow)} | "
-                     f"{_fmt(r.structural_rate, 6)} | {_fmt(r.shape_rate)} | {_fmt(wc.excess if wc else None)} | "
-                     f"{_fmt(wc.peak if wc else None)} | "
-                     f"{_fmt(ex.get('eta_max_iteration'), 3)} |")
-    counts = {v: sum(r.verdict == v for r in results) for v in VERDICTS}
-    holds = [r for r in results if r.verdict == "bound holds"]
-    fails = [r for r in results if r.verdict == "condition fails"]
-    text = (f"Verdicts over {len(results)} rows: " + ", ".join(f"{v} {n}" for v, n in counts.items()) + ". ")
-    if holds:
-        tight = np.array([r.tightness for r in holds])
-        text += f"Where the bound holds it is {tight.min():.3g}× to {tight.max():.3g}× below ω. "
-    peaks = [r for r in fails if (extras.get((r.problem, r.discount_rate), {}).get("worst") or None) is not None
-             and extras[(r.problem, r.discount_rate)]["worst"].peak > 1.0 + 1e-9]
-    if fails:
-        grow = [r for r in fails if r.errors_grow]
-        text += (f"Where the condition fails, some error really grows (ω < 0) in {len(grow)} of {len(fails)} rows"
-                 + (f" ({', '.join(f'{r.problem} γ={_fmt(r.discount_rate)}' for r in grow)})" if grow else "") + "; "
-                 f"on the small meshes the worst-case error rises above its initial size in {len(peaks)} of the {len(fails)}.")
-    return lines + ["", text, ""]
-
-
-def summary_markdown(results: list, constants: dict, config: ConvergenceStudyConfig, seconds: float,
-                     extras: dict | None = None, dynamics_rows: list | None = None) -> str:
-    """The verdict table, the rates table, a per-problem statement and the per-loss dynamics table."""
-    lines = [
-        "# Convergence rates of ∂V/∂t = TV − V: the paper's bound against the discretised operator",
-        "",
-        "All rates are in the time t of ∂V/∂t = TV − V (divided by γ). paper_rate = c/γ with "
-        "c = min(γ − b²/α, α/4) (paper, Proposition 2 / appendix A.3); l2_bound_rate = (γ − b²/α)/γ; "
-        "numerical abscissa = min eig(½(K+Kᵀ), M)/γ (worst-case instantaneous L² rate); spectral "
-        "abscissa = min Re eig(K, M)/γ (asymptotic rate); empirical = fitted decay rate of ‖V(t) − V^π‖_M "
-        "from V(0) = 0 over the second half of [0, t_final] (L-stable SDIRK2, bias-corrected). "
-        "The exact continuous answer is e(t) = e^{−t}·e^{(t/γ)L}e(0): asymptotic rate 1 for every γ (DESIGN.md §2).",
-        "",
-        f"Meshes: P{config.order}/Q{config.order}, cells per axis 1-D {config.cells_1d}, 2-D {config.cells_2d}, "
-        f"3-D {config.cells_3d}; {config.n_random} random initial errors per case; total {seconds:.1f} s.",
-        "",
-        "| problem | γ | b²/α | condition γ > b²/α | paper_rate | l2_bound_rate | numerical abscissa | "
-        "spectral abscissa | empirical rate | empirical / paper |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in results:
-        lines.append(f"| {r.problem} | {_fmt(r.discount_rate)} | {_fmt(r.threshold)} | {_fmt(r.paper_condition_holds)} | "
-                     f"{_fmt(r.paper_rate)} | {_fmt(r.l2_bound_rate)} | {_fmt(r.numerical_abscissa)} | "
-                     f"{_fmt(r.spectral_abscissa, 6)} | {_fmt(r.empirical_rate, 6)} | {_fmt(r.ratio_empirical_to_paper)} |")
-    lines += ["", "## Per problem: how far the paper's rate is below the measured one", ""]
-    for name in dict.fromkeys(r.problem for r in results):
-        rs = [r for r in results if r.problem == name]
-        lines.append("- " + problem_statement(name, rs, constants[name]))
-    lines += ["", "Reading the columns: the ordering paper ≤ l2_bound ≤ numerical ≤ spectral ≈ empirical ≤ 1 holds "
-              "row by row (tests/pde_solvers/test_rates.py checks why). A numerical abscissa below 1 (or below 0) "
-              "means some initial errors decay more slowly than e^{−t} (or grow) for a while in L²; the "
-              "asymptotic rate is still 1, by structure.", ""]
-    lines += verdict_table(results, extras or {})
-    if dynamics_rows:
-        lines += dynamics.dynamics_markdown(dynamics_rows)
-    return "\n".join(lines)
-
-
-def problem_statement(name: str, rs: list, co) -> str:
-    emp = np.array([r.empirical_rate for r in rs])
-    spec = np.array([r.spectral_abscissa for r in rs])
-    holds = [r for r in rs if r.paper_condition_holds]
-    fails = [r for r in rs if not r.paper_condition_holds]
-    gammas = lambda xs: ", ".join(_fmt(r.discount_rate) for r in xs)  # noqa: E731
-    text = (f"**{name}** (α = {_fmt(co.alpha)}, b = {_fmt(co.b)}, threshold b²/α = {_fmt(co.threshold)}): "
-            f"measured (empirical) rate {emp.min():.4f}–{emp.max():.4f} and spectral abscissa "
-            f"{spec.min():.4f}–{spec.max():.4f} over γ ∈ {{{gammas(rs)}}}. ")
-    if holds:
-        ratios = np.array([r.ratio_empirical_to_paper for r in holds])
-        best = max(holds, key=lambda r: r.paper_rate)
-        text += (f"Where the paper's condition holds (γ ∈ {{{gammas(holds)}}}) its rate c/γ is "
-                 f"{_fmt(min(r.paper_rate for r in holds))}–{_fmt(best.paper_rate)}, i.e. "
-                 f"{_fmt(ratios.min(), 3)}× to {_fmt(ratios.max(), 3)}× below the measured rate "
-                 f"(best case γ = {_fmt(best.discount_rate)}: {_fmt(best.paper_rate)} vs {best.empirical_rate:.4f}). ")
-    else:
-        text += "The paper's condition holds for none of these γ. "
-    low = [r for r in rs if r.spectral_abscissa < 1.0 - 1e-6]
-    if low:
-        text += (f"The spectral abscissa is below 1 at γ ∈ {{{gammas(low)}}} (down to "
-                 f"{min(r.spectral_abscissa for r in low):.4f}): a Galerkin artefact of this mesh (cell Péclet "
-                 f"number too high; spurious eigenvalues of −L_h with negative real part), not of the operator, "
-                 f"whose asymptotic rate is 1; it disappears on a finer mesh (`hjbtk rates {name} --cells N`). ")
-    if fails:
-        text += (f"Where it fails (γ ∈ {{{gammas(fails)}}}) the paper gives no rate (c/γ ≤ 0, down to "
-                 f"{_fmt(min(r.paper_rate for r in fails))}), yet the error still decays at rate "
-                 f"{min(r.empirical_rate for r in fails):.4f} or faster.")
-    return text
-
-
-def write_outputs(results: list, constants: dict, config: ConvergenceStudyConfig, out: Path, seconds: float,
-                  extras: dict | None = None, dynamics_rows: list | None = None) -> None:
-    extras = extras or {}
-    write_csv(out / "rates.csv", [_row(r, constants[r.problem], extras.get((r.problem, r.discount_rate)))
-                                  for r in results])
-    write_csv(out / "trajectories.csv", [row for r in results for row in _trajectory_rows(r, config.trajectory_points)])
-    worst = [row for r in results if (r.problem, r.discount_rate) in extras
-             for row in _worst_rows(r, extras[(r.problem, r.discount_rate)]["worst"])]
-    if worst:
-        write_csv(out / "worst_case.csv", worst)
-    write_text(out / "summary.md", summary_markdown(results, constants, config, seconds, extras, dynamics_rows))
-    for name in dict.fromkeys(r.problem for r in results):
-        plot_error(name, [r for r in results if r.problem == name], out / f"error_{problems.file_label(name)}")
-    plot_rates_vs_gamma(results, constants, out / "rates_vs_gamma")
-    if worst:
-        plot_worst_case(results, extras, out / "worst_case")
-    if dynamics_rows:
-        write_csv(out / "dynamics.csv", dynamics_rows)
-        for name in dict.fromkeys(r["problem"] for r in dynamics_rows):
-            dynamics.plot_dynamics(name, dynamics_rows, out / f"dynamics_{problems.file_label(name)}")
-
-
-# ---------------------------------------------------------------------------------------------
-# Figures
-
-
-_BOUNDS = (("paper_rate", "paper c/γ", "tab:red", ":"), ("l2_bound_rate", "(γ−b²/α)/γ", "tab:orange", "-."),
-           ("numerical_abscissa", "numerical abscissa", "tab:green", "--"),
-           ("spectral_abscissa", "spectral abscissa", "tab:blue", "-"))
-
-
-def draw_error_panel(ax, r) -> None:
-    """log ‖e(t)‖/‖e(0)‖ from V(0) = 0, the random-start envelope, and e^{−rate·t} per bound."""
-    t = r.times
-    rel = r.error / r.error[0]
-    lo = max(float(np.min(rel[rel > 0])) if np.any(rel > 0) else 1e-300, 1e-300)
-    ax.semilogy(t, rel, color="k", lw=2.0, label="‖V(t)−V^π‖/‖V(0)−V^π‖ (V(0)=0)")
-    if np.isfinite(r.envelope).any():
-        ax.semilogy(t, r.envelope, color="0.5", lw=1.2, label="envelope, random V(0)")
-    for attr, label, color, style in _BOUNDS:
-        rate = getattr(r, attr)
-        if math.isfinite(rate):
-            # clipped to the visible range: e^{+400 t} of a negative paper rate overflows the log axis
-            ax.semilogy(t, np.exp(np.clip(-rate * t, -690.0, np.log(100.0))), color=color, ls=style, lw=1.2,
-                        label=f"e^(−{label}·t), rate {rate:.3g}")
-    ax.set_ylim(lo * 0.1, 10.0)
-    ax.set_title(f"γ = {r.discount_rate:g}: {r.verdict}", fontsize=9)
-    ax.set_xlabel("t")
-    ax.grid(alpha=0.3, which="both")
-
-
 def plot_error(name: str, rs: list, path_stem) -> list:
-    k = len(rs)
-    ncol = min(k, 3)
-    nrow = math.ceil(k / ncol)
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.6 * nrow), squeeze=False, layout="constrained")
-    for ax, r in zip(axs.ravel(), rs):
-        draw_error_panel(ax, r)
-    for ax in axs.ravel()[k:]:
-        ax.set_visible(False)
-    axs[0, 0].set_ylabel("relative L² (M-norm) error")
-    handles, labels = axs[0, 0].get_legend_handles_labels()
-    fig.legend(handles, [lab.split(", rate")[0] for lab in labels], loc="outside lower center", ncol=3, fontsize=8)
-    fig.suptitle(f"{name}: error of ∂V/∂t = TV − V against the bounds (cells={rs[0].cells}, dofs={rs[0].dofs})")
-    return save_figure(fig, path_stem)
+    """Deprecated, use :func:`studies.convergence_render.plot_error_results` (kept for ``hjbtk rates``)."""
+    from studies import convergence_render
+
+    return convergence_render.plot_error_results(name, rs, path_stem)
 
 
-def plot_worst_case(results: list, extras: dict, path_stem) -> list:
-    """sup_{e(0)} ‖e(t)‖/‖e(0)‖ = ‖exp(−tA)‖_M on the small meshes (solid, one colour per γ) against
-    the paper's e^{−(c/γ)t} where c > 0 (dotted) and the structural e^{−t} (grey): one panel per problem."""
-    names = list(dict.fromkeys(r.problem for r in results))
-    gammas = sorted({r.discount_rate for r in results})
-    colors = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, len(gammas)))
-    ncol = min(len(names), 4)
-    nrow = math.ceil(len(names) / ncol)
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.0 * ncol, 3.2 * nrow), squeeze=False, layout="constrained")
-    for ax, name in zip(axs.ravel(), names):
-        for g, color in zip(gammas, colors):
-            r = next((x for x in results if x.problem == name and x.discount_rate == g), None)
-            wc = extras.get((name, g), {}).get("worst") if r is not None else None
-            if wc is None:
-                continue
-            ax.semilogy(wc.times, wc.curve, color=color, lw=1.8, label=f"γ = {g:g}: {r.verdict}")
-            if r.paper_rate > 0:
-                ax.semilogy(wc.times, np.exp(-r.paper_rate * wc.times), color=color, ls=":", lw=1.2)
-        t = np.linspace(0.0, max(extras[k]["worst"].times[-1] for k in extras if k[0] == name), 50)
-        ax.semilogy(t, np.exp(-t), color="0.6", lw=0.8)
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("t")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=6)
-    for ax in axs.ravel()[len(names):]:
-        ax.set_visible(False)
-    axs[0, 0].set_ylabel("worst case ‖exp(−tA)‖_M")
-    fig.suptitle("Worst-case decay of ∂V/∂t = TV − V on small meshes (solid) against the paper's e^(−(c/γ)t) "
-                 "(dotted, where c > 0) and e^(−t) (grey)", fontsize=10)
-    return save_figure(fig, path_stem)
-
-
-def plot_rates_vs_gamma(results: list, constants: dict, path_stem) -> list:
-    names = list(dict.fromkeys(r.problem for r in results))
-    ncol = min(len(names), 4)
-    nrow = math.ceil(len(names) / ncol)
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False, layout="constrained")
-    series = _BOUNDS + (("empirical_rate", "empirical", "k", "none"),)
-    for ax, name in zip(axs.ravel(), names):
-        rs = sorted((r for r in results if r.problem == name), key=lambda r: r.discount_rate)
-        g = np.array([r.discount_rate for r in rs])
-        for attr, label, color, style in series:
-            y = np.array([getattr(r, attr) for r in rs])
-            ax.plot(g, y, color=color, ls=style, marker="o" if attr == "empirical_rate" else ".", ms=4, label=label)
-        ax.axvline(constants[name].threshold, color="0.4", lw=0.8, ls=":")
-        ax.axhline(1.0, color="0.7", lw=0.8)
-        ax.set_xscale("log")
-        ax.set_yscale("symlog", linthresh=1e-2)
-        lowest = min(min(getattr(r, a) for r in rs) for a, *_ in series)
-        ax.set_ylim(min(-0.02, 2.0 * lowest), 2.0)  # explicit: symlog autoscaling overflows on ±10³ data
-        ax.set_title(f"{name} (b²/α = {constants[name].threshold:.3g}, dotted)", fontsize=9)
-        ax.set_xlabel("γ")
-        ax.grid(alpha=0.3, which="both")
-    for ax in axs.ravel()[len(names):]:
-        ax.set_visible(False)
-    axs[0, 0].set_ylabel("rate (symlog)")
-    handles, labels = axs[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=5, fontsize=8)
-    fig.suptitle("Rates of ∂V/∂t = TV − V against γ: the paper's bound and what the operator does")
-    return save_figure(fig, path_stem)
-
-
-__all__ = ["ConvergenceStudyConfig", "WorstCase", "run_study", "summary_markdown", "verdict_table", "worst_case", "plot_worst_case",
-           "problem_statement", "plot_error", "plot_rates_vs_gamma", "draw_error_panel",
-           "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES"]
+__all__ = ["ConvergenceStudyConfig", "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES", "STUDY", "TABLES", "WorstCase",
+           "co_dim", "headline", "make_tables", "plot_error", "run", "run_study", "worst_case"]

@@ -1,11 +1,20 @@
 """``hjbtk study convergence``: the paper's convergence rate against the discretised operator, and
-what each critic loss's expected dynamics do (rl.expected)."""
+what each critic loss's expected dynamics do (rl.expected).
+
+See :mod:`studies.convergence` for what is measured and written; every field of
+:class:`~studies.convergence.ConvergenceStudyConfig` but ``dynamics`` is a flag, and the dynamics
+sweep has its own (``--losses``, ``--dts``, ``--no-dynamics``).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
-from studies.convergence import ConvergenceStudyConfig, run_study
+from studies.configargs import add_config_arguments, config_overrides
+from studies.convergence import ConvergenceStudyConfig
+from studies.convergence import run as run_study
+
+_SKIP = ("dynamics",)  # a nested config: the flags below set its parts
 
 
 def register(subparsers) -> None:
@@ -17,14 +26,11 @@ def register(subparsers) -> None:
                     "finite-element mesh and judge the paper's bound by the numerical abscissa (verdict, "
                     "tightness, worst-case decay curve); then the exact expected dynamics of every registered "
                     "critic loss against dt (rate, largest stable step, bias). Writes summary.md, rates.csv, "
-                    "dynamics.csv, worst_case.csv, trajectories.csv, config.json and figures.")
+                    "dynamics.csv, worst_case.csv, trajectories.csv, config.json and figures (a rerun resumes "
+                    "per cell).")
     p.add_argument("--quick", action="store_true",
-                   help="small meshes, four discount rates, per-loss dynamics on ou1d only (about 1.5 min)")
-    p.add_argument("--problems", nargs="+", default=None,
-                   help="registry names or module:function / file.py:function references to your own factories "
-                        "(default: all registered); the per-loss dynamics then run on these too")
-    p.add_argument("--discount-rates", nargs="+", type=float, default=None,
-                   help="the gamma sweep (default: 0.1 ... 3000; --quick: 0.3 1 10 1000)")
+                   help="the demo preset: small meshes, four discount rates, per-loss dynamics on ou1d only")
+    add_config_arguments(p, ConvergenceStudyConfig, skip=_SKIP)
     p.add_argument("--losses", nargs="+", default=None,
                    help="critic losses of the dynamics sweep (default: every registered loss)")
     p.add_argument("--dts", nargs="+", type=float, default=None, help="dt sweep of the dynamics (default 0.1 0.01 0.001)")
@@ -33,25 +39,27 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    changes = {}
-    if args.problems:
-        changes["problems"] = tuple(args.problems)
-    if args.discount_rates:
-        changes["discount_rates"] = tuple(args.discount_rates)
-    config = ConvergenceStudyConfig.quick(**changes) if args.quick else ConvergenceStudyConfig(**changes)
+def _with_dynamics(config: ConvergenceStudyConfig, args) -> ConvergenceStudyConfig:
+    """The config with the dynamics sweep the flags ask for (on --problems too, when given)."""
     if args.no_dynamics:
-        config = dataclasses.replace(config, dynamics=None)
-    else:
-        dyn = {}
-        if args.problems:
-            dyn["problems"] = tuple(args.problems)
-        if args.losses:
-            dyn["losses"] = tuple(args.losses)
-        if args.dts:
-            dyn["dts"] = tuple(args.dts)
-        if dyn:
-            config = dataclasses.replace(config, dynamics=dataclasses.replace(config.dynamics, **dyn))
-    run_study(config, args.out)
-    print(f"written {args.out}/summary.md")
+        return dataclasses.replace(config, dynamics=None)
+    dyn = {}
+    if args.problems:
+        dyn["problems"] = tuple(args.problems)
+    if args.losses:
+        dyn["losses"] = tuple(args.losses)
+    if args.dts:
+        dyn["dts"] = tuple(args.dts)
+    if not dyn:
+        return config
+    return dataclasses.replace(config, dynamics=dataclasses.replace(config.dynamics, **dyn))
+
+
+def run(args) -> int:
+    overrides = config_overrides(args, ConvergenceStudyConfig, skip=_SKIP)
+    config = ConvergenceStudyConfig.quick(**overrides) if args.quick else ConvergenceStudyConfig(**overrides)
+    result = run_study(_with_dynamics(config, args), args.out, progress=True)
+    for line in result.headline_lines():
+        print(line)
+    print(f"written {result.summary}")
     return 0
