@@ -214,12 +214,6 @@ def run(config: ConvergenceStudyConfig, out: str | Path, *, progress: Progress |
     return _run(config, out, resolve_progress(progress))[0]
 
 
-def run_study(config: ConvergenceStudyConfig, out_dir, progress: Progress | None = print) -> list:
-    """Deprecated, use :func:`run`: the same run; returns the :class:`pde_solvers.rates.ConvergenceRates`
-    (kept for studies.demo and scripts written against it)."""
-    return _run(config, out_dir, resolve_progress(progress))[1]
-
-
 def _run(config: ConvergenceStudyConfig, out, log: Progress) -> tuple[StudyResult, list]:
     from studies import convergence_render as render  # pyplot only when something is drawn
 
@@ -405,12 +399,5 @@ def _trajectory_rows(r, max_points: int) -> list[dict]:
              "error_relative": float(r.error[i] / e0), "envelope": float(r.envelope[i])} for i in idx]
 
 
-def plot_error(name: str, rs: list, path_stem) -> list:
-    """Deprecated, use :func:`studies.convergence_render.plot_error_results` (kept for ``hjbtk rates``)."""
-    from studies import convergence_render
-
-    return convergence_render.plot_error_results(name, rs, path_stem)
-
-
 __all__ = ["ConvergenceStudyConfig", "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES", "STUDY", "TABLES", "WorstCase",
-           "co_dim", "headline", "make_tables", "plot_error", "run", "run_study", "worst_case"]
+           "co_dim", "headline", "make_tables", "run", "worst_case"]

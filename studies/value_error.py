@@ -304,11 +304,6 @@ def run(config: ValueErrorConfig, out: str | Path, *, progress: Progress | bool 
         return _run(config, folder, log)
 
 
-def run_study(config: ValueErrorConfig, out_dir: str | Path, progress: Progress | None = print) -> StudyResult:
-    """:func:`run` with the older signature (progress positional, printing by default)."""
-    return run(config, out_dir, progress=progress)
-
-
 def _run(config: ValueErrorConfig, out: Path, log: Progress) -> StudyResult:
     from studies import value_error_render as render
 
@@ -535,5 +530,5 @@ def compare(summary: list[dict], predicted: list[dict]) -> list[dict]:
 
 __all__ = ["AGREEMENT_VERDICTS", "COLUMNS", "Reference", "STUDY", "SWEEPS", "TABLES", "TIMING_COLUMNS",
            "ValueErrorConfig", "compare", "disagreement", "headline", "label", "log_interval", "predict",
-           "predict_cells", "predicted_degree", "reference", "run", "run_study", "summarise", "value_metrics",
+           "predict_cells", "predicted_degree", "reference", "run", "summarise", "value_metrics",
            "value_table", "with_noise"]

@@ -18,7 +18,8 @@ from hjb_toolkit.io import write_json
 from pde_solvers.fem import assemble_fem
 from pde_solvers.rates import _WORST_CASE_MAX_DOFS, convergence_rates, step_bound_from_matrices
 from studies import outdir, resources
-from studies.convergence import plot_error, worst_case
+from studies.convergence import worst_case
+from studies.convergence_render import plot_error_results
 
 _DEFAULT_CELLS = {1: 128, 2: 32, 3: 12}
 _DEFAULT_WORST_CELLS = {1: 48, 2: 12, 3: 5}
@@ -74,7 +75,7 @@ def run(args) -> int:
              "worst_numerical_abscissa": wc.numerical_abscissa, "worst_excess": wc.excess}
     write_json(out / "rates.json", {**r.to_dict(), **extra,
                                     "worst_case": {"t": wc.times, "curve": wc.curve}})
-    plot_error(problem.name, [r], out / "rates")
+    plot_error_results(problem.name, [r], out / "rates")
     for key, value in {**r.summary(), **extra}.items():
         print(f"{key:26s} {value}")
     print(f"{'written':26s} {out / 'rates.json'}")

@@ -150,12 +150,12 @@ def test_the_command_takes_every_config_field_as_a_flag_and_prints_the_headline(
     assert not (tmp_path / "dynamics.csv").exists()
 
 
-def test_the_deprecated_run_study_returns_the_measurements(tmp_path):
+def test_run_returns_the_rates_table_with_its_verdicts(tmp_path):
     config = convergence.ConvergenceStudyConfig.quick(problems=("ou1d",), discount_rates=(1.0,), cells_1d=16,
                                                       worst_cells_1d=8, worst_points=3, dynamics=None)
-    results = convergence.run_study(config, tmp_path, progress=None)
-    assert [(r.problem, r.discount_rate) for r in results] == [("ou1d", 1.0)]
-    assert results[0].verdict == "bound holds"
+    rows = convergence.run(config, tmp_path).tables["rates"]
+    assert [(r["problem"], r["discount_rate"]) for r in rows] == [("ou1d", 1.0)]
+    assert rows[0]["verdict"] == "bound holds"
 
 
 @pytest.mark.parametrize("change, text", [({"problems": ("nope",)}, "valid names"), ({"discount_rates": ()}, "γ"),

@@ -115,20 +115,22 @@ def test_debug_keeps_the_traceback(broken_brax, tmp_path, monkeypatch):
 
 
 def test_demo_writes_its_report_when_a_part_fails(monkeypatch, tmp_path, capsys):
-    def good(folder: Path, log, progress) -> Path:
+    from studies.contract import StudyResult
+
+    def good(folder: Path, log) -> StudyResult:
         folder.mkdir(parents=True, exist_ok=True)
         (folder / "summary.md").write_text("# Good\n\nall fine\n")
-        return folder / "summary.md"
+        return StudyResult("good", folder, headline={"answer": 42, "error": 0.0123456}, summary=folder / "summary.md")
 
-    def bad(folder, log, progress):
+    def bad(folder, log):
         raise AttributeError(BROKEN_MUJOCO)
 
-    parts = (demo.Part("good", "A part that runs", "good", good, lambda f: "- **good**: yes.", "x.png"),
-             demo.Part("bad", "A part that fails", "bad", bad, lambda f: "- never", "y.png"))
+    parts = (demo.Part("good", "A part that runs", "good", good, "x.png"),
+             demo.Part("bad", "A part that fails", "bad", bad, "y.png"))
     monkeypatch.setattr(demo, "parts", lambda: parts)
     assert main(["demo", "--out", str(tmp_path / "demo")]) == 1
     report = (tmp_path / "demo" / "report.md").read_text()
-    assert "all fine" in report and "- **good**: yes." in report
+    assert "all fine" in report and "- **good** — answer: 42; error: 0.01235." in report
     assert "This part failed: AttributeError" in report and "geom_solmix" in report
     assert "'bad' failed" in capsys.readouterr().err
 

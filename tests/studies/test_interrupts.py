@@ -210,7 +210,7 @@ CONVERGENCE_TABLES = ("rates.csv", "trajectories.csv", "worst_case.csv")
 def test_convergence_resumes_per_cell_and_refuses_another_grid(tmp_path, capsys):
     config = convergence.ConvergenceStudyConfig.quick(problems=("ou1d",), discount_rates=(1.0, 10.0),
                                                       dynamics=None)
-    convergence.run_study(config, tmp_path / "whole", progress=None)
+    convergence.run(config, tmp_path / "whole", progress=None)
 
     seen = []
 
@@ -220,12 +220,12 @@ def test_convergence_resumes_per_cell_and_refuses_another_grid(tmp_path, capsys)
 
     cut = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
-        convergence.run_study(config, cut, progress=killed_after_one)
+        convergence.run(config, cut, progress=killed_after_one)
     cells = sorted((cut / "cells").iterdir())
     assert len(cells) == 1 and not (cut / "rates.csv").exists()
     mtimes = {p: p.stat().st_mtime_ns for p in cells}
     lines = []
-    convergence.run_study(config, cut, progress=lines.append)
+    convergence.run(config, cut, progress=lines.append)
     assert lines[0].startswith("convergence: 1 of 2 problem × γ cells already finished") and len(lines) == 2
     assert {p: p.stat().st_mtime_ns for p in cells} == mtimes  # finished cells were not recomputed
     assert _tables(cut, CONVERGENCE_TABLES) == _tables(tmp_path / "whole", CONVERGENCE_TABLES)
@@ -257,7 +257,7 @@ VALUE_ERROR_TABLES = ("results.csv", "summary.csv", "predicted.csv", "comparison
 def test_value_error_resumes_per_cell_with_the_same_tables(tmp_path):
     config = _tiny_value_error()
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    value_error.run_study(config, whole, progress=None)
+    value_error.run(config, whole, progress=None)
     # an interrupted run: the first group finished, the second did not (its cell file is missing)
     shutil.copytree(whole / "cells", cut / "cells")
     shutil.copy(whole / "config.json", cut / "config.json")
@@ -265,7 +265,7 @@ def test_value_error_resumes_per_cell_with_the_same_tables(tmp_path):
     (outdir.Cells(cut).path(("ou1d", "dtd", None))).unlink()
     mtime = kept.stat().st_mtime_ns
     lines = []
-    value_error.run_study(config, cut, progress=lines.append)
+    value_error.run(config, cut, progress=lines.append)
     assert lines[0].startswith("value-error: 1 of 2 groups already finished")
     assert [line.split(":")[0] for line in lines[1:2]] == ["[2/2] ou1d dtd"]  # only the unfinished group ran
     assert kept.stat().st_mtime_ns == mtime

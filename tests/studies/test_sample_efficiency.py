@@ -148,9 +148,10 @@ def test_quick_preset_is_valid_and_small():
     assert q.problems == ("ou1d",) and max(q.sizes) <= 100_000 and q.seeds >= 3 and len(q.methods) <= 5
 
 
-def test_demo_headline_reads_the_tables(tiny):
+def test_demo_headline_quotes_the_study_headline(tiny):
     from studies import demo
 
     _, out, result, _, _ = tiny
-    text = demo._sample_efficiency_headline(out)
-    assert text.startswith("- **Same samples") and result.headline["ou1d Δt=0.01"] in text
+    part = next(p for p in demo.parts() if p.key == "sample_efficiency")
+    text = demo.headline_line(part, result)
+    assert text.startswith("- **sample efficiency**") and result.headline["ou1d Δt=0.01"] in text
