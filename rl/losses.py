@@ -494,125 +494,11 @@ def scaled(loss: Loss, factor: float) -> Loss:
     return wrapped
 
 
-# ----------------------------------------------------------------------------- registry
-
-#: What a loss needs besides one transition (s, r, s′): ``"transition"`` (nothing more),
-#: ``"previous"`` (s_{t−1} of the same path), ``"two-successors"`` (a second, independent s′ of the
-#: same s: a simulator that can branch), ``"model"`` (the known μ̄ and D: a diagnostic only).
-NEEDS = ("transition", "previous", "two-successors", "model")
-
-
-@dataclass(frozen=True)
-class LossSpec:
-    """One registered critic loss: the single place that knows its name, its β and its needs.
-
-    ``build(beta)`` returns the loss function; ``beta`` is ``None`` unless ``takes_beta``.
-    ``ppo_critic`` says whether PPO can use it as its critic (``hjbtk train --critic``).
-    """
-
-    name: str
-    build: Callable[[float | None], Loss]
-    takes_beta: bool
-    needs: str
-    ppo_critic: bool
-    summary: str
-
-
-#: Every critic loss by name. Argparse ``choices``, presets, studies and validation read this.
-LOSSES: dict[str, LossSpec] = {}
-
-
-def register(spec: LossSpec) -> LossSpec:
-    if spec.name in LOSSES:
-        raise ValueError(f"loss {spec.name!r} is registered already")
-    if spec.needs not in NEEDS:
-        raise ValueError(f"needs must be one of {NEEDS}, got {spec.needs!r}")
-    LOSSES[spec.name] = spec
-    return spec
-
-
-register(LossSpec("td", lambda beta: td, False, "transition", True, "TD(0): V(s) → r + γ_d V̄(s′)"))
-register(LossSpec("naive-dtd", lambda beta: naive_dtd, False, "transition", False,
-                  "−log(γ_d)V(s) → r + ∇V̄·Δs + ½ΔsᵀH̄Δs"))
-register(LossSpec("dtd", lambda beta: dtd, False, "transition", False,
-                  "∇V·Δs + ½ΔsᵀHΔs → −r − log(γ_d)V̄(s′) (biased on SDE samples)"))
-register(LossSpec("beta-dtd", lambda beta: mix(td, dtd, beta), True, "transition", True,
-                  "(1 − β)·TD + β·dTD"))
-register(LossSpec("beta-naive-dtd", lambda beta: mix(td, naive_dtd, beta), True, "transition", True,
-                  "(1 − β)·TD + β·naive-dTD"))
-register(LossSpec("iv-dtd", lambda beta: iv_dtd, False, "previous", False,
-                  "sg(δ_t)·z_t, instrument z_t on the previous increment Δs_{t−1} (unbiased, learns the level)"))
-register(LossSpec("ds-dtd", lambda beta: ds_dtd, False, "two-successors", False,
-                  "δ(s, s′₁)·δ(s, s′₂), two independent successors (least-squares HJB, unbiased)"))
-register(LossSpec("oracle-dtd", lambda beta: oracle_dtd, False, "model", False,
-                  "Δt·LV(s) from the known μ̄, D → −r − log(γ_d)V̄(s′) (diagnostic: no noise bias, no level)"))
-register(LossSpec("beta-iv-dtd", lambda beta: mix(td, iv_dtd, beta), True, "previous", True,
-                  "(1 − β)·TD + β·iv-dTD"))
-
-
-def dt_order(name: str) -> int:
-    """The power of Δt in the expected semi-gradient of loss ``name`` in discrete units (§6.1).
-
-    1 for TD (E[δ | s] = Δt·γ(TV − V)) and for every β-mixture with TD (TD's O(Δt) term sets the
-    size); 2 for the dTD family (an O(Δt) residual times an O(Δt) prediction gradient). Dividing
-    a loss by Δt^order makes its expected update O(1) as Δt → 0 (rl.evaluation)."""
-    s = spec(name)
-    return 1 if s.name == "td" or s.takes_beta else 2
-
-
-def loss_names(*, needs: Sequence[str] | None = None) -> tuple[str, ...]:
-    """Registered loss names, optionally only those whose ``needs`` is in ``needs``."""
-    return tuple(n for n, s in LOSSES.items() if needs is None or s.needs in needs)
-
-
-def critic_names() -> tuple[str, ...]:
-    """The losses PPO can use as its critic."""
-    return tuple(n for n, s in LOSSES.items() if s.ppo_critic)
-
-
-def beta_names() -> tuple[str, ...]:
-    """The losses that take β (the dTD weight of a β-mixture)."""
-    return tuple(n for n, s in LOSSES.items() if s.takes_beta)
-
-
-def spec(name: str, *, among: Sequence[str] | None = None, what: str = "loss") -> LossSpec:
-    """The registered spec of ``name``; a ``ValueError`` listing the valid names otherwise."""
-    valid = tuple(among) if among is not None else loss_names()
-    if name not in valid:
-        raise ValueError(f"unknown {what} {name!r}; valid names: {', '.join(valid)}")
-    return LOSSES[name]
-
-
-def check_beta_for(name: str, beta) -> float | None:
-    """Validate ``beta`` against loss ``name``: required in [0, 1] for β-losses, ``None`` otherwise."""
-    s = spec(name)
-    if s.takes_beta:
-        if beta is None:
-            raise ValueError(f"loss {name!r} needs beta in [0, 1] (the dTD weight)")
-        return _check_beta(beta)
-    if beta is not None:
-        raise ValueError(f"beta applies only to the losses {sorted(beta_names())}; got beta={beta!r} for loss {name!r}")
-    return None
-
-
-def get(name: str, beta: float | None = None) -> Loss:
-    """A loss by name (see :data:`LOSSES`): ``td``, ``naive-dtd``, ``dtd``, ``beta-dtd`` =
-    mix(td, dtd, β), ``beta-naive-dtd`` = mix(td, naive_dtd, β), ...
-
-    ``beta`` is required for the losses that take it and must be left ``None`` for the others.
-    """
-    return spec(name).build(check_beta_for(name, beta))
-
-
-__all__ = ["LOSSES", "LossSpec", "NEEDS", "REFLECTION_KEYS", "TARGET_STATES", "beta_names", "check_beta_for", "critic_names", "ds_dtd",
-           "dt_order", "dtd", "dtd_prediction", "get", "iv_dtd", "loss_names", "mix", "naive_dtd", "oracle_dtd", "register",
-           "scaled", "spec", "td"]
-
-
 # ----------------------------------------------------------------------------- fused PPO critics (issue 14)
 #
-# The β-mixtures of the registry, computed with one forward pass for both halves and with β and the
-# discount allowed to be traced (rl.ppo passes them as runtime hyperparameters). Each equals its
+# The β-mixtures of the registry (the ``fused`` field of their LossSpec), computed with one forward pass
+# for both halves and with β and the discount allowed to be traced (rl.ppo passes them as runtime
+# hyperparameters). Each equals its
 # registry loss in value and gradient (tests/rl/test_ppo_speed.py). Options as for the unfused
 # losses; a batch may also hold ``bootstrap_value``: V̄ of the dTD target state, precomputed (PPO's
 # rollout values, frozen per update), which replaces the forward pass on that state.
@@ -644,7 +530,7 @@ def _fused_mix(la, ma, lb, mb, beta, one_minus_beta, name_b: str) -> tuple[jax.A
 
 
 def fused_td(value_fn: ValueFn, params, batch: Batch, *, discount) -> tuple[jax.Array, dict]:
-    """rl.losses.td (it already takes a traced discount): the "td" entry of rl.ppo.FUSED_CRITICS."""
+    """rl.losses.td (it already takes a traced discount): the fused implementation of "td"."""
     return td(value_fn, params, batch, discount=discount)
 
 
@@ -683,4 +569,128 @@ def fused_beta_naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, b
     return _fused_mix(la, ma, lb, mb, beta, one_minus_beta, "naive_dtd")
 
 
-__all__ += ["fused_beta_dtd", "fused_beta_naive_dtd", "fused_td"]
+# ----------------------------------------------------------------------------- registry
+
+#: What a loss needs besides one transition (s, r, s′): ``"transition"`` (nothing more),
+#: ``"previous"`` (s_{t−1} of the same path), ``"two-successors"`` (a second, independent s′ of the
+#: same s: a simulator that can branch), ``"model"`` (the known μ̄ and D: a diagnostic only).
+NEEDS = ("transition", "previous", "two-successors", "model")
+
+
+@dataclass(frozen=True)
+class LossSpec:
+    """One registered critic loss: the single place that knows its name, its β and its needs.
+
+    ``build(beta)`` returns the loss function; ``beta`` is ``None`` unless ``takes_beta``.
+    ``ppo_critic`` says whether PPO can use it as its critic (``hjbtk train --critic``).
+    ``fused``: ``None``, or the same loss computed with one forward pass for the TD and dTD halves and
+    with β and the discount allowed to be traced (keywords ``discount``, and for β-losses ``beta`` and
+    ``one_minus_beta``); it equals ``build(beta)`` in value and gradient (tests/rl/test_ppo_speed.py),
+    and rl.ppo uses it instead (runtime hyperparameters, one compiled program per shape).
+    """
+
+    name: str
+    build: Callable[[float | None], Loss]
+    takes_beta: bool
+    needs: str
+    ppo_critic: bool
+    summary: str
+    fused: Loss | None = None
+
+
+#: Every critic loss by name. Argparse ``choices``, presets, studies and validation read this.
+LOSSES: dict[str, LossSpec] = {}
+
+
+def register(spec: LossSpec) -> LossSpec:
+    if spec.name in LOSSES:
+        raise ValueError(f"loss {spec.name!r} is registered already")
+    if spec.needs not in NEEDS:
+        raise ValueError(f"needs must be one of {NEEDS}, got {spec.needs!r}")
+    LOSSES[spec.name] = spec
+    return spec
+
+
+register(LossSpec("td", lambda beta: td, False, "transition", True, "TD(0): V(s) → r + γ_d V̄(s′)",
+                  fused=fused_td))
+register(LossSpec("naive-dtd", lambda beta: naive_dtd, False, "transition", False,
+                  "−log(γ_d)V(s) → r + ∇V̄·Δs + ½ΔsᵀH̄Δs"))
+register(LossSpec("dtd", lambda beta: dtd, False, "transition", False,
+                  "∇V·Δs + ½ΔsᵀHΔs → −r − log(γ_d)V̄(s′) (biased on SDE samples)"))
+register(LossSpec("beta-dtd", lambda beta: mix(td, dtd, beta), True, "transition", True,
+                  "(1 − β)·TD + β·dTD", fused=fused_beta_dtd))
+register(LossSpec("beta-naive-dtd", lambda beta: mix(td, naive_dtd, beta), True, "transition", True,
+                  "(1 − β)·TD + β·naive-dTD", fused=fused_beta_naive_dtd))
+register(LossSpec("iv-dtd", lambda beta: iv_dtd, False, "previous", False,
+                  "sg(δ_t)·z_t, instrument z_t on the previous increment Δs_{t−1} (unbiased, learns the level)"))
+register(LossSpec("ds-dtd", lambda beta: ds_dtd, False, "two-successors", False,
+                  "δ(s, s′₁)·δ(s, s′₂), two independent successors (least-squares HJB, unbiased)"))
+register(LossSpec("oracle-dtd", lambda beta: oracle_dtd, False, "model", False,
+                  "Δt·LV(s) from the known μ̄, D → −r − log(γ_d)V̄(s′) (diagnostic: no noise bias, no level)"))
+register(LossSpec("beta-iv-dtd", lambda beta: mix(td, iv_dtd, beta), True, "previous", True,
+                  "(1 − β)·TD + β·iv-dTD"))
+
+
+def dt_order(name: str) -> int:
+    """The power of Δt in the expected semi-gradient of loss ``name`` in discrete units (§6.1).
+
+    1 for TD (E[δ | s] = Δt·γ(TV − V)) and for every β-mixture with TD (TD's O(Δt) term sets the
+    size); 2 for the dTD family (an O(Δt) residual times an O(Δt) prediction gradient). Dividing
+    a loss by Δt^order makes its expected update O(1) as Δt → 0 (rl.evaluation)."""
+    s = spec(name)
+    return 1 if s.name == "td" or s.takes_beta else 2
+
+
+def loss_names(*, needs: Sequence[str] | None = None) -> tuple[str, ...]:
+    """Registered loss names, optionally only those whose ``needs`` is in ``needs``."""
+    return tuple(n for n, s in LOSSES.items() if needs is None or s.needs in needs)
+
+
+def critic_names() -> tuple[str, ...]:
+    """The losses PPO can use as its critic."""
+    return tuple(n for n, s in LOSSES.items() if s.ppo_critic)
+
+
+def beta_names() -> tuple[str, ...]:
+    """The losses that take β (the dTD weight of a β-mixture)."""
+    return tuple(n for n, s in LOSSES.items() if s.takes_beta)
+
+
+def fused_names() -> tuple[str, ...]:
+    """The losses with a fused implementation (:attr:`LossSpec.fused`)."""
+    return tuple(n for n, s in LOSSES.items() if s.fused is not None)
+
+
+def spec(name: str, *, among: Sequence[str] | None = None, what: str = "loss") -> LossSpec:
+    """The registered spec of ``name``; a ``ValueError`` listing the valid names otherwise."""
+    valid = tuple(among) if among is not None else loss_names()
+    if name not in valid:
+        raise ValueError(f"unknown {what} {name!r}; valid names: {', '.join(valid)}")
+    return LOSSES[name]
+
+
+def check_beta_for(name: str, beta) -> float | None:
+    """Validate ``beta`` against loss ``name``: required in [0, 1] for β-losses, ``None`` otherwise."""
+    s = spec(name)
+    if s.takes_beta:
+        if beta is None:
+            raise ValueError(f"loss {name!r} needs beta in [0, 1] (the dTD weight)")
+        return _check_beta(beta)
+    if beta is not None:
+        raise ValueError(f"beta applies only to the losses {sorted(beta_names())}; got beta={beta!r} for loss {name!r}")
+    return None
+
+
+def get(name: str, beta: float | None = None) -> Loss:
+    """A loss by name (see :data:`LOSSES`): ``td``, ``naive-dtd``, ``dtd``, ``beta-dtd`` =
+    mix(td, dtd, β), ``beta-naive-dtd`` = mix(td, naive_dtd, β), ...
+
+    ``beta`` is required for the losses that take it and must be left ``None`` for the others.
+    """
+    return spec(name).build(check_beta_for(name, beta))
+
+
+__all__ = ["LOSSES", "LossSpec", "NEEDS", "REFLECTION_KEYS", "TARGET_STATES", "beta_names", "check_beta_for", "critic_names", "ds_dtd",
+           "dt_order", "dtd", "dtd_prediction", "fused_beta_dtd", "fused_beta_naive_dtd", "fused_names", "fused_td", "get",
+           "iv_dtd", "loss_names", "mix", "naive_dtd", "oracle_dtd", "register", "scaled", "spec", "td"]
+

@@ -57,15 +57,11 @@ from rl import networks as nets
 CRITIC_OPTIONS = {"dtd_second_order": "second_order", "dtd_target_state": "target_state"}
 #: Values of PPOConfig.dtd_target_values.
 TARGET_VALUES = ("live", "rollout")
-#: Critics with a fused implementation (rl.losses, appended functions) that takes β and the
-#: discount as traced inputs and shares one forward pass between the TD and dTD halves. Each
-#: equals ``rl.losses.get(name, beta)`` in loss and gradient (tests/rl/test_ppo_speed.py).
-FUSED_CRITICS = {"td": rl_losses.fused_td, "beta-dtd": rl_losses.fused_beta_dtd,
-                 "beta-naive-dtd": rl_losses.fused_beta_naive_dtd}
 #: PPOConfig fields that are traced inputs of the compiled chunk (:func:`hyperparameters`), so
 #: runs differing only in them share one compiled program. β and the discount only for the
-#: critics of :data:`FUSED_CRITICS` (the others bake them in); total_timesteps enters through the
-#: learning-rate schedule's length and through chunk_updates, which stays a shape.
+#: critics with a fused implementation (``rl.losses.LOSSES[name].fused``, `rl.losses.fused_names`;
+#: the others bake them in); total_timesteps enters through the learning-rate schedule's length
+#: and through chunk_updates, which stays a shape.
 RUNTIME_FIELDS = ("learning_rate", "clip_range", "ent_coef", "vf_coef", "gae_lambda", "discount", "max_grad_norm",
                   "normalize_advantage", "beta")
 
@@ -129,7 +125,8 @@ class PPOConfig:
     dtd_target_values: str = "live"
     """V̄ in the dTD target: "live" (the critic being trained, one forward pass per SGD step, the
     paper's code) or "rollout" (frozen per update at the critic values the rollout computed for
-    GAE, as the GAE return is); "rollout" applies to the critics of ppo.FUSED_CRITICS only."""
+    GAE, as the GAE return is); "rollout" applies only to the critics with a fused implementation
+    (rl.losses.fused_names())."""
     seed: int = 0
     """Base seed; seed k of num_seeds uses fold_in(PRNGKey(seed), k)."""
     num_seeds: int = 1
@@ -169,8 +166,9 @@ class PPOConfig:
                              f"valid: {', '.join(rl_losses.TARGET_STATES)}")
         if self.dtd_target_values not in TARGET_VALUES:
             raise ValueError(f"unknown dtd_target_values {self.dtd_target_values!r}; valid: {', '.join(TARGET_VALUES)}")
-        if self.dtd_target_values == "rollout" and self.critic not in FUSED_CRITICS:
-            raise ValueError(f"dtd_target_values='rollout' applies only to the critics {sorted(FUSED_CRITICS)}, "
+        if self.dtd_target_values == "rollout" and self.critic not in rl_losses.fused_names():
+            raise ValueError(f"dtd_target_values='rollout' applies only to the critics "
+                             f"{sorted(rl_losses.fused_names())}, "
                              f"not {self.critic!r}")
 
     # -- derived sizes ---------------------------------------------------------------------
@@ -267,7 +265,7 @@ class Trainer:
 
 def runtime_fields(config: PPOConfig) -> tuple[str, ...]:
     """The fields of :data:`RUNTIME_FIELDS` that are traced for ``config``'s critic."""
-    if config.critic in FUSED_CRITICS:
+    if rl_losses.LOSSES[config.critic].fused is not None:
         return RUNTIME_FIELDS
     return tuple(f for f in RUNTIME_FIELDS if f not in ("beta", "discount"))
 
@@ -333,14 +331,15 @@ def _accepts(loss: rl_losses.Loss, option: str, value, needs: str) -> bool:
 def critic_loss_fn(config: PPOConfig) -> Callable:
     """The critic loss of ``config`` with its options bound: loss(value_fn, params, batch) -> (l, m).
 
-    The loss is ``rl.losses.get(config.critic, config.beta)``, or its fused equivalent of
-    :data:`FUSED_CRITICS`; each of :data:`CRITIC_OPTIONS` whose keyword the loss accepts is passed
-    from its config field: ``bound(value_fn, params, batch, hparams=None)``.
+    The loss is the fused implementation of the critic's registry entry
+    (``rl.losses.LOSSES[config.critic].fused``) if it has one, else ``rl.losses.get(config.critic,
+    config.beta)``; each of :data:`CRITIC_OPTIONS` whose keyword the loss accepts is passed from its
+    config field: ``bound(value_fn, params, batch, hparams=None)``.
 
-    With ``hparams`` (:func:`hyperparameters`, traced) the critics of :data:`FUSED_CRITICS` take β
-    and the discount from it; without, from ``config``. Other critics always use ``config``'s.
+    With ``hparams`` (:func:`hyperparameters`, traced) the fused critics take β and the discount
+    from it; without, from ``config``. Other critics always use ``config``'s.
     """
-    fused = FUSED_CRITICS.get(config.critic)
+    fused = rl_losses.LOSSES[config.critic].fused
     loss = fused if fused is not None else rl_losses.get(config.critic, config.beta)
     needs = rl_losses.LOSSES[config.critic].needs
     opts = {option: getattr(config, field) for field, option in CRITIC_OPTIONS.items()

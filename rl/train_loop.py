@@ -242,6 +242,123 @@ def _non_finite(metrics: dict) -> list[str]:
 
 # ----------------------------------------------------------------------------- run
 
+@dataclass
+class _Loop:
+    """The host-side state of one `run_training` call: what was done, timed and saved so far."""
+
+    config: PPOConfig
+    trainer: Trainer
+    out_dir: Path
+    state: object
+    """The training state after the last good chunk (leading seed axis)."""
+    history: list
+    prior: dict
+    """The totals of earlier calls (from the checkpoint), to which this call's are added."""
+    t_call: float
+    run_s: float = 0.0
+    hook_s: float = 0.0
+    steps_done: int = 0
+    compile_s: float = 0.0
+    saved_chunk: int = 0
+    last_save: float = 0.0
+    last_metrics: dict = field(default_factory=dict)
+    stopped: str | None = None
+    diverged: str | None = None
+
+    @property
+    def rate(self) -> float:
+        """Environment steps (all seeds) per second of this call's running."""
+        return self.steps_done / self.run_s if self.run_s > 0 else float("nan")
+
+    def totals(self) -> dict:
+        """The one place the run's totals are built: earlier calls' plus this call's."""
+        return {"run_seconds": self.prior.get("run_seconds", 0.0) + self.run_s,
+                "on_chunk_seconds": self.prior.get("on_chunk_seconds", 0.0) + self.hook_s,
+                "env_steps_all_seeds": self.prior.get("env_steps_all_seeds", 0) + self.steps_done}
+
+    def meta(self) -> dict:
+        """The checkpoint's metadata."""
+        return {"config": self.config.to_dict(), "history": self.history, "totals": self.totals()}
+
+    def summary(self, chunks_done: int, diverged: str | None) -> dict:
+        return _summary(self.config, chunks_done, self.rate, self.compile_s, self.t_call, self.totals(), diverged)
+
+
+@dataclass(frozen=True)
+class _Call:
+    """What one `run_training` call was asked to do (its chunk range and options)."""
+
+    start_chunk: int
+    end_chunk: int
+    progress: bool
+    checkpoint_interval_s: float | None
+    checkpoint_interval_chunks: int | None
+    should_stop: Callable[[], str | None] | None
+    on_chunk: Callable | None
+
+
+def _check_arguments(config: PPOConfig, max_chunks: int | None, log: str | None) -> None:
+    if not isinstance(config, PPOConfig):
+        raise TypeError(f"config must be a PPOConfig, got {type(config).__name__}")
+    if max_chunks is not None and (int(max_chunks) != max_chunks or max_chunks < 1):
+        raise ValueError(f"max_chunks must be an integer >= 1 or None, got {max_chunks!r}")
+    if log is not None and log not in LOGGERS:
+        raise ValueError(f"unknown log {log!r}; valid: {', '.join(LOGGERS)} (or none)")
+    if log == "wandb":
+        loggers.check_available()
+
+
+def _check_out_dir(config: PPOConfig, out_dir: Path, resume: bool) -> None:
+    """A resume needs a checkpoint of ``config``; a fresh run needs a folder without checkpoints."""
+    if resume:
+        saved = load_config(out_dir)
+        if saved != config:
+            diff = sorted(k for k, v in config.to_dict().items() if saved.to_dict().get(k) != v)
+            raise ValueError(f"the checkpoint in {str(out_dir)!r} is of another configuration "
+                             f"(differs in {', '.join(diff)})")
+    elif (out_dir / "checkpoints").exists() and has_checkpoint(out_dir):
+        raise ValueError(f"{str(out_dir)!r} already holds a run's checkpoints; resume it or choose another --out")
+
+
+def _initial_state(trainer: Trainer, out_dir: Path, resume: bool) -> tuple[object, list, dict]:
+    """(state, history, prior totals): restored from the checkpoint, or fresh."""
+    keys = trainer.seed_keys()
+    if resume:
+        state, meta = checkpoints.restore(out_dir, jax.eval_shape(trainer.init, keys))
+        return state, list(meta["history"]), dict(meta.get("totals", {}))
+    return trainer.init(keys), [], {}
+
+
+def _open_logger(log: str | None, out_dir: Path, config: PPOConfig):
+    if log == "tensorboard":
+        return _TensorBoard(out_dir)
+    if log == "wandb":
+        return loggers.WandB(out_dir, config.to_dict(), name=f"{config.env}-{config.critic}-noise{config.noise:g}")
+    return None
+
+
+def _run_hook(on_chunk: Callable, loop: _Loop, chunks_done: int, metrics: dict) -> None:
+    """Call ``on_chunk``, time it, and record its per-seed scalars with the chunk's metrics."""
+    t_hook = time.perf_counter()
+    extra = {k: np.asarray(v, np.float64).reshape(loop.config.num_seeds)
+             for k, v in on_chunk(loop.trainer, loop.state, chunks_done).items()}
+    loop.hook_s += time.perf_counter() - t_hook
+    metrics.update({k: v[:, None] for k, v in extra.items()})
+
+
+def _record_chunk(loop: _Loop, c: int, metrics: dict) -> tuple[np.ndarray, dict]:
+    """Append chunk ``c``'s point to the history; returns (per-seed returns, per-seed metric means)."""
+    episodes = metrics["episodes"].sum(axis=1)
+    seed_returns = np.where(episodes > 0, metrics["return_sum"].sum(axis=1) / np.maximum(episodes, 1), np.nan)
+    means = {k: v.mean(axis=1) for k, v in metrics.items() if k not in ("episodes", "return_sum", "params_finite")}
+    loop.last_metrics = {k: float(v.mean()) for k, v in means.items()}
+    loop.history.append({"x": (c + 1) * loop.config.steps_per_chunk,
+                         "returns": [float(r) for r in seed_returns],
+                         "episodes": [int(e) for e in episodes],
+                         "metrics": {k: [float(x) for x in v] for k, v in means.items()}})
+    return seed_returns, means
+
+
 def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
                  max_chunks: int | None = None, checkpoint_interval_s: float | None = 60.0,
                  checkpoint_interval_chunks: int | None = None, should_stop: Callable[[], str | None] | None = None,
@@ -282,34 +399,12 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
             or a fresh run into a folder that already holds checkpoints. Nothing is deleted.
     """
     t_call = time.perf_counter()
-    if not isinstance(config, PPOConfig):
-        raise TypeError(f"config must be a PPOConfig, got {type(config).__name__}")
-    if max_chunks is not None and (int(max_chunks) != max_chunks or max_chunks < 1):
-        raise ValueError(f"max_chunks must be an integer >= 1 or None, got {max_chunks!r}")
-    if log is not None and log not in LOGGERS:
-        raise ValueError(f"unknown log {log!r}; valid: {', '.join(LOGGERS)} (or none)")
-    if log == "wandb":
-        loggers.check_available()
+    _check_arguments(config, max_chunks, log)
     out_dir = Path(out_dir)
-    ckpt_dir = out_dir / "checkpoints"
-    if resume:
-        saved = load_config(out_dir)
-        if saved != config:
-            diff = sorted(k for k, v in config.to_dict().items() if saved.to_dict().get(k) != v)
-            raise ValueError(f"the checkpoint in {str(out_dir)!r} is of another configuration "
-                             f"(differs in {', '.join(diff)})")
-    elif ckpt_dir.exists() and has_checkpoint(out_dir):
-        raise ValueError(f"{str(out_dir)!r} already holds a run's checkpoints; resume it or choose another --out")
-
+    _check_out_dir(config, out_dir, resume)
     trainer = get_trainer(config)
-    keys = trainer.seed_keys()
-    if resume:
-        state, meta = checkpoints.restore(out_dir, jax.eval_shape(trainer.init, keys))
-        history = list(meta["history"])
-        prior = dict(meta.get("totals", {}))
-    else:
-        state = trainer.init(keys)
-        history, prior = [], {}
+    state, history, prior = _initial_state(trainer, out_dir, resume)
+    loop = _Loop(config, trainer, out_dir, state, history, prior, t_call)
     start_chunk = len(history)
     end_chunk = config.num_chunks if max_chunks is None else min(config.num_chunks, start_chunk + max_chunks)
     if start_chunk >= end_chunk:  # a finished run: nothing to do, leave its files as they are
@@ -318,94 +413,94 @@ def run_training(config: PPOConfig, out_dir: str | Path, *, resume: bool = False
                            steps_per_second=float("nan"), wall_seconds=time.perf_counter() - t_call,
                            compile_seconds=0.0, out_dir=out_dir, completed=True)
     out_dir.mkdir(parents=True, exist_ok=True)
+    call = _Call(start_chunk, end_chunk, progress, checkpoint_interval_s, checkpoint_interval_chunks, should_stop,
+                 on_chunk)
     hparams = hyperparameters(config)
-    stopped: str | None = None
     board = None
-    run_s, hook_s, steps_done, diverged = 0.0, 0.0, 0, None
-    last_metrics: dict = {}
     try:
-        compiled, compile_s = _compiled_chunk(trainer, state, hparams)
-        board = _TensorBoard(out_dir) if log == "tensorboard" else None
-        if log == "wandb":
-            board = loggers.WandB(out_dir, config.to_dict(), name=f"{config.env}-{config.critic}-noise{config.noise:g}")
-        last_save, saved_chunk = time.perf_counter(), start_chunk
+        compiled, loop.compile_s = _compiled_chunk(trainer, state, hparams)
+        board = _open_logger(log, out_dir, config)
+        loop.last_save, loop.saved_chunk = time.perf_counter(), start_chunk
         for c in range(start_chunk, end_chunk):
-            t0 = time.perf_counter()
-            new_state, metrics = compiled(state, hparams)
-            metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
-            dt = time.perf_counter() - t0
-            bad = _non_finite(metrics)
-            if bad:
-                x0 = c * config.steps_per_chunk
-                diverged = (f"training diverged in chunk {c + 1} (after {x0} steps): non-finite {'; '.join(bad)}; "
-                            f"kept the last good checkpoint (chunk {saved_chunk}) and results")
-                break
-            state = new_state
-            if on_chunk is not None:
-                t_hook = time.perf_counter()
-                extra = {k: np.asarray(v, np.float64).reshape(config.num_seeds)
-                         for k, v in on_chunk(trainer, state, c + 1).items()}
-                hook_s += time.perf_counter() - t_hook
-                metrics.update({k: v[:, None] for k, v in extra.items()})
-            run_s += dt
-            steps_done += config.steps_per_chunk * config.num_seeds
-            episodes = metrics["episodes"].sum(axis=1)
-            seed_returns = np.where(episodes > 0, metrics["return_sum"].sum(axis=1) / np.maximum(episodes, 1), np.nan)
-            means = {k: v.mean(axis=1) for k, v in metrics.items()
-                     if k not in ("episodes", "return_sum", "params_finite")}
-            last_metrics = {k: float(v.mean()) for k, v in means.items()}
-            history.append({"x": (c + 1) * config.steps_per_chunk,
-                            "returns": [float(r) for r in seed_returns],
-                            "episodes": [int(e) for e in episodes],
-                            "metrics": {k: [float(x) for x in v] for k, v in means.items()}})
-            rate = steps_done / run_s if run_s > 0 else float("nan")
-            totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
-                      "on_chunk_seconds": prior.get("on_chunk_seconds", 0.0) + hook_s,
-                      "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
-            stopped = should_stop() if should_stop is not None else None
-            is_last = c + 1 == end_chunk or stopped is not None
-            due_time = checkpoint_interval_s is not None and time.perf_counter() - last_save >= checkpoint_interval_s
-            due_chunks = checkpoint_interval_chunks is not None and (c + 1 - saved_chunk) >= checkpoint_interval_chunks
-            if is_last or c == start_chunk or due_time or due_chunks:
-                checkpoints.save(ckpt_dir, c + 1, state,
-                                 {"config": config.to_dict(), "history": history, "totals": totals})
-                last_save, saved_chunk = time.perf_counter(), c + 1
-                summary = _summary(config, c + 1, rate, compile_s, t_call, totals, None)
-                write_results(out_dir, config, trainer, history, summary)
-            _, curve = curves(history, config.num_seeds)
-            if board is not None:
-                board.chunk((c + 1) * config.steps_per_chunk, seed_returns, curve[:, -1], means, rate)
-            if progress:
-                ret = final_return(curve)
-                eta = (config.num_chunks - c - 1) * config.steps_per_chunk * config.num_seeds / rate
-                print(_progress_line(config, c + 1, (c + 1) * config.steps_per_chunk, rate, ret, eta),
-                      file=sys.stderr, flush=True)
-            if stopped is not None:
+            if not _one_chunk(loop, call, compiled, hparams, c, board):
                 break
     finally:
         if board is not None:
             board.close()
-    rate = steps_done / run_s if run_s > 0 else float("nan")
-    totals = {"run_seconds": prior.get("run_seconds", 0.0) + run_s,
-              "on_chunk_seconds": prior.get("on_chunk_seconds", 0.0) + hook_s,
-              "env_steps_all_seeds": prior.get("env_steps_all_seeds", 0) + steps_done}
-    if diverged:
-        if saved_chunk < len(history):  # checkpoint the last good state
-            checkpoints.save(ckpt_dir, len(history), state,
-                             {"config": config.to_dict(), "history": history, "totals": totals})
-        diverged = diverged.replace(f"(chunk {saved_chunk})", f"(chunk {len(history)})")
-        if progress:
-            print(f"[{config.env}/{config.critic}] {diverged}", file=sys.stderr, flush=True)
+    return _finish(loop, call)
+
+
+def _one_chunk(loop: _Loop, call: _Call, compiled, hparams: dict, c: int, board) -> bool:
+    """Run chunk ``c`` and its host work; False when the run stops after it (diverged, or asked to)."""
+    config = loop.config
+    t0 = time.perf_counter()
+    new_state, metrics = compiled(loop.state, hparams)
+    metrics = {k: np.asarray(v) for k, v in jax.device_get(metrics).items()}
+    dt = time.perf_counter() - t0
+    bad = _non_finite(metrics)
+    if bad:
+        x0 = c * config.steps_per_chunk
+        loop.diverged = (f"training diverged in chunk {c + 1} (after {x0} steps): non-finite {'; '.join(bad)}; "
+                         f"kept the last good checkpoint (chunk {loop.saved_chunk}) and results")
+        return False
+    loop.state = new_state
+    if call.on_chunk is not None:
+        _run_hook(call.on_chunk, loop, c + 1, metrics)
+    loop.run_s += dt
+    loop.steps_done += config.steps_per_chunk * config.num_seeds
+    seed_returns, means = _record_chunk(loop, c, metrics)
+    loop.stopped = call.should_stop() if call.should_stop is not None else None
+    _maybe_checkpoint(loop, call, c)
+    _report_chunk(loop, call, c, seed_returns, means, board)
+    return loop.stopped is None
+
+
+def _maybe_checkpoint(loop: _Loop, call: _Call, c: int) -> None:
+    """After chunk ``c``: checkpoint and write the results if it is the call's first or last chunk or one is due."""
+    is_last = c + 1 == call.end_chunk or loop.stopped is not None
+    due_time = (call.checkpoint_interval_s is not None
+                and time.perf_counter() - loop.last_save >= call.checkpoint_interval_s)
+    due_chunks = (call.checkpoint_interval_chunks is not None
+                  and (c + 1 - loop.saved_chunk) >= call.checkpoint_interval_chunks)
+    if is_last or c == call.start_chunk or due_time or due_chunks:
+        checkpoints.save(loop.out_dir / "checkpoints", c + 1, loop.state, loop.meta())
+        loop.last_save, loop.saved_chunk = time.perf_counter(), c + 1
+        write_results(loop.out_dir, loop.config, loop.trainer, loop.history, loop.summary(c + 1, None))
+
+
+def _report_chunk(loop: _Loop, call: _Call, c: int, seed_returns: np.ndarray, means: dict, board) -> None:
+    """The logger's scalars and the progress line of chunk ``c``."""
+    config = loop.config
+    _, curve = curves(loop.history, config.num_seeds)
+    if board is not None:
+        board.chunk((c + 1) * config.steps_per_chunk, seed_returns, curve[:, -1], means, loop.rate)
+    if call.progress:
+        ret = final_return(curve)
+        eta = (config.num_chunks - c - 1) * config.steps_per_chunk * config.num_seeds / loop.rate
+        print(_progress_line(config, c + 1, (c + 1) * config.steps_per_chunk, loop.rate, ret, eta),
+              file=sys.stderr, flush=True)
+
+
+def _finish(loop: _Loop, call: _Call) -> TrainResult:
+    """After the last chunk of the call: checkpoint a diverged run's last good state, write the results."""
+    config, history = loop.config, loop.history
+    if loop.diverged:
+        if loop.saved_chunk < len(history):  # checkpoint the last good state
+            checkpoints.save(loop.out_dir / "checkpoints", len(history), loop.state, loop.meta())
+        loop.diverged = loop.diverged.replace(f"(chunk {loop.saved_chunk})", f"(chunk {len(history)})")
+        if call.progress:
+            print(f"[{config.env}/{config.critic}] {loop.diverged}", file=sys.stderr, flush=True)
     done_chunks = len(history)
-    summary = _summary(config, done_chunks, rate, compile_s, t_call, totals, diverged)
-    if history or diverged:
-        steps, returns, final = write_results(out_dir, config, trainer, history, summary)
+    summary = loop.summary(done_chunks, loop.diverged)
+    if history or loop.diverged:
+        steps, returns, final = write_results(loop.out_dir, config, loop.trainer, history, summary)
     else:
         steps, returns, final = np.zeros(0, np.int64), np.zeros((config.num_seeds, 0)), float("nan")
-    return TrainResult(final_return=final, returns=returns, steps=steps, steps_per_second=rate,
-                       wall_seconds=time.perf_counter() - t_call, compile_seconds=compile_s, out_dir=out_dir,
-                       completed=done_chunks == config.num_chunks, diverged=diverged, metrics=last_metrics,
-                       interrupted=stopped if done_chunks < config.num_chunks else None)
+    return TrainResult(final_return=final, returns=returns, steps=steps, steps_per_second=loop.rate,
+                       wall_seconds=time.perf_counter() - loop.t_call, compile_seconds=loop.compile_s,
+                       out_dir=loop.out_dir, completed=done_chunks == config.num_chunks, diverged=loop.diverged,
+                       metrics=loop.last_metrics,
+                       interrupted=loop.stopped if done_chunks < config.num_chunks else None)
 
 
 def _summary(config: PPOConfig, chunks_done: int, rate: float, compile_s: float, t_call: float, totals: dict,

@@ -443,8 +443,24 @@ def _run(config: SampleEfficiencyConfig, out: Path, log: Progress, render) -> St
             refs[name] = reference(spec, 1.0, config.cells_for(spec.dim), config.grid_points_for(spec.dim))
         return refs[name]
 
+    computed, skipped = _closed_form_cells(config, out, log, ref_of)
+    net_computed, net_skipped = _network_cells(config, out, log, ref_of)
+    computed, skipped = computed + net_computed, skipped + net_skipped
+    tables = make_tables(collect(out))
+    for name, rows in tables.items():
+        io.write_csv(out / f"{name}.csv", rows)
+    seconds = time.perf_counter() - t_start
+    figures = render.render(tables, out, settings=dict(asdict(config), seconds=seconds, computed=computed,
+                                                         skipped=skipped))
+    log(f"{computed} cells computed, {skipped} finished earlier; {time.perf_counter() - t_start:.0f} s; wrote {out}")
+    return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
+                       summary=out / "summary.md")
+
+
+def _closed_form_cells(config: SampleEfficiencyConfig, out: Path, log: Progress, ref_of) -> tuple[int, int]:
+    """Closed-form methods: one simulation per (problem, Δt, N, seed), shared by every method.
+    Returns (cells computed, cells finished earlier)."""
     computed = skipped = 0
-    # Closed-form methods: one simulation per (problem, Δt, N, seed), shared by every method.
     units = [(p, d, n) for p in config.problems for d in config.dts for n in config.sizes]
     for k, (pname, dt, n) in enumerate(units, 1):
         todo = [m for m in config.methods if applies(m, pname) and not _done(out, pname, m, dt, n, config.seeds)]
@@ -453,35 +469,54 @@ def _run(config: SampleEfficiencyConfig, out: Path, log: Progress, render) -> St
             log(f"[{k}/{len(units)}] {pname} Δt={dt:g} N={n}: finished earlier, skipped")
             continue
         ref = ref_of(pname)
-        problem = ref.problem
-        features = E.polynomial_features(problem.domain, config.degree_for(problem.dim))
-        rows: dict[str, list[dict]] = {m: [] for m in todo}
         t0 = time.perf_counter()
-        for seed in range(config.seeds):
-            tr = simulate_cell(problem, dt, n, config.steps_per_path, seed, config.substeps)
-            states = _state_sample(tr, config.state_sample)
-            reflected = float(np.mean(np.asarray(tr.reflected)))
-            for name in todo:
-                t = time.perf_counter()
-                try:
-                    if METHODS[name].family == "least-squares":
-                        fit, notes = fit_least_squares(name, problem, tr, features, config, states)
-                    else:
-                        fit, notes = fit_model_based(name, problem, tr, config, states)
-                    metrics = value_metrics(fit, ref)
-                    notes["failure"] = ""
-                except (ValueError, np.linalg.LinAlgError) as e:  # a method that cannot run here is a result
-                    metrics = {c: math.nan for c in COLUMNS}
-                    notes = dict(failure=f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}")
-                rows[name].append(_row(pname, name, dt, n, seed, config, metrics, time.perf_counter() - t,
-                                       reflected_fraction=reflected, **notes))
+        rows = _closed_form_unit(config, ref, pname, dt, n, todo)
         for name in todo:
             _write_cell(out, rows[name])
         computed += len(todo)
         log(f"[{k}/{len(units)}] {pname} Δt={dt:g} N={n}: {len(todo)} methods × {config.seeds} seeds in "
             f"{time.perf_counter() - t0:.1f} s")
+    return computed, skipped
 
-    # Networks: one vmapped program per (problem, loss, N) over the pending Δt × seeds.
+
+def _closed_form_unit(config: SampleEfficiencyConfig, ref: Reference, pname: str, dt: float, n: int,
+                      todo: list[str]) -> dict[str, list[dict]]:
+    """Rows of the methods ``todo`` at one (problem, Δt, N), every seed: method → rows."""
+    problem = ref.problem
+    features = E.polynomial_features(problem.domain, config.degree_for(problem.dim))
+    rows: dict[str, list[dict]] = {m: [] for m in todo}
+    for seed in range(config.seeds):
+        tr = simulate_cell(problem, dt, n, config.steps_per_path, seed, config.substeps)
+        states = _state_sample(tr, config.state_sample)
+        reflected = float(np.mean(np.asarray(tr.reflected)))
+        for name in todo:
+            t = time.perf_counter()
+            metrics, notes = _closed_form_fit(name, problem, tr, features, config, states, ref)
+            rows[name].append(_row(pname, name, dt, n, seed, config, metrics, time.perf_counter() - t,
+                                   reflected_fraction=reflected, **notes))
+    return rows
+
+
+def _closed_form_fit(name: str, problem, tr, features, config: SampleEfficiencyConfig, states,
+                     ref: Reference) -> tuple[dict, dict]:
+    """(metrics, notes) of one closed-form fit; a method that cannot run here is a result (NaN metrics)."""
+    try:
+        if METHODS[name].family == "least-squares":
+            fit, notes = fit_least_squares(name, problem, tr, features, config, states)
+        else:
+            fit, notes = fit_model_based(name, problem, tr, config, states)
+        metrics = value_metrics(fit, ref)
+        notes["failure"] = ""
+    except (ValueError, np.linalg.LinAlgError) as e:
+        metrics = {c: math.nan for c in COLUMNS}
+        notes = dict(failure=f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}")
+    return metrics, notes
+
+
+def _network_cells(config: SampleEfficiencyConfig, out: Path, log: Progress, ref_of) -> tuple[int, int]:
+    """Networks: one vmapped program per (problem, loss, N) over the pending Δt × seeds.
+    Returns (cells computed, cells finished earlier)."""
+    computed = skipped = 0
     net_units = [(p, m, n) for p in config.network_problems for m in config.network_methods
                  for n in config.network_sizes] if config.network_dts else []
     for k, (pname, name, n) in enumerate(net_units, 1):
@@ -503,16 +538,7 @@ def _run(config: SampleEfficiencyConfig, out: Path, log: Progress, render) -> St
         computed += len(dts)
         log(f"[net {k}/{len(net_units)}] {pname} {name} N={n}: Δt {', '.join(f'{d:g}' for d in dts)} × "
             f"{len(seeds)} seeds in {seconds:.1f} s")
-
-    tables = make_tables(collect(out))
-    for name, rows in tables.items():
-        io.write_csv(out / f"{name}.csv", rows)
-    seconds = time.perf_counter() - t_start
-    figures = render.render(tables, out, settings=dict(asdict(config), seconds=seconds, computed=computed,
-                                                         skipped=skipped))
-    log(f"{computed} cells computed, {skipped} finished earlier; {time.perf_counter() - t_start:.0f} s; wrote {out}")
-    return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
-                       summary=out / "summary.md")
+    return computed, skipped
 
 
 # ----------------------------------------------------------------------------- tables (pure functions of rows)

@@ -16,14 +16,10 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from hjb_toolkit import io  # noqa: E402
+from hjb_toolkit import io
+from studies.figures import pyplot
 
 TABLES = ("results", "summary", "n_slopes", "dt_slopes", "tradeoff", "winners")
 _FAMILY_STYLE = {"network": ":", "least-squares": "-", "model-based": "--"}
@@ -84,7 +80,7 @@ def figure_error_vs_n(summary: Sequence[Mapping], problem: str, out: Path) -> li
     dts = sorted({r["dt"] for r in rows}, reverse=True)
     names = _methods(rows)
     colors = _colors(names)
-    fig, axes = plt.subplots(len(_PANELS), len(dts), figsize=(4.6 * len(dts), 3.8 * len(_PANELS)), squeeze=False,
+    fig, axes = pyplot().subplots(len(_PANELS), len(dts), figsize=(4.6 * len(dts), 3.8 * len(_PANELS)), squeeze=False,
                              layout="constrained")
     for j, dt in enumerate(dts):
         for i, (col, label) in enumerate(_PANELS):
@@ -124,7 +120,7 @@ def figure_error_vs_dt(summary: Sequence[Mapping], problem: str, out: Path) -> l
         return []
     names = _methods(rows)
     colors = _colors(names)
-    fig, axes = plt.subplots(1, len(sizes), figsize=(4.2 * len(sizes), 3.8), squeeze=False, layout="constrained")
+    fig, axes = pyplot().subplots(1, len(sizes), figsize=(4.2 * len(sizes), 3.8), squeeze=False, layout="constrained")
     for ax, n in zip(axes[0], sizes):
         for name in names:
             rs = sorted((r for r in rows if r["method"] == name and r["n_transitions"] == n), key=lambda r: r["dt"])
@@ -167,13 +163,26 @@ def markdown(tables: Mapping[str, Sequence[Mapping]], settings: Mapping | None =
     from studies.sample_efficiency import headline as make_headline
 
     settings = dict(settings or {})
-    results, summary = tables.get("results", []), tables.get("summary", [])
+    summary = tables.get("summary", [])
     headline = make_headline(tables) if headline is None else headline
-    problems_ = list(dict.fromkeys(r["problem"] for r in summary))
     lines = ["# Sample efficiency: networks, least squares with features, and learning the model", ""]
+    lines += _setup_lines(tables, settings)
+    lines += ["## Headline: the winner per problem and Δt at the largest N", "",
+              *[f"- **{k}**: {v}" for k, v in headline.items()], ""]
+    lines += _PREDICTIONS
+    for prob in dict.fromkeys(r["problem"] for r in summary):
+        lines += _problem_lines(tables, prob)
+    if summary:
+        lines += _cost_lines(summary)
+    return "\n".join(lines)
+
+
+def _setup_lines(tables: Mapping[str, Sequence[Mapping]], settings: dict) -> list[str]:
+    """What is compared and how, the run's settings, and the command for the whole grid."""
+    results, summary = tables.get("results", []), tables.get("summary", [])
     steps = results[0]["steps_per_path"] if results else settings.get("steps_per_path", "?")
     seeds = max((r["n_seeds"] for r in summary), default=0)
-    lines += [
+    lines = [
         "Given the same N transitions at step Δt, which is more accurate: learning V directly (TD and the "
         "dTD family as networks), least squares with polynomial features (LSTD, PhiBE-1/2), or learning "
         "the drift and diffusion and solving the fitted HJB by FEM (model-based)? "
@@ -183,17 +192,7 @@ def markdown(tables: Mapping[str, Sequence[Mapping]], settings: Mapping | None =
         "centred, H¹, training-weighted — is in results.csv and summary.csv); geometric mean over "
         f"{seeds} seeds with a 95 % t-interval on the log scale in brackets.", ""]
     if settings:
-        nets = settings.get("network_problems") or ()
-        lines += [f"Settings: features of degree {settings.get('feature_degree_1d')} (1-D) / "
-                  f"{settings.get('feature_degree_2d')} (2-D); model class polynomials of degree "
-                  f"{settings.get('identify_degree')} (and linear-Gaussian for LQ problems); masked reflected rows: "
-                  f"{settings.get('mask_reflected')}; ridge {settings.get('ridge')}; networks "
-                  f"{', '.join(settings.get('network_methods') or ())} on {', '.join(nets) or 'none'} at Δt "
-                  f"{', '.join(f'{d:g}' for d in settings.get('network_dts') or ())}, MLP "
-                  f"{tuple(settings.get('network_hidden') or ())}, {settings.get('network_updates')} Adam updates of "
-                  f"batch {settings.get('network_batch')}. This run: {settings.get('computed', '?')} cells computed, "
-                  f"{settings.get('skipped', '?')} finished earlier, {float(settings.get('seconds', math.nan)):.0f} s.",
-                  ""]
+        lines += _settings_lines(settings)
     if settings and (set(settings.get("network_problems") or ()) < set(settings.get("problems") or ())
                      or set(settings.get("network_dts") or ()) < set(settings.get("dts") or ())):
         lines += ["The networks ran on a subset of the grid (above); the whole grid for them too: `hjbtk study "
@@ -201,62 +200,90 @@ def markdown(tables: Mapping[str, Sequence[Mapping]], settings: Mapping | None =
                   + " --network-dts " + " ".join(f"{d:g}" for d in settings.get("dts") or ())
                   + " --network-sizes " + " ".join(str(n) for n in settings.get("sizes") or ())
                   + " --out OUT2` (into a new folder: a folder holds one grid; the same command again resumes it).", ""]
-    lines += ["## Headline: the winner per problem and Δt at the largest N", "",
-              *[f"- **{k}**: {v}" for k, v in headline.items()], ""]
-    lines += ["What PhiBE (Zhu, arXiv 2405.12535) predicts, and what is compared: (1) at fixed Δt the error "
-              "falls like N^{−1/2} while the sample error dominates, to a floor O(Δt) for first-order methods "
-              "(LSTD, PhiBE-1, model order 1, the networks) and O(Δt²) for second order (PhiBE-2, model order 2), "
-              "plus the class's misspecification — compared: the fitted slope of log error on log N per seed, "
-              "t-interval over seeds, against −½; (2) the sample error scales like (NΔt)^{−1/2} (sample "
-              "complexity O(Δt^{−1}) against O(Δt^{−4}) of earlier continuous-time methods): at fixed N the slope "
-              "of log error on log Δt is −½ where sampling dominates and +order at the floor; (3) the best Δt "
-              "for a fixed N, Δt* ∝ N^{−1/(2·order+1)}, should not grow with N.", ""]
-    winners = tables.get("winners", [])
-    for prob in problems_:
-        lines += [f"## {prob}", "", f"![error vs N](error_vs_n_{prob}.png)", ""]
-        ws = sorted((w for w in winners if w["problem"] == prob), key=lambda w: (-w["dt"], w["n_transitions"]))
-        if ws:
-            lines += ["Winner per Δt and N (ratio = runner-up/winner, 95 % interval; best of each family):", "",
-                      "| Δt | N | winner | error | runner-up | ratio | resolved | best per family |",
-                      "|---:|---:|---|---:|---|---:|---|---|"]
-            lines += [f"| {w['dt']:g} | {_n(w['n_transitions'])} | {w['winner']} | {_g(w['error'])} | "
-                      f"{w['runner_up']} | {_ci(w['ratio'], w['ratio_low'], w['ratio_high'])} | "
-                      f"{'yes' if w['resolved'] else 'no'} | {w['best_per_family']} |" for w in ws]
-            lines.append("")
-        sl = [r for r in tables.get("n_slopes", []) if r["problem"] == prob]
-        if sl:
-            lines += ["Slope of log error on log N (predicted −½ where sampling dominates):", "",
-                      "| method | Δt | N range | slope [95 %] | verdict | error at min N → max N |",
-                      "|---|---:|---|---:|---|---|"]
-            lines += [f"| {r['method']} | {r['dt']:g} | {_n(r['n_min'])}–{_n(r['n_max'])} | "
-                      f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} | "
-                      f"{_g(r['error_at_n_min'])} → {_g(r['error_at_n_max'])} |" for r in sl]
-            lines.append("")
-        ds = [r for r in tables.get("dt_slopes", []) if r["problem"] == prob]
-        if ds:
-            lines += [f"![error vs Δt](error_vs_dt_{prob}.png)", "",
-                      "Slope of log error on log Δt at fixed N (−½: sample-dominated; +order: the discretisation "
-                      "floor):", "", "| method | order | N | slope [95 %] | verdict |", "|---|---:|---:|---:|---|"]
-            lines += [f"| {r['method']} | {r['order']} | {_n(r['n_transitions'])} | "
-                      f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} |" for r in ds]
-            lines.append("")
-        to = [r for r in tables.get("tradeoff", []) if r["problem"] == prob]
-        if to:
-            lines += ["Best Δt per method and N (resolved: its interval lies below every other Δt's):", "",
-                      "| method | N | best Δt | error | runner-up Δt (error) | resolved |", "|---|---:|---:|---:|---|---|"]
-            lines += [f"| {r['method']} | {_n(r['n_transitions'])} | {r['best_dt']:g} | "
-                      f"{_ci(r['error'], r['low'], r['high'])} | {r['runner_up_dt']:g} ({_g(r['runner_up_error'])}) | "
-                      f"{'yes' if r['resolved'] else 'no'} |" for r in to]
-            lines += ["", _tradeoff_sentence(to), ""]
-    if summary:
-        cost = {}
-        for r in summary:
-            cost.setdefault((r["problem"], r["family"], r["n_transitions"]), []).append(r["seconds_per_fit"])
-        lines += ["## Cost", "", "Mean seconds per fit (one seed) by problem, family and N:", "",
-                  "| problem | family | N | seconds per fit |", "|---|---|---:|---:|"]
-        lines += [f"| {p} | {f} | {_n(n)} | {np.mean(v):.3g} |" for (p, f, n), v in sorted(cost.items())]
+    return lines
+
+
+def _settings_lines(settings: dict) -> list[str]:
+    nets = settings.get("network_problems") or ()
+    return [f"Settings: features of degree {settings.get('feature_degree_1d')} (1-D) / "
+            f"{settings.get('feature_degree_2d')} (2-D); model class polynomials of degree "
+            f"{settings.get('identify_degree')} (and linear-Gaussian for LQ problems); masked reflected rows: "
+            f"{settings.get('mask_reflected')}; ridge {settings.get('ridge')}; networks "
+            f"{', '.join(settings.get('network_methods') or ())} on {', '.join(nets) or 'none'} at Δt "
+            f"{', '.join(f'{d:g}' for d in settings.get('network_dts') or ())}, MLP "
+            f"{tuple(settings.get('network_hidden') or ())}, {settings.get('network_updates')} Adam updates of "
+            f"batch {settings.get('network_batch')}. This run: {settings.get('computed', '?')} cells computed, "
+            f"{settings.get('skipped', '?')} finished earlier, {float(settings.get('seconds', math.nan)):.0f} s.",
+            ""]
+
+
+_PREDICTIONS = [
+    "What PhiBE (Zhu, arXiv 2405.12535) predicts, and what is compared: (1) at fixed Δt the error "
+    "falls like N^{−1/2} while the sample error dominates, to a floor O(Δt) for first-order methods "
+    "(LSTD, PhiBE-1, model order 1, the networks) and O(Δt²) for second order (PhiBE-2, model order 2), "
+    "plus the class's misspecification — compared: the fitted slope of log error on log N per seed, "
+    "t-interval over seeds, against −½; (2) the sample error scales like (NΔt)^{−1/2} (sample "
+    "complexity O(Δt^{−1}) against O(Δt^{−4}) of earlier continuous-time methods): at fixed N the slope "
+    "of log error on log Δt is −½ where sampling dominates and +order at the floor; (3) the best Δt "
+    "for a fixed N, Δt* ∝ N^{−1/(2·order+1)}, should not grow with N.", ""]
+
+
+def _problem_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
+    """The section of one problem: its figure, winners, N-slopes, Δt-slopes and best Δt."""
+    lines = [f"## {prob}", "", f"![error vs N](error_vs_n_{prob}.png)", ""]
+    ws = sorted((w for w in tables.get("winners", []) if w["problem"] == prob),
+                key=lambda w: (-w["dt"], w["n_transitions"]))
+    if ws:
+        lines += ["Winner per Δt and N (ratio = runner-up/winner, 95 % interval; best of each family):", "",
+                  "| Δt | N | winner | error | runner-up | ratio | resolved | best per family |",
+                  "|---:|---:|---|---:|---|---:|---|---|"]
+        lines += [f"| {w['dt']:g} | {_n(w['n_transitions'])} | {w['winner']} | {_g(w['error'])} | "
+                  f"{w['runner_up']} | {_ci(w['ratio'], w['ratio_low'], w['ratio_high'])} | "
+                  f"{'yes' if w['resolved'] else 'no'} | {w['best_per_family']} |" for w in ws]
         lines.append("")
-    return "\n".join(lines)
+    sl = [r for r in tables.get("n_slopes", []) if r["problem"] == prob]
+    if sl:
+        lines += ["Slope of log error on log N (predicted −½ where sampling dominates):", "",
+                  "| method | Δt | N range | slope [95 %] | verdict | error at min N → max N |",
+                  "|---|---:|---|---:|---|---|"]
+        lines += [f"| {r['method']} | {r['dt']:g} | {_n(r['n_min'])}–{_n(r['n_max'])} | "
+                  f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} | "
+                  f"{_g(r['error_at_n_min'])} → {_g(r['error_at_n_max'])} |" for r in sl]
+        lines.append("")
+    return lines + _dt_lines(tables, prob)
+
+
+def _dt_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
+    """One problem's Δt-slopes (with the error-vs-Δt figure) and best Δt per method and N."""
+    lines = []
+    ds = [r for r in tables.get("dt_slopes", []) if r["problem"] == prob]
+    if ds:
+        lines += [f"![error vs Δt](error_vs_dt_{prob}.png)", "",
+                  "Slope of log error on log Δt at fixed N (−½: sample-dominated; +order: the discretisation "
+                  "floor):", "", "| method | order | N | slope [95 %] | verdict |", "|---|---:|---:|---:|---|"]
+        lines += [f"| {r['method']} | {r['order']} | {_n(r['n_transitions'])} | "
+                  f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} |" for r in ds]
+        lines.append("")
+    to = [r for r in tables.get("tradeoff", []) if r["problem"] == prob]
+    if to:
+        lines += ["Best Δt per method and N (resolved: its interval lies below every other Δt's):", "",
+                  "| method | N | best Δt | error | runner-up Δt (error) | resolved |", "|---|---:|---:|---:|---|---|"]
+        lines += [f"| {r['method']} | {_n(r['n_transitions'])} | {r['best_dt']:g} | "
+                  f"{_ci(r['error'], r['low'], r['high'])} | {r['runner_up_dt']:g} ({_g(r['runner_up_error'])}) | "
+                  f"{'yes' if r['resolved'] else 'no'} |" for r in to]
+        lines += ["", _tradeoff_sentence(to), ""]
+    return lines
+
+
+def _cost_lines(summary: Sequence[Mapping]) -> list[str]:
+    cost = {}
+    for r in summary:
+        cost.setdefault((r["problem"], r["family"], r["n_transitions"]), []).append(r["seconds_per_fit"])
+    lines = ["## Cost", "", "Mean seconds per fit (one seed) by problem, family and N:", "",
+             "| problem | family | N | seconds per fit |", "|---|---|---:|---:|"]
+    lines += [f"| {p} | {f} | {_n(n)} | {np.mean(v):.3g} |" for (p, f, n), v in sorted(cost.items())]
+    lines.append("")
+    return lines
 
 
 def _tradeoff_sentence(rows) -> str:
@@ -278,7 +305,7 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, *, settings
     for prob in dict.fromkeys(r["problem"] for r in summary):
         figures += figure_error_vs_n(summary, prob, out)
         figures += figure_error_vs_dt(summary, prob, out)
-    plt.close("all")
+    pyplot().close("all")
     io.write_text(out / "summary.md", markdown(tables, settings))
     return figures
 

@@ -25,6 +25,11 @@ range ∈ [0, 0.9], entropy coefficient ∈ [0, 0.3], value-loss weight ∈ [0, 
 only, β ∈ [0, 1]. Any of them can be fixed (removed from the search) through ``overrides``, which
 also set the PPOConfig fields that are not searched (e.g. ``num_envs``, ``noise``).
 
+On the study contract (`studies.contract`): :class:`TuneConfig` (``TuneConfig.quick()``: a tiny
+preset) and :func:`run`, which returns a `StudyResult` (the trials as its table; the incumbent's
+trial, fitness, fidelity and hyperparameters as its headline). :func:`tune` is the same run with a
+pluggable trial function, returning the :class:`TuneResult`.
+
 Outputs in ``out``: ``config.json`` (the tuning settings), ``trials.csv`` (one row per finished
 trial: id, bracket, fidelity, steps run, fitness, final return, AUC, seconds, and every searched
 hyperparameter; rewritten after each trial), ``incumbent.json`` (the best trial among those run at
@@ -70,6 +75,7 @@ from rl import presets
 from rl.ppo import PPOConfig
 from rl.train_loop import run_training
 from studies import outdir
+from studies.contract import Progress, StudyResult, format_value, resolve_progress
 from studies.executor import LocalExecutor
 from studies.locomotion import curve_statistics
 
@@ -178,6 +184,17 @@ class TuneConfig:
     """final (− final return) or auc (− mean return over training)."""
     overrides: dict = field(default_factory=dict)
     """PPOConfig fields set for every trial; a Table-2 name here is fixed (not searched)."""
+
+    @classmethod
+    def quick(cls, **overrides) -> "TuneConfig":
+        """The demo/CI preset (about a minute on 2 cores, one compile): β-dTD on hopper, 3 trials at
+        fidelities 128 and 384 steps of a tiny trainer (8 envs × 8 steps, 1 epoch, 16-16 networks,
+        10-step episodes, positional backend)."""
+        kw = dict(env="hopper", critic="beta-dtd", budget_min=128, budget_max=384, fevals=3,
+                  overrides={"num_envs": 8, "num_steps": 8, "minibatch_size": 64, "num_epochs": 1,
+                             "hidden_sizes": [16, 16], "episode_length": 10, "backend": "positional"})
+        kw.update(overrides)
+        return cls(**kw)
 
     def __post_init__(self):
         presets.paper_preset(self.env, self.critic)  # ValueError naming the valid envs / critics
@@ -308,8 +325,107 @@ def _make_dehb(cs, config: TuneConfig, state_dir: Path):
                      save_freq="end")
 
 
+DEHB_PRIVATE = ("_is_run_budget_exhausted", "_get_next_bracket")
+"""The private DEHB methods :class:`_Search` calls (tests/studies/test_tune.py checks they exist)."""
+
+
+class _Search:
+    """DEHB's ask/tell under the run budget of ``DEHB.run`` (``fevals`` or ``brackets``).
+
+    DEHB's public interface is ``ask``/``tell`` and ``run(fevals=..., brackets=...)``; ``run``
+    evaluates with DEHB's own workers (its objective ``f``, Dask), not a `studies.executor` backend,
+    and nothing public says whether the budget is spent or to which bracket the next job would belong.
+    So this class, and only it, calls the two private methods ``run`` uses (:data:`DEHB_PRIVATE`),
+    exactly as ``run`` does. dehb is pinned (``dehb==0.1.1`` in pyproject.toml's ``tune`` extra and
+    requirements/lock-all.txt); tests/studies/test_tune.py fails loudly if those methods go.
+    """
+
+    def __init__(self, cs, config: TuneConfig, state_dir: Path):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.dehb = _make_dehb(cs, config, state_dir)
+        kind, budget = config.budget_kind
+        self.fevals = budget if kind == "fevals" else None
+        self.brackets = budget if kind == "brackets" else None
+
+    def exhausted(self) -> bool:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            return self.dehb._is_run_budget_exhausted(self.fevals, self.brackets, None)
+
+    def ask(self, done: int, parallelism: int) -> list[dict]:
+        """Up to ``parallelism`` jobs within the budget (``done`` trials finished so far)."""
+        jobs = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            while len(jobs) < parallelism:
+                if self.fevals is not None and done + len(jobs) >= self.fevals:
+                    break
+                if self.brackets is not None and self.dehb._get_next_bracket(only_id=True) >= self.brackets:
+                    break
+                jobs.append(self.dehb.ask())
+        return jobs
+
+    def tell(self, job: dict, result: dict) -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.dehb.tell(job, {"fitness": float(result["fitness"]), "cost": float(result.get("seconds", 0.0))})
+
+    def save(self) -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.dehb.save()
+
+
+@dataclass
+class _Trials:
+    """The finished trials of one tuning run: their rows (trials.csv) and the incumbent so far."""
+
+    config: TuneConfig
+    out: Path
+    log: Progress
+    fevals: int | None
+    rows: list = field(default_factory=list)
+    best: dict | None = None
+
+    def items(self, jobs: list[dict]) -> list[dict]:
+        """The executor's task items of DEHB's ``jobs``: PPOConfig, fidelity and run folder of each."""
+        names = searched(self.config.critic, self.config.overrides)
+        items = []
+        for job in jobs:
+            trial_id = len(self.rows) + len(items)
+            hyper = {n: _python_value(n, job["config"][n]) for n in names}
+            fidelity = int(round(float(job["fidelity"])))
+            ppo = self.config.base_config(**hyper, total_timesteps=fidelity)
+            items.append({"trial": trial_id, "bracket": int(job["bracket_id"]), "fidelity": fidelity,
+                          "hyper": hyper, "config": ppo.to_dict(), "objective": self.config.objective,
+                          "out_dir": str(self.out / "trials" / f"{trial_id:04d}")})
+        return items
+
+    def record(self, item: dict, res: dict) -> None:
+        """Add the trial's row, rewrite trials.csv, update the incumbent and say so."""
+        row = {"trial": item["trial"], "bracket": item["bracket"], "fidelity": item["fidelity"],
+               "steps": res.get("steps"), "fitness": float(res["fitness"]),
+               "final_return": res.get("final_return"), "auc": res.get("auc"),
+               "seconds": res.get("seconds"), "compile_seconds": res.get("compile_seconds"),
+               "diverged": res.get("diverged") or "", **item["hyper"]}
+        self.rows.append(row)
+        write_csv(self.out / "trials.csv", self.rows)
+        if self.best is None or _rank(row) > _rank(self.best):
+            self.best = row
+        best, total = self.best, f"/{self.fevals}" if self.fevals is not None else ""
+        self.log(f"[tune {self.config.env}/{self.config.critic}] {len(self.rows)}{total} done: trial {row['trial']} "
+                 f"(bracket {row['bracket']}, {row['fidelity']} steps) fitness {row['fitness']:.4g} "
+                 f"in {row['seconds'] or 0:.0f} s; incumbent: trial {best['trial']} "
+                 f"(fitness {best['fitness']:.4g} at {best['fidelity']} steps)")
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callable[[dict], dict] = run_trial,
-         progress: bool = True) -> TuneResult:
+         progress: Progress | bool | None = True) -> TuneResult:
     """Run DEHB over Table 2 for ``config``; write the files listed in the module docstring.
 
     Args:
@@ -320,7 +436,8 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
             ``executor.parallelism`` at a time, DEHB answering each batch before the next.
         trial_fn: the task function ``item -> {"fitness", ...}`` (default `run_trial`; tests pass a
             cheap synthetic one). Must be module-level for Ray.
-        progress: print one line per finished trial on stderr.
+        progress: one line per finished trial: True prints it on stderr, False/None is silent, a
+            callable (`studies.contract.Progress`) receives it.
 
     Raises:
         ValueError: ``out`` holds another study or an earlier tuning run's trials.
@@ -333,83 +450,59 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
         raise ValueError(f"--out {str(out)!r} already holds a tuning run's trials; use another folder "
                          f"(nothing was overwritten)")
     executor = executor if executor is not None else LocalExecutor()
+    log = _stderr if progress is True else resolve_progress(progress)
     settings = {**config.to_dict(), "searched": list(searched(config.critic, config.overrides)),
                 "executor": executor.describe()}
     with outdir.claim(out, STUDY, settings) as out:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # dehb 0.1.1 calls ConfigSpace's old names
-            dehb = _make_dehb(cs, config, out / "dehb")
-        budget_name, budget = config.budget_kind
-        fevals = budget if budget_name == "fevals" else None
-        brackets = budget if budget_name == "brackets" else None
-        names = searched(config.critic, config.overrides)
-        rows: list[dict] = []
-        best: dict | None = None
-
-        def exhausted() -> bool:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", DeprecationWarning)
-                return dehb._is_run_budget_exhausted(fevals, brackets, None)
-
-        while not exhausted():
-            jobs = []
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", DeprecationWarning)
-                while len(jobs) < executor.parallelism:
-                    if fevals is not None and len(rows) + len(jobs) >= fevals:
-                        break
-                    if brackets is not None and dehb._get_next_bracket(only_id=True) >= brackets:
-                        break
-                    jobs.append(dehb.ask())
+        search = _Search(cs, config, out / "dehb")
+        trials = _Trials(config, out, log, search.fevals)
+        while not search.exhausted():
+            jobs = search.ask(len(trials.rows), executor.parallelism)
             if not jobs:  # DEHB has nothing more to hand out within the budget
                 break
-            items = []
-            for job in jobs:
-                trial_id = len(rows) + len(items)
-                hyper = {n: _python_value(n, job["config"][n]) for n in names}
-                fidelity = int(round(float(job["fidelity"])))
-                ppo = config.base_config(**hyper, total_timesteps=fidelity)
-                items.append({"trial": trial_id, "bracket": int(job["bracket_id"]), "fidelity": fidelity,
-                              "hyper": hyper, "config": ppo.to_dict(), "objective": config.objective,
-                              "out_dir": str(out / "trials" / f"{trial_id:04d}")})
+            items = trials.items(jobs)
 
-            def finished(i: int, res: dict) -> None:
-                nonlocal best
-                item = items[i]
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", DeprecationWarning)
-                    dehb.tell(jobs[i], {"fitness": float(res["fitness"]), "cost": float(res.get("seconds", 0.0))})
-                row = {"trial": item["trial"], "bracket": item["bracket"], "fidelity": item["fidelity"],
-                       "steps": res.get("steps"), "fitness": float(res["fitness"]),
-                       "final_return": res.get("final_return"), "auc": res.get("auc"),
-                       "seconds": res.get("seconds"), "compile_seconds": res.get("compile_seconds"),
-                       "diverged": res.get("diverged") or "", **item["hyper"]}
-                rows.append(row)
-                write_csv(out / "trials.csv", rows)
-                if best is None or _rank(row) > _rank(best):
-                    best = row
-                if progress:
-                    total = f"/{fevals}" if fevals is not None else ""
-                    print(f"[tune {config.env}/{config.critic}] {len(rows)}{total} done: trial {row['trial']} "
-                          f"(bracket {row['bracket']}, {row['fidelity']} steps) fitness {row['fitness']:.4g} "
-                          f"in {row['seconds'] or 0:.0f} s; incumbent: trial {best['trial']} "
-                          f"(fitness {best['fitness']:.4g} at {best['fidelity']} steps)",
-                          file=sys.stderr, flush=True)
+            def finished(i: int, res: dict, jobs=jobs, items=items) -> None:
+                search.tell(jobs[i], res)
+                trials.record(items[i], res)
 
             executor.map(trial_fn, items, on_result=finished, names=[f"trial {it['trial']}" for it in items])
+        search.save()
+        return _write_incumbent(config, out, trials, time.perf_counter() - t_start)
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            dehb.save()
-        if best is None:
-            raise ValueError("the tuning budget allowed no trial")
-        preset = incumbent_preset(config, best)
-        write_json(out / "incumbent.json", preset)
-        wall = time.perf_counter() - t_start
-        write_json(out / "result.json", {"incumbent": best, "objective": config.objective, "trials": len(rows),
-                                         "fidelities": sorted({r["fidelity"] for r in rows}),
-                                         "wall_seconds": wall, "preset": "incumbent.json"})
-        return TuneResult(incumbent=best, preset=preset, trials=rows, out=out, wall_seconds=wall)
+
+def _write_incumbent(config: TuneConfig, out: Path, trials: _Trials, wall: float) -> TuneResult:
+    """incumbent.json and result.json of a finished search."""
+    best = trials.best
+    if best is None:
+        raise ValueError("the tuning budget allowed no trial")
+    preset = incumbent_preset(config, best)
+    write_json(out / "incumbent.json", preset)
+    write_json(out / "result.json", {"incumbent": best, "objective": config.objective, "trials": len(trials.rows),
+                                     "fidelities": sorted({r["fidelity"] for r in trials.rows}),
+                                     "wall_seconds": wall, "preset": "incumbent.json"})
+    return TuneResult(incumbent=best, preset=preset, trials=trials.rows, out=out, wall_seconds=wall)
+
+
+def run(config: TuneConfig, out: str | Path, *, progress: Progress | bool | None = None,
+        executor=None) -> StudyResult:
+    """The study contract (`studies.contract`): :func:`tune` with real trials, as a `StudyResult`.
+
+    ``tables["trials"]`` holds the rows of trials.csv; the headline names the incumbent (its trial,
+    fitness, fidelity and searched hyperparameters), the number of trials and the wall time. No
+    figures and no summary.md: the preset ``incumbent.json`` is the product. ``progress`` as in
+    :func:`tune` (``True`` prints on stderr, as ``hjbtk tune`` always has)."""
+    return study_result(config, tune(config, out, executor=executor, progress=progress))
+
+
+def study_result(config: TuneConfig, result: TuneResult) -> StudyResult:
+    """A `TuneResult` as the study contract's `StudyResult` (see :func:`run`)."""
+    inc = result.incumbent
+    best_config = ", ".join(f"{n}={format_value(inc[n])}" for n in searched(config.critic, config.overrides))
+    headline = {"best trial": inc["trial"], "best fitness": inc["fitness"], "objective": config.objective,
+                "best fidelity": inc["fidelity"], "best config": best_config, "trials": len(result.trials),
+                "wall seconds": result.wall_seconds}
+    return StudyResult(study=STUDY, out=result.out, tables={"trials": result.trials}, headline=headline)
 
 
 def _rank(row: dict) -> tuple:
@@ -447,5 +540,5 @@ def parse_overrides(pairs: list[str] | None) -> dict:
     return out
 
 
-__all__ = ["TuneConfig", "TuneResult", "tune", "run_trial", "search_space", "searched", "incumbent_preset",
-           "parse_overrides", "TUNABLE", "OBJECTIVES", "FAILED_FITNESS"]
+__all__ = ["DEHB_PRIVATE", "TuneConfig", "TuneResult", "run", "study_result", "tune", "run_trial", "search_space",
+           "searched", "incumbent_preset", "parse_overrides", "TUNABLE", "OBJECTIVES", "FAILED_FITNESS"]

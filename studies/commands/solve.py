@@ -110,8 +110,8 @@ def _check_memory(args, spec) -> None:
     resources.check_mesh(cells, spec.dim, order, solver=solver)
 
 
-def run(args) -> int:
-    spec = problems.spec(args.problem)  # ValueError listing the valid names if unknown
+def _check_args(args, spec) -> None:
+    """Refuse a method the problem cannot take or a mesh that does not fit, before writing anything."""
     if args.method == "optimal" and _controlled(spec) is None:
         ok = [n for n in problems.names() if _controlled(problems.spec(n)) is not None]
         raise CLIError(f"problem {args.problem!r} is given in policy-averaged form only (no controlled SDE to "
@@ -123,10 +123,12 @@ def run(args) -> int:
         lq_names = [n for n in problems.names() if problems.spec(n).lq is not None]
         raise CLIError(f"problem {args.problem!r} has no linear-quadratic closed form; --method lqr works for "
                        f"{', '.join(lq_names)}")
-    outdir.hold(args.out, "solve", outdir.command_settings(args))
-    problem = spec.make()
-    box = problem.domain
+
+
+def _compute(args, spec, problem):
+    """(value function, meta, policy-iteration result or None, warning lines) of the chosen method."""
     t0 = time.perf_counter()
+    result = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if args.method == "lqr":
@@ -141,7 +143,47 @@ def run(args) -> int:
         else:
             value, meta = _solve(args, spec, problem)
     notes = [str(w.message).splitlines()[0] for w in caught if issubclass(w.category, (RuntimeWarning, UserWarning))]
+    return value, meta, result, notes
 
+
+def _write_optimal(args, spec, box, value, result, record: dict, grid, out: Path):
+    """solution.json with the feedback (and the LQR optimum), and the V* and a* figures."""
+    feedback = jax.vmap(result.feedback())
+    record["policy"] = {"points": grid, "actions": np.asarray(feedback(grid))}
+    curves = {"policy iteration": value}
+    if spec.lq is not None:
+        lqr = spec.lq.optimal()
+        curves["LQR (whole space)"] = lqr.value
+        record["lqr"] = {"P": lqr.P, "c": lqr.c, "K": lqr.K,
+                         "note": "whole-space optimum; on the box compare in the inner half only"}
+    json_path = write_json(out / "solution.json", record)
+    figs = plot_value(curves, box, out / "value", title=f"{args.problem}: $V^*$")
+    figs += plot_value({f"a*_{i + 1}": (lambda pts, i=i: np.asarray(feedback(pts))[:, i])
+                        for i in range(result.actions.shape[-1])}, box, out / "policy",
+                       title=f"{args.problem}: optimal feedback $a^*(s)$", quantity="$a^*(s)$")
+    return json_path, figs
+
+
+def _print_summary(args, problem, label: str, meta: dict, notes, center, values, json_path, figs) -> None:
+    for note in notes:
+        print(f"hjbtk: warning: {note}")
+    size = "closed form" if meta["dofs"] is None else \
+        f"{'x'.join(map(str, meta['cells']))} cells, {meta['dofs']} unknowns"
+    secs = meta["seconds"]
+    timing = f"{secs['total']:.2f} s" + (f" (assemble {secs['assemble']:.2f} s, solve {secs['solve']:.2f} s)"
+                                          if "solve" in secs else "")
+    print(f"{args.problem} ({problem.domain.dim}-D, gamma={problem.discount_rate:g}): {label}, {size}, {timing}")
+    print(f"  V(centre) = {center:.6g}, V on the box in [{values.min():.6g}, {values.max():.6g}]")
+    print(f"  wrote {json_path} and {', '.join(str(f) for f in figs)}")
+
+
+def run(args) -> int:
+    spec = problems.spec(args.problem)  # ValueError listing the valid names if unknown
+    _check_args(args, spec)
+    outdir.hold(args.out, "solve", outdir.command_settings(args))
+    problem = spec.make()
+    box = problem.domain
+    value, meta, result, notes = _compute(args, spec, problem)
     k = GRID_POINTS[box.dim]
     grid = box.grid(k)
     values = np.asarray(value(grid), dtype=np.float64)
@@ -161,31 +203,9 @@ def run(args) -> int:
     }
     label = args.method if args.method != "fem" else f"fem P{args.order}"
     if args.method == "optimal":
-        feedback = jax.vmap(result.feedback())
-        record["policy"] = {"points": grid, "actions": np.asarray(feedback(grid))}
-        curves = {"policy iteration": value}
-        if spec.lq is not None:
-            lqr = spec.lq.optimal()
-            curves["LQR (whole space)"] = lqr.value
-            record["lqr"] = {"P": lqr.P, "c": lqr.c, "K": lqr.K,
-                             "note": "whole-space optimum; on the box compare in the inner half only"}
-        json_path = write_json(out / "solution.json", record)
-        figs = plot_value(curves, box, out / "value", title=f"{args.problem}: $V^*$")
-        figs += plot_value({f"a*_{i + 1}": (lambda pts, i=i: np.asarray(feedback(pts))[:, i])
-                            for i in range(result.actions.shape[-1])}, box, out / "policy",
-                           title=f"{args.problem}: optimal feedback $a^*(s)$", quantity="$a^*(s)$")
+        json_path, figs = _write_optimal(args, spec, box, value, result, record, grid, out)
     else:
         json_path = write_json(out / "solution.json", record)
         figs = plot_value({label: value}, box, out / "value", title=f"{args.problem}: $V^\\pi$ ({label})")
-
-    for note in notes:
-        print(f"hjbtk: warning: {note}")
-    size = "closed form" if meta["dofs"] is None else \
-        f"{'x'.join(map(str, meta['cells']))} cells, {meta['dofs']} unknowns"
-    secs = meta["seconds"]
-    timing = f"{secs['total']:.2f} s" + (f" (assemble {secs['assemble']:.2f} s, solve {secs['solve']:.2f} s)"
-                                          if "solve" in secs else "")
-    print(f"{args.problem} ({box.dim}-D, gamma={problem.discount_rate:g}): {label}, {size}, {timing}")
-    print(f"  V(centre) = {center:.6g}, V on the box in [{values.min():.6g}, {values.max():.6g}]")
-    print(f"  wrote {json_path} and {', '.join(str(f) for f in figs)}")
+    _print_summary(args, problem, label, meta, notes, center, values, json_path, figs)
     return 0

@@ -60,9 +60,9 @@ def run(args) -> int:
             raise ValueError("--gpus-per-trial needs --executor ray")
         options["gpus_per_task"] = args.gpus_per_trial
     with make_executor(args.executor, address=args.ray_address, num_cpus=args.num_cpus, **options) as ex:
-        result = tune.tune(config, args.out, executor=ex, progress=not args.quiet)
-    inc = result.incumbent
-    print(f"incumbent: trial {inc['trial']} (of {len(result.trials)} trials), fitness {inc['fitness']:.4g} "
-          f"({config.objective}) at {inc['fidelity']} steps -> {result.out / 'incumbent.json'} "
-          f"({result.wall_seconds:.0f} s)")
+        result = tune.run(config, args.out, executor=ex, progress=not args.quiet)
+    h = result.headline
+    print(f"incumbent: trial {h['best trial']} (of {h['trials']} trials), fitness {h['best fitness']:.4g} "
+          f"({config.objective}) at {h['best fidelity']} steps -> {result.out / 'incumbent.json'} "
+          f"({h['wall seconds']:.0f} s)")
     return 0

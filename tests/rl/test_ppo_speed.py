@@ -50,7 +50,7 @@ def test_fused_critic_equals_the_registry_loss_in_value_and_gradient(name, opts,
     beta = None if name == "td" else 0.37
     discount = 0.99
     ref = rl_losses.get(name, beta)
-    fused = ppo.FUSED_CRITICS[name]
+    fused = rl_losses.LOSSES[name].fused  # the registry entry's fused implementation, what rl.ppo uses
     mixing = {} if beta is None else {"beta": jnp.float32(beta)}
     ref_l, ref_g = jax.value_and_grad(lambda p: ref(value_fn, p, batch, discount=discount, **opts)[0])(params)
     # β and the discount traced, as inside the chunk
@@ -58,6 +58,13 @@ def test_fused_critic_equals_the_registry_loss_in_value_and_gradient(name, opts,
     l, g = f(params, jnp.float32(discount), mixing)
     np.testing.assert_allclose(l, ref_l, rtol=2e-6)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-7), g, ref_g)
+
+
+def test_the_fused_critics_are_the_registry_entries_with_a_fused_field():
+    assert rl_losses.fused_names() == ("td", "beta-dtd", "beta-naive-dtd")
+    assert set(rl_losses.fused_names()) <= set(rl_losses.critic_names())
+    cfg = PPOConfig(critic="beta-dtd", beta=0.5, **TINY)
+    assert "beta" in ppo.runtime_fields(cfg) and "beta" not in ppo.runtime_fields(cfg.replace(critic="beta-iv-dtd"))
 
 
 def test_fused_dtd_with_rollout_values_equals_the_live_target_at_the_same_parameters():

@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,3 +171,77 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and re.search(message, err[0]), err
     assert not (tmp_path / "o").exists()  # nothing written
+
+
+# ----------------------------------------------------------------------------- same outputs, DEHB's private API
+
+GOLDEN = Path(__file__).parent / "golden" / "tune"
+
+
+def _assert_same_table(rows: list[dict], golden: list[dict]) -> None:
+    """trials.csv against the golden copy written by the code before issue 21's split: strings and
+    integers exactly, floats to rtol 1e-9."""
+    assert len(rows) == len(golden) and list(rows[0]) == list(golden[0])
+    for row, want in zip(rows, golden):
+        for key, text in want.items():
+            try:
+                expected = float(text)
+            except ValueError:
+                assert row[key] == text, (key, row[key], text)
+                continue
+            if text.lstrip("-").isdigit():
+                assert row[key] == text, (key, row[key], text)
+            else:
+                assert float(row[key]) == pytest.approx(expected, rel=1e-9, abs=0.0), (key, row[key], text)
+
+
+def test_the_private_dehb_methods_used_exist_in_the_pinned_version():
+    """studies.tune._Search calls DEHB's private _is_run_budget_exhausted and _get_next_bracket (no
+    public equivalent in ask/tell use); a dehb upgrade that drops them must fail here, not mid-run."""
+    from importlib.metadata import version
+
+    from dehb import DEHB
+
+    missing = [name for name in tune.DEHB_PRIVATE if not callable(getattr(DEHB, name, None))]
+    assert not missing, f"dehb {version('dehb')} lacks {missing}: studies.tune._Search needs a rewrite"
+    assert version("dehb") == "0.1.1", "pinned in pyproject.toml's tune extra and requirements/lock-all.txt"
+
+
+@pytest.mark.parametrize("budget", [{"fevals": 14}, {"brackets": 2}])
+def test_a_tiny_dehb_run_gives_the_golden_trials(tmp_path, budget):
+    """Both budgets (the brackets one goes through _get_next_bracket) against the golden trials and
+    preset (tests/studies/golden/tune, written by the code before the split)."""
+    (kind,) = budget
+    config = tune.TuneConfig(env="hopper", critic="beta-dtd", budget_min=100, budget_max=900, **budget)
+    result = tune.tune(config, tmp_path / "t", trial_fn=_synthetic_trial, progress=False)
+    _assert_same_table(_rows(tmp_path / "t" / "trials.csv"), _rows(GOLDEN / f"trials_{kind}.csv"))
+    golden_preset = json.loads((GOLDEN / f"incumbent_{kind}.json").read_text())
+    for preset in (json.loads((tmp_path / "t" / "incumbent.json").read_text()), result.preset):
+        assert set(preset) == set(golden_preset)
+        for key, want in golden_preset.items():
+            if isinstance(want, float):
+                assert preset[key] == pytest.approx(want, rel=1e-9, abs=0.0), key
+            else:
+                assert list(preset[key]) == want if isinstance(want, list) else preset[key] == want, key
+
+
+def test_study_result_headline_names_the_incumbent(tmp_path):
+    config = tune.TuneConfig(env="hopper", critic="td", budget_min=100, budget_max=300, fevals=5,
+                             overrides={"num_steps": 8})
+    lines = []
+    result = tune.study_result(config, tune.tune(config, tmp_path / "t", trial_fn=_synthetic_trial,
+                                                 progress=lines.append))
+    assert len(lines) == 5 and lines[-1].startswith("[tune hopper/td] 5/5 done: trial 4")
+    assert result.study == "tune" and result.tables["trials"] == [
+        {k: v for k, v in row.items()} for row in result.tables["trials"]]
+    assert len(result.tables["trials"]) == 5 == result.headline["trials"]
+    best = result.tables["trials"][result.headline["best trial"]]
+    assert result.headline["best fitness"] == best["fitness"] and result.headline["best fidelity"] == best["fidelity"]
+    assert "num_steps" not in result.headline["best config"] and "learning_rate=" in result.headline["best config"]
+    assert result.summary is None and not result.figures
+
+
+def test_quick_preset_is_valid_and_small():
+    quick = tune.TuneConfig.quick()
+    assert quick.budget_max <= 384 and quick.fevals == 3
+    assert tune.TuneConfig.quick(fevals=2).fevals == 2
