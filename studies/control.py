@@ -40,19 +40,20 @@ Beside PPO, the model-based learner (`studies.control_learned`) fits the control
 steps, solves the fitted HJB by policy iteration and is evaluated exactly on the true problem:
 regret against env steps on the same axes.
 
-:func:`run_study` is ``hjbtk study control``: problems × Δt × (critics + the learner), each run
-``seeds`` seeds (PPO's vmapped), resumable runs, a local or Ray executor (`studies.executor`),
-CSVs against environment steps, figures of regret, critic error and action gap on log axes with
-log-scale bands, the env steps each learner needs to reach a regret of ``threshold`` (median over
-seeds, bootstrap interval, censored at the budget) and a summary with Welch intervals of each
-critic against TD (`studies.stats`). ``hjbtk train --env sde:P`` records the same columns through
+:func:`run` is ``hjbtk study control`` (the study contract, `studies.contract`): problems × Δt ×
+(critics + the learner), each run ``seeds`` seeds (PPO's vmapped), through the shared run grid
+(`studies.rungrid`: resumable runs, a local or Ray executor); tables (:func:`make_tables`:
+``curves.csv`` against environment steps, per-seed ``final.csv``, ``steps_to_threshold.csv`` — the
+env steps each learner needs to reach a regret of ``threshold``, median over seeds, bootstrap
+interval, censored at the budget —, ``run_info.csv`` and ``references.csv``); figures of regret,
+critic error and action gap on log axes with log-scale bands and a summary with Welch intervals of
+each critic against TD, drawn from the tables by `studies.control_render`. ``hjbtk train --env sde:P`` records the same columns through
 :class:`PeriodicEvaluation` (``--exact-every K``). Measured numbers live in the committed results
 (docs/results/control/), not here.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import sys
@@ -64,13 +65,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from matplotlib.figure import Figure
-
 from scipy.interpolate import RegularGridInterpolator
 
 from hjb_toolkit import Coefficients, FixedPolicyProblem, GaussianPolicy
 from hjb_toolkit.errors import value_errors
-from hjb_toolkit.io import read_json, save_figure, write_csv, write_json, write_text
+from hjb_toolkit.io import read_json, write_csv, write_json
 from hjb_toolkit.sde import gauss_hermite
 from hjb_toolkit.simulate import make_kernel, reflect
 from pde_solvers import policy_iteration, solve_fem
@@ -80,17 +79,17 @@ from rl import losses as rl_losses
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies import outdir
+from studies import rungrid
 from studies.configargs import check_names
+from studies.contract import Progress, StudyResult, format_value
 from studies.control_learned import LEARNER, LearnerConfig
 from studies.locomotion import FINAL_FRACTION
-from studies.executor import make_executor
-from studies.stats import difference_interval, mean_interval
+from studies.stats import mean_interval
 
 STUDY = "control"
 DEFAULT_CRITICS = tuple(c for c in ("td", "beta-dtd", "beta-iv-dtd", "beta-naive-dtd") if c in rl_losses.critic_names())
-"""The critics of the study: td, beta-dtd, beta-iv-dtd (where registered), beta-naive-dtd."""
-"""Final values are means over the last 10 % of a run's steps."""
+"""The critics of the study: td, beta-dtd, beta-iv-dtd (where registered), beta-naive-dtd. Final values
+are means over the last ``FINAL_FRACTION`` of a run's steps (`studies.locomotion`)."""
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -131,32 +130,40 @@ class EvaluationConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """``hjbtk study control``: problems × critics × Δt, ``seeds`` seeds each (vmapped).
-
-    Fields:
-      problems: problems with an sde env (`rl.sde_env.problem_names()`).
-      critics: PPO critics (`rl.losses.critic_names()`).
-      dts: Δt values; None entries are the problem's default.
-      seeds: seeds per run (≥ 2 for intervals; the study's default is 5).
-      timesteps: environment steps per seed of every run.
-      eval_every: K, PPO updates between two exact evaluations (the chunk length).
-      evaluation: the :class:`EvaluationConfig`.
-      overrides: extra PPOConfig fields for every run, (name, value) pairs (hashable).
-      learner: the model-based learner (`studies.control_learned.LearnerConfig`) run beside PPO on
-        every problem and Δt, ``seeds`` seeds; None: PPO only.
-      threshold: the regret whose first crossing the summary reports (env steps to reach it).
-    """
+    """``hjbtk study control``: problems × critics × Δt, ``seeds`` seeds each (vmapped); every field
+    but ``evaluation``, ``overrides`` and ``learner`` is a flag (`studies.commands.study_control`)."""
 
     problems: tuple[str, ...] = ("lq2d", "pendulum", "doublewell1d")
+    """problems with an sde env (rl.sde_env.problem_names())"""
     critics: tuple[str, ...] = DEFAULT_CRITICS
+    """PPO critics (rl.losses.critic_names())"""
     dts: tuple[float | None, ...] = (0.01, 0.05, 0.1)
+    """Δt values; None entries are the problem's default"""
     seeds: int = 5
+    """seeds per run (≥ 2 for intervals)"""
     timesteps: int = 200_000
+    """environment steps per seed of every run"""
     eval_every: int = 20
+    """K: PPO updates between two exact evaluations (the chunk length)"""
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    """the EvaluationConfig of the exact evaluation"""
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
+    """extra PPOConfig fields for every run, (name, value) pairs (hashable)"""
     learner: LearnerConfig | None = field(default_factory=LearnerConfig)
+    """the model-based learner (studies.control_learned.LearnerConfig) run beside PPO on every problem
+    and Δt, ``seeds`` seeds; None: PPO only"""
     threshold: float = 0.05
+    """the regret whose first crossing the summary reports (env steps to reach it)"""
+
+    @classmethod
+    def quick(cls, **overrides) -> "ControlConfig":
+        """One problem (lq2d at its default Δt), td and beta-dtd, three seeds, 81 920 steps, no
+        model-based learner: the demo's share."""
+        kw = dict(problems=("lq2d",), critics=("td", "beta-dtd"), dts=(None,), seeds=3, timesteps=81_920,
+                  eval_every=20, evaluation=EvaluationConfig(cells=24, initial_states=128, mc_paths=128,
+                                                             reference_cells=32), learner=None)
+        kw.update(overrides)
+        return cls(**kw)
 
     def __post_init__(self):
         check_names("problems", self.problems, sde_env.problem_names())
@@ -204,11 +211,8 @@ class Run:
         return f"{self.env.removeprefix(sde_env.PREFIX).replace('@dt=', '-dt')}-{self.critic}"
 
 
-QUICK = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), dts=(None,), seeds=3, timesteps=81_920,
-                      eval_every=20, evaluation=EvaluationConfig(cells=24, initial_states=128, mc_paths=128,
-                                                                 reference_cells=32),
-                      learner=None)
-"""One problem, two critics, three seeds, no model-based learner: the demo's share (≈ 60 s)."""
+QUICK = ControlConfig.quick()
+"""The quick preset as a constant: `studies.demo` reads its runs (prefer :meth:`ControlConfig.quick`)."""
 
 
 # ----------------------------------------------------------------------------- the reference
@@ -759,83 +763,71 @@ def run_learner(task: dict) -> dict:
 
 def read_learned(d: Path) -> dict[str, np.ndarray]:
     """{"x": (B,), column: (seeds, B)} of a learner run's ``learned.csv`` (x: env steps of data)."""
-    with open(Path(d) / "learned.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    seeds = sorted({int(r["seed"]) for r in rows})
-    xs = sorted({int(r["x"]) for r in rows})
-    out = {"x": np.asarray(xs, float)}
-    for c in ("J", "J_ratio", "regret"):
-        out[c] = np.array([[float(next(r[c] for r in rows if int(r["seed"]) == k and int(r["x"]) == x))
-                            for x in xs] for k in seeds])
-    return out
+    return rungrid.read_long_curves(Path(d) / "learned.csv", ("J", "J_ratio", "regret"))
 
 
 def read_curves(d: Path) -> dict[str, np.ndarray]:
     """{"x": (P,), column: (seeds, P)} of every column of a run's ``returns_seed<k>.csv``."""
-    files = sorted(Path(d).glob("returns_seed*.csv"), key=lambda p: int(p.stem.removeprefix("returns_seed")))
-    if not files:
-        raise ValueError(f"no returns_seed*.csv in {str(d)!r}")
-    columns = []
-    for f in files:
-        with open(f, newline="") as fh:
-            rows = list(csv.DictReader(fh))
-        columns.append({k: np.asarray([float(r[k]) for r in rows]) for k in rows[0]})
-    out = {"x": columns[0]["x"]}
-    for name in columns[0]:
-        if name != "x":
-            out[name] = np.stack([c[name] for c in columns])
-    return out
+    return rungrid.read_seed_curves(d)
+
+
+def run_curves(out: Path, run: Run) -> dict[str, np.ndarray]:
+    """The per-seed curves of one run of the grid (PPO's or the learner's)."""
+    d = rungrid.run_dir(out, run)
+    return read_learned(d) if run.critic == LEARNER else read_curves(d)
 
 
 # ----------------------------------------------------------------------------- the grid
 
-def run_study(config: ControlConfig, out: str | Path, *, executor: str = "local", ray_address: str | None = None,
-              progress: bool = True) -> Path:
-    """Run (or resume) the grid into ``out``; returns the path of ``summary.md``."""
-    outdir.check(out, STUDY, config.to_dict())  # refuse a wrong folder before starting an executor
-    with make_executor(executor, address=ray_address) as ex, outdir.claim(out, STUDY, config.to_dict()) as out:
-        runs = config.runs()
-        todo, done = [], {}
-        for r in runs:
-            marker = out / "runs" / r.key / "run.json"
-            if marker.exists():
-                done[r.key] = read_json(marker)
-            else:
-                todo.append(r)
-        _log(progress, f"control: {len(runs)} runs, {len(done)} already finished, {len(todo)} to run "
-                       f"({config.seeds} seeds × {config.timesteps} steps, exact evaluation every "
-                       f"{config.eval_every} updates, executor={executor})")
-        tasks = [{**dataclasses.asdict(r), "dir": str(out / "runs" / r.key), **config.shared(),
-                  "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
-                 for r in todo]
-
-        def finished(i: int, summary: dict) -> None:
-            done[todo[i].key] = summary
-            ratio = mean_interval(summary["final"]["J_ratio"])
-            overhead = summary.get("evaluation_overhead")
-            extra = f", evaluation overhead {100 * overhead:.0f} %" if overhead is not None else ""
-            _log(progress, f"  [{len(done)}/{len(runs)}] {todo[i].key}: J/J* {ratio.format()}, regret "
-                           f"{format_log(summary['final']['regret'])}{extra} ({summary['wall_seconds']:.0f} s)")
-
-        if tasks:
-            ex.map(run_one, tasks, on_result=finished, names=[r.key for r in todo])
-        return write_outputs(config, out, runs, done)
+def _task(config: ControlConfig, run: Run, d: Path, verbose: bool) -> dict:
+    return {**dataclasses.asdict(run), "dir": str(d), **config.shared(),
+            "overrides": [tuple(kv) for kv in config.overrides], "progress": verbose}
 
 
-def _log(on: bool, msg: str) -> None:
-    if on:
-        print(msg, flush=True)
+def _report(summary: dict) -> str:
+    ratio = mean_interval(summary["final"]["J_ratio"])
+    overhead = summary.get("evaluation_overhead")
+    extra = f", evaluation overhead {100 * overhead:.0f} %" if overhead is not None else ""
+    return f"J/J* {ratio.format()}, regret {format_log(summary['final']['regret'])}{extra}"
 
 
-CURVES = (("regret", "regret (J* − J(π_k))/(J* − J_ref)"),
-          ("critic_relative_onpolicy", "critic relative error vs V^{π_k} (on-policy)"),
-          ("action_gap", "‖μ_k − a*‖ (on-policy RMS)"))
-"""The curves of ``curves.csv`` and the figures' rows: non-negative, drawn on log axes."""
+def grid(config: ControlConfig) -> rungrid.Grid:
+    """The study's run grid (`studies.rungrid`)."""
+    def header(n: int, finished: int, todo: int, kind: str) -> str:
+        return (f"control: {n} runs, {finished} already finished, {todo} to run ({config.seeds} seeds × "
+                f"{config.timesteps} steps, exact evaluation every {config.eval_every} updates, executor={kind})")
+
+    return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
+                        task=lambda run, d, verbose: _task(config, run, d, verbose), worker=run_one,
+                        header=header, report=_report, names=True)
+
+
+def run(config: ControlConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,
+        ray_address: str | None = None) -> StudyResult:
+    """Run (or resume) the grid into ``out`` (``executor``: "local", "ray" or a `studies.executor`
+    executor; ``ray_address`` for "ray"), write its tables, figures and summary; return them."""
+    from studies import control_render
+
+    g = grid(config)
+
+    def finish(out: Path, done: dict) -> StudyResult:
+        tables = make_tables(config, out, g.runs, done)
+        for name, rows in tables.items():
+            write_csv(out / f"{name}.csv", rows)
+        figures = control_render.render(tables, out, config)
+        return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
+                           summary=out / "summary.md")
+
+    return rungrid.run_grid(g, out, finish, progress=progress, executor=executor, ray_address=ray_address)
+
+
 CURVE_COLUMNS = ("regret", "regret_mean", "J_ratio", "critic_relative_onpolicy", "critic_centred_onpolicy",
                  "critic_h1_onpolicy", "action_gap", "dt_gap")
+"""The quantities of ``curves.csv``."""
 FINAL_COLUMNS = ("J_ratio", "regret", "regret_mean", "critic_relative_onpolicy", "critic_centred_onpolicy",
                  "critic_h1_onpolicy", "critic_relative_grid", "critic_centred_grid", "critic_h1_grid", "action_gap",
                  "action_gap_rel", "J", "J_env", "J_env_se", "dt_gap", "policy_std")
+"""The per-seed columns of ``final.csv``."""
 LOG_FLOOR = 1e-4
 """Non-negative quantities are averaged and banded on the log scale, floored here (a regret
 within the mesh error of 0 can come out ≤ 0)."""
@@ -856,8 +848,10 @@ def log_interval(values, level: float = 0.95) -> tuple[float, float, float]:
 
 
 def format_log(values) -> str:
+    """Geometric mean [95 % log-scale interval] of ``values`` (3 significant digits)."""
     c, lo, hi = log_interval(values)
-    return f"{c:.3g} [{lo:.3g}, {hi:.3g}]" if math.isfinite(lo) else f"{c:.3g}"
+    return f"{format_value(c, 3)} [{format_value(lo, 3)}, {format_value(hi, 3)}]" if math.isfinite(lo) else \
+        format_value(c, 3)
 
 
 def steps_to_threshold(x: np.ndarray, regret: np.ndarray, threshold: float) -> np.ndarray:
@@ -879,171 +873,126 @@ def median_interval(values: np.ndarray, level: float = 0.95, resamples: int = 20
     return float(med), float(lo), float(hi)
 
 
-def _fmt_steps(v: float) -> str:
+def steps_text(v: float) -> str:
+    """Env steps as ``steps_to_threshold.csv``'s ``per_seed`` column writes them ('> budget': censored)."""
     return "> budget" if not math.isfinite(v) else f"{v:,.0f}"
 
 
-def write_outputs(config: ControlConfig, out: Path, runs: list[Run], done: dict) -> Path:
-    """``curves.csv`` (x, geometric mean and log-scale 95 % interval, n_seeds per run and
-    quantity), ``final.csv`` (per seed), ``steps_to_threshold.csv``, ``figure_<problem>.png/pdf``
-    and ``summary.md``."""
-    rows, finals, hits = [], [], []
-    for r in runs:
-        learned = r.critic == LEARNER
-        curves = read_learned(out / "runs" / r.key) if learned else read_curves(out / "runs" / r.key)
-        for name in CURVE_COLUMNS:
-            if name not in curves:
-                continue
-            for i, x in enumerate(curves["x"]):
-                col = curves[name][:, i]
-                col = col[np.isfinite(col)]
-                if name in ("J_ratio", "dt_gap"):
-                    iv = mean_interval(col) if col.size > 1 else None
-                    centre, lo, hi = (iv.mean, iv.low, iv.high) if iv else (float(np.mean(col)) if col.size else
-                                                                            math.nan, math.nan, math.nan)
-                else:
-                    centre, lo, hi = log_interval(col)
-                rows.append({"problem": r.problem, "env": r.env, "critic": r.critic, "quantity": name, "x": int(x),
-                             "centre": centre, "low": lo, "high": hi, "n_seeds": int(col.size)})
-        s = done[r.key]
-        for k in range(s["seeds"]):
-            finals.append({"problem": r.problem, "env": r.env, "critic": r.critic, "seed": k,
-                           **{c: s["final"][c][k] if c in s["final"] else math.nan for c in FINAL_COLUMNS}})
-        for which in (("regret",) if learned else ("regret", "regret_mean")):
-            steps = steps_to_threshold(curves["x"], curves[which], config.threshold)
-            med, lo, hi = median_interval(steps)
-            hits.append({"problem": r.problem, "env": r.env, "critic": r.critic, "quantity": which,
-                         "threshold": config.threshold, "median": med, "low": lo, "high": hi,
-                         "reached": int(np.isfinite(steps).sum()), "seeds": int(steps.size),
-                         "per_seed": " ".join(_fmt_steps(v) for v in steps)})
-    write_csv(out / "curves.csv", rows)
-    write_csv(out / "final.csv", finals)
-    write_csv(out / "steps_to_threshold.csv", hits)
-    for problem in config.problems:
-        figure(config, out, [r for r in runs if r.problem == problem], done, out / f"figure_{problem}", problem)
-    path = out / "summary.md"
-    write_text(path, summary_markdown(config, runs, done, hits))
-    return path
+# ----------------------------------------------------------------------------- tables (from the run folders)
+
+def _ids(r: Run) -> dict:
+    return {"problem": r.problem, "env": r.env, "critic": r.critic}
 
 
-def _log_band(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Geometric mean and log-scale 95 % interval across seeds, per point."""
-    c = np.array([log_interval(values[:, i]) for i in range(values.shape[1])])
-    return c[:, 0], c[:, 1], c[:, 2]
-
-
-def _dt_label(env: str) -> str:
-    return f"Δt = {sde_env.parse_name(env)[1]:g}"
-
-
-def figure(config: ControlConfig, out: Path, runs: list[Run], done: dict, stem: Path, problem: str) -> None:
-    """Rows: :data:`CURVES`; columns: Δt. PPO critics (π_k solid, their mean action μ_k dotted in
-    the regret row) and the model-based learner (markers) on the same axes of env steps."""
-    envs = list(dict.fromkeys(r.env for r in runs))
-    fig = Figure(figsize=(4.4 * len(envs), 3.3 * len(CURVES)))
-    axes = np.asarray(fig.subplots(len(CURVES), len(envs), squeeze=False))
-    colours = {c: f"C{j % 10}" for j, c in enumerate(dict.fromkeys(r.critic for r in runs))}
-    for col, env in enumerate(envs):
-        for r in (q for q in runs if q.env == env):
-            learned = r.critic == LEARNER
-            curves = read_learned(out / "runs" / r.key) if learned else read_curves(out / "runs" / r.key)
-            for row, (name, title) in enumerate(CURVES):
-                ax = axes[row, col]
-                if name not in curves:
-                    continue
-                centre, lo, hi = _log_band(curves[name])
-                style = dict(marker="o", ms=4) if learned else {}
-                ax.plot(curves["x"], centre, color=colours[r.critic], label=r.critic, **style)
-                ax.fill_between(curves["x"], lo, hi, color=colours[r.critic], alpha=0.2)
-                if name == "regret" and not learned:
-                    ax.plot(curves["x"], _log_band(curves["regret_mean"])[0], color=colours[r.critic], ls=":")
-                ax.set_xscale("log")
-                ax.set_yscale("log")
-                ax.set_title(f"{title}, {_dt_label(env)}", fontsize=8)
-                ax.set_xlabel("environment steps (per seed)")
-        axes[0, col].axhline(config.threshold, color="k", lw=0.8, ls="--")
-    axes[0, 0].legend(fontsize=7)
-    fig.suptitle(f"{problem}: PPO (solid: π_k; dotted: its mean action) and model-based control; "
-                 f"geometric means, 95 % log-scale bands over seeds; dashed: regret {config.threshold:g}", fontsize=9)
-    fig.tight_layout()
-    save_figure(fig, stem)
-
-
-def summary_markdown(config: ControlConfig, runs: list[Run], done: dict, hits: list[dict]) -> str:
-    ppo = [r for r in runs if r.critic != LEARNER]
-    lines = ["# Model-free against model-based control (hjbtk study control)", "",
-             f"{config.seeds} seeds per run; PPO: {config.timesteps} environment steps per seed, exact evaluation "
-             f"every {config.eval_every} PPO updates (FEM P1, {config.evaluation.cells} cells per axis); "
-             + (f"model-based: budgets {', '.join(str(b) for b in config.learner.budgets)} env steps of data per fit. "
-                if config.learner is not None else "")
-             + "J* is the optimum of the problem the env poses (policy iteration on its box with its action "
-             f"clipping); regret = (J* − J)/(J* − J_ref), J_ref the {BASELINE} policy (0 = optimal, 1 = no better "
-             "than no control). Final values: the last "
-             f"{int(100 * FINAL_FRACTION)} % of PPO's steps, the model-based learner's largest budget. Regrets, "
-             "errors and gaps: geometric means with 95 % log-scale intervals over seeds; J/J*: Student "
-             "intervals; Δ vs td: Welch 95 % intervals.", "",
-             f"## Environment steps to reach a regret of {config.threshold:g}", "",
-             "Median over seeds, percentile-bootstrap 95 % interval; '> budget': not reached within the run "
-             "(censored). PPO: its stochastic policy π_k and its mean action μ_k run deterministically.", "",
-             "| problem | env | learner | policy | steps (median) | 95 % interval | reached | per seed |",
-             "|---|---|---|---|---|---|---|---|"]
-    for h in hits:
-        policy = "learned feedback" if h["critic"] == LEARNER else ("π_k" if h["quantity"] == "regret" else "μ_k")
-        lines.append(f"| {h['problem']} | {h['env']} | {h['critic']} | {policy} | {_fmt_steps(h['median'])} | "
-                     f"[{_fmt_steps(h['low'])}, {_fmt_steps(h['high'])}] | {h['reached']}/{h['seeds']} | "
-                     f"{h['per_seed']} |")
-    lines += ["", "## Final values", "",
-              "| problem | env | learner | J/J* | regret π_k | regret μ_k | exploration regret | critic rel. err "
-              "(on-policy) | centred | H¹ | action gap | (J_env − J)/|J| | eval. overhead | Δ J/J* vs td | "
-              "Δ rel. err vs td |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in runs:
-        s = done[r.key]["final"]
-        if r.critic == LEARNER:
-            lines.append(f"| {r.problem} | {r.env} | {r.critic} | {mean_interval(s['J_ratio']).format()} | "
-                         f"{format_log(s['regret'])} | — | — | — | — | — | — | — | — | — | — |")
+def curve_rows(r: Run, curves: dict[str, np.ndarray]) -> list[dict]:
+    """``curves.csv`` rows of one run: per quantity and x, the seeds' centre and 95 % interval
+    (J_ratio, dt_gap: Student; the rest: geometric, log scale) and how many seeds were finite."""
+    rows = []
+    for name in CURVE_COLUMNS:
+        if name not in curves:
             continue
-        td = next((done[q.key]["final"] for q in ppo if q.env == r.env and q.critic == "td"), None)
-        if td is not None and r.critic != "td":
-            delta = [difference_interval(s[c], td[c]) for c in ("J_ratio", "critic_relative_onpolicy")]
-            deltas = [f"{d.mean:+.3g} [{d.low:+.3g}, {d.high:+.3g}]" for d in delta]
-        else:
-            deltas = ["—", "—"]
-        explore = done[r.key].get("exploration", {}).get("exploration_regret", math.nan)
-        cells = [mean_interval(s["J_ratio"]).format(), format_log(s["regret"]), format_log(s["regret_mean"]),
-                 f"{explore:.3g}"] + [format_log(s[c]) for c in ("critic_relative_onpolicy", "critic_centred_onpolicy",
-                                                                 "critic_h1_onpolicy", "action_gap")] + [
-                 mean_interval(s["dt_gap"]).format(), f"{100 * done[r.key]['evaluation_overhead']:.0f} %"]
-        lines.append(f"| {r.problem} | {r.env} | {r.critic} | " + " | ".join(cells + deltas) + " |")
-    lines += ["", "## References", ""]
+        for i, x in enumerate(curves["x"]):
+            col = curves[name][:, i]
+            col = col[np.isfinite(col)]
+            if name in ("J_ratio", "dt_gap"):
+                iv = mean_interval(col) if col.size > 1 else None
+                centre, lo, hi = (iv.mean, iv.low, iv.high) if iv else (float(np.mean(col)) if col.size else
+                                                                        math.nan, math.nan, math.nan)
+            else:
+                centre, lo, hi = log_interval(col)
+            rows.append({**_ids(r), "quantity": name, "x": int(x), "centre": centre, "low": lo, "high": hi,
+                         "n_seeds": int(col.size)})
+    return rows
+
+
+def final_rows(r: Run, summary: dict) -> list[dict]:
+    """``final.csv`` rows of one run: one per seed, :data:`FINAL_COLUMNS` (NaN where not recorded)."""
+    final = summary["final"]
+    return [{**_ids(r), "seed": k, **{c: final[c][k] if c in final else math.nan for c in FINAL_COLUMNS}}
+            for k in range(summary["seeds"])]
+
+
+def threshold_rows(r: Run, curves: dict[str, np.ndarray], threshold: float) -> list[dict]:
+    """``steps_to_threshold.csv`` rows of one run: π_k's (and PPO's μ_k's) env steps to the regret
+    ``threshold``, median over seeds with its bootstrap interval."""
+    rows = []
+    for which in (("regret",) if r.critic == LEARNER else ("regret", "regret_mean")):
+        steps = steps_to_threshold(curves["x"], curves[which], threshold)
+        med, lo, hi = median_interval(steps)
+        rows.append({**_ids(r), "quantity": which, "threshold": threshold, "median": med, "low": lo, "high": hi,
+                     "reached": int(np.isfinite(steps).sum()), "seeds": int(steps.size),
+                     "per_seed": " ".join(steps_text(v) for v in steps)})
+    return rows
+
+
+def info_row(r: Run, summary: dict) -> dict:
+    """``run_info.csv``: what the summary quotes of a run beside its curves (NaN for the learner)."""
+    return {**_ids(r), "seeds": summary["seeds"], "reference": summary.get("reference", ""),
+            "exploration_regret": summary.get("exploration", {}).get("exploration_regret", math.nan),
+            "evaluation_overhead": summary.get("evaluation_overhead", math.nan),
+            "wall_seconds": summary.get("wall_seconds", math.nan)}
+
+
+def reference_rows(config: ControlConfig, runs: list[Run], done: dict) -> list[dict]:
+    """``references.csv``: per problem J*, J_ref and (LQ problems) the whole-space LQR cross-check."""
+    ev, rows = config.evaluation, []
     for problem in config.problems:
-        r = next(q for q in runs if q.problem == problem)
-        d = done[r.key]
-        ev = config.evaluation
+        first = next(q for q in runs if q.problem == problem)
         ref = reference(problem, (ev.seed, ev.initial_states), ev.reference_cells)
-        lqr = (f"; whole-space LQR J {ref.J_lqr:.5g} ({100 * (ref.J_star / ref.J_lqr - 1):+.3f} %), max |V* − V_LQR| "
-               f"/ max |V_LQR| on the inner third {ref.lqr_interior_gap:.2g}" if math.isfinite(ref.J_lqr) else "")
-        lines.append(f"- {problem}: J* {ref.J_star:.5g} ({d['reference']}), J_ref {ref.J_ref:.5g} ({BASELINE}){lqr}.")
-    lines += ["", "(J_env − J)/|J| is the value of the chain the env runs at its Δt (Monte Carlo with a "
-              "martingale control variate, standard error in final.csv) against the continuous-time FEM value: "
-              "the Δt sweep shows it shrinking with Δt.", ""]
-    return "\n".join(lines) + "\n"
+        rows.append({"problem": problem, "J_star": ref.J_star, "J_ref": ref.J_ref, "baseline": BASELINE,
+                     "J_lqr": ref.J_lqr, "lqr_interior_gap": ref.lqr_interior_gap,
+                     "method": done[first.key].get("reference", ref.method)})
+    return rows
+
+
+def make_tables(config: ControlConfig, out: Path, runs: list[Run], done: dict) -> dict[str, list[dict]]:
+    """The study's tables from its finished run folders (each written as ``<name>.csv``)."""
+    tables: dict[str, list[dict]] = {"curves": [], "final": [], "steps_to_threshold": [], "run_info": []}
+    for r in runs:
+        curves = run_curves(out, r)
+        tables["curves"] += curve_rows(r, curves)
+        tables["final"] += final_rows(r, done[r.key])
+        tables["steps_to_threshold"] += threshold_rows(r, curves, config.threshold)
+        tables["run_info"].append(info_row(r, done[r.key]))
+    tables["references"] = reference_rows(config, runs, done)
+    return tables
+
+
+HEADLINE_QUANTITIES = ("J_ratio", "critic_relative_onpolicy")
+"""What the headline quotes of every run: the mean over seeds of these final values."""
+
+
+def headline(tables) -> dict[str, float]:
+    """``<quantity> <critic>`` (``<quantity> <env> <critic>`` when the grid has several envs): the mean
+    over seeds of the final J/J* and critic error (on-policy) of each run, from ``final.csv``."""
+    final = list(tables["final"])
+    several = len({r["env"] for r in final}) > 1
+    groups: dict[str, list[dict]] = {}
+    for r in final:
+        groups.setdefault(f"{r['env']} {r['critic']}" if several else r["critic"], []).append(r)
+    out: dict[str, float] = {}
+    for name, rows in groups.items():
+        for q in HEADLINE_QUANTITIES:
+            values = [float(r[q]) for r in rows]
+            if all(math.isfinite(v) for v in values):
+                out[f"{q} {name}"] = sum(values) / len(values)
+    return out
+
+
+def run_quick(out: str | Path, progress: bool = False) -> dict:
+    """The quick study into ``out`` (for ``hjbtk demo``): returns {"summary": path, "seconds": wall
+    time, "J_ratio": {critic: final mean over seeds}, "critic_relative_onpolicy": {critic: final mean}}."""
+    t0 = time.perf_counter()
+    result = run(ControlConfig.quick(), out, progress=progress)
+    means = {q: {} for q in HEADLINE_QUANTITIES}
+    for key, value in result.headline.items():
+        q, critic = key.split(" ", 1)
+        means[q][critic] = value
+    return {"summary": result.summary, "seconds": time.perf_counter() - t0, **means}
 
 
 __all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EXACT_COLUMNS", "EvaluationConfig", "ExactEvaluation",
            "PeriodicEvaluation", "QUICK", "Reference", "Run", "SmoothValue", "actor_policy", "chain_value",
-           "exploration_cost", "initial_states", "log_interval", "median_interval", "policy_J", "read_curves",
-           "read_learned", "reference", "run_config", "run_learner", "run_one", "run_quick", "run_study",
-           "steps_to_threshold", "write_outputs"]
-
-
-def run_quick(out: str | Path, progress: bool = False) -> dict:
-    """The :data:`QUICK` study into ``out`` (for ``hjbtk demo``): returns {"summary": path,
-    "seconds": wall time, "J_ratio": {critic: final mean over seeds}, "critic_relative_onpolicy":
-    {critic: final mean}}."""
-    t0 = time.perf_counter()
-    path = run_study(QUICK, out, progress=progress)
-    finals = {r.critic: read_json(Path(out) / "runs" / r.key / "run.json")["final"]
-              for r in QUICK.runs()}
-    return {"summary": path, "seconds": time.perf_counter() - t0,
-            "J_ratio": {c: float(np.mean(f["J_ratio"])) for c, f in finals.items()},
-            "critic_relative_onpolicy": {c: float(np.mean(f["critic_relative_onpolicy"])) for c, f in finals.items()}}
+           "exploration_cost", "grid", "headline", "initial_states", "log_interval", "make_tables",
+           "median_interval", "policy_J", "read_curves", "read_learned", "reference", "run", "run_config",
+           "run_learner", "run_one", "run_quick", "steps_text", "steps_to_threshold"]

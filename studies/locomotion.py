@@ -6,11 +6,16 @@ when the study is run again, and an unfinished one resumes from its last checkpo
 grid continues where it stopped. The runs go through :mod:`studies.executor` (local by default, or a
 Ray cluster).
 
-Outputs in ``OUT``: ``config.json``; per run ``runs/<key>/returns.csv`` (``x, mean, std,
-n_seeds``, as in the paper's figure) with the trainer's files beside it; ``runs.csv`` (one tidy row
-per run and seed: final return and area under the curve); ``figure1.png``/``.pdf`` laid out as the
-paper's Figure 1 (rows: environments, columns: noise levels, mean ± std bands, one colour per
-critic); ``ablation_<name>.png``/``.pdf`` for each ablation; ``summary.md``.
+Outputs in ``OUT`` (:func:`run`, the study contract of `studies.contract`, through the shared run grid
+`studies.rungrid`): ``config.json``; per run ``runs/<key>/returns.csv`` (``x, mean, std,
+n_seeds``, as in the paper's figure) with the trainer's files beside it; the tables of
+:func:`make_tables`: ``runs.csv`` (one tidy row per run and seed: final return and area under the
+curve), ``aggregates.csv`` and ``power.csv`` (rliable estimators, seeds for power), ``curves.csv``
+(every run's ``returns.csv``), ``run_info.csv`` (throughput) and, with the critic-accuracy check,
+``critic_accuracy.csv`` and ``accuracy_curves.csv``; drawn from them by `studies.locomotion_render`:
+``figure1.png``/``.pdf`` laid out as the paper's Figure 1 (rows: environments, columns: noise
+levels, mean ± std bands, one colour per critic), ``ablation_<name>.png``/``.pdf`` for each
+ablation, ``performance_profiles`` and ``summary.md``.
 
 Summary statistics, per run and over seeds (95 % Student-t intervals, :mod:`studies.stats`):
 
@@ -30,30 +35,27 @@ ablations apply to the β critics' runs; the TD runs are shared.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
 
-from hjb_toolkit.io import read_json, save_figure, write_csv, write_json, write_text
+from hjb_toolkit.io import write_csv, write_json
 from rl import envs as rl_envs
 from rl import losses as rl_losses
 from rl import train_loop
 from rl.presets import PPO_SETTINGS, from_preset
 from rl.critic_accuracy import CriticAccuracyConfig
 from rl.eval_episodes import EvalConfig
-from studies import outdir
+from studies import rungrid
 from studies.chunk_hooks import make_hook
-from studies.locomotion_accuracy import accuracy_markdown, accuracy_rows, figure_accuracy, seed_accuracy
+from studies.locomotion_accuracy import accuracy_curve_rows, accuracy_rows, seed_accuracy
 from studies.configargs import check_names
-from studies.executor import make_executor
-from studies.stats import (difference_interval, iqm_interval, mean_interval, performance_profile,
-                           probability_of_improvement_interval, seeds_for_power, stratified_bootstrap,
-                           mean_over_runs)
+from studies.contract import Progress, StudyResult, format_value
+from studies.stats import (iqm_interval, mean_over_runs, probability_of_improvement_interval, seeds_for_power,
+                           stratified_bootstrap)
 
 STUDY = "locomotion"
 FIGURE1_CRITICS = ("td", "beta-naive-dtd", "beta-dtd")
@@ -74,46 +76,53 @@ def critic_color(critic: str) -> str:
 
 @dataclass(frozen=True)
 class LocomotionConfig:
-    """Settings of one locomotion grid.
-
-    Attributes:
-      envs: Brax environments (rows of Figure 1).
-      noise_levels: process-noise coefficients (columns of Figure 1), each ≥ 0.
-      critics: critic losses of PPO, one colour each.
-      seeds: seeds per run (vmapped inside one training call).
-      timesteps: environment steps per seed at budget 1 (the paper: 2.5M).
-      budget: a factor on ``timesteps`` (e.g. 0.1 for a tenth of the paper's budget).
-      preset: "paper" (Table 3) or the path of a preset JSON file (e.g. from ``hjbtk tune``).
-      noise_targets: "state" (the paper) and/or "obs" (the public code): the noise ablation.
-      dtd_targets: "next" (the paper) and/or "current" (the public code): the dTD-target ablation.
-      ppo_settings: "own" (the paper: each critic its Table-3 column) and/or "td" (TD's column for the
-        β critics, β their own): the ablation that separates the loss from the tuning.
-      ablation_critics: the β critics that get the dTD-target and PPO-settings variants (each
-        variant is a full run: restricting them keeps a grid affordable); empty = every β critic.
-      overrides: extra PPOConfig fields applied to every run (e.g. smaller ``num_envs``), as a
-        tuple of (name, value) pairs so that the config stays hashable.
-      critic_accuracy_every, critic_accuracy_states, critic_accuracy_rollouts: K, M, R of the
-        critic-accuracy check (`studies.locomotion_accuracy`); K = 0: off.
-      eval_every, eval_episodes: deterministic evaluation episodes every K chunks; 0: off.
-    """
+    """Settings of one locomotion grid; every field but ``overrides`` is a flag of ``hjbtk study
+    locomotion`` (`studies.commands.study_locomotion`)."""
 
     envs: tuple[str, ...] = field(default_factory=rl_envs.names)
+    """Brax environments (rows of Figure 1)"""
     noise_levels: tuple[float, ...] = (0.0, 0.01, 0.05)
+    """process-noise coefficients (columns of Figure 1), each ≥ 0"""
     critics: tuple[str, ...] = GRID_CRITICS
+    """critic losses of PPO, one colour each"""
     seeds: int = 5
+    """seeds per run (vmapped inside one training call)"""
     timesteps: int = 2_500_000
+    """environment steps per seed at budget 1 (the paper: 2.5M)"""
     budget: float = 1.0
+    """a factor on timesteps (e.g. 0.1 for a tenth of the paper's budget)"""
     preset: str = "paper"
+    """'paper' (Table 3) or the path of a preset JSON file (e.g. from hjbtk tune)"""
     noise_targets: tuple[str, ...] = ("state",)
+    """ablation: 'state' (the paper) and/or 'obs' (the public code)"""
     dtd_targets: tuple[str, ...] = ("next",)
+    """ablation: the dTD target at 'next' (the paper) and/or 'current' (the public code)"""
     ppo_settings: tuple[str, ...] = ("own",)
+    """ablation: 'own' (the paper: each critic its Table-3 column) and/or 'td' (TD's column for the β
+    critics, β their own), which separates the loss from the tuning"""
     ablation_critics: tuple[str, ...] = ()
+    """the β critics that get the dtd-targets/ppo-settings variants (default: every β critic)"""
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
+    """extra PPOConfig fields applied to every run (e.g. smaller num_envs), (name, value) pairs"""
     critic_accuracy_every: int = 0
+    """K: check the critics against Monte-Carlo values every K chunks (studies.locomotion_accuracy); 0: off"""
     critic_accuracy_states: int = 16
+    """M states per seed of the critic-accuracy check"""
     critic_accuracy_rollouts: int = 8
+    """R rollouts per state of the critic-accuracy check"""
     eval_every: int = 0
+    """deterministic evaluation episodes every K chunks; 0: off"""
     eval_episodes: int = 8
+    """episodes per evaluation"""
+
+    @classmethod
+    def quick(cls, **overrides) -> "LocomotionConfig":
+        """A tiny grid for CI and the demo: hopper, noise 0, the paper's three critics, 2 seeds, 4096 steps."""
+        kw = dict(envs=("hopper",), noise_levels=(0.0,), critics=FIGURE1_CRITICS, seeds=2, timesteps=4096,
+                  overrides=(("num_envs", 16), ("num_steps", 16), ("num_epochs", 2), ("minibatch_size", 64),
+                             ("updates_per_chunk", 4)))
+        kw.update(overrides)
+        return cls(**kw)
 
     def __post_init__(self):
         self.checks()  # validates them
@@ -212,11 +221,8 @@ ABLATIONS = {
 }
 
 
-QUICK = LocomotionConfig(
-    envs=("hopper",), noise_levels=(0.0,), critics=FIGURE1_CRITICS, seeds=2, timesteps=4096,
-    overrides=(("num_envs", 16), ("num_steps", 16), ("num_epochs", 2), ("minibatch_size", 64),
-               ("updates_per_chunk", 4)),
-)
+QUICK = LocomotionConfig.quick()
+"""The quick preset as a constant: `studies.demo` uses it (prefer :meth:`LocomotionConfig.quick`)."""
 
 
 # ----------------------------------------------------------------------------- one run
@@ -257,21 +263,8 @@ def run_config(task: dict):
 
 def read_seed_curves(d: Path) -> tuple[np.ndarray, np.ndarray]:
     """(x (k,), returns (seeds, k)) from the trainer's ``returns_seed<i>.csv`` files."""
-    files = sorted(d.glob("returns_seed*.csv"), key=lambda p: int(p.stem.removeprefix("returns_seed")))
-    if not files:
-        raise ValueError(f"no returns_seed*.csv in {str(d)!r}")
-    columns = [_read_columns(f) for f in files]
-    x = np.asarray(columns[0]["x"], dtype=float)
-    ys = np.stack([np.asarray(c["return"], dtype=float) for c in columns])
-    return x, ys
-
-
-def _read_columns(path: Path) -> dict[str, list[float]]:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        raise ValueError(f"{str(path)!r} holds no rows")
-    return {k: [float(r[k]) for r in rows] for k in rows[0]}
+    curves = rungrid.read_seed_curves(d)
+    return curves["x"], curves["return"]
 
 
 def curve_statistics(x: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -288,71 +281,89 @@ def curve_statistics(x: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 # ----------------------------------------------------------------------------- the grid
 
+def _task(config: LocomotionConfig, run: Run, d: Path, verbose: bool) -> dict:
+    return {**dataclasses.asdict(run), "dir": str(d), **config.shared(),
+            "overrides": [tuple(kv) for kv in config.overrides], "progress": verbose}
+
+
+def grid(config: LocomotionConfig) -> rungrid.Grid:
+    """The study's run grid (`studies.rungrid`)."""
+    def header(n: int, finished: int, todo: int, kind: str) -> str:
+        return (f"locomotion: {n} runs, {finished} already finished, {todo} to run ({config.seeds} seeds × "
+                f"{config.steps} steps each, executor={kind})")
+
+    return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
+                        task=lambda run, d, verbose: _task(config, run, d, verbose), worker=train_run,
+                        header=header, report=lambda s: f"final return {rungrid.mean_text(s['final_return'])}")
+
+
+#: The tables written only when they have rows (the others always are).
+OPTIONAL_TABLES = ("aggregates", "power", "critic_accuracy", "accuracy_curves")
+
+
+def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,
+        ray_address: str | None = None) -> StudyResult:
+    """Run (or resume) the grid into ``out`` (``executor``: "local", "ray" or a `studies.executor`
+    executor; ``ray_address`` for "ray"), write its tables, figures and summary; return them."""
+    from studies import locomotion_render
+
+    g = grid(config)
+
+    def finish(out: Path, done: dict) -> StudyResult:
+        tables = make_tables(out, g.runs, done)
+        for name, rows in tables.items():
+            if rows or name not in OPTIONAL_TABLES:
+                write_csv(out / f"{name}.csv", rows)
+        figures = locomotion_render.render(tables, out, config)
+        return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
+                           summary=out / "summary.md")
+
+    return rungrid.run_grid(g, out, finish, progress=progress, executor=executor, ray_address=ray_address)
+
+
 def run_study(config: LocomotionConfig, out: str | Path, *, executor: str = "local",
               ray_address: str | None = None, progress: bool = True) -> Path:
-    """Run (or resume) the grid into ``out``; returns the path of ``summary.md``."""
-    outdir.check(out, STUDY, config.to_dict())  # refuse a wrong folder before starting an executor
-    # a bad --ray-address fails before any write
-    with make_executor(executor, address=ray_address) as ex, outdir.claim(out, STUDY, config.to_dict()) as out:
-        runs = config.runs()
-        todo, done = [], {}
-        for run in runs:
-            marker = out / "runs" / run.key / "run.json"
-            if marker.exists():
-                done[run.key] = read_json(marker)
-            else:
-                todo.append(run)
-        _log(progress, f"locomotion: {len(runs)} runs, {len(done)} already finished, {len(todo)} to run "
-                       f"({config.seeds} seeds × {config.steps} steps each, executor={executor})")
-        tasks = [{**dataclasses.asdict(c), "dir": str(out / "runs" / c.key), **config.shared(),
-                  "overrides": [tuple(kv) for kv in config.overrides], "progress": progress and executor == "local"}
-                 for c in todo]
-
-        def finished(i: int, summary: dict) -> None:
-            done[todo[i].key] = summary
-            fin = mean_interval(summary["final_return"])
-            _log(progress, f"  [{len(done)}/{len(runs)}] {todo[i].key}: final return {fin.format()} "
-                           f"({summary['wall_seconds']:.0f} s)")
-
-        if tasks:
-            ex.map(train_run, tasks, on_result=finished)
-        return write_outputs(config, out, runs, done)
+    """:func:`run` with the old signature (``progress`` printing by default; `studies.demo` calls it):
+    returns the path of ``summary.md``."""
+    return run(config, out, progress=progress, executor=executor, ray_address=ray_address).summary
 
 
-def _log(on: bool, msg: str) -> None:
-    if on:
-        print(msg, flush=True)
+def _fields(run: Run) -> dict:
+    return dataclasses.asdict(run)
 
 
-def write_outputs(config: LocomotionConfig, out: Path, runs: list[Run], done: dict) -> Path:
-    rows = []
-    for run in runs:
-        s = done[run.key]
-        for i, (f, a) in enumerate(zip(s["final_return"], s["auc"])):
-            rows.append({**dataclasses.asdict(run), "seed": i, "final_return": f, "auc": a})
-    write_csv(out / "runs.csv", rows)
-    aggregates, power = aggregate_rows(runs, done), power_rows(runs, done)
-    if aggregates:
-        write_csv(out / "aggregates.csv", aggregates)
-    if power:
-        write_csv(out / "power.csv", power)
+def curve_rows(out: Path, run: Run) -> list[dict]:
+    """``curves.csv`` rows of one run: its ``returns.csv`` (x, mean, std, n_seeds over seeds)."""
+    rows = rungrid.read_table(rungrid.run_dir(out, run) / "returns.csv")
+    return [{**_fields(run), "x": r["x"], "mean": float(r["mean"]), "std": float(r["std"]), "n_seeds": r["n_seeds"]}
+            for r in rows]
+
+
+def make_tables(out: Path, runs: list[Run], done: dict) -> dict[str, list[dict]]:
+    """The study's tables from its finished run folders (each written as ``<name>.csv``)."""
     main = [c for c in runs if c.is_paper] or runs
-    if aggregates:
-        figure_profiles(main, done, out / "performance_profiles")
-    figure_grid(out, main, config, out / "figure1", title="PPO critics under process noise (cf. paper Figure 1)")
-    grid_axes = {"noise_target": config.noise_targets, "dtd_target": config.dtd_targets,
-                 "ppo_settings": config.ppo_settings}
-    ablations = [(attr, ABLATIONS[attr][2]) for attr, values in grid_axes.items() if len(values) > 1]
-    for attr, _ in ablations:
-        figure_ablation(out, runs, attr, out / f"ablation_{attr}")
-    accuracy = accuracy_rows(main, done)
-    if accuracy:
-        write_csv(out / "critic_accuracy.csv", accuracy)
-        figure_accuracy(out, main, out / "critic_accuracy", critic_color)
-    path = out / "summary.md"
-    write_text(path, summary_markdown(config, runs, done, ablations) + aggregates_markdown(aggregates, power)
-               + accuracy_markdown(accuracy))
-    return path
+    tables = {"runs": [{**_fields(run), "seed": i, "final_return": f, "auc": a} for run in runs
+                       for i, (f, a) in enumerate(zip(done[run.key]["final_return"], done[run.key]["auc"]))],
+              "aggregates": aggregate_rows(runs, done), "power": power_rows(runs, done),
+              "critic_accuracy": accuracy_rows(main, done),
+              "curves": [row for run in runs for row in curve_rows(out, run)],
+              "accuracy_curves": accuracy_curve_rows(out, main),
+              "run_info": [{**_fields(run), "seeds": done[run.key]["seeds"],
+                            "steps_per_second": done[run.key].get("steps_per_second", float("nan")),
+                            "wall_seconds": done[run.key].get("wall_seconds", float("nan"))} for run in runs]}
+    return tables
+
+
+def headline(tables) -> dict[str, float]:
+    """``final_return <critic>``: the mean final return over the seeds (and runs) of each critic, from
+    ``runs.csv`` (``final_return <env> noise <noise> <critic>`` when the grid has several cells)."""
+    rows = list(tables["runs"])
+    several = len({(r["env"], r["noise"]) for r in rows}) > 1
+    groups: dict[str, list[float]] = {}
+    for r in rows:
+        name = f"{r['env']} noise {format_value(float(r['noise']))} {r['critic']}" if several else r["critic"]
+        groups.setdefault(f"final_return {name}", []).append(float(r["final_return"]))
+    return {k: sum(v) / len(v) for k, v in groups.items()}
 
 
 # ----------------------------------------------------------------------------- aggregates (rliable)
@@ -411,181 +422,6 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
     return rows
 
 
-def figure_profiles(runs: list[Run], done: dict, stem: Path) -> None:
-    """Performance profiles (rliable): per (env, noise), the fraction of runs whose AUC exceeds τ,
-    one line per critic."""
-    cells = sorted({(c.env, c.noise) for c in runs if c.key in done})
-    fig, axes = plt.subplots(1, len(cells), figsize=(3.6 * len(cells), 2.8), squeeze=False)
-    for ax, (env, noise) in zip(axes[0], cells):
-        cell = [c for c in runs if (c.env, c.noise) == (env, noise) and c.key in done]
-        allv = np.concatenate([np.asarray(done[c.key]["auc"], float) for c in cell])
-        tau = np.linspace(np.nanmin(allv) - 1e-9, np.nanmax(allv), 200)
-        for c in cell:
-            ax.step(tau, performance_profile([done[c.key]["auc"]], tau), where="post",
-                    color=critic_color(c.critic), label=c.label)
-        ax.set_title(f"{env}, noise {noise:g}", fontsize=9)
-        ax.set_xlabel("AUC threshold τ")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("fraction of runs with AUC > τ")
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, stem)
-
-
-def aggregates_markdown(rows: list[dict], power: list[dict]) -> str:
-    """The aggregates section of summary.md, rendered from the rows of :func:`aggregate_rows` and
-    :func:`power_rows` alone."""
-    if not rows:
-        return ""
-    fmt = lambda r, k: f"{r[k]:.3g} [{r[k + '_low']:.3g}, {r[k + '_high']:.3g}]"
-    lines = ["", "## Aggregates over seeds (rliable estimators)", "",
-             "IQM = interquartile mean (with fewer than 4 seeds nothing is trimmed: it equals the mean); intervals "
-             "are 95 % percentile stratified-bootstrap intervals over seeds (with 3 seeds a bootstrap has only "
-             "10 distinct resamples of the mean: read them as rough). P(β > TD) = probability that a run of the β "
-             "critic beats a run of TD (Mann–Whitney U/(n·m)).", "",
-             "![performance profiles](performance_profiles.png)", "",
-             "| env | noise | critic | quantity | IQM | mean | P(β > TD) |", "|---|---|---|---|---|---|---|"]
-    for r in rows:
-        p = "—" if r["critic"] == "td" else fmt(r, "p_improvement")
-        lines.append(f"| {r['env']} | {r['noise']:g} | {r['critic']} | {r['quantity']} | {fmt(r, 'iqm')} | "
-                     f"{fmt(r, 'mean')} | {p} |")
-    if power:
-        lines += ["", "### Power: seeds per critic to detect a difference in AUC", "",
-                  "From the measured seed spread (AUC standard deviation pooled over the cell's critics), the seeds "
-                  "per critic that a two-sided two-sample t-test at α = 0.05 needs to detect an AUC difference of "
-                  "the given fraction of TD's mean AUC with 80 % power.", "",
-                  "| env | noise | TD mean AUC | pooled sd | " + " | ".join(f"seeds for {e:.0%}" for e in POWER_EFFECTS)
-                  + " |", "|---|---|---|---|" + "---|" * len(POWER_EFFECTS)]
-        for env, noise in sorted({(r["env"], r["noise"]) for r in power}):
-            cell = {r["effect"]: r for r in power if (r["env"], r["noise"]) == (env, noise)}
-            first = next(iter(cell.values()))
-            lines.append(f"| {env} | {noise:g} | {first['td_mean_auc']:.4g} | {first['pooled_sd_auc']:.3g} | "
-                         + " | ".join(str(cell[e]["seeds_needed"]) if e in cell else "—" for e in POWER_EFFECTS) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _curve(out: Path, run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    data = _read_columns(out / "runs" / run.key / "returns.csv")
-    return tuple(np.asarray(data[k], dtype=float) for k in ("x", "mean", "std"))
-
-
-def figure_grid(out: Path, runs: list[Run], config: LocomotionConfig, stem: Path, title: str) -> None:
-    envs = [e for e in config.envs if any(c.env == e for c in runs)]
-    noises = sorted({c.noise for c in runs})
-    fig, axes = plt.subplots(len(envs), len(noises), figsize=(3.6 * len(noises), 2.8 * len(envs)),
-                             squeeze=False, sharex=True)
-    for r, env in enumerate(envs):
-        for k, noise in enumerate(noises):
-            ax = axes[r][k]
-            for run in runs:
-                if run.env == env and run.noise == noise:
-                    x, m, s = _curve(out, run)
-                    color = critic_color(run.critic)
-                    ax.plot(x, m, color=color, label=run.label)
-                    ax.fill_between(x, m - s, m + s, color=color, alpha=0.2, linewidth=0)
-            if r == 0:
-                ax.set_title(f"noise coef = {noise:g}")
-            if k == 0:
-                ax.set_ylabel(f"{env}\nepisodic return")
-            if r == len(envs) - 1:
-                ax.set_xlabel("environment steps")
-            ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.suptitle(f"{title} — mean ± std over {config.seeds} seeds")
-    fig.tight_layout()
-    save_figure(fig, stem)
-
-
-def _paper_elsewhere(run: Run, attr: str) -> bool:
+def paper_elsewhere(run: Run, attr: str) -> bool:
     """Whether ``run`` has the paper's value on every ablation axis except ``attr``."""
     return all(getattr(run, a) == paper for a, (paper, _, _) in ABLATIONS.items() if a != attr)
-
-
-def figure_ablation(out: Path, runs: list[Run], attr: str, stem: Path) -> None:
-    """One panel per (env, noise, β critic) that has the alternative of ``attr``: both variants, and
-    the TD run(s) of the same cell as reference (not for the dTD target, which TD does not have)."""
-    other = ABLATIONS[attr][1]
-    groups = sorted({(c.env, c.noise, c.critic) for c in runs if c.critic != "td" and getattr(c, attr) == other})
-    fig, axes = plt.subplots(1, max(1, len(groups)), figsize=(3.8 * max(1, len(groups)), 3), squeeze=False)
-    for ax, (env, noise, critic) in zip(axes[0], groups):
-        for run in runs:
-            if (run.env, run.noise) != (env, noise) or not _paper_elsewhere(run, attr):
-                continue
-            if run.critic == critic or (run.critic == "td" and attr != "dtd_target"):
-                x, m, s = _curve(out, run)
-                label = run.label if attr == "ppo_settings" else f"{run.critic}, {attr}={getattr(run, attr)}"
-                ax.plot(x, m, label=label)
-                ax.fill_between(x, m - s, m + s, alpha=0.15, linewidth=0)
-        ax.set_title(f"{env}, noise {noise:g}, {critic}", fontsize=9)
-        ax.set_xlabel("environment steps")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, stem)
-
-
-def _difference_row(prefix: str, a: dict, b: dict, verdict: bool = False) -> str:
-    dfin = difference_interval(a["final_return"], b["final_return"])
-    dauc = difference_interval(a["auc"], b["auc"])
-    row = f"{prefix} | {dfin.format()} | {dauc.format()} |"
-    return row + f" {_verdict(dauc)} |" if verdict else row
-
-
-def summary_markdown(config: LocomotionConfig, runs: list[Run], done: dict, ablations) -> str:
-    lines = [f"# Locomotion study: {len(runs)} runs, {config.seeds} seeds × {config.steps} environment steps",
-             "",
-             f"Preset: `{config.preset}`. Final return = mean return over the last {FINAL_FRACTION:.0%} of the steps; "
-             "AUC = mean return over training (area under the curve / steps). Intervals: 95 % Student t over "
-             "seeds; differences: Welch.",
-             "", "![Figure 1](figure1.png)", "",
-             "| env | noise | noise target | critic | dTD target | PPO settings | final return | AUC | steps/s (all seeds) |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for c in runs:
-        s = done[c.key]
-        beta = c.critic != "td"
-        lines.append(f"| {c.env} | {c.noise:g} | {c.noise_target} | {c.critic} | "
-                     f"{c.dtd_target if beta else '—'} | {c.ppo_settings if beta else '—'} | "
-                     f"{mean_interval(s['final_return']).format()} | {mean_interval(s['auc']).format()} | "
-                     f"{s.get('steps_per_second', float('nan')):.0f} |")
-    lines += ["", "## β critics − TD (each at its own Table-3 settings)", "",
-              "| env | noise | noise target | critic | Δ final return | Δ AUC | verdict (AUC) |",
-              "|---|---|---|---|---|---|---|"]
-    for c in runs:
-        if c.critic == "td" or not _paper_elsewhere(c, "noise_target"):
-            continue
-        td = Run(c.env, c.noise, "td", c.noise_target)
-        if td.key in done:
-            lines.append(_difference_row(f"| {c.env} | {c.noise:g} | {c.noise_target} | {c.critic}",
-                                         done[c.key], done[td.key], verdict=True))
-    for attr, text in ablations:
-        paper, other, _ = ABLATIONS[attr]
-        lines += ["", f"## Ablation: {text}", "", f"![ablation](ablation_{attr}.png)", "",
-                  f"| env | noise | critic | Δ final return ({paper} − {other}) | Δ AUC |", "|---|---|---|---|---|"]
-        pairs = []
-        for c in runs:
-            if getattr(c, attr) != paper or not _paper_elsewhere(c, attr) or (c.critic == "td" and attr != "noise_target"):
-                continue
-            alt = dataclasses.replace(c, **{attr: other})
-            if alt.key in done:
-                pairs.append(alt)
-                lines.append(_difference_row(f"| {c.env} | {c.noise:g} | {c.critic}", done[c.key], done[alt.key]))
-        if attr == "ppo_settings":
-            lines += ["", "The loss alone, every critic at TD's PPO settings (β critic − TD):", "",
-                      "| env | noise | critic | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
-            for alt in pairs:
-                td = Run(alt.env, alt.noise, "td", alt.noise_target)
-                if td.key in done:
-                    lines.append(_difference_row(f"| {alt.env} | {alt.noise:g} | {alt.critic}",
-                                                 done[alt.key], done[td.key], verdict=True))
-    return "\n".join(lines) + "\n"
-
-
-def _verdict(iv) -> str:
-    if iv.n < 2:
-        return "one seed: no interval"
-    if iv.low > 0:
-        return "better than TD"
-    if iv.high < 0:
-        return "worse than TD"
-    return "no significant difference"

@@ -13,20 +13,20 @@ episodes of the deterministic policy (`rl.eval_episodes`). The per-seed columns 
 - :func:`accuracy_rows` → ``critic_accuracy.csv``: one row per run with 95 % Student-t intervals
   over seeds (`studies.stats.mean_interval`) and, for the β critics, the Welch interval of the
   difference to TD's mean relative error;
-- :func:`figure_accuracy` → ``critic_accuracy.png``/``.pdf``: the relative error against environment
-  steps, one panel per (env, noise), mean ± std over seeds per critic, rendered from the CSVs.
+- :func:`accuracy_curve_rows` → ``accuracy_curves.csv``: the relative error against environment steps,
+  mean and std over seeds per run at the checks every seed made; `studies.locomotion_render` draws
+  ``critic_accuracy.png``/``.pdf`` and the summary section from these two tables.
 """
 
 from __future__ import annotations
 
-import csv
+import dataclasses
 import math
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
 
-from hjb_toolkit.io import save_figure
+from studies import rungrid
 from studies.stats import difference_interval, mean_interval
 
 #: run.json fields of :func:`seed_accuracy` (lists over seeds).
@@ -34,14 +34,9 @@ FIELDS = ("mc_relative_final", "mc_relative_mean", "mc_bias_final", "mc_spearman
           "eval_return_final")
 
 
-def _columns(path: Path) -> dict[str, np.ndarray]:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: np.asarray([float(r[k]) for r in rows]) for k in (rows[0] if rows else {})}
-
-
-def _seed_files(d: Path) -> list[Path]:
-    return sorted(Path(d).glob("returns_seed*.csv"), key=lambda p: int(p.stem.removeprefix("returns_seed")))
+def _seed_curves(d: Path) -> dict[str, np.ndarray]:
+    """{"x", column: (seeds, P)} of a run folder's per-seed CSVs; {} when it has none."""
+    return rungrid.read_seed_curves(d) if rungrid.seed_files(d) else {}
 
 
 def _last(values: np.ndarray) -> float:
@@ -51,21 +46,22 @@ def _last(values: np.ndarray) -> float:
 
 def seed_accuracy(d: Path) -> dict[str, list[float]]:
     """The :data:`FIELDS` of a run folder, one value per seed; {} when the run recorded none."""
-    out: dict[str, list[float]] = {}
-    for path in _seed_files(d):
-        c = _columns(path)
-        if "critic_mc_relative" not in c and "eval_return" not in c:
-            return {}
-        nan = np.full(1, math.nan)
-        rel = c.get("critic_mc_relative", nan)
-        values = {"mc_relative_final": _last(rel),
-                  "mc_relative_mean": float(np.nanmean(rel)) if np.isfinite(rel).any() else math.nan,
-                  "mc_bias_final": _last(c.get("critic_mc_bias", nan)),
-                  "mc_spearman_final": _last(c.get("critic_mc_spearman", nan)),
-                  "mc_relative_se_final": _last(c.get("critic_mc_relative_se", nan)),
-                  "eval_return_final": _last(c.get("eval_return", nan))}
-        for k, v in values.items():
-            out.setdefault(k, []).append(v)
+    c = _seed_curves(d)
+    if "critic_mc_relative" not in c and "eval_return" not in c:
+        return {}
+    seeds = len(next(v for k, v in c.items() if k != "x"))
+    nan = np.full((seeds, 1), math.nan)
+    rel = c.get("critic_mc_relative", nan)
+    out: dict[str, list[float]] = {k: [] for k in FIELDS}
+    for k in range(seeds):
+        values = {"mc_relative_final": _last(rel[k]),
+                  "mc_relative_mean": float(np.nanmean(rel[k])) if np.isfinite(rel[k]).any() else math.nan,
+                  "mc_bias_final": _last(c.get("critic_mc_bias", nan)[k]),
+                  "mc_spearman_final": _last(c.get("critic_mc_spearman", nan)[k]),
+                  "mc_relative_se_final": _last(c.get("critic_mc_relative_se", nan)[k]),
+                  "eval_return_final": _last(c.get("eval_return", nan)[k])}
+        for name, v in values.items():
+            out[name].append(v)
     return out
 
 
@@ -91,59 +87,19 @@ def accuracy_rows(runs, done: dict) -> list[dict]:
     return rows
 
 
-def accuracy_markdown(rows: list[dict]) -> str:
-    """The summary section rendered from :func:`accuracy_rows`."""
-    if not rows:
-        return ""
-    iv = lambda r, k: (f"{r[k]:.3g} [{r[k + '_low']:.3g}, {r[k + '_high']:.3g}]"
-                       if math.isfinite(r[k]) else "—")
-    lines = ["", "## Critic accuracy against Monte-Carlo values of the policy", "",
-             "Relative error ‖V − V_MC‖/‖V_MC‖ of each critic at the snapshot states (rl.critic_accuracy), at the "
-             "last check and averaged over all checks; 95 % t intervals over seeds; Δ vs TD: Welch interval of the "
-             "difference of the last-check errors (negative: the β critic is closer to V^π). The noise floor is "
-             "the Monte-Carlo standard error relative to ‖V_MC‖.", "", "![critic accuracy](critic_accuracy.png)", "",
-             "| env | noise | critic | rel. error (last) | rel. error (mean) | Δ vs TD | bias (last) | "
-             "Spearman (last) | noise floor | eval return (last) |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['env']} | {r['noise']:g} | {r['critic']} | {iv(r, 'mc_relative_final')} | "
-                     f"{iv(r, 'mc_relative_mean')} | {iv(r, 'diff_td')} | {iv(r, 'mc_bias_final')} | "
-                     f"{iv(r, 'mc_spearman_final')} | {r['mc_relative_se_final']:.2g} | "
-                     f"{iv(r, 'eval_return_final')} |")
-    return "\n".join(lines) + "\n"
-
-
-def figure_accuracy(out: Path, runs, stem: Path, color) -> bool:
-    """Relative error against steps per (env, noise) from the runs' per-seed CSVs; False if none."""
-    curves = {}
+def accuracy_curve_rows(out: Path, runs) -> list[dict]:
+    """Per run that recorded the check: at every x where every seed has it, the mean and std over seeds
+    of the critic's relative error (one row per run and x)."""
+    rows = []
     for run in runs:
-        files = _seed_files(out / "runs" / run.key)
-        cols = [_columns(f) for f in files]
-        if not cols or "critic_mc_relative" not in cols[0]:
+        c = _seed_curves(rungrid.run_dir(out, run))
+        if "critic_mc_relative" not in c:
             continue
-        x = cols[0]["x"]
-        ys = np.stack([c["critic_mc_relative"] for c in cols])
+        ys = c["critic_mc_relative"]
         keep = np.isfinite(ys).all(axis=0)
-        if keep.any():
-            curves[run] = (x[keep], ys[:, keep])
-    if not curves:
-        return False
-    cells = sorted({(r.env, r.noise) for r in curves})
-    fig, axes = plt.subplots(1, len(cells), figsize=(3.6 * len(cells), 2.8), squeeze=False)
-    for ax, (env, noise) in zip(axes[0], cells):
-        for run, (x, ys) in curves.items():
-            if (run.env, run.noise) != (env, noise):
-                continue
-            m, s = ys.mean(axis=0), ys.std(axis=0)
-            ax.plot(x, m, color=color(run.critic), label=run.label, marker=".")
-            ax.fill_between(x, m - s, m + s, color=color(run.critic), alpha=0.2, linewidth=0)
-        ax.set_title(f"{env}, noise {noise:g}", fontsize=9)
-        ax.set_xlabel("environment steps")
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("‖V − V_MC‖ / ‖V_MC‖")
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
-    save_figure(fig, stem)
-    return True
+        for x, m, s in zip(c["x"][keep], ys[:, keep].mean(axis=0), ys[:, keep].std(axis=0)):
+            rows.append({**dataclasses.asdict(run), "x": float(x), "mean": float(m), "std": float(s)})
+    return rows
 
 
-__all__ = ["FIELDS", "accuracy_markdown", "accuracy_rows", "figure_accuracy", "seed_accuracy"]
+__all__ = ["FIELDS", "accuracy_curve_rows", "accuracy_rows", "seed_accuracy"]

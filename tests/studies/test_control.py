@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -120,27 +121,73 @@ TINY = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), dts=(None,)
 
 def test_study_writes_its_outputs_resumes_and_refuses_a_foreign_folder(tmp_path):
     out = tmp_path / "control"
-    summary = control.run_study(TINY, out, progress=False)
-    text = summary.read_text()
-    assert "| lq2d | sde:lq2d | beta-dtd |" in text and "Welch" in text
-    for name in ("curves.csv", "final.csv", "figure_lq2d.png", "figure_lq2d.pdf", "config.json"):
+    result = control.run(TINY, out)
+    assert result.summary.is_file() and result.study == "control"
+    for name in ("curves.csv", "final.csv", "steps_to_threshold.csv", "run_info.csv", "references.csv",
+                 "figure_lq2d.png", "figure_lq2d.pdf", "config.json"):
         assert (out / name).exists(), name
-    final = list(csv.DictReader(open(out / "final.csv")))
+    for name, rows in result.tables.items():  # the tables are the CSVs' rows
+        assert len(list(csv.DictReader(open(out / f"{name}.csv")))) == len(rows), name
+    final = result.tables["final"]
     assert len(final) == 4 and {r["critic"] for r in final} == {"td", "beta-dtd"}
-    curves = list(csv.DictReader(open(out / "curves.csv")))
+    curves = result.tables["curves"]
     assert {"J_ratio", "regret", "critic_relative_onpolicy", "action_gap"} <= {r["quantity"] for r in curves}
-    gaps = [r for r in curves if r["quantity"] == "action_gap"]
-    assert all(float(r["low"]) > 0 for r in gaps)  # log-scale bands of a non-negative quantity
-    assert (out / "steps_to_threshold.csv").exists() and "regret of 0.05" in text
+    assert all(r["low"] > 0 for r in curves if r["quantity"] == "action_gap")  # log-scale bands of a non-negative quantity
+    hits = result.tables["steps_to_threshold"]
+    assert {(r["critic"], r["quantity"]) for r in hits} == {(c, q) for c in ("td", "beta-dtd")
+                                                            for q in ("regret", "regret_mean")}
+    assert all(r["threshold"] == 0.05 and r["seeds"] == 2 for r in hits)
+    assert [r["problem"] for r in result.tables["references"]] == ["lq2d"]
+    assert set(result.headline) == {f"{q} {c}" for q in control.HEADLINE_QUANTITIES for c in ("td", "beta-dtd")}
+    td = [r["J_ratio"] for r in final if r["critic"] == "td"]
+    assert result.headline["J_ratio td"] == pytest.approx(sum(td) / len(td))
     stamp = (out / "runs" / "lq2d-td" / "run.json").stat().st_mtime_ns
-    control.run_study(TINY, out, progress=False)  # finished runs are not rerun
+    control.run(TINY, out)  # finished runs are not rerun
     assert (out / "runs" / "lq2d-td" / "run.json").stat().st_mtime_ns == stamp
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "config.json").write_text(json.dumps({"study": "locomotion"}))
     with pytest.raises(ValueError, match="holds results of study 'locomotion'"):
-        control.run_study(TINY, tmp_path / "other", progress=False)
+        control.run(TINY, tmp_path / "other")
     with pytest.raises(ValueError, match="holds a control run with seeds=2"):
-        control.run_study(ControlConfig(**{**TINY.__dict__, "seeds": 3}), out, progress=False)
+        control.run(ControlConfig(**{**TINY.__dict__, "seeds": 3}), out)
+
+
+GOLDEN = Path(__file__).parent / "golden" / "control"
+
+
+def assert_same_table(path: Path, golden: Path) -> None:
+    """The CSV at ``path`` against the golden one: same header and rows, strings and integers exactly,
+    floats to rtol 1e-9 (NaN equal to NaN)."""
+    ours, theirs = (list(csv.DictReader(open(p))) for p in (path, golden))
+    assert len(ours) == len(theirs), path.name
+    assert list(ours[0]) == list(theirs[0]), path.name
+    for a, b in zip(ours, theirs):
+        for k in b:
+            if a[k] == b[k]:
+                continue
+            x, y = float(a[k]), float(b[k])
+            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-9, abs=0), (path.name, k, a, b)
+
+
+def test_quick_preset_gives_the_golden_tables(tmp_path):
+    """The quick preset's tables equal those of the code before the study contract (golden/control,
+    written by the original code; PPO on CPU with fixed seeds is deterministic run to run)."""
+    result = control.run(ControlConfig.quick(), tmp_path / "q")
+    for name in ("curves", "final", "steps_to_threshold"):
+        assert_same_table(tmp_path / "q" / f"{name}.csv", GOLDEN / f"{name}.csv")
+    assert control.QUICK == ControlConfig.quick()
+    assert set(result.headline) == {f"{q} {c}" for q in control.HEADLINE_QUANTITIES for c in ("td", "beta-dtd")}
+
+
+def test_render_reads_the_tables_back(tmp_path):
+    """control_render draws the same summary from the CSVs read back as from the tables in memory."""
+    from studies import control_render
+
+    out = tmp_path / "c"
+    result = control.run(TINY, out)
+    text = result.summary.read_text()
+    control_render.render(control_render.read_tables(out), out, TINY)
+    assert (out / "summary.md").read_text() == text
 
 
 @pytest.mark.parametrize("kw, match", [

@@ -1,28 +1,74 @@
 """The locomotion grid end to end on its quick preset (real Brax hopper, tiny budget)."""
 
+import csv
 import dataclasses
 import json
+import math
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rl import train_loop
-from studies import locomotion, outdir
+from studies import locomotion, locomotion_render, outdir
 from studies.cli import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
+def assert_same_table(path: Path, golden: Path) -> None:
+    """The CSV at ``path`` against the golden one: same header and rows, strings and integers exactly,
+    floats to rtol 1e-9 (NaN equal to NaN)."""
+    ours, theirs = (list(csv.DictReader(open(p))) for p in (path, golden))
+    assert len(ours) == len(theirs), path.name
+    assert list(ours[0]) == list(theirs[0]), path.name
+    for a, b in zip(ours, theirs):
+        for k in b:
+            if a[k] == b[k]:
+                continue
+            x, y = float(a[k]), float(b[k])
+            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-9, abs=0), (path.name, k, a, b)
+
+
+GOLDEN = Path(__file__).parent / "golden" / "locomotion"
+
+
 @pytest.fixture(scope="module")
 def quick_grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("loco")
-    summary = locomotion.run_study(locomotion.QUICK, out, progress=False)
-    return out, summary
+    result = locomotion.run(locomotion.LocomotionConfig.quick(), out)
+    return out, result
+
+
+def test_quick_grid_gives_the_golden_tables(quick_grid):
+    """The quick preset's tables equal those of the code before the study contract (golden/locomotion,
+    written by the original code: runs.csv, aggregates.csv, power.csv and each run's returns.csv)."""
+    out, result = quick_grid
+    for name in ("runs", "aggregates", "power"):
+        assert_same_table(out / f"{name}.csv", GOLDEN / f"{name}.csv")
+    for run in locomotion.QUICK.runs():
+        assert_same_table(out / "runs" / run.key / "returns.csv", GOLDEN / "runs" / f"{run.key}.returns.csv")
+    assert locomotion.QUICK == locomotion.LocomotionConfig.quick()
+    finals = {}
+    for r in result.tables["runs"]:
+        finals.setdefault(r["critic"], []).append(r["final_return"])
+    assert result.headline == {f"final_return {c}": pytest.approx(sum(v) / len(v)) for c, v in finals.items()}
+
+
+def test_render_reads_the_tables_back(quick_grid, tmp_path):
+    """locomotion_render draws the same summary from the CSVs read back as from the tables in memory."""
+    from studies import locomotion_render
+
+    out, result = quick_grid
+    tables = locomotion_render.read_tables(out)
+    assert set(tables) == {"runs", "aggregates", "power", "curves", "run_info"}
+    locomotion_render.render(tables, tmp_path, locomotion.QUICK)
+    assert (tmp_path / "summary.md").read_text() == result.summary.read_text()
 
 
 def test_quick_grid_writes_every_output(quick_grid):
-    out, summary = quick_grid
+    out, result = quick_grid
     runs = locomotion.QUICK.runs()
     assert len(runs) == 3  # hopper × noise 0 × three critics
     for run in runs:
@@ -36,8 +82,13 @@ def test_quick_grid_writes_every_output(quick_grid):
     assert (out / "figure1.png").read_bytes()[:8] == PNG_MAGIC
     rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 * locomotion.QUICK.seeds
-    text = summary.read_text()
-    assert "β critics − TD" in text and "| hopper | 0 | state | beta-dtd |" in text
+    for name, table in result.tables.items():  # the tables are the CSVs' rows (those written)
+        if table:
+            assert len((out / f"{name}.csv").read_text().splitlines()) == 1 + len(table), name
+    assert {r["critic"] for r in result.tables["aggregates"]} == set(locomotion.FIGURE1_CRITICS)
+    assert len(result.tables["curves"]) == sum(len((out / "runs" / r.key / "returns.csv").read_text().splitlines()) - 1
+                                               for r in runs)
+    assert result.summary.is_file() and result.tables["critic_accuracy"] == []
 
 
 def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
@@ -129,7 +180,7 @@ def test_ppo_settings_ablation_runs_and_summary():
     rng = np.random.default_rng(0)
     done = {k: {"final_return": list(rng.normal(m, 1.0, 3)), "auc": list(rng.normal(m, 1.0, 3)),
                 "steps_per_second": 1000.0} for k, m in zip(keys, (100.0, 100.0, 200.0))}
-    text = locomotion.summary_markdown(config, runs, done, [("ppo_settings", "x")])
+    text = locomotion_render.summary_markdown(config, runs, done, [("ppo_settings", "x")])
     assert "| hopper | 0 | state | beta-dtd | next | td |" in text
     own_minus_td = text.split("(own − td)")[1].splitlines()[2]
     assert own_minus_td.startswith("| hopper | 0 | beta-dtd | ")
@@ -166,5 +217,5 @@ def test_aggregates_and_power_from_per_seed_results():
     assert power[0]["pooled_sd_auc"] == pytest.approx(2.0)  # both critics have sd 2
     # 10 % of TD's mean AUC (1.2) with sd 2 is d = 0.6: 45 seeds per arm; 20 % (d = 1.2): 12
     assert [r["seeds_needed"] for r in power] == [45, 12]
-    text = locomotion.aggregates_markdown(rows, power)
+    text = locomotion_render.aggregates_markdown(rows, power)
     assert "| hopper | 0 | 12 | 2 | 45 | 12 |" in text

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from hjb_toolkit.io import write_csv
-from studies.locomotion import Run, critic_color
-from studies.locomotion_accuracy import accuracy_markdown, accuracy_rows, figure_accuracy, seed_accuracy
+from studies.locomotion import Run
+from studies.locomotion_accuracy import accuracy_curve_rows, accuracy_rows, seed_accuracy
+from studies.locomotion_render import accuracy_markdown, figure_accuracy
 
 NAN = float("nan")
 
@@ -55,9 +56,13 @@ def test_rows_give_intervals_and_the_difference_to_td_and_the_figure_renders(tmp
     assert math.isnan(by["td"]["diff_td"])
     text = accuracy_markdown(rows)
     assert "| hopper | 0.05 | beta-dtd | 0.22 [" in text
-    assert figure_accuracy(tmp_path, [td, beta], tmp_path / "critic_accuracy", critic_color)
+    curves = accuracy_curve_rows(tmp_path, [td, beta])
+    assert [(r["critic"], r["x"]) for r in curves] == [(c, x) for c in ("td", "beta-dtd") for x in (2000.0, 4000.0)]
+    assert curves[1]["mean"] == pytest.approx(0.32) and curves[1]["std"] == pytest.approx(np.std([0.30, 0.32, 0.34]))
+    assert figure_accuracy(curves, tmp_path / "critic_accuracy")
     assert (tmp_path / "critic_accuracy.png").stat().st_size > 0
-    assert not figure_accuracy(tmp_path, [Run("ant", 0.0, "td")], tmp_path / "none", critic_color)
+    assert accuracy_curve_rows(tmp_path, [Run("ant", 0.0, "td")]) == []
+    assert figure_accuracy([], tmp_path / "none") == []
 
 
 @pytest.mark.slow

@@ -1,0 +1,200 @@
+"""One run grid for the PPO studies (`studies.control`, `studies.locomotion`).
+
+A study builds a list of *runs* (any frozen record with a ``key``: problem/env × noise/Δt ×
+critic × …); each run trains all its seeds (vmapped) in one call of a module-level worker, in
+``OUT/runs/<key>/``, and writes ``run.json`` there last, which marks it finished. :func:`run_grid`
+
+- refuses a wrong folder before starting an executor (`studies.outdir.check`), then claims it
+  (`studies.outdir.claim`: ``config.json``, the lock, the resume rules);
+- skips the finished runs (their ``run.json`` is read back), reports the grid and each run as it
+  finishes through a `studies.contract.Progress`;
+- dispatches the others to the executor (`studies.executor`: local or Ray, or one given);
+- calls the study's ``finish(out, done)`` inside the claim (tables, figures, summary).
+
+:func:`read_seed_curves` is the one reader of a run's per-seed curves (the trainer's
+``returns_seed<k>.csv``, one column per recorded quantity), :func:`read_long_curves` the one for a
+long table with a ``seed`` and an ``x`` column (the model-based learner's ``learned.csv``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from hjb_toolkit.io import read_json
+from studies import outdir
+from studies.contract import Progress, format_value, resolve_progress
+from studies.executor import Executor, LocalExecutor, make_executor
+from studies.stats import mean_interval
+
+MARKER = "run.json"
+"""The file a finished run leaves in its folder (written last)."""
+
+
+def run_dir(out: str | Path, run) -> Path:
+    """``OUT/runs/<run.key>``: the folder of one run."""
+    return Path(out) / "runs" / run.key
+
+
+def split_finished(out: str | Path, runs: Sequence) -> tuple[list, dict[str, dict]]:
+    """(the runs still to do, {key: run.json} of the finished ones), in grid order."""
+    todo, done = [], {}
+    for run in runs:
+        marker = run_dir(out, run) / MARKER
+        if marker.exists():
+            done[run.key] = read_json(marker)
+        else:
+            todo.append(run)
+    return todo, done
+
+
+@dataclass(frozen=True)
+class Grid:
+    """What :func:`run_grid` needs of a study.
+
+    Fields:
+      study: the study's name (``config.json``'s ``study``).
+      settings: the JSON-able settings a rerun into the same folder must repeat.
+      runs: the runs, in grid order (each with a ``key``).
+      task: (run, its folder, whether the worker prints its own progress) → the worker's task dict.
+      worker: the module-level function that trains one run and returns its ``run.json``.
+      header: (runs, finished, to do, executor kind) → the first progress line.
+      report: a finished run's summary → what its progress line says (before the wall time).
+      names: pass the run keys to the executor as task names.
+    """
+
+    study: str
+    settings: dict
+    runs: Sequence
+    task: Callable[[Any, Path, bool], dict]
+    worker: Callable[[dict], dict]
+    header: Callable[[int, int, int, str], str]
+    report: Callable[[dict], str]
+    names: bool = False
+
+
+@contextlib.contextmanager
+def _executor(executor, ray_address: str | None) -> Iterator[tuple[Executor, str]]:
+    """An executor and its kind: a name ("local", "ray"; None: local) is built (and closed here), an
+    `studies.executor.Executor` is used as it is (its owner closes it)."""
+    if executor is None or isinstance(executor, str):
+        kind = executor or "local"
+        with make_executor(kind, address=ray_address) as ex:
+            yield ex, kind
+        return
+    if ray_address is not None:
+        raise ValueError("--ray-address needs --executor ray")
+    yield executor, "local" if isinstance(executor, LocalExecutor) else "ray"
+
+
+def run_grid(grid: Grid, out: str | Path, finish: Callable[[Path, dict], Any], *,
+             progress: Progress | bool | None = None, executor=None, ray_address: str | None = None):
+    """Run (or resume) ``grid`` into ``out`` and return ``finish(out, done)`` (module doc)."""
+    log = resolve_progress(progress)
+    outdir.check(out, grid.study, grid.settings)  # refuse a wrong folder before starting an executor
+    # a bad --ray-address fails before any write
+    with _executor(executor, ray_address) as (ex, kind), outdir.claim(out, grid.study, grid.settings) as out:
+        todo, done = split_finished(out, grid.runs)
+        log(grid.header(len(grid.runs), len(done), len(todo), kind))
+        verbose = progress not in (None, False) and kind == "local"
+        tasks = [grid.task(run, run_dir(out, run), verbose) for run in todo]
+
+        def finished(i: int, summary: dict) -> None:
+            done[todo[i].key] = summary
+            log(f"  [{len(done)}/{len(grid.runs)}] {todo[i].key}: {grid.report(summary)} "
+                f"({summary['wall_seconds']:.0f} s)")
+
+        if tasks:
+            names = {"names": [r.key for r in todo]} if grid.names else {}
+            ex.map(grid.worker, tasks, on_result=finished, **names)
+        return finish(out, done)
+
+
+# ----------------------------------------------------------------------------- per-seed curves
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{str(path)!r} holds no rows")
+    return rows
+
+
+def seed_files(d: str | Path, prefix: str = "returns_seed") -> list[Path]:
+    """A run folder's ``<prefix><k>.csv`` files, by seed k."""
+    return sorted(Path(d).glob(f"{prefix}*.csv"), key=lambda p: int(p.stem.removeprefix(prefix)))
+
+
+def read_seed_curves(d: str | Path, prefix: str = "returns_seed") -> dict[str, np.ndarray]:
+    """{"x": (P,), column: (seeds, P)} of every column of a run's ``<prefix><k>.csv`` files (float64;
+    the x of seed 0)."""
+    files = seed_files(d, prefix)
+    if not files:
+        raise ValueError(f"no {prefix}*.csv in {str(d)!r}")
+    columns = []
+    for f in files:
+        rows = _rows(f)
+        columns.append({k: np.asarray([float(r[k]) for r in rows], dtype=float) for k in rows[0]})
+    out = {"x": columns[0]["x"]}
+    for name in columns[0]:
+        if name != "x":
+            out[name] = np.stack([c[name] for c in columns])
+    return out
+
+
+def read_long_curves(path: str | Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
+    """{"x": (B,), column: (seeds, B)} of a long table with ``seed`` and ``x`` columns (one row per
+    seed and x; seeds and x sorted)."""
+    rows = _rows(Path(path))
+    seeds = sorted({int(r["seed"]) for r in rows})
+    xs = sorted({int(r["x"]) for r in rows})
+    at: dict[tuple[int, int], dict] = {}
+    for r in rows:
+        at.setdefault((int(r["seed"]), int(r["x"])), r)  # the first row of a (seed, x)
+    out = {"x": np.asarray(xs, float)}
+    for c in columns:
+        out[c] = np.array([[float(at[(k, x)][c]) for x in xs] for k in seeds])
+    return out
+
+
+# ----------------------------------------------------------------------------- shared by the renders
+
+def parse(value: str):
+    """A CSV cell back as the value written: bool, int, float (nan/inf included) or the string."""
+    if value in ("True", "False"):
+        return value == "True"
+    try:
+        return int(value)
+    except ValueError:
+        pass
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+def read_table(path: str | Path) -> list[dict]:
+    """The rows of a CSV table written by `hjb_toolkit.io.write_csv`, values parsed (:func:`parse`)."""
+    with open(path, newline="") as f:
+        return [{k: parse(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def interval_text(iv, digits: int = 3) -> str:
+    """A `studies.stats.Interval` as ``mean ± half-width`` (``mean (n=1)`` for one value)."""
+    if iv.n < 2:
+        return f"{format_value(iv.mean, digits)} (n={iv.n})"
+    return f"{format_value(iv.mean, digits)} ± {format_value(iv.half_width, digits)}"
+
+
+def mean_text(values, digits: int = 3) -> str:
+    """The Student-t mean ± half-width of ``values`` (one per seed)."""
+    return interval_text(mean_interval(np.asarray(values, float)), digits)
+
+
+__all__ = ["Grid", "MARKER", "interval_text", "mean_text", "parse", "read_long_curves", "read_seed_curves",
+           "read_table", "run_dir", "run_grid", "seed_files", "split_finished"]
