@@ -211,7 +211,6 @@ class Run:
         return f"{self.env.removeprefix(sde_env.PREFIX).replace('@dt=', '-dt')}-{self.critic}"
 
 
-QUICK = ControlConfig.quick()
 """The quick preset as a constant: `studies.demo` reads its runs (prefer :meth:`ControlConfig.quick`)."""
 
 
@@ -979,20 +978,8 @@ def headline(tables) -> dict[str, float]:
     return out
 
 
-def run_quick(out: str | Path, progress: bool = False) -> dict:
-    """The quick study into ``out`` (for ``hjbtk demo``): returns {"summary": path, "seconds": wall
-    time, "J_ratio": {critic: final mean over seeds}, "critic_relative_onpolicy": {critic: final mean}}."""
-    t0 = time.perf_counter()
-    result = run(ControlConfig.quick(), out, progress=progress)
-    means = {q: {} for q in HEADLINE_QUANTITIES}
-    for key, value in result.headline.items():
-        q, critic = key.split(" ", 1)
-        means[q][critic] = value
-    return {"summary": result.summary, "seconds": time.perf_counter() - t0, **means}
-
-
 __all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EXACT_COLUMNS", "EvaluationConfig", "ExactEvaluation",
-           "PeriodicEvaluation", "QUICK", "Reference", "Run", "SmoothValue", "actor_policy", "chain_value",
+           "PeriodicEvaluation", "Reference", "Run", "SmoothValue", "actor_policy", "chain_value",
            "exploration_cost", "grid", "headline", "initial_states", "log_interval", "make_tables",
            "median_interval", "policy_J", "read_curves", "read_learned", "reference", "run", "run_config",
-           "run_learner", "run_one", "run_quick", "steps_text", "steps_to_threshold"]
+           "run_learner", "run_one", "steps_text", "steps_to_threshold"]

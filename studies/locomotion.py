@@ -221,7 +221,6 @@ ABLATIONS = {
 }
 
 
-QUICK = LocomotionConfig.quick()
 """The quick preset as a constant: `studies.demo` uses it (prefer :meth:`LocomotionConfig.quick`)."""
 
 
@@ -319,13 +318,6 @@ def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool 
                            summary=out / "summary.md")
 
     return rungrid.run_grid(g, out, finish, progress=progress, executor=executor, ray_address=ray_address)
-
-
-def run_study(config: LocomotionConfig, out: str | Path, *, executor: str = "local",
-              ray_address: str | None = None, progress: bool = True) -> Path:
-    """:func:`run` with the old signature (``progress`` printing by default; `studies.demo` calls it):
-    returns the path of ``summary.md``."""
-    return run(config, out, progress=progress, executor=executor, ray_address=ray_address).summary
 
 
 def _fields(run: Run) -> dict:

@@ -175,7 +175,6 @@ def test_quick_preset_gives_the_golden_tables(tmp_path):
     result = control.run(ControlConfig.quick(), tmp_path / "q")
     for name in ("curves", "final", "steps_to_threshold"):
         assert_same_table(tmp_path / "q" / f"{name}.csv", GOLDEN / f"{name}.csv")
-    assert control.QUICK == ControlConfig.quick()
     assert set(result.headline) == {f"{q} {c}" for q in control.HEADLINE_QUANTITIES for c in ("td", "beta-dtd")}
 
 

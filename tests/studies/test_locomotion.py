@@ -47,9 +47,9 @@ def test_quick_grid_gives_the_golden_tables(quick_grid):
     out, result = quick_grid
     for name in ("runs", "aggregates", "power"):
         assert_same_table(out / f"{name}.csv", GOLDEN / f"{name}.csv")
-    for run in locomotion.QUICK.runs():
+    for run in locomotion.LocomotionConfig.quick().runs():
         assert_same_table(out / "runs" / run.key / "returns.csv", GOLDEN / "runs" / f"{run.key}.returns.csv")
-    assert locomotion.QUICK == locomotion.LocomotionConfig.quick()
+    assert locomotion.LocomotionConfig.quick().seeds >= 2
     finals = {}
     for r in result.tables["runs"]:
         finals.setdefault(r["critic"], []).append(r["final_return"])
@@ -63,25 +63,25 @@ def test_render_reads_the_tables_back(quick_grid, tmp_path):
     out, result = quick_grid
     tables = locomotion_render.read_tables(out)
     assert set(tables) == {"runs", "aggregates", "power", "curves", "run_info"}
-    locomotion_render.render(tables, tmp_path, locomotion.QUICK)
+    locomotion_render.render(tables, tmp_path, locomotion.LocomotionConfig.quick())
     assert (tmp_path / "summary.md").read_text() == result.summary.read_text()
 
 
 def test_quick_grid_writes_every_output(quick_grid):
     out, result = quick_grid
-    runs = locomotion.QUICK.runs()
+    runs = locomotion.LocomotionConfig.quick().runs()
     assert len(runs) == 3  # hopper × noise 0 × three critics
     for run in runs:
         header = (out / "runs" / run.key / "returns.csv").read_text().splitlines()[0]
         assert header == "x,mean,std,n_seeds"
         info = json.loads((out / "runs" / run.key / "run.json").read_text())
-        assert len(info["final_return"]) == locomotion.QUICK.seeds
+        assert len(info["final_return"]) == locomotion.LocomotionConfig.quick().seeds
         assert all(np.isfinite(info["final_return"]))
     for fig in ("figure1.png", "figure1.pdf"):
         assert (out / fig).stat().st_size > 1000
     assert (out / "figure1.png").read_bytes()[:8] == PNG_MAGIC
     rows = (out / "runs.csv").read_text().splitlines()
-    assert len(rows) == 1 + 3 * locomotion.QUICK.seeds
+    assert len(rows) == 1 + 3 * locomotion.LocomotionConfig.quick().seeds
     for name, table in result.tables.items():  # the tables are the CSVs' rows (those written)
         if table:
             assert len((out / f"{name}.csv").read_text().splitlines()) == 1 + len(table), name
@@ -99,19 +99,19 @@ def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
     monkeypatch.setattr(train_loop, "run_training", boom)
     markers = sorted((out / "runs").glob("*/run.json"))
     before = [m.stat().st_mtime_ns for m in markers]
-    summary = locomotion.run_study(locomotion.QUICK, out, progress=False)
+    summary = locomotion.run(locomotion.LocomotionConfig.quick(), out).summary
     assert [m.stat().st_mtime_ns for m in markers] == before  # no run was touched
     assert summary.is_file()
 
 
 def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
-    config = dataclasses.replace(locomotion.QUICK, critics=("td",))
+    config = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td",))
     run = config.runs()[0]
     d = tmp_path / "runs" / run.key
     task = {**dataclasses.asdict(run), **config.shared(), "overrides": list(config.overrides)}
     with outdir.claim(tmp_path, locomotion.STUDY, config.to_dict()):  # as run_study does before any run
         train_loop.run_training(locomotion.run_config(task), d, max_chunks=1, progress=False)  # "killed" after one chunk
-    locomotion.run_study(config, tmp_path, progress=False)
+    locomotion.run(config, tmp_path)
     info = json.loads((d / "run.json").read_text())
     assert info["resumed"] is True
     # The resumed run ends with the uninterrupted run's numbers (same seeds, CPU).
@@ -122,12 +122,17 @@ def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
 @pytest.mark.slow  # Ray against local for any task: tests/studies/test_executor.py (default run)
 def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
     import ray  # noqa: F401  (the distributed extra is part of the test install: fail, don't skip)
-    config = dataclasses.replace(locomotion.QUICK, critics=("td",))
-    locomotion.run_study(config, tmp_path, executor="ray", progress=False)
+    config = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td",))
+    locomotion.run(config, tmp_path, executor="ray")
     key = config.runs()[0].key
-    ours = (tmp_path / "runs" / key / "returns.csv").read_text()
-    local = (quick_grid[0] / "runs" / key / "returns.csv").read_text()
-    assert ours == local
+    ours = np.genfromtxt(tmp_path / "runs" / key / "returns.csv", delimiter=",", names=True)
+    local = np.genfromtxt(quick_grid[0] / "runs" / key / "returns.csv", delimiter=",", names=True)
+    assert ours.dtype.names == local.dtype.names
+    # The same steps exactly; the float32 returns to 1e-5: a Ray worker's XLA CPU client reduces in
+    # another order than the parent's (measured: 1e-6 relative, the same before the study contract).
+    np.testing.assert_array_equal(ours["x"], local["x"])
+    for name in ours.dtype.names:
+        np.testing.assert_allclose(ours[name], local[name], rtol=1e-5, atol=1e-6, err_msg=name)
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -140,7 +145,7 @@ def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
 ])
 def test_bad_grid_options(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        dataclasses.replace(locomotion.QUICK, **kwargs)
+        dataclasses.replace(locomotion.LocomotionConfig.quick(), **kwargs)
 
 
 def test_refuses_a_folder_of_another_study(tmp_path, capsys):
@@ -171,7 +176,7 @@ def test_unreachable_ray_address_is_one_line_and_writes_nothing(tmp_path, capsys
 
 def test_ppo_settings_ablation_runs_and_summary():
     """The PPO-settings axis adds one run per β critic (TD's is shared) and two difference tables."""
-    config = dataclasses.replace(locomotion.QUICK, critics=("td", "beta-dtd"), ppo_settings=("own", "td"))
+    config = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td", "beta-dtd"), ppo_settings=("own", "td"))
     runs = config.runs()
     keys = [r.key for r in runs]
     assert keys == ["hopper-noise0-td-state-next", "hopper-noise0-beta-dtd-state-next",
@@ -189,7 +194,7 @@ def test_ppo_settings_ablation_runs_and_summary():
     loss_alone = text.split("The loss alone")[1]
     assert "| better than TD |" in loss_alone  # 200 vs 100 at TD's settings
     with pytest.raises(ValueError, match="ppo_settings"):
-        dataclasses.replace(locomotion.QUICK, ppo_settings=("tuned",))
+        dataclasses.replace(locomotion.LocomotionConfig.quick(), ppo_settings=("tuned",))
     # Ablation variants only for the critics named: beta-naive-dtd keeps the paper's settings alone.
     some = dataclasses.replace(config, critics=("td", "beta-dtd", "beta-naive-dtd"), ablation_critics=("beta-dtd",))
     assert [r.key for r in some.runs()] == keys + ["hopper-noise0-beta-naive-dtd-state-next"]
