@@ -44,6 +44,8 @@ from jax.experimental import jet
 from rl import losses
 from rl.networks import value_network
 
+from _report import command_line, emit  # benchmarks/_report.py (this folder is sys.path[0])
+
 DISCOUNT = float(np.exp(-1.0 * 0.01))
 
 
@@ -152,11 +154,11 @@ def main(argv=None) -> int:
               f"fused {t['beta-dtd-fused'] / t['td-ppo']:5.2f}x  frozen {t['beta-dtd-frozen'] / t['td-ppo']:5.2f}x",
               flush=True)
 
-    cmd = "python benchmarks/bench_losses.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = command_line(__file__, argv)
     lines = [
         "# Critic loss cost: one gradient step of dTD against TD",
         "",
-        f"Command: `{cmd.strip()}`  ",
+        f"Command: `{cmd}`  ",
         f"Machine: {platform.machine()}, {os.cpu_count()} CPU cores, {platform.processor() or platform.platform()}; "
         f"jax {jax.__version__} ({jax.default_backend()}); date {_dt.date.today().isoformat()}; "
         f"load average (1/5/15 min) before {load_before[0]:.1f}/{load_before[1]:.1f}/{load_before[2]:.1f}, "
@@ -188,14 +190,7 @@ def main(argv=None) -> int:
               "along Δs per row. fused = rl.losses.fused_beta_dtd (the TD half reuses the jvp's primal V(s)); "
               "frozen = the same with V̄(s′) of the dTD target given, as PPO's dtd_target_values='rollout' does.", ""]
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, args.out)
-    return 0
+    return emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -42,11 +42,12 @@ from brax import envs
 from brax.training.agents.ppo import networks as ppo_networks
 from brax.training.agents.ppo import train as brax_ppo
 
-from hjb_toolkit.io import write_text
 from rl import ppo
 from rl.presets import from_preset
 from rl.results import cpu_name
 from rl.train_loop import get_trainer
+
+from _report import command_line, emit  # benchmarks/_report.py (this folder is sys.path[0])
 
 ROOT = Path(__file__).resolve().parent.parent
 NUM_ENVS, UNROLL, MINIBATCH, EPOCHS = 64, 32, 512, 7
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
         result = brax_worker(spec) if spec["kind"] == "brax" else ours_worker(spec)
         print(json.dumps(result))
         return 0
-    cmd = "python benchmarks/bench_ppo.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = command_line(__file__, argv)
     load0 = os.getloadavg()
     base = {"kind": "ours", "chunks": args.chunks, "updates_per_chunk": args.updates_per_chunk, "num_seeds": 1}
     variants = {"td": dict(base, critic="td", preset="td"),
@@ -168,7 +169,7 @@ def main(argv=None) -> int:
     lines = [
         "# PPO throughput (hopper), steady state",
         "",
-        f"Command: `{cmd.strip()}`  ",
+        f"Command: `{cmd}`  ",
         f"Machine: {cpu_name()}, CPU only (no GPU in this task), jax {jax.__version__}; date "
         f"{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='minutes')}; load average (1/5/15 min) "
         f"before {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, after {load1[0]:.1f}/{load1[1]:.1f}/{load1[2]:.1f} "
@@ -203,9 +204,7 @@ def main(argv=None) -> int:
         lines.append(f"| {s} | {r['sps']:.0f} | {r['sps'] / s:.0f} | {r['sps'] / s / one:.2f} |")
     lines.append("")
     text = "\n".join(lines)
-    print(text)
-    write_text(ROOT / args.out, text)
-    return 0
+    return emit(text, ROOT / args.out)
 
 
 if __name__ == "__main__":

@@ -27,10 +27,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from hjb_toolkit.io import write_text
 from rl import train_loop
 from rl.presets import from_preset
 from rl.results import cpu_name
+
+from _report import command_line, emit  # benchmarks/_report.py (this folder is sys.path[0])
 
 
 def trial_config(i: int, updates: int):
@@ -63,11 +64,11 @@ def main(argv=None) -> int:
             print(mode, f"{times[mode][-1]:.1f} s (compile {r.compile_seconds:.1f} s)", flush=True)
     load1 = os.getloadavg()
     med = {k: statistics.median(v) for k, v in times.items()}
-    cmd = "python benchmarks/bench_tune.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = command_line(__file__, argv)
     lines = [
         "# Tuning: per-trial overhead, compiled chunk reused against recompiled",
         "",
-        f"Command: `{cmd.strip()}`  ",
+        f"Command: `{cmd}`  ",
         f"Machine: {cpu_name()}, CPU only (no GPU in this task), jax {jax.__version__}; "
         f"date {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='minutes')}; load average "
         f"(1/5/15 min) before {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, after "
@@ -88,9 +89,7 @@ def main(argv=None) -> int:
         "",
     ]
     text = "\n".join(lines)
-    print(text)
-    write_text(Path(args.out), text)
-    return 0
+    return emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -20,16 +20,16 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import jax
 
-from hjb_toolkit.io import write_text
 from rl import losses as rl_losses
 from rl import networks as nets
 from rl import ppo
 from rl.presets import from_preset
 from rl.results import cpu_name
+
+from _report import command_line, emit  # benchmarks/_report.py (this folder is sys.path[0])
 
 
 def registry_loss(cfg: ppo.PPOConfig):
@@ -126,11 +126,11 @@ def main(argv=None) -> int:
                 jax.block_until_ready(g())
                 times[name][k].append(time.perf_counter() - t0)
     load1 = os.getloadavg()
-    cmd = "python benchmarks/bench_update.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = command_line(__file__, argv)
     lines = [
         "# One PPO update on CPU: rollout, advantages, SGD",
         "",
-        f"Command: `{cmd.strip()}`  ",
+        f"Command: `{cmd}`  ",
         f"Machine: {cpu_name()}, CPU only (no GPU in this task), jax {jax.__version__}; "
         f"date {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='minutes')}; load average "
         f"(1/5/15 min) before {load0[0]:.1f}/{load0[1]:.1f}/{load0[2]:.1f}, after "
@@ -151,9 +151,7 @@ def main(argv=None) -> int:
                      f"{100 * m['rollout'] / total:.0f} | {100 * m['sgd'] / total:.0f} |")
     lines.append("")
     text = "\n".join(lines)
-    print(text)
-    write_text(Path(args.out), text)
-    return 0
+    return emit(text, args.out)
 
 
 if __name__ == "__main__":

@@ -18,20 +18,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hjb_toolkit.checks import check_positive_real
 from hjb_toolkit.domain import Box, Domain, RealSpace
 
 ArrayFn = Callable[[jax.Array], jax.Array]
 
 
 def check_discount_rate(discount_rate) -> float:
-    """γ must be a finite positive number: returns it as a float or raises ``ValueError``."""
-    try:
-        g = float(discount_rate)
-    except (TypeError, ValueError):
-        raise TypeError(f"discount_rate must be a real number, got {discount_rate!r}") from None
-    if not np.isfinite(g) or g <= 0.0:
-        raise ValueError(f"discount_rate must be finite and > 0 (a continuous discount rate γ), got {discount_rate!r}")
-    return g
+    """γ must be a finite positive number: returns it as a float or raises ``ValueError``
+    (``TypeError`` when it is not a number)."""
+    return check_positive_real("discount_rate", discount_rate, "a continuous discount rate γ")
 
 
 @dataclass(frozen=True)

@@ -140,18 +140,24 @@ _BOXES = {
     "statediff2d": Box([-2.0, -2.0], [2.0, 2.0]),
 }
 
+
+def _averaged_maker(name: str, make_sde: Callable[[], tuple[ControlledSDE, GaussianPolicy]], method: str):
+    """The factory of problem ``name``: the controlled SDE and policy ``make_sde()`` averaged (by
+    ``method``, see :meth:`ControlledSDE.averaged`) on the fixed box ``_BOXES[name]``; the one
+    override is ``discount_rate``."""
+    def make(discount_rate: float = 1.0) -> FixedPolicyProblem:
+        sde, policy = make_sde()
+        return sde.averaged(policy, discount_rate, _BOXES[name], method=method, name=name, description=_DESC[name])
+
+    return make
+
+
 def _doublewell1d_sde() -> tuple[ControlledSDE, GaussianPolicy]:
     sde = ControlledSDE(drift=lambda s, a: s - s ** 3 + a,
                         diffusion=lambda s, a: jnp.full((1, 1), 0.7) + 0.0 * s[0],
                         reward_rate=lambda s, a: -((s[0] - 1.0) ** 2 + 0.1 * a[0] ** 2))
     policy = GaussianPolicy(mean_fn=lambda s: 0.3 * (1.0 - s), std_fn=lambda s: jnp.full((1,), 0.5) + 0.0 * s)
     return sde, policy
-
-
-def _make_doublewell1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
-    sde, policy = _doublewell1d_sde()
-    return sde.averaged(policy, discount_rate, _BOXES["doublewell1d"], method="closed_form", name="doublewell1d",
-                        description=_DESC["doublewell1d"])
 
 
 def _make_doublewell2d(discount_rate: float = 1.0) -> FixedPolicyProblem:
@@ -173,12 +179,6 @@ def _pendulum_sde() -> tuple[ControlledSDE, GaussianPolicy]:
     policy = GaussianPolicy(mean_fn=lambda s: jnp.stack([-0.5 * s[1]]),
                             std_fn=lambda s: jnp.full((1,), 0.5) + 0.0 * s[0])
     return sde, policy
-
-
-def _make_pendulum(discount_rate: float = 1.0) -> FixedPolicyProblem:
-    sde, policy = _pendulum_sde()
-    return sde.averaged(policy, discount_rate, _BOXES["pendulum"], method="auto", name="pendulum",
-                        description=_DESC["pendulum"])
 
 
 def _make_statediff1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
@@ -228,9 +228,9 @@ _MAKERS: dict[str, Callable[..., FixedPolicyProblem]] = {
     "ou1d": _make_ou1d,
     "lq2d": _lq_maker("lq2d", _LQ2D),
     "lq3d": _lq_maker("lq3d", _LQ3D),
-    "doublewell1d": _make_doublewell1d,
+    "doublewell1d": _averaged_maker("doublewell1d", _doublewell1d_sde, "closed_form"),
     "doublewell2d": _make_doublewell2d,
-    "pendulum": _make_pendulum,
+    "pendulum": _averaged_maker("pendulum", _pendulum_sde, "auto"),
     "statediff1d": _make_statediff1d,
     "statediff2d": _make_statediff2d,
 }
@@ -399,15 +399,7 @@ def _user_spec(name: str, entry: _UserProblem) -> ProblemSpec:
                          f"(they are the overrides, e.g. discount_rate=1.0)")
     description = entry.description
     valid = list(params)
-
-    def checked(fn):
-        def call(**overrides):
-            bad = [k for k in overrides if k not in valid]
-            if bad:
-                raise ValueError(f"problem {name!r} does not take override(s) {bad}; valid overrides: {valid}")
-            return fn(**overrides)
-
-        return call
+    checked = functools.partial(_checked, name, valid)
 
     def as_problem(built, overrides):
         if isinstance(built, LinearQuadraticProblem):
@@ -455,10 +447,8 @@ def _check_name(name: str) -> None:
                          f"'package.module:function' / 'path/to/file.py:function' to your own factory")
 
 
-def _checked(name: str, fn: Callable) -> Callable:
-    """fn(**overrides) with unknown overrides reported as ValueError naming the valid ones."""
-    valid = list(inspect.signature(_MAKERS[name]).parameters)
-
+def _checked(name: str, valid: list[str], fn: Callable) -> Callable:
+    """fn(**overrides) with overrides not in ``valid`` reported as ValueError naming the valid ones."""
     def call(**overrides):
         bad = [k for k in overrides if k not in valid]
         if bad:
@@ -481,21 +471,23 @@ def spec(name: str) -> ProblemSpec:
         return _user_spec(name, _UserProblem(make=fn, description=_first_line(fn), lq=None, sde=None, policy=None))
     _check_name(name)
     maker = _MAKERS[name]
-    defaults = {k: p.default for k, p in inspect.signature(maker).parameters.items()}
+    params = inspect.signature(maker).parameters
+    defaults = {k: p.default for k, p in params.items()}
+    checked = functools.partial(_checked, name, list(params))
     lq = make_lq = None
     if name in _LQ_PARAMS:
-        params = _LQ_PARAMS[name]
+        lq_params = _LQ_PARAMS[name]
 
         def lq_from(discount_rate: float = 1.0, n_std: float = 4.0) -> LinearQuadraticProblem:
-            return _lq(params, discount_rate)
+            return _lq(lq_params, discount_rate)
 
-        make_lq = _checked(name, lq_from)
+        make_lq = checked(lq_from)
         lq = make_lq()
     sde = policy = None
     if name in _SDES:
         sde, policy = _SDES[name]()
     domain = lq.box(defaults["n_std"]) if lq is not None else _BOXES[name]
-    return ProblemSpec(name=name, description=_DESC[name], dim=domain.dim, make=_checked(name, maker), lq=lq,
+    return ProblemSpec(name=name, description=_DESC[name], dim=domain.dim, make=checked(maker), lq=lq,
                        make_lq=make_lq, sde=sde, policy=policy, defaults=defaults, domain=domain,
                        discount_rate=float(defaults["discount_rate"]))
 

@@ -53,10 +53,11 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse.linalg as spla
 
+from hjb_toolkit.checks import check_positive_real
 from hjb_toolkit.problem import check_discount_rate
 from hjb_toolkit.theory import coercivity as _coercivity
 from pde_solvers.fem import assemble_fem, mesh_size
-from pde_solvers.spectrum import (_check_matrices, _check_n_eigs, _check_positive_float, _check_positive_int,
+from pde_solvers.spectrum import (_check_matrices, _check_n_eigs, _check_positive_int,
                                   _dense_standard, _use_dense, spectrum, symmetric_spectrum, top_spectrum)
 
 # ---------------------------------------------------------------------------------------------
@@ -307,7 +308,7 @@ def integrate_error(K, M, discount_rate: float, initial_errors, t_final: float, 
       times (steps + 1,), log_norms (steps + 1, m): log(‖e(t_j)‖_M/‖e(0)‖_M) per column.
     """
     g = check_discount_rate(discount_rate)
-    t_final = _check_positive_float("t_final", t_final)
+    t_final = check_positive_real("t_final", t_final)
     steps = _check_positive_int("steps", steps)
     K, M = _check_matrices(K, M)
     E = np.array(initial_errors, dtype=np.float64)
@@ -405,10 +406,10 @@ def rates_from_matrices(K, M, discount_rate: float, F=None, *, coercivity=None, 
     n_eigs = _check_n_eigs(n_eigs, n)
     n_random = _check_positive_int("n_random", n_random, minimum=0)
     if t_final is not None:
-        t_final = _check_positive_float("t_final", t_final)
+        t_final = check_positive_real("t_final", t_final)
     if steps is not None:
         steps = _check_positive_int("steps", steps)
-    step_size = _check_positive_float("step_size", step_size)
+    step_size = check_positive_real("step_size", step_size)
     fit_fraction = float(fit_fraction)
     if not 0.0 < fit_fraction <= 1.0:
         raise ValueError(f"fit_fraction must be in (0, 1], got {fit_fraction!r}")

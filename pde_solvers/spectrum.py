@@ -13,7 +13,6 @@ pde_solvers.step_bound live here too. (Split out of pde_solvers.rates, issue 21.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import scipy.linalg as sla
@@ -39,16 +38,6 @@ def _check_positive_int(name: str, value, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
-
-
-def _check_positive_float(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a positive real number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0.0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
 
 
 def _check_matrices(K, M) -> tuple[sp.csc_matrix, sp.csc_matrix]:

@@ -17,10 +17,11 @@ from typing import Any, Sequence
 import numpy as np
 import scipy.sparse.linalg as spla
 
+from hjb_toolkit.checks import check_positive_real
 from hjb_toolkit.problem import check_discount_rate
 from pde_solvers.fem import assemble_fem, mesh_size
-from pde_solvers.spectrum import (_check_matrices, _check_method, _check_n_eigs, _check_positive_float,
-                                  _check_positive_int, _dense_standard, _use_dense, spectrum, top_spectrum)
+from pde_solvers.spectrum import (_check_matrices, _check_method, _check_n_eigs, _check_positive_int,
+                                  _dense_standard, _use_dense, spectrum, top_spectrum)
 
 @dataclass(frozen=True, eq=False)
 class StepBound:
@@ -136,7 +137,7 @@ def iterate(K, M, discount_rate: float, eta: float, iterations: int, *, F=None, 
       (iterations + 1,) ratios; inf once the iterate overflows.
     """
     g = check_discount_rate(discount_rate)
-    eta = _check_positive_float("eta", eta)
+    eta = check_positive_real("eta", eta)
     iterations = _check_positive_int("iterations", iterations)
     K, M = _check_matrices(K, M)
     n = K.shape[0]

@@ -100,6 +100,24 @@ def config_overrides(args: argparse.Namespace, cls: type, *, skip: Sequence[str]
     return out
 
 
+PROBLEM_HELP = ("a registered problem name (see `hjbtk problems`), or your own factory as "
+                "package.module:function or path/to/file.py:function (docs/your-own-sde.md)")
+"""Help of the ``problem`` positional argument of every command that takes one."""
+
+
+def add_problem_argument(parser: argparse.ArgumentParser) -> None:
+    """The ``problem`` positional argument (a registered name or a user factory, resolved by
+    :func:`hjb_toolkit.problems.get`/``spec``) of ``hjbtk rates/solve/evaluate/expected``."""
+    parser.add_argument("problem", help=PROBLEM_HELP)
+
+
+def add_problem_command(subparsers, name: str, **kwargs) -> argparse.ArgumentParser:
+    """``subparsers.add_parser(name, **kwargs)`` with the ``problem`` positional argument first."""
+    parser = subparsers.add_parser(name, **kwargs)
+    add_problem_argument(parser)
+    return parser
+
+
 def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None:
     """A study grid's list of names: not empty, every entry among ``valid`` (ValueError naming
     ``param`` and the valid names otherwise)."""
@@ -110,4 +128,5 @@ def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None
             raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
 
 
-__all__ = ["add_config_arguments", "check_names", "config_overrides", "field_docs"]
+__all__ = ["PROBLEM_HELP", "add_config_arguments", "add_problem_argument", "add_problem_command",
+           "check_names", "config_overrides", "field_docs"]

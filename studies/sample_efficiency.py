@@ -126,6 +126,30 @@ def method(name: str) -> Method:
     return Method(name, "network", 1, name)
 
 
+def _is_count(v) -> bool:
+    """An integer >= 1 (not a bool)."""
+    return not isinstance(v, bool) and isinstance(v, (int, np.integer)) and v >= 1
+
+
+def _is_dt(d) -> bool:
+    """A time step :func:`hjb_toolkit.simulate.check_dt` takes (finite, > 0)."""
+    try:
+        check_dt(d)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _check_grid(name: str, values, valid, what: str, *, empty: str | None = None) -> None:
+    """Every entry of the grid ``values`` passes ``valid``, else ``ValueError("<name> must hold <what>, got
+    <entry>")``; with ``empty``, the grid may not be empty (``"<name> must hold <empty>"``)."""
+    if empty is not None and not values:
+        raise ValueError(f"{name} must hold {empty}")
+    for v in values:
+        if not valid(v):
+            raise ValueError(f"{name} must hold {what}, got {v!r}")
+
+
 @dataclass(frozen=True)
 class SampleEfficiencyConfig:
     """The sample-efficiency study (field by field).
@@ -215,38 +239,26 @@ class SampleEfficiencyConfig:
             if problems.spec(p).dim > 2:
                 raise ValueError(f"problem {p!r} has dimension {problems.spec(p).dim}; this study takes 1-D and 2-D "
                                  f"problems (the model-based FEM solve)")
-        for name in ("dts", "network_dts"):
-            vals = getattr(self, name)
-            if name == "dts" and not vals:
-                raise ValueError("dts must hold at least one Δt > 0")
-            for d in vals:
-                try:
-                    check_dt(d)
-                except (TypeError, ValueError):
-                    raise ValueError(f"{name} must hold finite Δt > 0, got {d!r}") from None
+        _check_grid("dts", self.dts, _is_dt, "finite Δt > 0", empty="at least one Δt > 0")
+        _check_grid("network_dts", self.network_dts, _is_dt, "finite Δt > 0")
         for name in ("seeds", "steps_per_path", "substeps", "network_updates", "network_batch", "feature_degree_1d",
                      "feature_degree_2d", "identify_degree", "fem_cells_1d", "fem_cells_2d", "grid_points_1d",
                      "grid_points_2d", "state_sample"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            if not _is_count(v):
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
         if self.steps_per_path < 3:
             raise ValueError(f"steps_per_path must be >= 3 (PhiBE-2 and the second-order model need two steps, "
                              f"iv-dTD the previous one), got {self.steps_per_path}")
-        for name in ("sizes", "network_sizes"):
-            vals = getattr(self, name)
-            if name == "sizes" and not vals:
-                raise ValueError("sizes must hold at least one number of transitions")
-            for n in vals:
-                if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1 or n % self.steps_per_path:
-                    raise ValueError(f"{name} must hold positive multiples of steps_per_path={self.steps_per_path}, "
-                                     f"got {n!r}")
+        multiple = lambda n: _is_count(n) and n % self.steps_per_path == 0  # noqa: E731
+        what = f"positive multiples of steps_per_path={self.steps_per_path}"
+        _check_grid("sizes", self.sizes, multiple, what, empty="at least one number of transitions")
+        _check_grid("network_sizes", self.network_sizes, multiple, what)
         if not (math.isfinite(self.network_learning_rate) and self.network_learning_rate > 0):
             raise ValueError(f"network_learning_rate must be finite and > 0, got {self.network_learning_rate!r}")
         if not (math.isfinite(self.ridge) and self.ridge >= 0):
             raise ValueError(f"ridge must be finite and >= 0, got {self.ridge!r}")
-        if not self.network_hidden or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1
-                                          for h in self.network_hidden):
+        if not self.network_hidden or not all(_is_count(h) for h in self.network_hidden):
             raise ValueError(f"network_hidden must hold integers >= 1, got {self.network_hidden!r}")
 
     @classmethod

@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -153,6 +153,12 @@ def _legend(fig, axes) -> None:
     fig.legend(list(entries.values()), list(entries), loc="outside right upper", fontsize=7)
 
 
+def _table(caption: str, header: str, align: str, rows: Sequence, row: Callable[..., str]) -> list[str]:
+    """A captioned markdown table's lines: the caption, a blank line, the header and alignment rows,
+    ``row(r)`` for each of ``rows``, a blank line; none when ``rows`` is empty."""
+    return [caption, "", header, align, *map(row, rows), ""] if rows else []
+
+
 def _ci(m, lo, hi) -> str:
     return f"{_g(m)} [{_g(lo)}, {_g(hi)}]"
 
@@ -230,60 +236,70 @@ _PREDICTIONS = [
 
 def _problem_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
     """The section of one problem: its figure, winners, N-slopes, Δt-slopes and best Δt."""
-    lines = [f"## {prob}", "", f"![error vs N](error_vs_n_{prob}.png)", ""]
-    ws = sorted((w for w in tables.get("winners", []) if w["problem"] == prob),
-                key=lambda w: (-w["dt"], w["n_transitions"]))
-    if ws:
-        lines += ["Winner per Δt and N (ratio = runner-up/winner, 95 % interval; best of each family):", "",
-                  "| Δt | N | winner | error | runner-up | ratio | resolved | best per family |",
-                  "|---:|---:|---|---:|---|---:|---|---|"]
-        lines += [f"| {w['dt']:g} | {_n(w['n_transitions'])} | {w['winner']} | {_g(w['error'])} | "
-                  f"{w['runner_up']} | {_ci(w['ratio'], w['ratio_low'], w['ratio_high'])} | "
-                  f"{'yes' if w['resolved'] else 'no'} | {w['best_per_family']} |" for w in ws]
-        lines.append("")
-    sl = [r for r in tables.get("n_slopes", []) if r["problem"] == prob]
-    if sl:
-        lines += ["Slope of log error on log N (predicted −½ where sampling dominates):", "",
-                  "| method | Δt | N range | slope [95 %] | verdict | error at min N → max N |",
-                  "|---|---:|---|---:|---|---|"]
-        lines += [f"| {r['method']} | {r['dt']:g} | {_n(r['n_min'])}–{_n(r['n_max'])} | "
-                  f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} | "
-                  f"{_g(r['error_at_n_min'])} → {_g(r['error_at_n_max'])} |" for r in sl]
-        lines.append("")
-    return lines + _dt_lines(tables, prob)
+    ws = sorted(_rows(tables, "winners", prob), key=lambda w: (-w["dt"], w["n_transitions"]))
+    return [f"## {prob}", "", f"![error vs N](error_vs_n_{prob}.png)", "",
+            *_table("Winner per Δt and N (ratio = runner-up/winner, 95 % interval; best of each family):",
+                    "| Δt | N | winner | error | runner-up | ratio | resolved | best per family |",
+                    "|---:|---:|---|---:|---|---:|---|---|", ws, _winner_row),
+            *_table("Slope of log error on log N (predicted −½ where sampling dominates):",
+                    "| method | Δt | N range | slope [95 %] | verdict | error at min N → max N |",
+                    "|---|---:|---|---:|---|---|", _rows(tables, "n_slopes", prob), _n_slope_row),
+            *_dt_lines(tables, prob)]
 
 
 def _dt_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
     """One problem's Δt-slopes (with the error-vs-Δt figure) and best Δt per method and N."""
-    lines = []
-    ds = [r for r in tables.get("dt_slopes", []) if r["problem"] == prob]
-    if ds:
-        lines += [f"![error vs Δt](error_vs_dt_{prob}.png)", "",
-                  "Slope of log error on log Δt at fixed N (−½: sample-dominated; +order: the discretisation "
-                  "floor):", "", "| method | order | N | slope [95 %] | verdict |", "|---|---:|---:|---:|---|"]
-        lines += [f"| {r['method']} | {r['order']} | {_n(r['n_transitions'])} | "
-                  f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} |" for r in ds]
-        lines.append("")
-    to = [r for r in tables.get("tradeoff", []) if r["problem"] == prob]
+    ds, to = _rows(tables, "dt_slopes", prob), _rows(tables, "tradeoff", prob)
+    lines = [f"![error vs Δt](error_vs_dt_{prob}.png)", ""] if ds else []
+    lines += _table("Slope of log error on log Δt at fixed N (−½: sample-dominated; +order: the discretisation "
+                    "floor):", "| method | order | N | slope [95 %] | verdict |", "|---|---:|---:|---:|---|",
+                    ds, _dt_slope_row)
     if to:
-        lines += ["Best Δt per method and N (resolved: its interval lies below every other Δt's):", "",
-                  "| method | N | best Δt | error | runner-up Δt (error) | resolved |", "|---|---:|---:|---:|---|---|"]
-        lines += [f"| {r['method']} | {_n(r['n_transitions'])} | {r['best_dt']:g} | "
-                  f"{_ci(r['error'], r['low'], r['high'])} | {r['runner_up_dt']:g} ({_g(r['runner_up_error'])}) | "
-                  f"{'yes' if r['resolved'] else 'no'} |" for r in to]
-        lines += ["", _tradeoff_sentence(to), ""]
+        lines += _table("Best Δt per method and N (resolved: its interval lies below every other Δt's):",
+                        "| method | N | best Δt | error | runner-up Δt (error) | resolved |",
+                        "|---|---:|---:|---:|---|---|", to, _tradeoff_row) + [_tradeoff_sentence(to), ""]
     return lines
+
+
+def _rows(tables: Mapping[str, Sequence[Mapping]], name: str, prob: str) -> list[Mapping]:
+    """The rows of table ``name`` for problem ``prob``."""
+    return [r for r in tables.get(name, []) if r["problem"] == prob]
+
+
+def _winner_row(w: Mapping) -> str:
+    return (f"| {w['dt']:g} | {_n(w['n_transitions'])} | {w['winner']} | {_g(w['error'])} | {w['runner_up']} | "
+            f"{_ci(w['ratio'], w['ratio_low'], w['ratio_high'])} | {'yes' if w['resolved'] else 'no'} | "
+            f"{w['best_per_family']} |")
+
+
+def _n_slope_row(r: Mapping) -> str:
+    return (f"| {r['method']} | {r['dt']:g} | {_n(r['n_min'])}–{_n(r['n_max'])} | "
+            f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} | "
+            f"{_g(r['error_at_n_min'])} → {_g(r['error_at_n_max'])} |")
+
+
+def _dt_slope_row(r: Mapping) -> str:
+    return (f"| {r['method']} | {r['order']} | {_n(r['n_transitions'])} | "
+            f"{_ci(r['slope'], r['slope_low'], r['slope_high'])} | {r['verdict']} |")
+
+
+def _tradeoff_row(r: Mapping) -> str:
+    return (f"| {r['method']} | {_n(r['n_transitions'])} | {r['best_dt']:g} | {_ci(r['error'], r['low'], r['high'])} | "
+            f"{r['runner_up_dt']:g} ({_g(r['runner_up_error'])}) | {'yes' if r['resolved'] else 'no'} |")
 
 
 def _cost_lines(summary: Sequence[Mapping]) -> list[str]:
     cost = {}
     for r in summary:
         cost.setdefault((r["problem"], r["family"], r["n_transitions"]), []).append(r["seconds_per_fit"])
-    lines = ["## Cost", "", "Mean seconds per fit (one seed) by problem, family and N:", "",
-             "| problem | family | N | seconds per fit |", "|---|---|---:|---:|"]
-    lines += [f"| {p} | {f} | {_n(n)} | {np.mean(v):.3g} |" for (p, f, n), v in sorted(cost.items())]
-    lines.append("")
-    return lines
+    return ["## Cost", "", *_table("Mean seconds per fit (one seed) by problem, family and N:",
+                                   "| problem | family | N | seconds per fit |", "|---|---|---:|---:|",
+                                   sorted(cost.items()), _cost_row)]
+
+
+def _cost_row(item) -> str:
+    (p, f, n), v = item
+    return f"| {p} | {f} | {_n(n)} | {np.mean(v):.3g} |"
 
 
 def _tradeoff_sentence(rows) -> str:

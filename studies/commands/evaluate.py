@@ -27,6 +27,7 @@ from hjb_toolkit.identify import MODEL_CLASSES, ORDERS
 from rl import losses as L
 from rl.evaluation import FitConfig, check_fit_dt, fit_value
 from studies import outdir
+from studies.configargs import add_problem_command
 from studies.figures import plot_value
 from studies.model_based import evaluate_model_based
 from studies.value_error import reference, value_metrics
@@ -35,13 +36,11 @@ DEGREES = range(0, 9)  # the polynomial class's total degree on the command line
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("evaluate", help="fit a critic by TD/dTD and compare it with the exact V",
-                              description="Model-free policy evaluation (Algorithm 1) of a registered problem, "
-                                          "scored by relative, centred and H1 errors against the exact value (LQ "
-                                          "closed form on the inner half of the box, else P2 FEM), on the grid and "
-                                          "weighted by the training states.")
-    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`), or your own factory as "
-                                   "package.module:function or path/to/file.py:function (docs/your-own-sde.md)")
+    p = add_problem_command(subparsers, "evaluate", help="fit a critic by TD/dTD and compare it with the exact V",
+                            description="Model-free policy evaluation (Algorithm 1) of a registered problem, "
+                                        "scored by relative, centred and H1 errors against the exact value (LQ "
+                                        "closed form on the inner half of the box, else P2 FEM), on the grid and "
+                                        "weighted by the training states.")
     p.add_argument("--method", choices=("model-free", "model-based"), default="model-free",
                    help="model-free: a critic loss (--loss); model-based: fit the SDE from the transitions and "
                         "solve its HJB by FEM (studies.model_based)")

@@ -19,17 +19,17 @@ from hjb_toolkit.io import write_json
 from rl import expected as E
 from rl import losses as L
 from studies import dynamics, outdir, resources
+from studies.configargs import add_problem_command
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "expected", help="a critic loss's exact expected fixed point, bias and rate for one problem (rl.expected)",
+    p = add_problem_command(
+        subparsers, "expected",
+        help="a critic loss's exact expected fixed point, bias and rate for one problem (rl.expected)",
         description="Compute the expected semi-gradient A theta - b of a registered critic loss exactly "
                     "(Gauss-Hermite in the increment, through the simulator's reflection) for linear features "
                     "and the states fit_value trains on; print the fixed point, its errors against V^pi, the "
                     "spectrum's rate, stability and largest stable step.")
-    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`), or your own factory as "
-                                   "package.module:function or path/to/file.py:function (docs/your-own-sde.md)")
     p.add_argument("--loss", required=True, help="a registered critic loss (see rl.losses.LOSSES)")
     p.add_argument("--dt", type=float, required=True, help="time step dt > 0")
     p.add_argument("--beta", type=float, default=None, help="dTD weight of the beta-losses (default 0.5 for them)")

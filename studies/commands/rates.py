@@ -18,6 +18,7 @@ from hjb_toolkit.io import write_json
 from pde_solvers.fem import assemble_fem
 from pde_solvers.rates import _WORST_CASE_MAX_DOFS, convergence_rates, step_bound_from_matrices
 from studies import outdir, resources
+from studies.configargs import add_problem_command
 from studies.convergence import worst_case
 from studies.convergence_render import plot_error_results
 
@@ -26,13 +27,11 @@ _DEFAULT_WORST_CELLS = {1: 48, 2: 12, 3: 5}
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "rates", help="convergence rates of the idealised dynamics dV/dt = TV - V for one problem",
+    p = add_problem_command(
+        subparsers, "rates", help="convergence rates of the idealised dynamics dV/dt = TV - V for one problem",
         description="Measure the rates of dV/dt = TV - V on a finite-element mesh: the paper's c/gamma, the L2 "
                     "estimate (gamma - b^2/alpha)/gamma, the numerical and spectral abscissae and the empirical "
                     "decay rate; write DIR/rates.json and a figure, print the fields.")
-    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`), or your own factory as "
-                                   "package.module:function or path/to/file.py:function (docs/your-own-sde.md)")
     p.add_argument("--cells", type=int, default=None,
                    help="cells per axis (default by dimension: 1-D 128, 2-D 32, 3-D 12)")
     p.add_argument("--order", type=int, default=1, choices=(1, 2), help="finite-element order (default 1)")

@@ -25,6 +25,7 @@ from pde_solvers import solve_fd, solve_fem
 from pde_solvers.optimal import policy_iteration
 from studies import outdir, resources
 from studies.cli import CLIError
+from studies.configargs import add_problem_command
 from studies.figures import plot_value
 
 METHODS = ("fem", "fd", "lqr", "optimal")
@@ -43,13 +44,11 @@ GRID_POINTS = {1: 65, 2: 33, 3: 11}
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "solve", help="exact V^pi of a built-in problem (FEM, finite differences or LQ closed form)",
+    p = add_problem_command(
+        subparsers, "solve", help="exact V^pi of a built-in problem (FEM, finite differences or LQ closed form)",
         description="Solve the fixed-policy HJB (gamma - L)V = rho on the problem's box with reflecting walls "
                     "(fem, fd), or evaluate the whole-space linear-quadratic closed form (lqr). Writes "
                     "OUT/solution.json and OUT/value.png/.pdf.")
-    p.add_argument("problem", help="a registered problem name (see `hjbtk problems`), or your own factory as "
-                                   "package.module:function or path/to/file.py:function (docs/your-own-sde.md)")
     p.add_argument("--method", choices=METHODS, default="fem",
                    help="fem (default), fd, lqr (closed form) or optimal (V* and a* by policy iteration)")
     p.add_argument("--order", type=int, choices=(1, 2), default=1, help="FEM element order (default 1)")

@@ -38,6 +38,16 @@ def _beta(name):
     return 0.5 if L.LOSSES[name].takes_beta else None
 
 
+def _ou1d_near_the_walls():
+    """ou1d on its box at a coarse Δt = 0.1, cubic features, and ν = 12 equal point masses spread to
+    0.02 from each wall, so reflection matters: ``(problem, dt, features, points, states)``."""
+    problem = problems.get("ou1d")
+    lo, hi = problem.domain.lower[0], problem.domain.upper[0]
+    points = np.linspace(lo + 0.02, hi - 0.02, 12)[:, None]
+    states = E.StateDistribution(points, np.ones(len(points)))
+    return problem, 0.1, E.polynomial_features(problem.domain, 3), points, states
+
+
 # --- a local stand-in of the lagged-instrument loss (needs="previous"), for the "previous" path only -------
 
 def iv_dtd_standin(value_fn, params, batch, *, discount):
@@ -82,13 +92,7 @@ def _simulated_batch(problem, points, dt, n_succ, seed, needs):
 
 @pytest.mark.parametrize("loss", ["td", "naive-dtd", "dtd", "beta-dtd", IV_STANDIN])
 def test_expected_gradient_matches_monte_carlo_through_the_walls(loss):
-    # ou1d on its box at a coarse Δt, ν concentrated near the walls too, so reflection matters.
-    problem = problems.get("ou1d")
-    dt = 0.1
-    features = E.polynomial_features(problem.domain, 3)
-    lo, hi = problem.domain.lower[0], problem.domain.upper[0]
-    points = np.linspace(lo + 0.02, hi - 0.02, 12)[:, None]
-    states = E.StateDistribution(points, np.ones(len(points)))
+    problem, dt, features, points, states = _ou1d_near_the_walls()
     name = loss if isinstance(loss, str) else loss.name
     beta = _beta(loss) if isinstance(loss, str) else None
     A, b, _ = E.expected_system(problem, loss, dt, features, states, beta=beta)
@@ -306,12 +310,7 @@ def test_least_squares_system_matches_monte_carlo_through_the_walls(method):
     mask = False
     from rl import least_squares as LS
 
-    problem = problems.get("ou1d")
-    dt = 0.1
-    features = E.polynomial_features(problem.domain, 3)
-    lo, hi = problem.domain.lower[0], problem.domain.upper[0]
-    points = np.linspace(lo + 0.02, hi - 0.02, 12)[:, None]
-    states = E.StateDistribution(points, np.ones(len(points)))
+    problem, dt, features, points, states = _ou1d_near_the_walls()
     # 40 nodes: across a wall the reflected (and masked) integrand is only piecewise smooth, and the
     # default 10 nodes are off by up to 0.5 % in A θ − b for these states 0.02 from a wall (measured:
     # 10 → 40 → 80 nodes moves it by 7e-3, then 4e-4), which this many rows resolve

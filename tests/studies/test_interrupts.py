@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -97,21 +98,33 @@ def _assert_bit_for_bit(a: Path, b: Path, chunks: int) -> None:
     assert (a / "returns.csv").read_text() == (b / "returns.csv").read_text()
 
 
+@contextlib.contextmanager
+def _holding_the_lock(first: subprocess.Popen, out: Path):
+    """Once ``first`` has claimed ``out``, pause it (SIGSTOP) so that it holds the lock while the body
+    starts a second writer; SIGCONT on the way out."""
+    _wait_for(lambda: outdir.holder(out) == first.pid, "the first run's claim", proc=first)
+    first.send_signal(signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        first.send_signal(signal.SIGCONT)
+
+
+def _assert_refused(second: subprocess.Popen, holder: int) -> None:
+    """The second writer was refused at once: exit 2, one line naming the holder's PID."""
+    _, err = second.communicate(timeout=300)
+    assert second.returncode == 2
+    assert f"is in use by another hjbtk run (PID {holder})" in _one_line(err)
+
+
 def test_early_sigint_leaves_a_checkpoint_and_a_second_writer_is_refused(tmp_path):
     args = _train_args(tmp_path)
     cut = tmp_path / "cut"
     first = _cli(*args, "--out", str(cut))
     _wait_for(lambda: _catches_sigterm(first.pid), "the stop handlers", proc=first)
     first.send_signal(signal.SIGINT)  # still importing jax: the run must stop after its first chunk
-    _wait_for(lambda: outdir.holder(cut) == first.pid, "the first run's claim", proc=first)
-    first.send_signal(signal.SIGSTOP)  # hold the lock while the second writer starts
-    try:
-        second = _cli(*args, "--out", str(cut))
-        _, err = second.communicate(timeout=300)
-        assert second.returncode == 2
-        assert f"is in use by another hjbtk run (PID {first.pid})" in _one_line(err)
-    finally:
-        first.send_signal(signal.SIGCONT)
+    with _holding_the_lock(first, cut):
+        _assert_refused(_cli(*args, "--out", str(cut)), first.pid)
     _, err = first.communicate(timeout=300)
     assert first.returncode == 130, err
     assert f"SIGINT: stopped after chunk 1 of {TRAIN_STEPS // 512 + 1}" in err and "--resume" in err
@@ -148,18 +161,12 @@ def test_sigint_checkpoints_and_resume_is_bit_for_bit_and_a_second_writer_is_ref
     full, cut = tmp_path / "full", tmp_path / "cut"
 
     first = _cli(*args, "--out", str(full))
-    _wait_for(lambda: outdir.holder(full) == first.pid, "the first run's claim", proc=first)
-    first.send_signal(signal.SIGSTOP)  # hold the lock while the second writer starts
-    try:
+    with _holding_the_lock(first, full):
         second = _cli(*args, "--out", str(full))
         interrupted = _cli(*args, "--out", str(cut))
         _wait_for(lambda: _catches_sigterm(interrupted.pid), "the stop handlers", proc=interrupted)
         interrupted.send_signal(signal.SIGINT)  # still importing jax: the run must stop after its first chunk
-        _, err = second.communicate(timeout=300)
-        assert second.returncode == 2
-        assert f"is in use by another hjbtk run (PID {first.pid})" in _one_line(err)
-    finally:
-        first.send_signal(signal.SIGCONT)
+        _assert_refused(second, first.pid)
     _, err = interrupted.communicate(timeout=300)
     assert interrupted.returncode == 130, err
     assert "SIGINT: stopped after chunk 1 of 79" in err and "--resume" in err
