@@ -88,4 +88,21 @@ def format_value(value, digits: int = 4) -> str:
     return str(value)
 
 
-__all__ = ["Progress", "StudyResult", "format_value", "printer", "resolve_progress", "silent"]
+def parse_cell(value: str, empty=None):
+    """A CSV cell as :func:`hjb_toolkit.io.write_csv` wrote it, back as its value: bools, ints, floats
+    (nan/inf included), else the text; an empty cell is ``empty``."""
+    if value in ("True", "False"):
+        return value == "True"
+    if value == "":
+        return empty
+    try:
+        return int(value)
+    except ValueError:
+        pass
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
+__all__ = ["Progress", "StudyResult", "format_value", "parse_cell", "printer", "resolve_progress", "silent"]

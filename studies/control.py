@@ -792,13 +792,10 @@ def _report(summary: dict) -> str:
 
 def grid(config: ControlConfig) -> rungrid.Grid:
     """The study's run grid (`studies.rungrid`)."""
-    def header(n: int, finished: int, todo: int, kind: str) -> str:
-        return (f"control: {n} runs, {finished} already finished, {todo} to run ({config.seeds} seeds × "
-                f"{config.timesteps} steps, exact evaluation every {config.eval_every} updates, executor={kind})")
-
+    detail = f"{config.seeds} seeds × {config.timesteps} steps, exact evaluation every {config.eval_every} updates"
     return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
                         task=lambda run, d, verbose: _task(config, run, d, verbose), worker=run_one,
-                        header=header, report=_report, names=True)
+                        detail=detail, report=_report, names=True)
 
 
 def run(config: ControlConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,

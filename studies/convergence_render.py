@@ -29,7 +29,7 @@ from hjb_toolkit import problems  # noqa: E402
 from hjb_toolkit.io import save_figure, write_text  # noqa: E402
 from pde_solvers.rates import VERDICTS  # noqa: E402
 from studies import dynamics  # noqa: E402
-from studies.contract import format_value  # noqa: E402
+from studies.contract import format_value, parse_cell  # noqa: E402
 
 TABLES = ("rates", "trajectories", "worst_case", "dynamics")
 
@@ -42,22 +42,6 @@ _BOUNDS = (("paper_rate", "paper c/γ", "tab:red", ":"), ("l2_bound_rate", "(γ�
 # Reading the tables back
 
 
-def _parse(value: str):
-    """A CSV cell as written by :func:`hjb_toolkit.io.write_csv`: bools, None (empty), ints, floats, text."""
-    if value in ("True", "False"):
-        return value == "True"
-    if value == "":
-        return None
-    try:
-        return int(value)
-    except ValueError:
-        pass
-    try:
-        return float(value)
-    except ValueError:
-        return value
-
-
 def read_tables(out: str | Path) -> dict[str, list[dict]]:
     """The study's CSVs in ``out`` as tables (values parsed; a missing table is left out)."""
     tables = {}
@@ -65,7 +49,7 @@ def read_tables(out: str | Path) -> dict[str, list[dict]]:
         path = Path(out) / f"{name}.csv"
         if path.is_file():
             with open(path, newline="") as f:
-                tables[name] = [{k: _parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
+                tables[name] = [{k: parse_cell(v) for k, v in row.items()} for row in csv.DictReader(f)]
     return tables
 
 

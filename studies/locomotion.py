@@ -287,13 +287,10 @@ def _task(config: LocomotionConfig, run: Run, d: Path, verbose: bool) -> dict:
 
 def grid(config: LocomotionConfig) -> rungrid.Grid:
     """The study's run grid (`studies.rungrid`)."""
-    def header(n: int, finished: int, todo: int, kind: str) -> str:
-        return (f"locomotion: {n} runs, {finished} already finished, {todo} to run ({config.seeds} seeds × "
-                f"{config.steps} steps each, executor={kind})")
-
     return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
                         task=lambda run, d, verbose: _task(config, run, d, verbose), worker=train_run,
-                        header=header, report=lambda s: f"final return {rungrid.mean_text(s['final_return'])}")
+                        detail=f"{config.seeds} seeds × {config.steps} steps each",
+                        report=lambda s: f"final return {rungrid.mean_text(s['final_return'])}")
 
 
 #: The tables written only when they have rows (the others always are).

@@ -28,7 +28,7 @@ import numpy as np
 
 from hjb_toolkit.io import read_json
 from studies import outdir
-from studies.contract import Progress, format_value, resolve_progress
+from studies.contract import Progress, format_value, parse_cell, resolve_progress
 from studies.executor import Executor, LocalExecutor, make_executor
 from studies.stats import mean_interval
 
@@ -63,7 +63,7 @@ class Grid:
       runs: the runs, in grid order (each with a ``key``).
       task: (run, its folder, whether the worker prints its own progress) → the worker's task dict.
       worker: the module-level function that trains one run and returns its ``run.json``.
-      header: (runs, finished, to do, executor kind) → the first progress line.
+      detail: what each run is (e.g. "5 seeds × 200000 steps"), in the first progress line.
       report: a finished run's summary → what its progress line says (before the wall time).
       names: pass the run keys to the executor as task names.
     """
@@ -73,7 +73,7 @@ class Grid:
     runs: Sequence
     task: Callable[[Any, Path, bool], dict]
     worker: Callable[[dict], dict]
-    header: Callable[[int, int, int, str], str]
+    detail: str
     report: Callable[[dict], str]
     names: bool = False
 
@@ -100,7 +100,8 @@ def run_grid(grid: Grid, out: str | Path, finish: Callable[[Path, dict], Any], *
     # a bad --ray-address fails before any write
     with _executor(executor, ray_address) as (ex, kind), outdir.claim(out, grid.study, grid.settings) as out:
         todo, done = split_finished(out, grid.runs)
-        log(grid.header(len(grid.runs), len(done), len(todo), kind))
+        log(f"{grid.study}: {len(grid.runs)} runs, {len(done)} already finished, {len(todo)} to run "
+            f"({grid.detail}, executor={kind})")
         verbose = progress not in (None, False) and kind == "local"
         tasks = [grid.task(run, run_dir(out, run), verbose) for run in todo]
 
@@ -165,17 +166,8 @@ def read_long_curves(path: str | Path, columns: Sequence[str]) -> dict[str, np.n
 # ----------------------------------------------------------------------------- shared by the renders
 
 def parse(value: str):
-    """A CSV cell back as the value written: bool, int, float (nan/inf included) or the string."""
-    if value in ("True", "False"):
-        return value == "True"
-    try:
-        return int(value)
-    except ValueError:
-        pass
-    try:
-        return float(value)
-    except ValueError:
-        return value
+    """A CSV cell back as the value written (`studies.contract.parse_cell`; an empty cell stays '')."""
+    return parse_cell(value, empty="")
 
 
 def read_table(path: str | Path) -> list[dict]:

@@ -18,6 +18,7 @@ from rl.presets import from_preset
 from studies import control
 from studies.cli import main
 from studies.control import ControlConfig, EvaluationConfig, ExactEvaluation
+from golden_tables import assert_same_table
 
 
 def _frozen_policy(env: str):
@@ -153,20 +154,6 @@ def test_study_writes_its_outputs_resumes_and_refuses_a_foreign_folder(tmp_path)
 
 
 GOLDEN = Path(__file__).parent / "golden" / "control"
-
-
-def assert_same_table(path: Path, golden: Path) -> None:
-    """The CSV at ``path`` against the golden one: same header and rows, strings and integers exactly,
-    floats to rtol 1e-9 (NaN equal to NaN)."""
-    ours, theirs = (list(csv.DictReader(open(p))) for p in (path, golden))
-    assert len(ours) == len(theirs), path.name
-    assert list(ours[0]) == list(theirs[0]), path.name
-    for a, b in zip(ours, theirs):
-        for k in b:
-            if a[k] == b[k]:
-                continue
-            x, y = float(a[k]), float(b[k])
-            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-9, abs=0), (path.name, k, a, b)
 
 
 def test_quick_preset_gives_the_golden_tables(tmp_path):

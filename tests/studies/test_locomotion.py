@@ -1,9 +1,7 @@
 """The locomotion grid end to end on its quick preset (real Brax hopper, tiny budget)."""
 
-import csv
 import dataclasses
 import json
-import math
 import socket
 from pathlib import Path
 
@@ -13,22 +11,9 @@ import pytest
 from rl import train_loop
 from studies import locomotion, locomotion_render, outdir
 from studies.cli import main
+from golden_tables import assert_same_table
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def assert_same_table(path: Path, golden: Path) -> None:
-    """The CSV at ``path`` against the golden one: same header and rows, strings and integers exactly,
-    floats to rtol 1e-9 (NaN equal to NaN)."""
-    ours, theirs = (list(csv.DictReader(open(p))) for p in (path, golden))
-    assert len(ours) == len(theirs), path.name
-    assert list(ours[0]) == list(theirs[0]), path.name
-    for a, b in zip(ours, theirs):
-        for k in b:
-            if a[k] == b[k]:
-                continue
-            x, y = float(a[k]), float(b[k])
-            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-9, abs=0), (path.name, k, a, b)
 
 
 GOLDEN = Path(__file__).parent / "golden" / "locomotion"
