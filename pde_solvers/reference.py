@@ -89,6 +89,22 @@ def central_difference_gradient(fn: Callable, steps, lower, upper) -> Callable:
     return gradient
 
 
+def node_grid(box, cells: int) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The tensor grid of a P1 mesh with ``cells`` per axis on ``box``: its axes and its nodes (N, n)."""
+    axes = tuple(np.linspace(lo, hi, cells + 1) for lo, hi in zip(box.lower, box.upper))
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return axes, np.stack([m.ravel() for m in mesh], axis=-1)
+
+
+def nodal_gradient(values: np.ndarray, axes: tuple[np.ndarray, ...]) -> np.ndarray:
+    """∇V (N, n) from nodal values V (shape ``*nodes``) on the grid ``axes``, by second-order
+    differences (one-sided at the walls): the gradient where V is known only at mesh nodes (the
+    control study's V^{π_k}); :func:`central_difference_gradient` is the one for a V evaluable anywhere."""
+    grads = np.gradient(values, *axes, edge_order=2)
+    grads = grads if isinstance(grads, (list, tuple)) else [grads]
+    return np.stack([g.ravel() for g in grads], axis=-1)
+
+
 def _lq_reference(problem, lq: LinearQuadraticProblem, grid_points: int | None) -> ExactReference:
     sym = lq.P + lq.P.T
     inner = problem.domain.shrink(0.5)
@@ -126,4 +142,4 @@ def exact_reference(problem, cells: int | None = None, grid_points: int | None =
 
 
 __all__ = ["ELEMENT_STEP", "ExactReference", "FEM_METHOD", "LQ_METHOD", "central_difference_gradient",
-           "exact_reference"]
+           "exact_reference", "nodal_gradient", "node_grid"]

@@ -74,6 +74,7 @@ from hjb_toolkit.sde import gauss_hermite
 from hjb_toolkit.simulate import make_kernel, reflect
 from pde_solvers import policy_iteration, solve_fem
 from pde_solvers.optimal import feedback_evaluator
+from pde_solvers.reference import nodal_gradient, node_grid
 from rl import envs as rl_envs
 from rl import losses as rl_losses
 from rl import networks as nets
@@ -289,7 +290,7 @@ def reference(problem: str, initial_key: tuple, reference_cells: int) -> Referen
     if env.spec.lq is not None:
         opt = env.spec.lq.optimal()
         j_lqr = float(np.mean(opt.value(s0)))
-        _, nodes = _grid(env.domain, reference_cells)
+        _, nodes = node_grid(env.domain, reference_cells)
         inner = nodes[env.domain.shrink(1.0 / 3.0).contains(nodes)]
         v_lqr = np.asarray(opt.value(inner))
         gap = float(np.max(np.abs(result.value(inner) - v_lqr)) / np.max(np.abs(v_lqr)))
@@ -431,19 +432,6 @@ def initial_states(env: sde_env.SDEEnv, seed: int, count: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(box.lower, box.upper, size=(count, box.dim))
 
 
-def _grid(box, cells: int) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-    axes = tuple(np.linspace(lo, hi, cells + 1) for lo, hi in zip(box.lower, box.upper))
-    mesh = np.meshgrid(*axes, indexing="ij")
-    return axes, np.stack([m.ravel() for m in mesh], axis=-1)
-
-
-def _nodal_gradient(values: np.ndarray, axes: tuple[np.ndarray, ...]) -> np.ndarray:
-    """∇V (N, n) of nodal values (*nodes) by second-order differences."""
-    grads = np.gradient(values, *axes, edge_order=2)
-    grads = grads if isinstance(grads, (list, tuple)) else [grads]
-    return np.stack([g.ravel() for g in grads], axis=-1)
-
-
 # ----------------------------------------------------------------------------- exact evaluation
 
 def actor_policy(trainer, params: dict, normalizer) -> GaussianPolicy:
@@ -516,7 +504,7 @@ class ExactEvaluation:
         self.reference = reference(env.problem, (evaluation.seed, evaluation.initial_states),
                                    evaluation.reference_cells)
         self.cells = evaluation.cells_for(env.domain.dim)
-        self.axes, self.nodes = _grid(env.domain, self.cells)
+        self.axes, self.nodes = node_grid(env.domain, self.cells)
         self._smooth = SmoothValue.fit(self.nodes, np.zeros(len(self.nodes)), value_degree(env.domain.dim))
         self._features = _monomials(self.nodes / self._smooth.scale, self._smooth.exponents)
         self.inner = env.domain.shrink(0.5).contains(self.nodes)
@@ -612,7 +600,7 @@ class ExactEvaluation:
         t2 = time.perf_counter()
 
         shape = tuple(len(a) for a in self.axes)
-        g_nodes = _nodal_gradient(v_nodes.reshape(shape), self.axes)
+        g_nodes = nodal_gradient(v_nodes.reshape(shape), self.axes)
         v_visited = solution(visited)
         g_visited = np.stack([RegularGridInterpolator(self.axes, g_nodes[:, i].reshape(shape))(visited)
                               for i in range(env.domain.dim)], axis=-1)

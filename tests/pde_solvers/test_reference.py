@@ -102,3 +102,17 @@ def test_bad_cells_raise():
         exact_reference(problem_1d(), 0)
     with pytest.raises(ValueError, match="cells"):
         exact_reference(problem_1d())
+
+
+def test_nodal_gradient_is_exact_for_quadratics_walls_included():
+    """Second-order differences (one-sided second order at the walls) differentiate a quadratic exactly."""
+    from hjb_toolkit import Box
+    from pde_solvers.reference import nodal_gradient, node_grid
+
+    box = Box([-1.0, 0.0], [2.0, 1.5])
+    axes, nodes = node_grid(box, 7)
+    assert nodes.shape == (64, 2) and np.allclose(nodes[0], box.lower) and np.allclose(nodes[-1], box.upper)
+    x, y = nodes[:, 0], nodes[:, 1]
+    values = (1.5 * x ** 2 - x * y + 0.25 * y ** 2 + 3.0 * x).reshape(8, 8)
+    want = np.stack([3.0 * x - y + 3.0, -x + 0.5 * y], axis=-1)
+    np.testing.assert_allclose(nodal_gradient(values, axes), want, rtol=1e-12, atol=1e-12)
