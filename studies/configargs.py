@@ -6,7 +6,8 @@
 - a field ``num_envs`` becomes ``--num-envs`` (``dest="num_envs"``); ``aliases`` add other
   spellings of the same flag;
 - the help is the string literal written under the field in the class body (the CleanRL/tyro
-  convention), plus ``[paper preset: note(field)]`` where ``note`` returns text;
+  convention), plus ``[paper preset: note(field)]`` where ``note`` returns text, or else the
+  field's default, ``(default: ...)``;
 - ``bool`` fields get ``--flag/--no-flag``; ``tuple[T, ...]`` fields take one or more values
   (``--hidden-sizes 64 64``); ``T | None`` fields take a T; int, float and str fields their type;
 - every flag defaults to None, "not given": the caller's defaults (a preset file, the
@@ -83,10 +84,25 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Se
         extra = note(f.name) if note is not None else None
         if extra:
             text = f"{text} [paper preset: {extra}]" if text else f"[paper preset: {extra}]"
+        elif note is None and "default" not in text:
+            text = f"{text} (default: {_default_text(f)})".lstrip()
         parser.add_argument(_flag(f.name), *aliases.get(f.name, ()), dest=f.name, default=None,
                             help=text.replace("%", "%%"), **_argument(hints[f.name]))
         added.append(f.name)
     return added
+
+
+def _default_text(f: dataclasses.Field) -> str:
+    """A field's default as a user types it: tuples space-separated, None as 'none'."""
+    if f.default is not dataclasses.MISSING:
+        value = f.default
+    elif f.default_factory is not dataclasses.MISSING:
+        value = f.default_factory()
+    else:
+        return "required"
+    if isinstance(value, (tuple, list)):
+        return " ".join(str(v) for v in value) or "none"
+    return "none" if value is None else str(value)
 
 
 def config_overrides(args: argparse.Namespace, cls: type, *, skip: Sequence[str] = ()) -> dict:

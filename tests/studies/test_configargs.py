@@ -57,3 +57,22 @@ def test_skip_and_unsupported_types():
 
     with pytest.raises(TypeError, match="no flag for a field of type"):
         add_config_arguments(argparse.ArgumentParser(), Bad)
+
+
+def test_generated_help_shows_each_fields_default():
+    import argparse
+    from dataclasses import dataclass, field
+
+    from studies.configargs import add_config_arguments
+
+    @dataclass(frozen=True)
+    class Demo:
+        seeds: int = 5
+        """seeds per run"""
+        sizes: tuple[int, ...] = field(default_factory=lambda: (10, 100))
+        """numbers of transitions"""
+
+    parser = argparse.ArgumentParser(prog="x")
+    add_config_arguments(parser, Demo)
+    text = " ".join(parser.format_help().split())
+    assert "seeds per run (default: 5)" in text and "numbers of transitions (default: 10 100)" in text
