@@ -134,6 +134,12 @@ def add_problem_command(subparsers, name: str, **kwargs) -> argparse.ArgumentPar
     return parser
 
 
+def split_words(values: str | Sequence[str]) -> tuple[str, ...]:
+    """Words of a list flag, commas read as spaces: ``["td,beta-dtd", "x"]`` → ("td", "beta-dtd", "x")."""
+    text = values if isinstance(values, str) else " ".join(values)
+    return tuple(text.replace(",", " ").split())
+
+
 def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None:
     """A study grid's list of names: not empty, every entry among ``valid`` (ValueError naming
     ``param`` and the valid names otherwise)."""

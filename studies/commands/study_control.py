@@ -10,20 +10,16 @@ from __future__ import annotations
 import dataclasses
 
 from studies import control
-from studies.configargs import add_config_arguments, config_overrides
+from studies.configargs import add_config_arguments, config_overrides, split_words
 
 DEFAULTS = control.ControlConfig()
 #: The fields without a generated flag (their flags are written below).
 _SKIP = ("dts", "evaluation", "overrides", "learner")
 
 
-def _names(values: list[str]) -> tuple[str, ...]:
-    return tuple(x for x in " ".join(values).replace(",", " ").split())
-
-
 def _dts(values: list[str]) -> tuple[float | None, ...]:
     out = []
-    for x in _names(values):
+    for x in split_words(values):
         if x == "default":
             out.append(None)
             continue
@@ -58,7 +54,7 @@ def config_of(args) -> control.ControlConfig:
     changes = config_overrides(args, control.ControlConfig, skip=_SKIP)
     for name in ("problems", "critics"):  # "a,b" and "a b" both work
         if name in changes:
-            changes[name] = _names(list(changes[name]))
+            changes[name] = split_words(changes[name])
     if args.dts is not None:
         changes["dts"] = _dts(args.dts)
     if args.no_learner:

@@ -11,7 +11,7 @@ import dataclasses
 
 from studies import locomotion, locomotion_plan
 from studies.cli import CLIError
-from studies.configargs import add_config_arguments, config_overrides
+from studies.configargs import add_config_arguments, config_overrides, split_words
 
 DEFAULTS = locomotion.LocomotionConfig()
 #: The fields without a generated flag (--noise is written below).
@@ -21,10 +21,6 @@ _LISTS = ("envs", "critics", "noise_targets", "dtd_targets", "ppo_settings", "ab
 
 def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(x) for x in text.replace(",", " ").split())
-
-
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(x for x in text.replace(",", " ").split())
 
 
 def register(sub) -> None:
@@ -46,7 +42,7 @@ def config_of(args) -> locomotion.LocomotionConfig:
     changes = config_overrides(args, locomotion.LocomotionConfig, skip=_SKIP)
     for name in _LISTS:
         if name in changes:
-            changes[name] = _names(" ".join(changes[name]))
+            changes[name] = split_words(changes[name])
     if args.noise is not None:
         try:
             changes["noise_levels"] = _floats(" ".join(args.noise))
