@@ -10,9 +10,11 @@ episodes of the deterministic policy (`rl.eval_episodes`). The per-seed columns 
   last evaluation (``mc_relative_final``) and averaged over all evaluations (``mc_relative_mean``),
   the bias and the rank correlation at the last one, the Monte-Carlo noise floor
   ‖s.e.‖/‖V_MC‖, and the last deterministic evaluation return;
-- :func:`accuracy_rows` → ``critic_accuracy.csv``: one row per run with 95 % Student-t intervals
-  over seeds (`studies.stats.mean_interval`) and, for the β critics, the Welch interval of the
-  difference to TD's mean relative error;
+- :func:`accuracy_rows` → ``critic_accuracy.csv``: one row per run with 95 % intervals over seeds
+  (the relative errors and the noise floor: geometric mean, log-scale interval,
+  `studies.stats.log_interval`; the bias, the rank correlation and the return: Student t,
+  `studies.stats.mean_interval`) and, for the β critics, the Welch interval of the difference to
+  TD's mean relative error;
 - :func:`accuracy_curve_rows` → ``accuracy_curves.csv``: the relative error against environment steps,
   mean and std over seeds per run at the checks every seed made; `studies.locomotion_render` draws
   ``critic_accuracy.png``/``.pdf`` and the summary section from these two tables.
@@ -27,11 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from studies import rungrid
-from studies.stats import difference_interval, mean_interval
+from studies.stats import difference_interval, log_interval, mean_interval
 
 #: run.json fields of :func:`seed_accuracy` (lists over seeds).
 FIELDS = ("mc_relative_final", "mc_relative_mean", "mc_bias_final", "mc_spearman_final", "mc_relative_se_final",
           "eval_return_final")
+#: The fields that cannot be negative: geometric mean and a log-scale interval (a Student interval of
+#: three seeds reached below 0). The others (bias, Spearman, evaluation return): Student t.
+NON_NEGATIVE = ("mc_relative_final", "mc_relative_mean", "mc_relative_se_final")
 
 
 def _seed_curves(d: Path) -> dict[str, np.ndarray]:
@@ -74,7 +79,8 @@ def accuracy_rows(runs, done: dict) -> list[dict]:
             continue
         row = {"env": run.env, "noise": run.noise, "critic": run.critic, "run": run.key}
         for name in FIELDS:
-            iv = mean_interval(np.asarray(s[name], float)[np.isfinite(np.asarray(s[name], float))])
+            values = np.asarray(s[name], float)[np.isfinite(np.asarray(s[name], float))]
+            iv = log_interval(values) if name in NON_NEGATIVE else mean_interval(values)
             row.update({name: iv.mean, f"{name}_low": iv.low, f"{name}_high": iv.high})
         td = next((r for r in runs if (r.env, r.noise, r.critic, r.noise_target) ==
                    (run.env, run.noise, "td", run.noise_target) and r.key in done), None)

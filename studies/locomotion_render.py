@@ -292,7 +292,7 @@ def accuracy_markdown(rows: Sequence[Mapping]) -> str:
                        f"{format_value(r[k + '_high'], 3)}]" if math.isfinite(r[k]) else "—")
     lines = ["", "## Critic accuracy against Monte-Carlo values of the policy", "",
              "Relative error ‖V − V_MC‖/‖V_MC‖ of each critic at the snapshot states (rl.critic_accuracy), at the "
-             "last check and averaged over all checks; 95 % t intervals over seeds; Δ vs TD: Welch interval of the "
+             "last check and averaged over all checks; errors and noise floor: geometric means with 95 % log-scale intervals over seeds, bias, Spearman and return: 95 % t intervals; Δ vs TD: Welch interval of the "
              "difference of the last-check errors (negative: the β critic is closer to V^π). The noise floor is "
              "the Monte-Carlo standard error relative to ‖V_MC‖.", "", "![critic accuracy](critic_accuracy.png)", "",
              "| env | noise | critic | rel. error (last) | rel. error (mean) | Δ vs TD | bias (last) | "

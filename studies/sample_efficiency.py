@@ -75,7 +75,8 @@ from studies import outdir
 from studies.configargs import check_names
 from studies.contract import Progress, StudyResult, resolve_progress
 from studies.stats import Interval, difference_interval, mean_interval
-from studies.value_error import COLUMNS, Reference, log_interval, reference, value_metrics
+from studies.stats import log_interval
+from studies.value_error import COLUMNS, Reference, reference, value_metrics
 
 STUDY = "sample-efficiency"
 

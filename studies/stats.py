@@ -12,6 +12,7 @@ Mann–Whitney statistic U/(n·m) averaged over tasks (ties count ½).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,18 @@ def mean_interval(values, level: float = 0.95) -> Interval:
         return Interval(m, m, m, n, level)
     half = float(_st.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / np.sqrt(n))
     return Interval(m, m - half, m + half, n, level)
+
+
+def log_interval(values, level: float = 0.95) -> Interval:
+    """Geometric mean of positive errors with a t-interval computed on the log scale (positive).
+
+    Non-finite and non-positive values are dropped (an error of exactly 0 has no logarithm)."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x) & (x > 0)]
+    if x.size == 0:
+        return Interval(math.nan, math.nan, math.nan, 0, level)
+    i = mean_interval(np.log(x), level)
+    return Interval(math.exp(i.mean), math.exp(i.low), math.exp(i.high), i.n, level)
 
 
 def difference_interval(a, b, level: float = 0.95) -> Interval:

@@ -77,7 +77,7 @@ from studies import outdir
 from studies.contract import Progress, StudyResult, resolve_progress
 from studies.dynamics import DynamicsConfig
 from studies.figures import value_points
-from studies.stats import Interval, mean_interval
+from studies.stats import log_interval  # noqa: F401  (value_error.log_interval: the name other modules import)
 
 STUDY = "value-error"
 #: Metric columns of every row: each error of hjb_toolkit.errors, on the grid and training-weighted.
@@ -228,18 +228,6 @@ def value_metrics(result, ref: ExactReference) -> dict[str, float]:
         out[f"{m}_grid"] = float(grid[m])
         out[f"{m}_train"] = float(train[m])
     return out
-
-
-def log_interval(values, level: float = 0.95) -> Interval:
-    """Geometric mean of positive errors with a t-interval computed on the log scale (positive).
-
-    Non-finite and non-positive values are dropped (an error of exactly 0 has no logarithm)."""
-    x = np.asarray(values, dtype=np.float64).ravel()
-    x = x[np.isfinite(x) & (x > 0)]
-    if x.size == 0:
-        return Interval(math.nan, math.nan, math.nan, 0, level)
-    i = mean_interval(np.log(x), level)
-    return Interval(math.exp(i.mean), math.exp(i.low), math.exp(i.high), i.n, level)
 
 
 # ----------------------------------------------------------------------------- the cells

@@ -50,12 +50,14 @@ def test_rows_give_intervals_and_the_difference_to_td_and_the_figure_renders(tmp
         done[run.key] = seed_accuracy(_write_run(tmp_path, run, errs))
     rows = accuracy_rows([td, beta], done)
     by = {r["critic"]: r for r in rows}
-    assert by["td"]["mc_relative_final"] == pytest.approx(0.32)
+    # errors: the geometric mean and a log-scale interval (positive however few the seeds)
+    assert by["td"]["mc_relative_final"] == pytest.approx((0.30 * 0.32 * 0.34) ** (1 / 3))
+    assert 0 < by["td"]["mc_relative_final_low"] < 0.30 and 0.34 < by["td"]["mc_relative_final_high"]
     assert by["beta-dtd"]["diff_td"] == pytest.approx(-0.10)
     assert by["beta-dtd"]["diff_td_high"] < 0  # equal spreads, 3 seeds: the interval excludes 0
     assert math.isnan(by["td"]["diff_td"])
     text = accuracy_markdown(rows)
-    assert "| hopper | 0.05 | beta-dtd | 0.22 [" in text
+    assert "| hopper | 0.05 | beta-dtd | 0.219 [" in text
     curves = accuracy_curve_rows(tmp_path, [td, beta])
     assert [(r["critic"], r["x"]) for r in curves] == [(c, x) for c in ("td", "beta-dtd") for x in (2000.0, 4000.0)]
     assert curves[1]["mean"] == pytest.approx(0.32) and curves[1]["std"] == pytest.approx(np.std([0.30, 0.32, 0.34]))
