@@ -81,6 +81,12 @@ def test_doctor_command_exit_status(monkeypatch, capsys):
 def broken_brax(monkeypatch):
     from brax import envs as brax_envs
 
+    from rl import train_loop
+
+    # A trainer cached by an earlier test (rl.train_loop._CACHE) holds its env already built: start
+    # without them, so the broken get_environment is the one the command meets.
+    monkeypatch.setattr(train_loop, "_CACHE", type(train_loop._CACHE)(train_loop.CACHE_SIZE))
+
     def get_environment(*args, **kwargs):
         raise AttributeError(BROKEN_MUJOCO)
 
