@@ -71,9 +71,12 @@ def plot_returns(path_stem: Path, steps: np.ndarray, returns: np.ndarray, title:
     """``path_stem.png``: mean ± std over seeds of the return curves."""
     fig = Figure(figsize=(6, 4))
     ax = fig.subplots()
-    if steps.size:
-        mean = np.nanmean(returns, axis=0) if returns.size else np.array([])
-        std = np.nanstd(returns, axis=0) if returns.size else np.array([])
+    # Early chunks of long-episode envs (halfcheetah) have no finished episode yet: leave
+    # them out rather than averaging an empty slice.
+    seen = np.isfinite(returns).any(axis=0) if returns.size else np.zeros(0, bool)
+    if seen.any():
+        steps, returns = steps[seen], returns[:, seen]
+        mean, std = np.nanmean(returns, axis=0), np.nanstd(returns, axis=0)
         ax.plot(steps, mean, label="mean over seeds")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25, label="± std")
         ax.legend(loc="best")
