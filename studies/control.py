@@ -80,7 +80,7 @@ from rl import losses as rl_losses
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies import rungrid
+from studies import resources, rungrid
 from studies.configargs import check_names
 from studies.contract import Progress, StudyResult, format_value
 from studies.control_learned import LEARNER, LearnerConfig
@@ -783,7 +783,15 @@ def grid(config: ControlConfig) -> rungrid.Grid:
     detail = f"{config.seeds} seeds × {config.timesteps} steps, exact evaluation every {config.eval_every} updates"
     return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
                         task=lambda run, d, verbose: _task(config, run, d, verbose), worker=run_one,
-                        detail=detail, report=_report, names=True)
+                        detail=detail, report=_report, names=True, preflight=lambda run: check_memory(config, run))
+
+
+def check_memory(config: ControlConfig, run: Run) -> None:
+    """Refuse (`studies.resources.ResourceError`, naming --seeds) a PPO run whose seeds would not fit in
+    memory, before the grid writes or starts anything (the learner's fits are small)."""
+    if run.critic != LEARNER:
+        cfg = run_config(_task(config, run, Path("."), False))
+        resources.check_ppo(cfg, envs_flag=False, what=run.key)
 
 
 def run(config: ControlConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,

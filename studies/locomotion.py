@@ -49,7 +49,7 @@ from rl import train_loop
 from rl.presets import PPO_SETTINGS, from_preset
 from rl.critic_accuracy import CriticAccuracyConfig
 from rl.eval_episodes import EvalConfig
-from studies import rungrid
+from studies import resources, rungrid
 from studies.chunk_hooks import make_hook
 from studies.locomotion_accuracy import accuracy_curve_rows, accuracy_rows, seed_accuracy
 from studies.configargs import check_names
@@ -290,7 +290,15 @@ def grid(config: LocomotionConfig) -> rungrid.Grid:
     return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
                         task=lambda run, d, verbose: _task(config, run, d, verbose), worker=train_run,
                         detail=f"{config.seeds} seeds × {config.steps} steps each",
-                        report=lambda s: f"final return {rungrid.mean_text(s['final_return'])}")
+                        report=lambda s: f"final return {rungrid.mean_text(s['final_return'])}",
+                        preflight=lambda run: check_memory(config, run))
+
+
+def check_memory(config: LocomotionConfig, run: Run) -> None:
+    """Refuse (`studies.resources.ResourceError`, naming --seeds) a run whose seeds would not fit in
+    memory, before the grid writes or starts anything."""
+    cfg = run_config(_task(config, run, Path("."), False))
+    resources.check_ppo(cfg, envs_flag=False, what=run.key)
 
 
 #: The tables written only when they have rows (the others always are).

@@ -237,9 +237,11 @@ def train_bytes(seeds: int, num_envs: int, num_steps: int, obs_size: int, action
 
 
 def check_train(seeds: int, num_envs: int, num_steps: int, obs_size: int, action_size: int,
-                hidden: tuple[int, ...], env_kind: str) -> float:
+                hidden: tuple[int, ...], env_kind: str, *, envs_flag: bool = True, what: str = "") -> float:
     """Refuse a PPO run that would not fit in memory, naming --seeds or --num-envs (the larger
-    share) with the largest value that fits at the other's value. Returns the estimate."""
+    share) with the largest value that fits at the other's value; ``envs_flag=False`` (a study,
+    which has no --num-envs flag) always names --seeds. ``what`` names the run in the message.
+    Returns the estimate."""
     limit = budget()
     need = train_bytes(seeds, num_envs, num_steps, obs_size, action_size, hidden, env_kind)
     if need <= limit:
@@ -248,15 +250,39 @@ def check_train(seeds: int, num_envs: int, num_steps: int, obs_size: int, action
                                                env_kind) <= limit)
     best_envs = largest(lambda e: train_bytes(seeds, e, num_steps, obs_size, action_size, hidden,
                                               env_kind) <= limit)
-    flag, best = ("--seeds", best_seeds) if seeds >= num_envs or best_envs < 1 else ("--num-envs", best_envs)
+    by_seeds = seeds >= num_envs or best_envs < 1 or not envs_flag
+    flag, best = ("--seeds", best_seeds) if by_seeds else ("--num-envs", best_envs)
     value = seeds if flag == "--seeds" else num_envs
-    other = (f"; or --num-envs {best_envs} at --seeds {seeds}" if flag == "--seeds" and best_envs >= 1 else
+    other = ("" if not envs_flag else
+             f"; or --num-envs {best_envs} at --seeds {seeds}" if flag == "--seeds" and best_envs >= 1 else
              f"; or --seeds {best_seeds} at --num-envs {num_envs}" if flag == "--num-envs" and best_seeds >= 1 else "")
-    raise ResourceError(f"{flag} {value} is too large: {seeds} seeds x {num_envs} envs x {num_steps} steps need about "
+    run = f" ({what})" if what else ""
+    raise ResourceError(f"{flag} {value} is too large{run}: {seeds} seeds x {num_envs} envs x {num_steps} steps need about "
                         f"{fmt_bytes(need)} of memory, over the limit {fmt_bytes(limit)} ({HEADROOM:.0%} of the "
                         f"{fmt_bytes(available_bytes())} available); the largest {flag} that fits is {best}{other}")
 
 
-__all__ = ["ResourceError", "available_bytes", "budget", "check_features", "check_mesh", "check_train",
+BRAX_OBS_ACTIONS = (400, 20)
+"""Observation and action sizes assumed for a Brax environment by the PPO memory guard (humanoid, the
+largest of rl.envs, has 244 and 17), so that it needs no environment built to check."""
+
+
+def check_ppo(config, *, envs_flag: bool = True, what: str = "") -> float:
+    """:func:`check_train` for an `rl.ppo.PPOConfig` (its env's sizes bounded without building it):
+    the guard of ``hjbtk train`` and of every PPO study, before anything is built."""
+    if config.env.startswith("sde:"):
+        from hjb_toolkit import problems
+        from rl import sde_env
+
+        dim = problems.spec(sde_env.parse_name(config.env)[0]).dim
+        obs, act, kind = dim, dim, "sde"  # at most n actions: a bound
+    else:
+        (obs, act), kind = BRAX_OBS_ACTIONS, "brax"
+    return check_train(config.num_seeds, config.num_envs, config.num_steps, obs, act, tuple(config.hidden_sizes),
+                       kind, envs_flag=envs_flag, what=what)
+
+
+__all__ = ["BRAX_OBS_ACTIONS", "ResourceError", "available_bytes", "budget", "check_features", "check_mesh",
+           "check_ppo", "check_train",
            "expected_cost", "largest", "mesh_dofs", "polynomial_count", "rates_bytes", "solve_bytes",
            "train_bytes"]

@@ -104,25 +104,6 @@ def _config(args) -> PPOConfig:
                                **_overrides(args))
 
 
-BRAX_OBS_ACTIONS = (400, 20)
-"""Observation and action sizes assumed for a Brax environment by the memory guard (humanoid, the
-largest of rl.envs, has 244 and 17), so that it needs no environment built to check."""
-
-
-def _check_memory(config: PPOConfig) -> None:
-    """Refuse seeds x envs that would not fit in memory (studies.resources), before building anything."""
-    if config.env.startswith("sde:"):
-        from hjb_toolkit import problems
-        from rl import sde_env
-
-        dim = problems.spec(sde_env.parse_name(config.env)[0]).dim
-        obs, act, kind = dim, dim, "sde"  # at most n actions: a bound
-    else:
-        (obs, act), kind = BRAX_OBS_ACTIONS, "brax"
-    resources.check_train(config.num_seeds, config.num_envs, config.num_steps, obs, act, tuple(config.hidden_sizes),
-                          kind)
-
-
 def _exact_every(args, config: PPOConfig) -> int:
     """``--exact-every`` checked against the env (default 1 on an sde env, else 0)."""
     is_sde = rl_envs.spec(config.env).family == "sde"
@@ -147,7 +128,7 @@ def run(args) -> int:
     _check_names(args)
     every_s, every_chunks = parse_checkpoint_every(args.checkpoint_every)
     config = _config(args)
-    _check_memory(config)
+    resources.check_ppo(config)  # seeds x envs that would not fit in memory, before building anything
     every = _exact_every(args, config)  # every flag is checked before the folder is claimed
     checks = chunk_hooks.from_args(args, num_envs=config.num_envs)
     outdir.hold(args.out, "train", config.to_dict())

@@ -94,6 +94,21 @@ def test_train_with_too_many_seeds_is_refused(capsys, folder):
     intact(folder)
 
 
+@pytest.mark.parametrize("argv", [
+    ["study", "locomotion", "--envs", "hopper", "--noise", "0", "--critics", "td", "beta-dtd"],
+    ["study", "control", "--problems", "lq2d", "--critics", "td"],
+])
+def test_a_ppo_study_with_too_many_seeds_is_refused_before_it_writes(capsys, folder, argv):
+    t0 = time.perf_counter()
+    err = refused(capsys, argv + ["--seeds", "100000000", "--out", str(folder)],
+                  "--seeds 100000000 is too large", "the largest --seeds that fits is")
+    assert time.perf_counter() - t0 < 10  # before any environment is built
+    assert "--num-envs" not in err  # a study has no such flag
+    assert int(err.rsplit(" ", 1)[1]) >= 1
+    intact(folder)
+    assert sorted(p.name for p in folder.iterdir()) == ["earlier.json"]
+
+
 def test_train_with_too_many_envs_is_refused(capsys, folder):
     assert "error:" in refused(capsys, ["train", "--env", "hopper", "--critic", "td", "--num-envs", "100000000", "--minibatch-size", "32",
                      "--out", str(folder)], "--num-envs", "the largest --num-envs that fits is")
