@@ -200,7 +200,9 @@ def fit_states(problem: FixedPolicyProblem, dt: float, *, seed: int = 0, config:
 
     fit_value simulates ``config.n_paths`` paths of ``config.n_steps`` steps started uniformly in
     the box and draws its minibatches uniformly from every transition; this reproduces that
-    collection (same keys, float32 as there) and keeps every k-th state, equally weighted.
+    collection (same keys, float32 as there) and keeps a uniform random subset of ``max_points``
+    of its states (:func:`thinned_indices`), equally weighted: an unbiased sample of the law the
+    minibatches are drawn from.
     """
     dt = check_dt(dt)
     if not isinstance(problem, FixedPolicyProblem) or not isinstance(problem.domain, Box):
@@ -219,10 +221,21 @@ def fit_states(problem: FixedPolicyProblem, dt: float, *, seed: int = 0, config:
         width = jnp.asarray(box.widths, jnp.float32)
         s0 = lower + width * jax.random.uniform(k_init, (config.n_paths, box.dim), jnp.float32)
         obs = np.asarray(kernel(k_data, s0, jnp.float32(dt)).as_batch()["obs"], np.float64)
-    stride = max(1, -(-obs.shape[0] // max_points))
-    pts = obs[::stride]
+    pts = obs[thinned_indices(obs.shape[0], max_points, seed)]
     return StateDistribution(pts, np.ones(len(pts)), source=f"fit_value states (seed {seed}, Δt={dt:g}, "
-                                                            f"{config.n_paths}×{config.n_steps}, every {stride}th)")
+                                                            f"{config.n_paths}×{config.n_steps}, {len(pts)} at random)")
+
+
+def thinned_indices(n: int, max_points: int, seed: int = 0) -> np.ndarray:
+    """Sorted indices of a uniform random subset of ``min(n, max_points)`` of ``range(n)``.
+
+    Not every k-th row: the rows are path-major (`hjb_toolkit.simulate`), so a stride that divides
+    the steps per path keeps the same few times of every path (k = 100 of 1000 × 100 kept only
+    the initial, uniform states) and ν would not be the law fit_value trains on.
+    """
+    if n <= max_points:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(int(seed)).choice(n, size=max_points, replace=False))
 
 
 @functools.lru_cache(maxsize=_CACHE_SIZE)
@@ -661,5 +674,5 @@ def _check_points(points, dim: int, name: str) -> np.ndarray:
 
 
 __all__ = ["ExpectedDynamics", "FeatureMap", "LEAST_SQUARES_LOSS", "StateDistribution", "analyse", "build_rows",
-           "expected_system", "fit_states", "increments_per_row", "largest_stable_step", "least_squares_system",
+           "expected_system", "fit_states", "thinned_indices", "increments_per_row", "largest_stable_step", "least_squares_system",
            "polynomial_features", "uniform_states"]

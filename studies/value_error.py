@@ -136,8 +136,11 @@ class ValueErrorConfig:
     predicted_degree: int | None = None
     """Total degree of the analyser's polynomial features; None: studies.dynamics.DynamicsConfig's
     degree for the problem's dimension."""
-    predicted_points: int = 1000
-    """States of the analyser's ν (fit_value's training states for seed 0, thinned to this many)."""
+    predicted_points: int = 100_000
+    """States of the analyser's ν: fit_value's training states for seed 0, a uniform random subset of
+    this many when there are more (default: all of the default 1000 × 100). Fewer leave sampling noise
+    in the prediction: doublewell1d naive-dTD at Δt = 0.1 gave relative errors 0.14–1.55 over three
+    seeds at 1000 states, 0.18–0.50 at 4000, 0.26 on all 100 000 (25 s on 2 cores)."""
 
     def __post_init__(self):
         for p in self.problems:

@@ -259,7 +259,7 @@ def beats_td_markdown(summary, rows) -> list[str]:
 
 _COMPARISON_INTRO = (
     "Predicted (rl.expected): the fixed point of each loss's exact expected semi-gradient with linear "
-    "features ({feats}), ν = the states fit_value trains on (seed 0, {points} states), "
+    "features ({feats}), ν = the states fit_value trains on (seed 0, at most {points} of them, drawn at random), "
     "infinite samples; its errors are measured exactly as a fit's (same exact value, grid and weighting). "
     "rate: the analyser's rate of the expected flow per unit of simulated time (negative: unstable, the "
     "flow does not reach the fixed point); η_max: its largest stable step; null: dimension of its null "

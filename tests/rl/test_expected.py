@@ -16,6 +16,7 @@ from hjb_toolkit import Box, FixedPolicyProblem, RealSpace, problems
 from hjb_toolkit.simulate import simulate
 from rl import expected as E
 from rl import losses as L
+from rl.evaluation import FitConfig
 
 
 
@@ -247,6 +248,25 @@ def test_default_states_are_fit_values_and_the_report_is_complete():
     assert r.stable and r.eta_max > 0 and 0 < r.contraction
     assert np.all(problem.domain.contains(r.states.points))
     assert r.errors["relative"] < 0.05  # TD learns the level (DESIGN.md §4.1), up to walls and O(Δt)
+
+
+def test_thinned_states_are_a_sample_of_every_time_not_of_a_few():
+    # fit_value's rows are path-major; thinning by a stride that divides the steps per path kept
+    # the same times of every path (1000 × 100 states to 1000: only the uniform initial states).
+    problem = problems.get("ou1d")
+    config = FitConfig(n_paths=20, n_steps=100)
+    full = E.fit_states(problem, 0.05, config=config, max_points=10**6).points[:, 0]
+    thin = E.fit_states(problem, 0.05, config=config, max_points=200).points[:, 0]
+    assert full.shape == (2000,) and thin.shape == (200,)
+    where = {x: i for i, x in enumerate(full)}
+    times = np.array([where[x] % config.n_steps for x in thin])  # every kept state is one of fit_value's
+    assert len(set(times.tolist())) > 60  # a stride of 10 would keep 10 times
+    assert np.mean(times == 0) < 0.05  # 1 % expected; the stride kept 10 % at t = 0
+    assert abs(times.mean() - 49.5) < 4 * 29 / np.sqrt(200)  # uniform over 0..99: sd 29
+    np.testing.assert_array_equal(E.thinned_indices(5, 10), np.arange(5))
+    picked = E.thinned_indices(1000, 10, seed=1)
+    assert len(set(picked.tolist())) == 10 and np.all(np.diff(picked) > 0)
+    np.testing.assert_array_equal(picked, E.thinned_indices(1000, 10, seed=1))
 
 
 def test_largest_stable_step():
