@@ -291,14 +291,21 @@ def grid(config: LocomotionConfig) -> rungrid.Grid:
                         task=lambda run, d, verbose: _task(config, run, d, verbose), worker=train_run,
                         detail=f"{config.seeds} seeds × {config.steps} steps each",
                         report=lambda s: f"final return {rungrid.mean_text(s['final_return'])}",
-                        preflight=lambda run: check_memory(config, run))
+                        preflight=lambda run: check_run(config, run))
 
 
-def check_memory(config: LocomotionConfig, run: Run) -> None:
-    """Refuse (`studies.resources.ResourceError`, naming --seeds) a run whose seeds would not fit in
-    memory, before the grid writes or starts anything."""
+def check_run(config: LocomotionConfig, run: Run) -> None:
+    """Before the grid writes or starts anything, refuse a run whose seeds would not fit in memory
+    (`studies.resources.ResourceError`, naming --seeds), and checks that some run would never make:
+    the critics' presets differ in chunk size, so "every K chunks" can exceed one critic's chunks
+    (ant at 250k steps: TD has 49 chunks, β-dTD 13) and leave that critic without a single check."""
     cfg = run_config(_task(config, run, Path("."), False))
     resources.check_ppo(cfg, envs_flag=False, what=run.key)
+    for flag, every in (("--critic-accuracy-every", config.critic_accuracy_every), ("--eval-every", config.eval_every)):
+        if every > cfg.num_chunks:
+            raise ValueError(f"{flag} {every} exceeds the {cfg.num_chunks} chunks of {run.key} "
+                             f"({cfg.steps_per_chunk} steps each): that run would never be checked; "
+                             f"use {flag} <= {cfg.num_chunks} (0: off)")
 
 
 #: The tables written only when they have rows (the others always are).

@@ -109,6 +109,16 @@ def test_a_ppo_study_with_too_many_seeds_is_refused_before_it_writes(capsys, fol
     assert sorted(p.name for p in folder.iterdir()) == ["earlier.json"]
 
 
+@pytest.mark.parametrize("flag", ["--critic-accuracy-every", "--eval-every"])
+def test_a_check_interval_that_a_critic_would_never_reach_is_refused(capsys, folder, flag):
+    # At 250k steps ant's TD preset has 49 chunks and beta-dTD's 13: "every 20" checks only TD.
+    err = refused(capsys, ["study", "locomotion", "--envs", "ant", "--noise", "0", "--critics", "td", "beta-dtd",
+                           "--seeds", "3", "--timesteps", "250000", flag, "20", "--out", str(folder)],
+                  f"{flag} 20", "13 chunks", "ant-noise0-beta-dtd", f"{flag} <= 13")
+    assert "never" in err
+    intact(folder)
+
+
 def test_train_with_too_many_envs_is_refused(capsys, folder):
     assert "error:" in refused(capsys, ["train", "--env", "hopper", "--critic", "td", "--num-envs", "100000000", "--minibatch-size", "32",
                      "--out", str(folder)], "--num-envs", "the largest --num-envs that fits is")
