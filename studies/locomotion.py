@@ -11,7 +11,7 @@ Outputs in ``OUT`` (:func:`run`, the study contract of `studies.contract`, throu
 n_seeds``, as in the paper's figure) with the trainer's files beside it; the tables of
 :func:`make_tables`: ``runs.csv`` (one tidy row per run and seed: final return and area under the
 curve), ``aggregates.csv`` and ``power.csv`` (rliable estimators, seeds for power), ``curves.csv``
-(every run's ``returns.csv``), ``run_info.csv`` (throughput) and, with the critic-accuracy check,
+(every run's ``returns.csv``), ``run_info.csv`` (throughput, wall time, the divergence message if a run diverged) and, with the critic-accuracy check,
 ``critic_accuracy.csv`` and ``accuracy_curves.csv``; drawn from them by `studies.locomotion_render`:
 ``figure1.png``/``.pdf`` laid out as the paper's Figure 1 (rows: environments, columns: noise
 levels, mean ± std bands, one colour per critic), ``ablation_<name>.png``/``.pdf`` for each
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -267,14 +268,25 @@ def read_seed_curves(d: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def curve_statistics(x: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per seed: (final return = mean over the last 10 % of steps, AUC = mean return over training)."""
+    """Per seed: (final return = mean over the last 10 % of steps, AUC = mean return over training).
+
+    The training return is NaN until a seed's first episode ends (halfcheetah's 1000-step episodes:
+    the first 64k steps at 64 envs); the AUC is the mean return over the steps where it is defined,
+    from the first finished episode to the end (NaN when fewer than two points are). A curve that
+    is finite throughout (hopper, ant) gets the plain mean over training."""
     x = np.asarray(x, float)
     ys = np.asarray(ys, float)
     if x.size == 1:
         return ys[:, 0].copy(), ys[:, 0].copy()
     last = x >= x[-1] - FINAL_FRACTION * (x[-1] - x[0])
-    final = np.nanmean(ys[:, last], axis=1)
-    auc = np.trapezoid(ys, x, axis=1) / (x[-1] - x[0])
+    with warnings.catch_warnings():  # a diverged seed's last chunks can all be NaN: its final is NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        final = np.nanmean(ys[:, last], axis=1)
+    auc = np.full(ys.shape[0], np.nan)
+    for k, y in enumerate(ys):
+        ok = np.isfinite(y)
+        if ok.sum() >= 2:
+            auc[k] = np.trapezoid(y[ok], x[ok]) / (x[ok][-1] - x[ok][0])
     return final, auc
 
 
@@ -321,7 +333,7 @@ def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool 
     g = grid(config)
 
     def finish(out: Path, done: dict) -> StudyResult:
-        tables = make_tables(out, g.runs, done)
+        tables = make_tables(out, g.runs, {key: with_curve_statistics(out, summary) for key, summary in done.items()})
         for name, rows in tables.items():
             if rows or name not in OPTIONAL_TABLES:
                 write_csv(out / f"{name}.csv", rows)
@@ -330,6 +342,15 @@ def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool 
                            summary=out / "summary.md")
 
     return rungrid.run_grid(g, out, finish, progress=progress, executor=executor, ray_address=ray_address)
+
+
+def with_curve_statistics(out: Path, summary: dict) -> dict:
+    """A run's summary with its final return and AUC computed again from its curves by today's
+    :func:`curve_statistics` (run.json keeps those of the code that trained it: before 2026-12-18
+    a curve that began with NaN, halfcheetah's, had a NaN AUC)."""
+    d = rungrid.run_dir(out, Run(**summary["run"]))
+    final, auc = curve_statistics(*read_seed_curves(d))
+    return {**summary, "final_return": final.tolist(), "auc": auc.tolist()}
 
 
 def _fields(run: Run) -> dict:
@@ -354,7 +375,8 @@ def make_tables(out: Path, runs: list[Run], done: dict) -> dict[str, list[dict]]
               "accuracy_curves": accuracy_curve_rows(out, main),
               "run_info": [{**_fields(run), "seeds": done[run.key]["seeds"],
                             "steps_per_second": done[run.key].get("steps_per_second", float("nan")),
-                            "wall_seconds": done[run.key].get("wall_seconds", float("nan"))} for run in runs]}
+                            "wall_seconds": done[run.key].get("wall_seconds", float("nan")),
+                            "diverged": done[run.key].get("diverged") or ""} for run in runs]}
     return tables
 
 
@@ -399,6 +421,11 @@ def power_rows(runs: list[Run], done: dict) -> list[dict]:
     return rows
 
 
+AGGREGATE_COLUMNS = ("env", "noise", "critic", "quantity", "seeds", "iqm", "iqm_low", "iqm_high", "mean", "mean_low",
+                     "mean_high", "p_improvement", "p_improvement_low", "p_improvement_high")
+"""The columns of ``aggregates.csv``."""
+
+
 def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
     """Few-seed aggregates per (env, noise) of the paper-variant runs (studies.stats, rliable's
     estimators): for every critic the IQM and the mean of the final return and of the AUC with 95 %
@@ -412,6 +439,10 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
         for c in cell:
             for quantity in ("final_return", "auc"):
                 x = np.asarray(done[c.key][quantity], float)
+                if not np.isfinite(x).any():  # every seed diverged before it had a value: no aggregate
+                    rows.append({**dict.fromkeys(AGGREGATE_COLUMNS, float("nan")), "env": env, "noise": noise,
+                                 "critic": c.critic, "quantity": quantity, "seeds": 0})
+                    continue
                 iq = iqm_interval([x])
                 mean = stratified_bootstrap(mean_over_runs, [x])
                 row = {"env": env, "noise": noise, "critic": c.critic, "quantity": quantity, "seeds": int(x.size),
@@ -419,7 +450,7 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
                        "mean": mean.estimate, "mean_low": mean.low, "mean_high": mean.high,
                        "p_improvement": float("nan"), "p_improvement_low": float("nan"),
                        "p_improvement_high": float("nan")}
-                if td is not None and c.critic != "td":
+                if td is not None and c.critic != "td" and np.isfinite(np.asarray(done[td.key][quantity], float)).any():
                     p = probability_of_improvement_interval([x], [np.asarray(done[td.key][quantity], float)])
                     row.update(p_improvement=p.estimate, p_improvement_low=p.low, p_improvement_high=p.high)
                 rows.append(row)

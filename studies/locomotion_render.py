@@ -50,7 +50,9 @@ def per_run(tables: Mapping) -> dict[str, dict]:
         d["final_return"].append(float(r["final_return"]))
         d["auc"].append(float(r["auc"]))
     for r in tables.get("run_info", ()):
-        done.setdefault(run_of(r).key, {})["steps_per_second"] = float(r["steps_per_second"])
+        d = done.setdefault(run_of(r).key, {})
+        d["steps_per_second"] = float(r["steps_per_second"])
+        d["diverged"] = r.get("diverged") or ""
     return done
 
 
@@ -200,6 +202,10 @@ def _runs_section(config, runs: list[Run], done: Mapping) -> list[str]:
                      f"{c.dtd_target if beta else '—'} | {c.ppo_settings if beta else '—'} | "
                      f"{mean_text(s['final_return'])} | {mean_text(s['auc'])} | "
                      f"{format_value(round(sps)) if math.isfinite(sps) else 'nan'} |")
+    diverged = [(c, done[c.key]["diverged"]) for c in runs if done[c.key].get("diverged")]
+    if diverged:
+        lines += ["", "**Diverged** (the run stopped there; its numbers are those of its last good chunk):", ""]
+        lines += [f"- {c.key}: {why}" for c, why in diverged]
     lines += ["", "## β critics − TD (each at its own Table-3 settings)", "",
               "| env | noise | noise target | critic | Δ final return | Δ AUC | verdict (AUC) |",
               "|---|---|---|---|---|---|---|"]

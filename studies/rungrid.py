@@ -67,7 +67,7 @@ class Grid:
       report: a finished run's summary → what its progress line says (before the wall time).
       names: pass the run keys to the executor as task names.
       preflight: a run → None, or raises (a `studies.resources.ResourceError`) for a run the machine
-        cannot hold; called for every run before anything is written or started.
+        cannot hold; called for every run still to do, before anything is written or started.
     """
 
     study: str
@@ -99,9 +99,9 @@ def run_grid(grid: Grid, out: str | Path, finish: Callable[[Path, dict], Any], *
              progress: Progress | bool | None = None, executor=None, ray_address: str | None = None):
     """Run (or resume) ``grid`` into ``out`` and return ``finish(out, done)`` (module doc)."""
     log = resolve_progress(progress)
-    for run in grid.runs if grid.preflight is not None else ():
-        grid.preflight(run)
     outdir.check(out, grid.study, grid.settings)  # refuse a wrong folder before starting an executor
+    for run in split_finished(out, grid.runs)[0] if grid.preflight is not None else ():
+        grid.preflight(run)  # the runs still to do (a finished grid renders again whatever today's checks)
     # a bad --ray-address fails before any write
     with _executor(executor, ray_address) as (ex, kind), outdir.claim(out, grid.study, grid.settings) as out:
         todo, done = split_finished(out, grid.runs)

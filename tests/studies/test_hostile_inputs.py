@@ -98,25 +98,24 @@ def test_train_with_too_many_seeds_is_refused(capsys, folder):
     ["study", "locomotion", "--envs", "hopper", "--noise", "0", "--critics", "td", "beta-dtd"],
     ["study", "control", "--problems", "lq2d", "--critics", "td"],
 ])
-def test_a_ppo_study_with_too_many_seeds_is_refused_before_it_writes(capsys, folder, argv):
+def test_a_ppo_study_with_too_many_seeds_is_refused_before_it_writes(capsys, tmp_path, argv):
     t0 = time.perf_counter()
-    err = refused(capsys, argv + ["--seeds", "100000000", "--out", str(folder)],
+    err = refused(capsys, argv + ["--seeds", "100000000", "--out", str(tmp_path / "new")],
                   "--seeds 100000000 is too large", "the largest --seeds that fits is")
     assert time.perf_counter() - t0 < 10  # before any environment is built
     assert "--num-envs" not in err  # a study has no such flag
     assert int(err.rsplit(" ", 1)[1]) >= 1
-    intact(folder)
-    assert sorted(p.name for p in folder.iterdir()) == ["earlier.json"]
+    assert not (tmp_path / "new").exists()
 
 
 @pytest.mark.parametrize("flag", ["--critic-accuracy-every", "--eval-every"])
-def test_a_check_interval_that_a_critic_would_never_reach_is_refused(capsys, folder, flag):
+def test_a_check_interval_that_a_critic_would_never_reach_is_refused(capsys, tmp_path, flag):
     # At 250k steps ant's TD preset has 49 chunks and beta-dTD's 13: "every 20" checks only TD.
     err = refused(capsys, ["study", "locomotion", "--envs", "ant", "--noise", "0", "--critics", "td", "beta-dtd",
-                           "--seeds", "3", "--timesteps", "250000", flag, "20", "--out", str(folder)],
+                           "--seeds", "3", "--timesteps", "250000", flag, "20", "--out", str(tmp_path / "new")],
                   f"{flag} 20", "13 chunks", "ant-noise0-beta-dtd", f"{flag} <= 13")
     assert "never" in err
-    intact(folder)
+    assert not (tmp_path / "new").exists()
 
 
 def test_train_with_too_many_envs_is_refused(capsys, folder):

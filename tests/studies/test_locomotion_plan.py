@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from rl.presets import from_preset
@@ -73,3 +74,19 @@ def test_memory_estimate_counts_parameters_adam_batch_and_states():
     params = lp.network_parameters(11, 3, (256, 256))
     batch = 64 * 32 * (3 * 11 + 3 + 8) * 2
     assert lp.memory_bytes("hopper", cfg) == 2 * (4 * (3 * params + batch) + 64 * lp.STATE_BYTES["hopper"])
+
+
+def test_auc_of_a_curve_that_begins_before_the_first_episode_ends():
+    # halfcheetah: the training return is NaN until the first 1000-step episodes end
+    from studies.locomotion import curve_statistics
+
+    x = np.array([10.0, 20.0, 30.0, 40.0, 50.0])
+    ys = np.array([[np.nan, np.nan, 1.0, 3.0, 5.0],   # mean over [30, 50] of a line from 1 to 5: 3
+                   [2.0, 2.0, 2.0, 2.0, 2.0],          # finite throughout: the plain mean over training
+                   [np.nan, np.nan, np.nan, np.nan, 4.0],  # one point: no area
+                   [np.nan] * 5])                     # a seed that never finished an episode
+    final, auc = curve_statistics(x, ys)
+    np.testing.assert_allclose(auc[:2], [3.0, 2.0])
+    assert np.isnan(auc[2]) and np.isnan(auc[3])
+    np.testing.assert_allclose(final[:3], [5.0, 2.0, 4.0])  # the last 10 % of [10, 50]: x >= 46
+    assert np.isnan(final[3])
