@@ -15,7 +15,7 @@ one device) and in total:
   (``peak_rss_mb`` in its ``train.json``) the plan prints it beside the estimate;
 - **time at this machine's rate**: env steps / steps per second, where the rate (all seeds) is the
   committed measurement of the same env, critic, PPO settings and noise (0 or > 0) under
-  ``docs/results/*/runs/*/`` (``run.json``; the CPU that made it from its ``train.json``), else of
+  ``docs/results/**/runs/*/`` (``run.json``; the CPU that made it from its ``train.json``), else of
   the nearest measured run (noise 0.01 → 0.05; beta-naive-dtd → beta-dtd, the same two gradient
   passes; another env → the hopper rate scaled by the two envs' raw step rates, :data:`RAW_RATES`).
   Each row says which. The CPU of this machine is named from ``/proc/cpuinfo``: rates measured on
@@ -71,7 +71,7 @@ def measured_rates(root: Path = RESULTS) -> dict[tuple, Rate]:
     """(env, critic, noise > 0, ppo_settings) → the committed run's rate (all seeds); the fastest-
     recorded wins where several runs share a key (the least disturbed by other load)."""
     out: dict[tuple, Rate] = {}
-    for path in sorted(root.glob("*/runs/*/run.json")):
+    for path in sorted(root.glob("**/runs/*/run.json")):
         try:
             run = json.loads(path.read_text())
             train = json.loads((path.parent / "train.json").read_text())
@@ -88,7 +88,7 @@ def measured_rates(root: Path = RESULTS) -> dict[tuple, Rate]:
 def peak_rss_mb(root: Path = RESULTS) -> dict[str, float]:
     """env → the largest ``peak_rss_mb`` a committed run's ``train.json`` recorded (process memory)."""
     out: dict[str, float] = {}
-    for path in sorted(root.glob("*/runs/*/train.json")):
+    for path in sorted(root.glob("**/runs/*/train.json")):
         try:
             train = json.loads(path.read_text())
             env, rss = train["config"]["env"], float(train["peak_rss_mb"])
