@@ -15,8 +15,9 @@ command starts its work. ``HJBTK_DEBUG=1`` shows the traceback instead.
 
 On the real command line (``main()`` without ``argv``) the two "PjRt-IFRT does not track XLA
 executable versions" warnings that XLA's C++ logging prints whenever a program comes from the
-persistent compilation cache are dropped from stderr (:func:`drop_stderr_lines`); every other line
-passes through.
+persistent compilation cache, and MuJoCo's deprecation warning for Brax's own asset files
+(``settotalmass``), are dropped from stderr (:func:`drop_stderr_lines`); every other line passes
+through.
 """
 
 from __future__ import annotations
@@ -131,8 +132,16 @@ C++, so neither Python's ``logging`` nor ``warnings`` can filter it) for every e
 from the persistent compilation cache."""
 
 
-def drop_stderr_lines(needle: bytes = PJRT_VERSION_WARNING) -> None:
-    """From now on, drop the lines of file descriptor 2 that contain ``needle``; pass the others.
+MUJOCO_TOTALMASS_WARNING = b"compiler attribute 'settotalmass' is deprecated"
+"""MuJoCo's compiler warning (C, on fd 2) for the ``settotalmass`` attribute of Brax's own asset
+file for halfcheetah, printed at every build of that environment; nothing a user can act on."""
+
+DROPPED_LINES = (PJRT_VERSION_WARNING, MUJOCO_TOTALMASS_WARNING)
+"""The stderr lines :func:`main` drops (unless HJBTK_DEBUG is set)."""
+
+
+def drop_stderr_lines(needles: bytes | tuple[bytes, ...] = DROPPED_LINES) -> None:
+    """From now on, drop the lines of file descriptor 2 that contain any of ``needles``; pass the others.
 
     fd 2 becomes a pipe read by a thread that writes to the original stderr; C++ and Python writes
     both go through it. Everything but a partial line that could still become a matching absl
@@ -144,6 +153,8 @@ def drop_stderr_lines(needle: bytes = PJRT_VERSION_WARNING) -> None:
         read_end, write_end = os.pipe()
     except OSError:
         return
+    needles = (needles,) if isinstance(needles, bytes) else tuple(needles)
+    dropped = lambda line: any(n in line for n in needles)  # noqa: E731
     sys.stderr.flush()
     os.dup2(write_end, 2)
     os.close(write_end)
@@ -163,11 +174,11 @@ def drop_stderr_lines(needle: bytes = PJRT_VERSION_WARNING) -> None:
                 break
             pending += chunk
             *lines, pending = pending.split(b"\n")
-            forward(b"".join(line + b"\n" for line in lines if needle not in line))
+            forward(b"".join(line + b"\n" for line in lines if not dropped(line)))
             if pending and not (pending.startswith(b"W") and len(pending) < 4096):
                 forward(pending)  # not an absl warning in the making (or a runaway one): pass it on
                 pending = b""
-        if pending and needle not in pending:
+        if pending and not dropped(pending):
             forward(pending)
         os.close(read_end)
 

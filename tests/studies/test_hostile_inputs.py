@@ -238,11 +238,13 @@ def test_run_folder_json_is_read_back_with_nan_restored(tmp_path):
 
 # --- noise on stderr -------------------------------------------------------------------------------
 
-def test_the_stderr_filter_drops_the_pjrt_lines_only():
+def test_the_stderr_filter_drops_the_pjrt_and_mujoco_totalmass_lines_only():
     code = ("import os, sys; from studies.cli import drop_stderr_lines; drop_stderr_lines(); "
             "os.write(2, b'W1218 05:56:03.892884 5542 pjrt_executable.cc:642] Assume version compatibility. '"
             "b'PjRt-IFRT does not track XLA executable versions.\\n'); "
-            "os.write(2, b'W1218 other warning\\n'); print('python line', file=sys.stderr); "
+            "os.write(2, b'W1218 other warning\\n'); "
+            "os.write(2, b\"WARNING: compiler attribute 'settotalmass' is deprecated and will be removed\\n\"); "
+            "print('python line', file=sys.stderr); "
             "sys.stderr.write('progress\\r'); sys.stderr.flush()")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, cwd=ROOT, timeout=60,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})
