@@ -450,8 +450,9 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
                        "mean": mean.estimate, "mean_low": mean.low, "mean_high": mean.high,
                        "p_improvement": float("nan"), "p_improvement_low": float("nan"),
                        "p_improvement_high": float("nan")}
-                if td is not None and c.critic != "td" and np.isfinite(np.asarray(done[td.key][quantity], float)).any():
-                    p = probability_of_improvement_interval([x], [np.asarray(done[td.key][quantity], float)])
+                x_td = np.asarray(done[td.key][quantity], float) if td is not None else None
+                if c.critic != "td" and x_td is not None and np.isfinite(x_td).any():
+                    p = probability_of_improvement_interval([x], [x_td])
                     row.update(p_improvement=p.estimate, p_improvement_low=p.low, p_improvement_high=p.high)
                 rows.append(row)
     return rows

@@ -74,8 +74,7 @@ from rl.evaluation import SIMULATOR_PROVIDES, Cell, FitConfig, fit_grid
 from studies import outdir
 from studies.configargs import check_names
 from studies.contract import Progress, StudyResult, resolve_progress
-from studies.stats import Interval, difference_interval, mean_interval
-from studies.stats import log_interval
+from studies.stats import Interval, difference_interval, log_interval, mean_interval
 from studies.value_error import COLUMNS, Reference, reference, value_metrics
 
 STUDY = "sample-efficiency"

@@ -77,7 +77,7 @@ from studies import outdir
 from studies.contract import Progress, StudyResult, resolve_progress
 from studies.dynamics import DynamicsConfig
 from studies.figures import value_points
-from studies.stats import log_interval  # noqa: F401  (value_error.log_interval: the name other modules import)
+from studies.stats import log_interval
 
 STUDY = "value-error"
 #: Metric columns of every row: each error of hjb_toolkit.errors, on the grid and training-weighted.
@@ -520,6 +520,6 @@ def compare(summary: list[dict], predicted: list[dict]) -> list[dict]:
     return out
 
 __all__ = ["AGREEMENT_VERDICTS", "COLUMNS", "Reference", "STUDY", "SWEEPS", "TABLES", "TIMING_COLUMNS",
-           "ValueErrorConfig", "compare", "disagreement", "headline", "label", "log_interval", "predict",
+           "ValueErrorConfig", "compare", "disagreement", "headline", "label", "predict",
            "predict_cells", "predicted_degree", "reference", "run", "summarise", "value_metrics",
            "value_table", "with_noise"]

@@ -34,7 +34,8 @@ import pytest
 
 from hjb_toolkit import problems
 from rl.evaluation import FitConfig, fit_values
-from studies.value_error import log_interval, reference, value_metrics
+from studies.stats import log_interval
+from studies.value_error import reference, value_metrics
 
 BUDGET = FitConfig(n_paths=20_000, batch_size=1024)  # 2·10⁶ transitions (100 steps per path)
 LONG = FitConfig(n_paths=20_000, batch_size=1024, n_updates=18_000)

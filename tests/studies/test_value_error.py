@@ -12,7 +12,8 @@ import pytest
 from studies.cli import main
 from studies.contract import StudyResult
 from studies.stats import mean_interval
-from studies.value_error import COLUMNS, TIMING_COLUMNS, ValueErrorConfig, headline, log_interval, run
+from studies.stats import log_interval
+from studies.value_error import COLUMNS, TIMING_COLUMNS, ValueErrorConfig, headline, run
 
 
 GOLDEN = Path(__file__).parent / "golden" / "value_error"
