@@ -26,4 +26,34 @@ def check_positive_real(name: str, value, meaning: str = "") -> float:
     return v
 
 
-__all__ = ["check_positive_real"]
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation now: ``MemAvailable`` of /proc/meminfo (Linux),
+    else the free physical pages (``os.sysconf``); 8 GiB when neither can be read."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        import os
+
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 8 * 2 ** 30
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes as a short human string (e.g. ``"3.2 GB"``, decimal units)."""
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+#: The fraction of :func:`available_memory` a memory check lets one computation plan to use.
+MEMORY_FRACTION = 0.5
+
+
+__all__ = ["MEMORY_FRACTION", "available_memory", "check_positive_real", "format_bytes"]

@@ -23,6 +23,16 @@ from hjb_toolkit.domain import Box, Domain, RealSpace
 
 ArrayFn = Callable[[jax.Array], jax.Array]
 
+#: Memory the constructor's coefficient check may use (its points' Jacobians of D, n³ floats each).
+VALIDATION_BYTES = 2 ** 27
+
+
+def validation_bytes(n: int, max_points: int = 4096) -> int:
+    """Bytes the coefficient check of a problem of dimension n holds (the cap of
+    :meth:`FixedPolicyProblem.validation_points`, at least one point)."""
+    per_point = 8 * (n ** 3 + n ** 2 + 2 * n + 1)
+    return per_point * max(1, min(max_points, VALIDATION_BYTES // per_point))
+
 
 def check_discount_rate(discount_rate) -> float:
     """γ must be a finite positive number: returns it as a float or raises ``ValueError``
@@ -126,8 +136,12 @@ class FixedPolicyProblem:
 
     def validation_points(self, max_points: int = 4096) -> np.ndarray:
         """Where the constructor checks the coefficients: a tensor grid (corners included) of the
-        box, or of [−1, 1]ⁿ on Rⁿ, thinned to at most ``max_points``."""
+        box, or of [−1, 1]ⁿ on Rⁿ, thinned to at most ``max_points`` (and to fewer in high
+        dimension, where each point's Jacobian of D costs n³ floats: :data:`VALIDATION_BYTES`)."""
         n = self.dim
+        # each point holds the Jacobian of D (n³ floats) while it is checked: cap the points so that
+        # those stay under VALIDATION_BYTES (unchanged for n ≤ 10; 131 points at n = 50)
+        max_points = max(1, min(max_points, VALIDATION_BYTES // (8 * (n ** 3 + n ** 2 + 2 * n + 1))))
         box = self.domain if isinstance(self.domain, Box) else Box(-np.ones(n), np.ones(n))
         per_axis = max(2, int(np.floor(max_points ** (1.0 / n))))
         per_axis = min(per_axis, 33)
@@ -168,4 +182,4 @@ def _check_coefficients(c: Coefficients, name: str | None) -> None:
                          f"s={c.points[i].tolist()} its smallest eigenvalue is {eig_min[i]:.3g} (need > 0)")
 
 
-__all__ = ["Coefficients", "FixedPolicyProblem", "check_discount_rate"]
+__all__ = ["Coefficients", "FixedPolicyProblem", "VALIDATION_BYTES", "check_discount_rate", "validation_bytes"]

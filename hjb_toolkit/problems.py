@@ -24,6 +24,20 @@ defaults (``hjbtk problems --theory`` recomputes these; α and the threshold b²
 * ``statediff2d``: rotating contraction with a full, state-dependent D = ¼σ(s)σ(s)ᵀ; fails
   (0.086, 33).
 
+Families with an exact V^π in any dimension (:mod:`hjb_toolkit.highdim`), named with their
+parameters after a colon, on the whole space Rᵈ (no box; the exact value is
+``pde_solvers.reference.exact_reference``):
+
+* ``lq:d=D[,seed=K]``: a seeded random linear-quadratic system (stable A = −I + skew + small
+  random part, k = max(1, D//2) actuators, full σ, a linear-Gaussian policy); V^π in closed form;
+* ``sepwell:d=D[,seed=K]``: D independent 1-D problems (a tilted double well and a
+  state-dependent diffusion, alternating) rotated by a seeded orthogonal Q; V^π = Σ V_i((Qᵀs)_i)
+  from one 1-D FEM solve per factor.
+
+Their ``spec(name).sample_states(m, seed)`` draws held-out states from the policy's stationary law.
+Errors are one line (ValueError): an unknown family, d not an integer ≥ 1, a d too big for memory
+(estimated before anything is allocated, naming the largest d that fits), an unknown parameter.
+
 Your own problems (docs/your-own-sde.md): a *factory* ``make(**overrides)`` returning a
 :class:`FixedPolicyProblem` (or a :class:`LinearQuadraticProblem`, whose closed form then is the
 ground truth) reaches every caller of :func:`spec`/:func:`get` — and so every command and study —
@@ -58,7 +72,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_toolkit.domain import Box
+from hjb_toolkit import highdim
+from hjb_toolkit.domain import Box, RealSpace
 from hjb_toolkit.lq import LinearQuadraticProblem
 from hjb_toolkit.problem import FixedPolicyProblem
 from hjb_toolkit.sde import ControlledSDE, GaussianPolicy, LinearGaussianPolicy
@@ -76,8 +91,13 @@ class ProblemSpec:
       sde, policy: the controlled SDE and policy the problem was averaged from, where it was
         built that way (for simulating with sampled actions), else None.
       defaults: the default values of the overridable parameters.
-      domain: the box of the problem at the default parameters.
+      domain: the box of the problem at the default parameters (RealSpace for the families).
       discount_rate: γ at the default parameters.
+      separable: the :class:`hjb_toolkit.highdim.SeparableProblem` of a ``sepwell`` member, else None.
+      sample_states: ``(m, seed=0) -> (m, d)`` draws from the policy's state distribution (the
+        held-out test states of a family member), or None.
+      noise_factor: σ(s) with σσᵀ = D(s), a jnp function of one state, where the problem has a
+        cheaper one than the Cholesky factor of D, else None.
     """
 
     name: str
@@ -89,8 +109,11 @@ class ProblemSpec:
     sde: ControlledSDE | None = None
     policy: object | None = None
     defaults: dict = field(default_factory=dict)
-    domain: Box | None = None
+    domain: Box | RealSpace | None = None
     discount_rate: float = 1.0
+    separable: highdim.SeparableProblem | None = None
+    sample_states: Callable[..., np.ndarray] | None = None
+    noise_factor: Callable | None = None
 
 
 # --- linear-quadratic problems ---------------------------------------------------------------
@@ -308,8 +331,60 @@ def _first_line(fn) -> str:
 
 
 def is_reference(name: str) -> bool:
-    """Whether ``name`` is a ``module:function`` or ``file.py:function`` reference."""
-    return isinstance(name, str) and ":" in name
+    """Whether ``name`` is a ``module:function`` or ``file.py:function`` reference (not a family
+    member such as ``lq:d=10``)."""
+    return isinstance(name, str) and ":" in name and not is_family(name)
+
+
+def is_family(name: str) -> bool:
+    """Whether ``name`` names a member of a family, ``family:key=value,...`` (a known family, or
+    parameters after the colon: then an unknown family is reported as one)."""
+    if not isinstance(name, str) or ":" not in name:
+        return False
+    head, _, tail = name.partition(":")
+    return head in highdim.FAMILIES or ("=" in tail and "/" not in tail and not tail.endswith(".py"))
+
+
+def parse_family(name: str) -> tuple[str, int, int]:
+    """(family, d, seed) of a family name ``family:d=D[,seed=K]``.
+
+    Raises:
+      ValueError (one line): an unknown family, a missing or malformed d (an integer ≥ 1), an
+        unknown parameter, a seed outside [0, 2³² − 1], or a d too big for memory (the largest d
+        that fits is named).
+    """
+    from hjb_toolkit.simulate import check_seed
+
+    head, _, tail = name.partition(":")
+    if head not in highdim.FAMILIES:
+        raise ValueError(f"unknown problem family {head!r} in {name!r}; families: "
+                         f"{', '.join(f + ':d=D[,seed=K]' for f in highdim.FAMILIES)}")
+    params: dict[str, str] = {}
+    for part in filter(None, (p.strip() for p in tail.split(","))):
+        key, eq, value = part.partition("=")
+        key = key.strip()
+        if not eq or key not in highdim.FAMILY_PARAMS:
+            raise ValueError(f"problem {name!r}: unknown parameter {part!r}; valid: d=D (an integer >= 1), "
+                             f"seed=K (an integer in [0, 4294967295])")
+        if key in params:
+            raise ValueError(f"problem {name!r}: parameter {key!r} given twice")
+        params[key] = value.strip()
+    if "d" not in params:
+        raise ValueError(f"problem {name!r}: the family {head!r} needs its dimension, e.g. {head}:d=10")
+    try:
+        d = int(params["d"])
+    except ValueError:
+        d = None
+    if d is None or d < 1 or str(d) != params["d"].lstrip("+"):
+        raise ValueError(f"problem {name!r}: d must be an integer >= 1, got {params['d']!r}")
+    seed = params.get("seed", "0")
+    try:
+        seed_int = int(seed)
+    except ValueError:
+        raise ValueError(f"problem {name!r}: seed must be an integer in [0, 4294967295], got {seed!r}") from None
+    seed_int = check_seed(seed_int, f"seed of problem {name!r}")
+    highdim.check_family_dim(head, d, name)
+    return head, d, seed_int
 
 
 def file_label(name: str) -> str:
@@ -436,12 +511,24 @@ def names() -> list[str]:
     return list(_MAKERS) + list(_USER)
 
 
+FAMILY_DESCRIPTIONS = {
+    "lq": "random LQ family in any d on R^d: A = -I + skew + 0.3 G, k = max(1, d//2) actuators, full sigma, "
+          "linear-Gaussian policy; V exact (Lyapunov); e.g. lq:d=20",
+    "sepwell": "d 1-D problems (tilted double well / state-dependent D, alternating) rotated by a seeded "
+               "orthogonal Q, on R^d; V = sum of 1-D FEM values; e.g. sepwell:d=10",
+}
+
+
 def describe() -> list[tuple[str, str]]:
-    """(name, one-line description) for every registered problem."""
-    return [(n, _DESC[n]) for n in _MAKERS] + [(n, u.description) for n, u in _USER.items()]
+    """(name, one-line description) for every registered problem, then the families
+    (``lq:d=D[,seed=K]``, ``sepwell:d=D[,seed=K]``)."""
+    return ([(n, _DESC[n]) for n in _MAKERS] + [(n, u.description) for n, u in _USER.items()]
+            + [(f"{f}:d=D[,seed=K]", FAMILY_DESCRIPTIONS[f]) for f in highdim.FAMILIES])
 
 
 def _check_name(name: str) -> None:
+    if name in highdim.FAMILIES:
+        raise ValueError(f"problem family {name!r} needs its dimension: {name}:d=D[,seed=K], e.g. {name}:d=10")
     if name not in _MAKERS:
         raise ValueError(f"unknown problem {name!r}; valid names: {', '.join(names())}, or a reference "
                          f"'package.module:function' / 'path/to/file.py:function' to your own factory")
@@ -466,6 +553,8 @@ def spec(name: str) -> ProblemSpec:
         raise TypeError(f"a problem name must be a string, got {type(name).__name__}")
     if name in _USER:
         return _user_spec(name, _USER[name])
+    if is_family(name):
+        return _family_spec(name)
     if is_reference(name):
         fn = resolve(name)
         return _user_spec(name, _UserProblem(make=fn, description=_first_line(fn), lq=None, sde=None, policy=None))
@@ -492,9 +581,43 @@ def spec(name: str) -> ProblemSpec:
                        discount_rate=float(defaults["discount_rate"]))
 
 
+def _family_spec(name: str) -> ProblemSpec:
+    """The ProblemSpec of a family member ``lq:d=D[,seed=K]`` / ``sepwell:d=D[,seed=K]``; the one
+    override is ``discount_rate``."""
+    family, d, seed = parse_family(name)
+    description = f"{FAMILY_DESCRIPTIONS[family].split(';')[0]} (d={d}, seed={seed})"
+    if family == "lq":
+        def make_lq(discount_rate: float = 1.0) -> LinearQuadraticProblem:
+            return highdim.random_lq(d, seed, discount_rate)
+
+        def make(discount_rate: float = 1.0) -> FixedPolicyProblem:
+            return make_lq(discount_rate).to_fixed_policy(RealSpace(d), name=name, description=description)
+
+        checked = functools.partial(_checked, name, ["discount_rate"])
+        with jax.enable_x64(True):
+            lq = make_lq()
+        cov = lq.stationary_cov()
+        return ProblemSpec(name=name, description=description, dim=d, make=checked(_in_x64(make)), lq=lq,
+                           make_lq=checked(_in_x64(make_lq)), sde=lq.controlled_sde(), policy=lq.policy(),
+                           defaults={"discount_rate": 1.0}, domain=RealSpace(d), discount_rate=1.0,
+                           sample_states=lambda m, seed=0: highdim.gaussian_states(cov, m, seed),
+                           noise_factor=highdim.lq_noise_factor(lq))
+    sep = highdim.sepwell(d, seed)
+
+    def make(discount_rate: float = 1.0) -> FixedPolicyProblem:
+        member = sep if discount_rate == sep.discount_rate else highdim.sepwell(d, seed, discount_rate)
+        return member.to_fixed_policy(name=name, description=description)
+
+    checked = functools.partial(_checked, name, ["discount_rate"])
+    return ProblemSpec(name=name, description=description, dim=d, make=checked(_in_x64(make)),
+                       defaults={"discount_rate": 1.0}, domain=RealSpace(d), discount_rate=1.0, separable=sep,
+                       sample_states=sep.stationary_states, noise_factor=sep.noise_factor())
+
+
 def get(name: str, **overrides) -> FixedPolicyProblem:
     """Construct the registered (or referenced) problem ``name`` (overrides e.g. ``discount_rate=0.5``)."""
     return spec(name).make(**overrides)
 
 
-__all__ = ["ProblemSpec", "describe", "file_label", "get", "is_reference", "names", "register", "resolve", "spec", "unregister"]
+__all__ = ["FAMILY_DESCRIPTIONS", "ProblemSpec", "describe", "file_label", "get", "is_family", "is_reference", "names",
+           "parse_family", "register", "resolve", "spec", "unregister"]
