@@ -103,10 +103,10 @@ def gaussian_states(cov, m: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng([int(seed), c.shape[0], 2]).standard_normal((int(m), c.shape[0])) @ chol.T
 
 
-def lq_noise_factor(lq: LinearQuadraticProblem) -> Callable:
-    """σ(s) = chol(σσᵀ), a jnp function of one state (a constant)."""
+def lq_noise_apply(lq: LinearQuadraticProblem) -> Callable:
+    """(s, ξ) ↦ σξ with σ = chol(σσᵀ) (a constant), a jnp function of one state and one normal ξ (d,)."""
     chol = np.linalg.cholesky(lq.diffusion_matrix)
-    return lambda s: jnp.asarray(chol) + 0.0 * s[0]
+    return lambda s, xi: jnp.asarray(chol) @ xi
 
 
 # ----------------------------------------------------------------------------- separable factors
@@ -233,15 +233,16 @@ class SeparableProblem:
         return FixedPolicyProblem(RealSpace(self.dim), drift, diffusion, reward_rate, self.discount_rate,
                                   name=name, description=description)
 
-    def noise_factor(self) -> Callable:
-        """σ(s) = Q diag(√D_y(Qᵀs)) (σσᵀ = D(s)), a jnp function of one state."""
+    def noise_apply(self) -> Callable:
+        """(s, ξ) ↦ σ(s)ξ with σ(s) = Q diag(√D_y(Qᵀs)) (σσᵀ = D(s)), without forming σ(s): a jnp
+        function of one state and one normal ξ (d,)."""
         q = self.rotation
 
-        def factor(s):
+        def apply(s, xi):
             qj = jnp.asarray(q)
-            return qj * jnp.sqrt(self._select(qj.T @ s, "diffusion"))[None, :]
+            return qj @ (jnp.sqrt(self._select(qj.T @ s, "diffusion")) * xi)
 
-        return factor
+        return apply
 
     def stationary_states(self, m: int, seed: int = 0) -> np.ndarray:
         """m states (m, d) from the policy's stationary law: each yᵢ from its factor's 1-D density
@@ -332,5 +333,5 @@ def check_family_dim(family: str, d: int, label: str | None = None) -> None:
 
 
 __all__ = ["FACTORS", "FAMILIES", "FAMILY_PARAMS", "Factor", "HALF_WIDTH", "SeparableProblem", "action_dim",
-           "check_family_dim", "family_bytes", "gaussian_states", "haar_orthogonal", "lq_noise_factor",
+           "check_family_dim", "family_bytes", "gaussian_states", "haar_orthogonal", "lq_noise_apply",
            "max_family_dim", "random_lq", "sepwell"]

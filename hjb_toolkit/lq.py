@@ -203,7 +203,7 @@ class LinearQuadraticProblem:
         """The policy a = −Ks + N(0, Σ_a) whose value this problem is."""
         return LinearGaussianPolicy(self.K, self.action_cov)
 
-    def euler_chain_value(self, dt: float) -> tuple[np.ndarray, float]:
+    def euler_chain_value(self, dt: float, sampled_actions: bool = True) -> tuple[np.ndarray, float]:
         """(P_Δt, c_Δt) of the value V_Δt(s) = sᵀP_Δt s + c_Δt of the Euler–Maruyama chain of this
         policy at step Δt on the whole space, what a simulator at that Δt computes:
 
@@ -212,7 +212,10 @@ class LinearQuadraticProblem:
 
         With E r = −(sᵀWs + tr RΣ_a)Δt and Cov(s′ | s) = Σ = BΣ_aBᵀΔt² + σσᵀΔt, the Bellman
         equation V = E r + γ_d E V(s′) gives the discrete Lyapunov equation
-        P − γ_d FᵀPF = −WΔt and c = (γ_d tr(PΣ) − tr(RΣ_a)Δt)/(1 − γ_d). V_Δt → V as Δt → 0."""
+        P − γ_d FᵀPF = −WΔt and c = (γ_d tr(PΣ) − tr(RΣ_a)Δt)/(1 − γ_d). V_Δt → V as Δt → 0.
+
+        With ``sampled_actions=False`` the chain is that of the policy-averaged problem
+        (:meth:`to_fixed_policy` simulated: s′ = F s + σ√Δt ξ, r = ρ̄(s)Δt), so Σ = σσᵀΔt."""
         from scipy.linalg import solve_discrete_lyapunov
 
         dt = float(dt)
@@ -224,7 +227,9 @@ class LinearQuadraticProblem:
             raise ValueError(f"the Euler chain at dt={dt:g} is not stable under the discount (|eig F|·√γ_d >= 1)")
         w = self.Q + self.K.T @ self.R @ self.K
         p = solve_discrete_lyapunov(np.sqrt(gd) * f.T, -w * dt)
-        cov = self.B @ self.action_cov @ self.B.T * dt ** 2 + self.sigma @ self.sigma.T * dt
+        cov = self.sigma @ self.sigma.T * dt
+        if sampled_actions:
+            cov = cov + self.B @ self.action_cov @ self.B.T * dt ** 2
         c = (gd * np.trace(p @ cov) - np.trace(self.R @ self.action_cov) * dt) / (1.0 - gd)
         return 0.5 * (p + p.T), float(c)
 

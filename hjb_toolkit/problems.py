@@ -96,8 +96,9 @@ class ProblemSpec:
       separable: the :class:`hjb_toolkit.highdim.SeparableProblem` of a ``sepwell`` member, else None.
       sample_states: ``(m, seed=0) -> (m, d)`` draws from the policy's state distribution (the
         held-out test states of a family member), or None.
-      noise_factor: σ(s) with σσᵀ = D(s), a jnp function of one state, where the problem has a
-        cheaper one than the Cholesky factor of D, else None.
+      noise_apply: (s, ξ) ↦ σ(s)ξ with σσᵀ = D(s), a jnp function of one state and one standard
+        normal ξ, where the problem has a cheaper one than the Cholesky factor of D, else None
+        (for :func:`hjb_toolkit.simulate.monte_carlo_values`).
     """
 
     name: str
@@ -113,7 +114,7 @@ class ProblemSpec:
     discount_rate: float = 1.0
     separable: highdim.SeparableProblem | None = None
     sample_states: Callable[..., np.ndarray] | None = None
-    noise_factor: Callable | None = None
+    noise_apply: Callable | None = None
 
 
 # --- linear-quadratic problems ---------------------------------------------------------------
@@ -601,7 +602,7 @@ def _family_spec(name: str) -> ProblemSpec:
                            make_lq=checked(_in_x64(make_lq)), sde=lq.controlled_sde(), policy=lq.policy(),
                            defaults={"discount_rate": 1.0}, domain=RealSpace(d), discount_rate=1.0,
                            sample_states=lambda m, seed=0: highdim.gaussian_states(cov, m, seed),
-                           noise_factor=highdim.lq_noise_factor(lq))
+                           noise_apply=highdim.lq_noise_apply(lq))
     sep = highdim.sepwell(d, seed)
 
     def make(discount_rate: float = 1.0) -> FixedPolicyProblem:
@@ -611,7 +612,7 @@ def _family_spec(name: str) -> ProblemSpec:
     checked = functools.partial(_checked, name, ["discount_rate"])
     return ProblemSpec(name=name, description=description, dim=d, make=checked(_in_x64(make)),
                        defaults={"discount_rate": 1.0}, domain=RealSpace(d), discount_rate=1.0, separable=sep,
-                       sample_states=sep.stationary_states, noise_factor=sep.noise_factor())
+                       sample_states=sep.stationary_states, noise_apply=sep.noise_apply())
 
 
 def get(name: str, **overrides) -> FixedPolicyProblem:

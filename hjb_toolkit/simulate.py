@@ -422,5 +422,183 @@ def monte_carlo_value(model, initial_state, dt: float, n_paths: int, horizon: fl
     return float(total.mean()), float(total.std(ddof=1) / np.sqrt(n_paths))
 
 
-__all__ = ["SEED_MAX", "check_seed", "discounted_return", "held_step_fn", "step_fn", "Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
+@dataclass(frozen=True)
+class MonteCarloValues:
+    """Monte-Carlo values of a fixed-policy problem at m states, at two time steps on the same noise.
+
+    Each rollout simulates the Euler–Maruyama chain at the fine step h/2 and, from the SAME Brownian
+    increments (ξ_coarse = (ξ₁ + ξ₂)/√2), the chain at the coarse step h, accumulating the
+    left Riemann sums Σ_j e^{−γ t_j} ρ̄(s_j)·step up to the horizon T. Both have weak order 1 in the
+    step, so V_h − V_{h/2} ≈ (its bias)/2 and the Richardson value 2V_{h/2} − V_h has a bias O(h²).
+
+    Fields (arrays (m,), float64):
+      coarse, fine: the means at h and h/2; se_coarse, se_fine: their standard errors (1/√R);
+      difference, se_difference: fine − coarse and its paired standard error (the time-step part);
+      richardson, se_richardson: 2·fine − coarse and its standard error.
+      richardson_samples: (m, R) the per-rollout Richardson sums (for paired comparisons).
+      dt (h), n_rollouts (R), horizon (T), truncation: the bound e^{−γT}/γ·max|ρ̄| is not known in
+      general; ``truncation`` is e^{−γT}, the relative weight of the neglected tail.
+    """
+
+    coarse: np.ndarray
+    fine: np.ndarray
+    se_coarse: np.ndarray
+    se_fine: np.ndarray
+    difference: np.ndarray
+    se_difference: np.ndarray
+    richardson: np.ndarray
+    se_richardson: np.ndarray
+    richardson_samples: np.ndarray
+    dt: float
+    n_rollouts: int
+    horizon: float
+    truncation: float
+
+
+#: Largest number of rollouts (states × R) simulated at once by :func:`monte_carlo_values`.
+MC_BATCH_BYTES = 2 ** 27
+
+
+def monte_carlo_values(problem: FixedPolicyProblem, states, *, n_rollouts: int, horizon: float, dt: float,
+                       seed: int = 0, noise_apply: Callable | None = None) -> MonteCarloValues:
+    """Monte-Carlo V^π of ``problem`` (a FixedPolicyProblem on RealSpace, e.g. a fitted model: the
+    "learned simulator") at ``states`` (m, d), with ``n_rollouts`` rollouts each, horizon T and
+    coarse step h = ``dt`` (and h/2 on the same noise, :class:`MonteCarloValues`).
+
+    Args:
+      problem: a :class:`FixedPolicyProblem` on :class:`RealSpace` (no walls).
+      states: (m, d) start states.
+      n_rollouts: R ≥ 2 per state.
+      horizon: T > 0 (the tail beyond T weighs e^{−γT}).
+      dt: the coarse step h > 0 (an integer number of coarse steps covers T: ⌈T/h⌉).
+      seed: the noise seed; the same seed gives the same Brownian increments for every problem
+        of the same dimension (common random numbers: differences between two problems, e.g. a
+        fitted and the true model, are then paired).
+      noise_apply: (s, ξ) ↦ σ(s)ξ with σσᵀ = D(s), for one state (e.g. ``spec(name).noise_apply``,
+        which forms no (d, d) matrix per path); default the Cholesky factor of D(s) times ξ.
+
+    Work: m·R·⌈T/h⌉ coarse steps, each 3 drift, 3 reward and 3 noise evaluations; memory
+    m·R·d floats, in batches of at most :data:`MC_BATCH_BYTES`.
+    """
+    if not isinstance(problem, FixedPolicyProblem):
+        raise TypeError(f"problem must be a FixedPolicyProblem, got {type(problem).__name__}")
+    if not isinstance(problem.domain, RealSpace):
+        raise ValueError("monte_carlo_values simulates without walls: the problem must be on RealSpace "
+                         "(use monte_carlo_value for a box)")
+    h = check_dt(dt)
+    r = _check_int("n_rollouts", n_rollouts)
+    if r < 2:
+        raise ValueError(f"n_rollouts must be >= 2 (for a standard error), got {r}")
+    t_final = float(horizon)
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"horizon must be finite and > 0, got {horizon!r}")
+    n_coarse = max(1, int(math.ceil(t_final / h - 1e-9)))
+    x0 = np.asarray(states, np.float64)
+    if x0.ndim != 2 or x0.shape[1] != problem.dim or x0.shape[0] == 0:
+        raise ValueError(f"states must have shape (m, {problem.dim}) with m >= 1, got {x0.shape}")
+    m, d = x0.shape
+    per_state = 8 * r * (4 * d + 8)
+    states_per_batch = max(1, MC_BATCH_BYTES // per_state)
+    gamma = problem.discount_rate
+    noise = noise_apply if noise_apply is not None else (lambda s, xi: jnp.linalg.cholesky(problem.diffusion(s)) @ xi)
+
+    def em(s, xi, step):
+        return s + problem.drift(s) * step + jnp.sqrt(step) * noise(s, xi)
+
+    def rollout_batch(key, s0):  # s0 (b, d) -> per-state sums (b, R) at h and h/2
+        paths = jnp.repeat(s0, r, axis=0)  # (b·R, d)
+        half = 0.5 * h
+
+        def body(carry, k):
+            fine, coarse, tot_f, tot_c, w_c = carry
+            k1, k2 = jax.random.split(k)
+            xi1 = jax.random.normal(k1, fine.shape, fine.dtype)
+            xi2 = jax.random.normal(k2, fine.shape, fine.dtype)
+            w_f1, w_f2 = w_c, w_c * jnp.exp(-gamma * half)
+            rf1 = jax.vmap(problem.reward_rate)(fine)
+            fine = jax.vmap(em, in_axes=(0, 0, None))(fine, xi1, half)
+            rf2 = jax.vmap(problem.reward_rate)(fine)
+            fine = jax.vmap(em, in_axes=(0, 0, None))(fine, xi2, half)
+            rc = jax.vmap(problem.reward_rate)(coarse)
+            coarse = jax.vmap(em, in_axes=(0, 0, None))(coarse, (xi1 + xi2) / jnp.sqrt(2.0), h)
+            tot_f = tot_f + half * (w_f1 * rf1 + w_f2 * rf2)
+            tot_c = tot_c + h * w_c * rc
+            return (fine, coarse, tot_f, tot_c, w_c * jnp.exp(-gamma * h)), None
+
+        zeros = jnp.zeros(paths.shape[0], paths.dtype)
+        init = (paths, paths, zeros, zeros, jnp.ones((), paths.dtype))
+        (_, _, tot_f, tot_c, _), _ = jax.lax.scan(body, init, jax.random.split(key, n_coarse))
+        return tot_f.reshape(s0.shape[0], r), tot_c.reshape(s0.shape[0], r)
+
+    fine_sums, coarse_sums = [], []
+    b = min(states_per_batch, m)
+    with jax.enable_x64(True):
+        run = jax.jit(rollout_batch)
+        key = jax.random.PRNGKey(check_seed(seed))
+        for i, start in enumerate(range(0, m, b)):
+            chunk = x0[start:start + b]
+            pad = b - chunk.shape[0]
+            padded = np.vstack([chunk, np.repeat(chunk[-1:], pad, axis=0)]) if pad else chunk
+            f, c = run(jax.random.fold_in(key, i), jnp.asarray(padded, jnp.float64))
+            fine_sums.append(np.asarray(f, np.float64)[: chunk.shape[0]])
+            coarse_sums.append(np.asarray(c, np.float64)[: chunk.shape[0]])
+    fine_all, coarse_all = np.vstack(fine_sums), np.vstack(coarse_sums)
+
+    def mean_se(x):
+        return x.mean(axis=1), x.std(axis=1, ddof=1) / math.sqrt(r)
+
+    f_mean, f_se = mean_se(fine_all)
+    c_mean, c_se = mean_se(coarse_all)
+    d_mean, d_se = mean_se(fine_all - coarse_all)
+    rich_mean, rich_se = mean_se(2.0 * fine_all - coarse_all)
+    return MonteCarloValues(coarse=c_mean, fine=f_mean, se_coarse=c_se, se_fine=f_se, difference=d_mean,
+                            se_difference=d_se, richardson=rich_mean, se_richardson=rich_se,
+                            richardson_samples=2.0 * fine_all - coarse_all, dt=h, n_rollouts=r,
+                            horizon=n_coarse * h, truncation=math.exp(-gamma * n_coarse * h))
+
+
+def learned_simulator_value(fitted: FixedPolicyProblem, states, *, n_rollouts: int, horizon: float, dt: float,
+                            seed: int = 0, truth: FixedPolicyProblem | None = None, exact=None,
+                            noise_apply: Callable | None = None,
+                            truth_noise_apply: Callable | None = None) -> dict:
+    """Model-based evaluation by a learned simulator: Monte-Carlo V^π of the FITTED SDE from the
+    test states, with its error split into the parts DESIGN.md §4.3 names.
+
+    The estimate is the Richardson value 2V_{h/2} − V_h of :func:`monte_carlo_values`. Its parts,
+    each a relative L² size over the states, ‖·‖/‖V‖ with V = ``exact`` values if given, else the
+    estimate itself:
+
+    * ``mc``: the Monte-Carlo standard error (1/√R), √(mean se²)/‖V‖;
+    * ``time_step``: ‖V_h − V_{h/2}‖/‖V‖ on the same noise (≈ half the bias of the coarse chain; the
+      Richardson estimate's own time-step bias is O(h²), smaller);
+    * ``model``: with ``truth`` (the true problem), ‖V̂ − V_true‖/‖V‖ of the two Richardson values on
+      common random numbers (the same seed), so the Monte-Carlo noise largely cancels in the
+      difference; ``model_se`` its paired standard error;
+    * ``total``: with ``exact``, the relative L² error of the estimate against it.
+
+    Returns {"value": (m,), "se": (m,), "mc", "time_step", "model", "model_se", "total"} (NaN
+    where not computable).
+    """
+    est = monte_carlo_values(fitted, states, n_rollouts=n_rollouts, horizon=horizon, dt=dt, seed=seed,
+                             noise_apply=noise_apply)
+    scale_values = est.richardson if exact is None else np.asarray(exact, np.float64).reshape(-1)
+    scale = float(np.sqrt(np.mean(scale_values ** 2))) or 1.0
+
+    def rel(x):
+        return float(np.sqrt(np.mean(np.asarray(x) ** 2)) / scale)
+
+    out = {"value": est.richardson, "se": est.se_richardson, "mc": rel(est.se_richardson),
+           "time_step": rel(est.difference), "model": math.nan, "model_se": math.nan, "total": math.nan}
+    if truth is not None:
+        ref = monte_carlo_values(truth, states, n_rollouts=n_rollouts, horizon=horizon, dt=dt, seed=seed,
+                                 noise_apply=truth_noise_apply)
+        paired = est.richardson_samples - ref.richardson_samples
+        out["model"] = rel(est.richardson - ref.richardson)
+        out["model_se"] = rel(paired.std(axis=1, ddof=1) / math.sqrt(est.n_rollouts))
+    if exact is not None:
+        out["total"] = rel(est.richardson - scale_values)
+    return out
+
+
+__all__ = ["MC_BATCH_BYTES", "MonteCarloValues", "learned_simulator_value", "monte_carlo_values", "SEED_MAX", "check_seed", "discounted_return", "held_step_fn", "step_fn", "Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
            "simulate"]
