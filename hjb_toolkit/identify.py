@@ -45,6 +45,18 @@ Model classes (least squares on stated features):
   (monomials, graded order, :func:`monomial_exponents`);
 * ``"linear-gaussian"``: μ̂(s, a) = A s + B a + c and a constant D̂ (the LQ problems' class).
 
+In d dimensions (DESIGN.md §4.3):
+
+* :func:`fit_linear_gaussian`: the LQ class itself, μ̂ = Âs + B̂a (d(d + k) drift coefficients,
+  no intercept) and a constant D̂ (d(d + 1)/2), by normal equations and the residuals' second
+  moments, in O(N(d + k)) memory; :func:`linear_gaussian_lq` turns it, with the known reward and
+  policy, into a :class:`LinearQuadraticProblem` whose V^π is the closed form;
+* the polynomial class: :func:`polynomial_fit_bytes` estimates the design's memory before anything
+  is allocated and :func:`fit_drift_diffusion` refuses (one line naming ``degree`` and the largest
+  degree that fits) what does not fit in half the available memory;
+* :func:`fit_neural_drift`: an MLP μ̂(s, a) (flax + optax) fitted to Δs/Δt, with a constant D̂
+  or an MLP Cholesky factor L̂(s, a), D̂ = L̂L̂ᵀ, fitted to the centred second moments.
+
 Walls: a reflected step's increment is not an SDE increment (DESIGN.md §4.2). By default the rows
 whose step was reflected (both steps for order 2) are dropped, and how many is reported. That
 alone does NOT remove the wall bias: it is selection on the response. A step from within
@@ -90,7 +102,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hjb_toolkit.domain import Box, Domain
+from hjb_toolkit.checks import MEMORY_FRACTION, available_memory, format_bytes
+from hjb_toolkit.domain import Box, Domain, RealSpace
+from hjb_toolkit.lq import LinearQuadraticProblem
 from hjb_toolkit.problem import FixedPolicyProblem
 from hjb_toolkit.sde import ControlledSDE
 from hjb_toolkit.simulate import Transitions
@@ -427,6 +441,8 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     keep = ~(drop_refl | _near_wall(s, domain, wall_margin))
     if keep.sum() == 0:
         raise ValueError("no rows left after dropping the reflected and near-wall steps")
+    if model_class == "polynomial":
+        check_polynomial_memory(keep.size, s.shape[0], n, k, int(degree))
     w = keep.astype(np.float64)
     if model_class == "polynomial":
         e_mu = e_d = monomial_exponents(n + k, int(degree))
@@ -452,7 +468,7 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     d_coef, d_se, _ = _least_squares(_features(x_in, e_d), z, w)
     n_total = int(keep.size)
     lo, hi = _check_box(x_in[keep], domain, n)
-    grid = Box(lo, hi).grid(max(2, int(np.floor(_CHECK_POINTS ** (1.0 / (n + k))))))
+    grid = _check_grid(Box(lo, hi))
     lam = np.linalg.eigvalsh(_symmetric(grid, e_d, d_coef, n))
     floor = float(clip_floor) if clip_floor is not None else _DEFAULT_FLOOR * max(float(lam.mean()), 1e-12)
     return IdentifiedModel(model_class=model_class, degree=int(degree) if model_class == "polynomial" else 1,
@@ -462,6 +478,58 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
                            n_dropped=n_total - int(keep.sum()), n_reflected_dropped=int(drop_refl.sum()),
                            wall_margin=float(wall_margin or 0.0), clip_floor=floor,
                            clipping=clipping_report(grid, lam[:, 0], floor, lo, hi))
+
+
+def _check_grid(box: Box) -> np.ndarray:
+    """The check points of the clipping report: a tensor grid of ``box`` (corners included) with at
+    most :data:`_CHECK_POINTS` points; in a dimension where even 2 per axis exceed them, the centre
+    and uniform draws (seeded)."""
+    dim = box.dim
+    per_axis = max(2, int(np.floor(_CHECK_POINTS ** (1.0 / dim))))
+    if per_axis ** dim <= _CHECK_POINTS:
+        return box.grid(per_axis)
+    return np.vstack([box.center[None], box.sample(np.random.default_rng(0), _CHECK_POINTS - 1)])
+
+
+def n_monomials(n_vars: int, degree: int) -> int:
+    """C(n_vars + degree, degree): the number of monomials of total degree ≤ ``degree``."""
+    return math.comb(int(n_vars) + int(degree), int(degree))
+
+
+def polynomial_fit_bytes(n_rows: int, n_paths: int, state_dim: int, action_dim: int, degree: int,
+                         diffusion_degree: int | None = None) -> int:
+    """Estimated peak bytes of :func:`fit_drift_diffusion` (float64): the features (p drift, q
+    diffusion monomials of the n + k inputs), targets and residuals of N rows, the diffusion's
+    n(n+1)/2 targets, the per-path scores (P × r × p) and the r sandwich matrices (p × p) of the
+    cluster-robust standard errors."""
+    n, k = int(state_dim), int(action_dim)
+    p = n_monomials(n + k, degree)
+    q = n_monomials(n + k, degree if diffusion_degree is None else diffusion_degree)
+    r = n * (n + 1) // 2
+    rows = int(n_rows) * (4 * max(p, q) + 3 * r + 4 * n + (n + k))
+    sandwich = int(n_paths) * max(r * q, n * p) + 3 * max(r * q * q, n * p * p) + 2 * max(p, q) ** 2
+    return 8 * (rows + sandwich)
+
+
+def check_polynomial_memory(n_rows: int, n_paths: int, state_dim: int, action_dim: int, degree: int,
+                            diffusion_degree: int | None = None, *, label: str = "degree") -> None:
+    """ValueError (one line naming ``label`` and the largest degree that fits) when
+    :func:`polynomial_fit_bytes` exceeds half the available memory."""
+    budget = int(MEMORY_FRACTION * available_memory())
+    need = polynomial_fit_bytes(n_rows, n_paths, state_dim, action_dim, degree, diffusion_degree)
+    if need <= budget:
+        return
+    largest = -1
+    for g in range(int(degree) - 1, -1, -1):
+        if polynomial_fit_bytes(n_rows, n_paths, state_dim, action_dim, g, min(g, diffusion_degree or g)) <= budget:
+            largest = g
+            break
+    p = n_monomials(state_dim + action_dim, degree)
+    hint = (f"the largest degree that fits is {largest}" if largest >= 0
+            else f"no degree fits at {n_rows} rows: use fewer rows")
+    raise ValueError(f"{label}={degree} in {state_dim + action_dim} variables ({p} monomials per coefficient, "
+                     f"{n_rows} rows) needs about {format_bytes(need)}, more than half the available memory "
+                     f"({format_bytes(budget)}); {hint}")
 
 
 def _check_box(x: np.ndarray, domain: Domain | None, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -484,6 +552,339 @@ def clipping_report(points: np.ndarray, lam_min: np.ndarray, floor: float, lower
                           clipped_lower=tuple(map(float, where.min(0))) if bad.any() else None,
                           clipped_upper=tuple(map(float, where.max(0))) if bad.any() else None,
                           check_lower=tuple(map(float, lower)), check_upper=tuple(map(float, upper)))
+
+
+# ----------------------------------------------------------------------------- the LQ class in d dimensions
+
+def _flat_rows(transitions: Transitions, use_actions: bool, drop_reflected: bool):
+    s = np.asarray(transitions.obs, np.float64)
+    if s.ndim != 3:
+        raise ValueError(f"transitions must have leading shape (n_paths, n_steps), got obs shape {s.shape}")
+    n = s.shape[-1]
+    delta = (np.asarray(transitions.next_obs, np.float64) - s).reshape(-1, n)
+    act = np.asarray(transitions.action, np.float64)
+    x = s.reshape(-1, n)
+    if use_actions and act.shape[-1]:
+        x = np.concatenate([x, act.reshape(x.shape[0], -1)], axis=1)
+    keep = np.ones(x.shape[0], bool)
+    if drop_reflected and transitions.reflected is not None:
+        keep = ~np.asarray(transitions.reflected, bool).reshape(-1)
+    return x[keep], delta[keep], int(keep.size), int((~keep).sum())
+
+
+def fit_linear_gaussian(transitions: Transitions, *, use_actions: bool = True, dt: float | None = None,
+                        drop_reflected: bool = True, clip_floor: float | None = None,
+                        standard_errors: bool = True) -> IdentifiedModel:
+    """The linear-Gaussian class in any d: μ̂(s, a) = Âs + B̂a (no intercept: the LQ family's
+    class, d(d + k) coefficients) and a constant D̂ (d(d + 1)/2), order 1, for data on the whole
+    space (reflected rows, if any, are dropped).
+
+    Estimators, with x = (s, a) (or s with ``use_actions=False``), y = Δs/Δt, N rows:
+    [Â B̂]ᵀ = (XᵀX)⁻¹Xᵀy (normal equations, (d + k)² memory) and D̂ = CᵀC/(NΔt) with
+    C = Δs − μ̂Δt, the least-squares constant fit of the centred second moments, formed without
+    the N × d(d + 1)/2 targets. On the simulator's Euler data both are unbiased (module docstring;
+    with ``use_actions=False`` D̂ carries the O(Δt) action-noise term). Standard errors: HC0
+    (heteroscedasticity-robust; the order-1 residuals are martingale differences) for the drift,
+    and sd(cᵢcⱼ/Δt)/√N for D̂ (from (C∘C)ᵀ(C∘C), d² memory).
+
+    Returns an :class:`IdentifiedModel` (``model_class="linear-gaussian"``, drift exponents the
+    d + k linear monomials, diffusion exponent the constant); :func:`linear_gaussian_lq` makes
+    it an LQ problem.
+    """
+    step = float(transitions.dt if dt is None else dt)
+    if not (math.isfinite(step) and step > 0):
+        raise ValueError(f"dt must be finite and > 0 (transitions.dt is {transitions.dt!r}; pass dt= for "
+                         "transitions from make_kernel)")
+    x, delta, n_total, n_refl = _flat_rows(transitions, use_actions, drop_reflected)
+    n_rows, n = delta.shape
+    p = x.shape[1]
+    k = p - n
+    if n_rows <= p:
+        raise ValueError(f"fit_linear_gaussian needs more rows than the {p} regressors, got {n_rows}")
+    gram = x.T @ x
+    if np.linalg.matrix_rank(gram) < p:
+        raise ValueError(f"the design is rank deficient (< {p} regressors): too few rows, or actions that are a "
+                         "function of the state (use use_actions=False)")
+    coef = np.linalg.solve(gram, x.T @ (delta / step))  # (p, n)
+    c = delta - step * (x @ coef)  # (N, n) centred increments
+    d_hat = c.T @ c / (n_rows * step)
+    iu, ju = _triu(n)
+    d_coef = d_hat[iu, ju][None, :]
+    if standard_errors:
+        gram_inv = np.linalg.inv(gram)
+        e = c / step  # drift residuals
+        se = np.empty_like(coef)
+        for j in range(n):  # HC0: (XᵀX)⁻¹ Xᵀdiag(e_j²)X (XᵀX)⁻¹
+            meat = (x * e[:, j:j + 1] ** 2).T @ x
+            se[:, j] = np.sqrt(np.maximum(np.diag(gram_inv @ meat @ gram_inv), 0.0))
+        c2 = c * c
+        second = (c2.T @ c2) / (n_rows * step ** 2)
+        d_se = np.sqrt(np.maximum(second[iu, ju] - d_coef[0] ** 2, 0.0) / n_rows)[None, :]
+    else:
+        se, d_se = np.full_like(coef, np.nan), np.full_like(d_coef, np.nan)
+    lam = np.linalg.eigvalsh(d_hat)
+    floor = float(clip_floor) if clip_floor is not None else _DEFAULT_FLOOR * max(float(lam.mean()), 1e-12)
+    e_mu = monomial_exponents(p, 1)[1:]
+    e_d = monomial_exponents(p, 0)
+    origin = np.zeros((1, p))
+    return IdentifiedModel(model_class="linear-gaussian", degree=1, order=1, state_dim=n, action_dim=k, dt=step,
+                           drift_exponents=e_mu, diffusion_exponents=e_d, drift_coef=coef, drift_se=se,
+                           diffusion_coef=d_coef, diffusion_se=d_se, n_rows_total=n_total, n_rows_used=n_rows,
+                           n_dropped=n_total - n_rows, n_reflected_dropped=n_refl, wall_margin=0.0, clip_floor=floor,
+                           clipping=clipping_report(origin, lam[:1], floor, origin[0], origin[0]))
+
+
+def linear_gaussian_lq(model: IdentifiedModel, known: LinearQuadraticProblem) -> LinearQuadraticProblem:
+    """The fitted linear-Gaussian model as an LQ problem, whose V^π then has the closed form
+    ("model-based, closed form"): Â, B̂ and σ̂ = chol D̂ (clipped) from the fit; the reward (Q, R),
+    the policy (K, Σ_a) and γ from ``known`` (they are not learned).
+
+    A fit on states only (``use_actions=False``) estimates the closed loop Â_cl directly: the
+    problem is then (A = Â_cl, B = 0, K), for which A − BK = Â_cl and the reward keeps KᵀRK and
+    tr(RΣ_a). Raises ValueError (from :class:`LinearQuadraticProblem`) when Â_cl − γ/2 I is not
+    Hurwitz (a fit from too few rows can be unstable: V̂ is then infinite)."""
+    if not isinstance(model, IdentifiedModel) or model.model_class != "linear-gaussian":
+        raise ValueError("linear_gaussian_lq needs a linear-gaussian IdentifiedModel (fit_linear_gaussian)")
+    n = model.state_dim
+    if known.dim != n:
+        raise ValueError(f"the known problem has dimension {known.dim}, the model {n}")
+    exps = model.drift_exponents
+    if exps.shape[0] != n + model.action_dim or np.any(exps.sum(axis=1) != 1):
+        raise ValueError("linear_gaussian_lq needs the intercept-free class of fit_linear_gaussian")
+    coef = model.drift_coef
+    a_hat = coef[:n].T
+    if model.action_dim:
+        if model.action_dim != known.action_dim:
+            raise ValueError(f"the model has {model.action_dim} actions, the known problem {known.action_dim}")
+        b_hat = coef[n:].T
+    else:
+        b_hat = np.zeros((n, known.action_dim))
+    d_hat = _clip(model.raw_diffusion(np.zeros(n), np.zeros(model.action_dim) if model.action_dim else None),
+                  model.clip_floor)
+    sigma = np.linalg.cholesky(0.5 * (d_hat + d_hat.T))
+    return LinearQuadraticProblem(a_hat, b_hat, known.K, sigma, known.action_cov, known.Q, known.R,
+                                  known.discount_rate)
+
+
+# ----------------------------------------------------------------------------- a neural drift
+
+@dataclass(frozen=True, eq=False)
+class NeuralModel:
+    """A fitted SDE with an MLP drift μ̂(s, a) and a constant or MLP-Cholesky diffusion D̂(s, a).
+
+    Fields:
+      state_dim n, action_dim k (0 when fitted on states only), dt.
+      diffusion_kind: "constant" or "mlp".
+      drift_net, drift_params: the flax module and its parameters (inputs standardised by
+        ``x_mean``/``x_scale``, outputs scaled by ``y_scale``: μ̂ = y_scale·net((x − x_mean)/x_scale)).
+      diffusion_const: (n, n) D̂ for "constant", else None.
+      diffusion_net, diffusion_params: the Cholesky MLP for "mlp" (outputs the n(n+1)/2 lower
+        entries of L̂ with a softplus diagonal, times √d_scale), else None.
+      floor: the smallest eigenvalue of D̂ ("mlp": added as floor·I).
+      n_rows_used; drift_loss, diffusion_loss: the final training losses (held-out 10 %).
+    """
+
+    state_dim: int
+    action_dim: int
+    dt: float
+    diffusion_kind: str
+    drift_net: object
+    drift_params: object
+    x_mean: np.ndarray
+    x_scale: np.ndarray
+    y_scale: np.ndarray
+    diffusion_const: np.ndarray | None
+    diffusion_net: object | None
+    diffusion_params: object | None
+    d_scale: float
+    floor: float
+    n_rows_used: int
+    drift_loss: float
+    diffusion_loss: float
+
+    def _x(self, s, a):
+        s = jnp.asarray(s)
+        if self.action_dim == 0:
+            return s
+        if a is None:
+            raise ValueError(f"this model was fitted on (s, a): give an action of dimension {self.action_dim}")
+        return jnp.concatenate([s, jnp.asarray(a, s.dtype)], axis=-1)
+
+    def _z(self, x):
+        return (x - jnp.asarray(self.x_mean, x.dtype)) / jnp.asarray(self.x_scale, x.dtype)
+
+    def drift(self, s, a=None):
+        """μ̂: s (..., n) [and a (..., k)] → (..., n), a jax array."""
+        x = self._x(s, a)
+        return self.drift_net.apply(self.drift_params, self._z(x)) * jnp.asarray(self.y_scale, x.dtype)
+
+    def cholesky(self, s, a=None):
+        """L̂ (..., n, n) with D̂ = L̂L̂ᵀ (+ floor·I for "mlp")."""
+        x = self._x(s, a)
+        if self.diffusion_kind == "constant":
+            chol = jnp.asarray(np.linalg.cholesky(self.diffusion_const), x.dtype)
+            return jnp.broadcast_to(chol, x.shape[:-1] + chol.shape)
+        return _lower(self.diffusion_net.apply(self.diffusion_params, self._z(x)), self.state_dim) \
+            * jnp.sqrt(jnp.asarray(self.d_scale, x.dtype))
+
+    def diffusion(self, s, a=None):
+        """D̂: (..., n, n), symmetric positive definite."""
+        if self.diffusion_kind == "constant":
+            x = self._x(s, a)
+            return jnp.broadcast_to(jnp.asarray(self.diffusion_const, x.dtype), x.shape[:-1] + (self.state_dim,) * 2)
+        chol = self.cholesky(s, a)
+        return chol @ jnp.swapaxes(chol, -1, -2) + self.floor * jnp.eye(self.state_dim, dtype=chol.dtype)
+
+    def fixed_policy_problem(self, reward_rate: Callable, discount_rate: float, domain: Domain,
+                             name: str | None = None, description: str = "") -> FixedPolicyProblem:
+        """The fitted :class:`FixedPolicyProblem` (μ̂, D̂, the KNOWN ρ̄, γ) on ``domain``; needs a fit on
+        states only (the policy-averaged drift)."""
+        if self.action_dim:
+            raise ValueError("fixed_policy_problem needs a model fitted on states only (use_actions=False)")
+        if domain.dim != self.state_dim:
+            raise ValueError(f"domain has dimension {domain.dim}, the model's state has {self.state_dim}")
+        desc = description or f"neural drift ({self.diffusion_kind} diffusion) from {self.n_rows_used} transitions"
+        return FixedPolicyProblem(domain, lambda s: self.drift(s), lambda s: self.diffusion(s), reward_rate,
+                                  discount_rate, name=name or "identified-neural", description=desc)
+
+    def noise_apply(self) -> Callable:
+        """(s, ξ) ↦ L̂(s)ξ, for :func:`hjb_toolkit.simulate.monte_carlo_values` (states-only fit)."""
+        return lambda s, xi: self.cholesky(s) @ xi
+
+
+def _lower(entries, n: int):
+    """The lower-triangular (..., n, n) matrix of the n(n+1)/2 ``entries``, diagonal through softplus."""
+    il, jl = np.tril_indices(n)
+    out = jnp.zeros(entries.shape[:-1] + (n, n), entries.dtype).at[..., il, jl].set(entries)
+    diag = jnp.diagonal(out, axis1=-2, axis2=-1)
+    return out + jnp.eye(n, dtype=entries.dtype) * (jax.nn.softplus(diag) - diag)[..., None, :]
+
+
+def _mlp(hidden: tuple[int, ...], out: int):
+    import flax.linen as nn
+
+    class MLP(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            for width in hidden:
+                x = nn.tanh(nn.Dense(width)(x))
+            return nn.Dense(out)(x)
+
+    return MLP()
+
+
+def _train(net, loss_fn, x: np.ndarray, targets: tuple, *, steps: int, batch: int, lr: float, key):
+    """Adam on minibatches of the first 90 % of the rows; returns (params, held-out loss)."""
+    import optax
+
+    n_rows = x.shape[0]
+    n_fit = max(1, int(0.9 * n_rows))
+    k_init, k_batch = jax.random.split(key)
+    params = net.init(k_init, jnp.asarray(x[:1]))
+    sched = optax.cosine_decay_schedule(lr, steps)
+    opt = optax.adam(sched)
+    state = opt.init(params)
+    xj = jnp.asarray(x)
+    tj = tuple(jnp.asarray(t) for t in targets)
+
+    @jax.jit
+    def update(params, state, idx):
+        loss, grads = jax.value_and_grad(lambda p: loss_fn(p, xj[idx], *(t[idx] for t in tj)))(params)
+        upd, state = opt.update(grads, state, params)
+        return optax.apply_updates(params, upd), state, loss
+
+    size = min(batch, n_fit)
+    for i in range(steps):
+        idx = jax.random.randint(jax.random.fold_in(k_batch, i), (size,), 0, n_fit)
+        params, state, _ = update(params, state, idx)
+    held = jnp.arange(n_fit, n_rows) if n_rows > n_fit else jnp.arange(n_rows)
+    return params, float(loss_fn(params, xj[held], *(t[held] for t in tj)))
+
+
+NEURAL_DIFFUSIONS = ("constant", "mlp")
+
+
+def fit_neural_drift(transitions: Transitions, *, use_actions: bool = False, diffusion: str = "constant",
+                     hidden: tuple[int, ...] = (64, 64), steps: int = 3000, batch: int = 1024, lr: float = 3e-3,
+                     seed: int = 0, dt: float | None = None, drop_reflected: bool = True,
+                     floor: float | None = None) -> NeuralModel:
+    """A neural drift class (order 1): an MLP μ̂(s, a) fitted by least squares to y = Δs/Δt, and
+
+    * ``diffusion="constant"``: D̂ = CᵀC/(NΔt), C = Δs − μ̂Δt (the constant least-squares fit of the
+      centred second moments);
+    * ``diffusion="mlp"``: an MLP Cholesky factor, D̂(x) = L̂(x)L̂(x)ᵀ + floor·I, fitted to the centred
+      second moments Z = ccᵀ/Δt by E‖L̂L̂ᵀ − Z‖²_F = E[‖L̂ᵀL̂‖²_F − 2‖L̂ᵀc‖²/Δt + ‖c‖⁴/Δt²] (no n × n
+      target is formed); its minimiser is E[Z | x] = D(x) + O(Δt).
+
+    Inputs are standardised and targets scaled by their standard deviations; Adam with a cosine
+    schedule on minibatches of 90 % of the rows, the last 10 % held out for the reported losses.
+    Training is in float32 (also under x64: the networks are approximations far coarser than its
+    round-off, and float32 is about twice as fast on a CPU).
+
+    Args:
+      transitions: (P, T) transitions (no walls expected; reflected rows are dropped).
+      use_actions: regress on (s, a) (True) or on s (False: the policy-averaged drift).
+      diffusion: "constant" or "mlp".
+      hidden: widths of the tanh hidden layers (both networks).
+      steps, batch, lr, seed: the optimiser's.
+      floor: D̂'s eigenvalue floor; None: 1e-3 × the mean diagonal of the constant fit.
+    """
+    if diffusion not in NEURAL_DIFFUSIONS:
+        raise ValueError(f"diffusion must be one of {', '.join(NEURAL_DIFFUSIONS)}, got {diffusion!r}")
+    for pname, v in (("steps", steps), ("batch", batch)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{pname} must be an integer >= 1, got {v!r}")
+    if not hidden or any(int(w) < 1 for w in hidden):
+        raise ValueError(f"hidden must be a non-empty tuple of widths >= 1, got {hidden!r}")
+    step = float(transitions.dt if dt is None else dt)
+    if not (math.isfinite(step) and step > 0):
+        raise ValueError(f"dt must be finite and > 0 (transitions.dt is {transitions.dt!r}; pass dt=)")
+    x, delta, _, _ = _flat_rows(transitions, use_actions, drop_reflected)
+    n_rows, n = delta.shape
+    k = x.shape[1] - n
+    if n_rows < 10:
+        raise ValueError(f"fit_neural_drift needs at least 10 rows, got {n_rows}")
+    dtype = np.float32  # training precision (the fitted functions then follow their inputs' dtype)
+    x_mean, x_scale = x.mean(0), np.maximum(x.std(0), 1e-12)
+    y = delta / step
+    y_scale = np.maximum(y.std(0), 1e-12)
+    z = ((x - x_mean) / x_scale).astype(dtype)
+    key = jax.random.PRNGKey(int(seed))
+    k_mu, k_d = jax.random.split(key)
+    net = _mlp(tuple(int(w) for w in hidden), n)
+
+    def mu_loss(params, xb, yb):
+        return jnp.mean(jnp.sum((net.apply(params, xb) - yb) ** 2, axis=-1))
+
+    params, mu_held = _train(net, mu_loss, z, ((y / y_scale).astype(dtype),), steps=int(steps), batch=int(batch),
+                             lr=lr, key=k_mu)
+    mu_hat = np.asarray(net.apply(params, jnp.asarray(z)), np.float64) * y_scale
+    c = delta - step * mu_hat
+    d_const = c.T @ c / (n_rows * step)
+    fl = float(floor) if floor is not None else 1e-3 * float(np.mean(np.diag(d_const)))
+    d_net = d_params = None
+    d_held = float("nan")
+    d_scale = float(np.mean(np.diag(d_const)))
+    if diffusion == "constant":
+        lam, u = np.linalg.eigh(0.5 * (d_const + d_const.T))
+        d_const = (u * np.maximum(lam, fl)) @ u.T
+    else:
+        d_net = _mlp(tuple(int(w) for w in hidden), n * (n + 1) // 2)
+        cs = (c / math.sqrt(step * d_scale)).astype(dtype)  # Z/d_scale = cs csᵀ
+
+        def d_loss(p, xb, cb):
+            chol = _lower(d_net.apply(p, xb), n)
+            ltl = jnp.swapaxes(chol, -1, -2) @ chol
+            ltc = jnp.einsum("bji,bj->bi", chol, cb)
+            return jnp.mean(jnp.sum(ltl ** 2, axis=(-1, -2)) - 2.0 * jnp.sum(ltc ** 2, -1)
+                            + jnp.sum(cb ** 2, -1) ** 2)
+
+        d_params, d_held = _train(d_net, d_loss, z, (cs,), steps=int(steps), batch=int(batch), lr=lr, key=k_d)
+        d_const = None
+    return NeuralModel(state_dim=n, action_dim=k, dt=step, diffusion_kind=diffusion, drift_net=net,
+                       drift_params=params, x_mean=x_mean, x_scale=x_scale, y_scale=y_scale,
+                       diffusion_const=d_const, diffusion_net=d_net, diffusion_params=d_params, d_scale=d_scale,
+                       floor=fl, n_rows_used=n_rows, drift_loss=float(mu_held), diffusion_loss=d_held)
 
 
 # ----------------------------------------------------------------------------- given coefficients
@@ -559,5 +960,7 @@ def coefficient_errors(model: IdentifiedModel, true_drift: Callable, true_diffus
                 diffusion_raw=rel(model.raw_diffusion(p, a).reshape(p.shape[0], n * n), d))
 
 
-__all__ = ["ClippingReport", "IdentifiedModel", "MODEL_CLASSES", "ORDERS", "clipping_report", "coefficient_errors",
-           "fit_drift_diffusion", "model_from_coefficients", "monomial_exponents", "project_on_class"]
+__all__ = ["ClippingReport", "IdentifiedModel", "MODEL_CLASSES", "NEURAL_DIFFUSIONS", "NeuralModel", "ORDERS",
+           "check_polynomial_memory", "clipping_report", "coefficient_errors", "fit_drift_diffusion",
+           "fit_linear_gaussian", "fit_neural_drift", "linear_gaussian_lq", "model_from_coefficients",
+           "monomial_exponents", "n_monomials", "polynomial_fit_bytes", "project_on_class"]
