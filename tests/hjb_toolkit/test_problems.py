@@ -12,7 +12,8 @@ EXPECTED = ["ou1d", "lq2d", "lq3d", "doublewell1d", "doublewell2d", "pendulum", 
 def test_names_and_descriptions():
     assert problems.names() == EXPECTED
     desc = dict(problems.describe())
-    assert list(desc) == EXPECTED
+    # the registered names, then the families in any d (hjb_toolkit.highdim), which names() omits
+    assert list(desc) == EXPECTED + ["lq:d=D[,seed=K]", "sepwell:d=D[,seed=K]"]
     assert all(d and "\n" not in d for d in desc.values())
 
 
