@@ -5,12 +5,12 @@ from hjb_toolkit.problem import Coefficients, FixedPolicyProblem, check_discount
 from hjb_toolkit.lq import LinearQuadraticProblem
 from hjb_toolkit.operators import generator, hjb_operator, residual
 from hjb_toolkit.sde import ActionStructure, ControlledSDE, GaussianPolicy, LinearGaussianPolicy
-from hjb_toolkit import problems, theory
+from hjb_toolkit import highdim, problems, theory
 from hjb_toolkit.theory import Coercivity, coercivity, require_coercive
 from hjb_toolkit.simulate import Transitions, make_simulator, monte_carlo_value, simulate
 
 __all__ = ["Box", "RealSpace", "Coefficients", "FixedPolicyProblem", "check_discount_rate",
            "LinearQuadraticProblem", "generator", "hjb_operator", "residual",
            "ActionStructure", "ControlledSDE", "GaussianPolicy", "LinearGaussianPolicy",
-           "problems", "theory", "Coercivity", "coercivity", "require_coercive",
+           "highdim", "problems", "theory", "Coercivity", "coercivity", "require_coercive",
            "Transitions", "make_simulator", "monte_carlo_value", "simulate"]
