@@ -16,8 +16,8 @@ With a generator ``numpy.random.default_rng([seed, d])`` and k = max(1, d // 2) 
 * Q = I + ½ N Nᵀ/d (N with N(0, 1) entries), R = ½ I_k, γ = 1 unless overridden.
 
 A draw is accepted when A and A_cl − γ/2 I (A_cl = A − BK) are Hurwitz and D is positive definite;
-otherwise the generator draws again (never needed for the seeds tried; at most 100 draws, then
-ValueError). V^π(s) = sᵀPs + c is the Lyapunov closed form of :class:`LinearQuadraticProblem`.
+otherwise the generator draws again (at most 100 draws, then ValueError; never needed for
+d ∈ {1, 2, 5, 10, 20, 50} and seeds 0–9, where the largest log-norm of A is −0.54). V^π(s) = sᵀPs + c is the Lyapunov closed form of :class:`LinearQuadraticProblem`.
 The policy's state distribution is the stationary N(0, Σ), A_cl Σ + Σ A_clᵀ + σσᵀ = 0.
 
 **``sepwell``: a separable nonlinear problem, rotated** (:func:`sepwell`). In coordinates y the
