@@ -48,7 +48,8 @@ LQ_METHOD = "lq closed form (inner half)"
 FEM_METHOD = "fem P2 (box)"
 LQ_SPACE_METHOD = "lq closed form (whole space)"
 SEPARABLE_METHOD = "separable: 1-D fem P2 per factor, rotated"
-#: Mesh size of the 1-D factor solves of :func:`separable_reference` (P2: V error ~ h³ ≈ 1e-6·|V|).
+#: Mesh size of the 1-D factor solves of :func:`separable_reference` (P2; measured against h/2 on
+#: [−2.5, 2.5]: max |ΔV| = 4e-8 (well) and 2e-8 (statediff), ≈ 1e-8 of max |V|).
 SEPARABLE_MESH = 0.01
 #: Central-difference step of the FEM gradient, as a fraction of the smallest cell width.
 ELEMENT_STEP = 0.05
