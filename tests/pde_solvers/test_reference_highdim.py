@@ -86,3 +86,14 @@ def test_separable_reference_checks_its_arguments():
         separable_reference(problems.spec("sepwell:d=2").separable, mesh=0.0)
     with pytest.raises(ValueError, match="not a family member"):
         family_reference("ou1d")
+
+
+def test_sepwell_factor_solves_are_converged():
+    """The 1-D P2 solves at the reference's mesh (0.01) against half of it, on [−2.5, 2.5] (where
+    the stationary states live): below 1e-6 relative (measured 1e-8; P2's V error is O(h³))."""
+    sep = problems.spec("sepwell:d=2").separable
+    coarse = separable_reference(sep).solution
+    fine = separable_reference(sep, mesh=0.005).solution
+    y = np.linspace(-2.5, 2.5, 3001)[:, None]
+    for f in sep.distinct_factors:
+        assert np.abs(coarse[f](y) - fine[f](y)).max() < 1e-6 * np.abs(fine[f](y)).max(), f
