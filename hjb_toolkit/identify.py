@@ -103,7 +103,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjb_toolkit.checks import MEMORY_FRACTION, available_memory, format_bytes
-from hjb_toolkit.domain import Box, Domain, RealSpace
+from hjb_toolkit.domain import Box, Domain
 from hjb_toolkit.lq import LinearQuadraticProblem
 from hjb_toolkit.problem import FixedPolicyProblem
 from hjb_toolkit.sde import ControlledSDE
