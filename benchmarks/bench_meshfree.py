@@ -11,9 +11,9 @@ Lyapunov equation (hjb_toolkit.LinearQuadraticProblem).
 1. Cost per state of one Adam step of :func:`solve_network` ((64, 64) tanh MLP, batch 256): the
    exact trace (forward-over-reverse, d HVPs) against Hutchinson (2 × 4 Rademacher probes), float64,
    and float32 for the exact trace at the largest d. Measured as the wall time between the first
-   and the last callback (compilation excluded) over the steps in between.
+   and the last callback (compilation excluded) over the 30 steps in between.
 2. d = 50: :func:`solve_features` with quadratic features (p = 1326, 1.5p states) and
-   :func:`solve_network` at its defaults (4096 states), relative L² error on 2000 held-out states
+   :func:`solve_network` at its defaults (4096 states; ``--net-steps`` Adam steps), relative L² error on 2000 held-out states
    and the wall time (compilation included).
 
 Writes ``benchmarks/results/meshfree.md`` (and ``.json``) with the command, machine, date and load.
@@ -77,7 +77,7 @@ def _load() -> str:
         return "n/a"
 
 
-def step_cost(d: int, trace: str, dtype: str = "float64", steps: int = 60, chunk: int = 20) -> float:
+def step_cost(d: int, trace: str, dtype: str = "float64", steps: int = 40, chunk: int = 10) -> float:
     """Microseconds per state of one Adam step (batch 256), compilation excluded."""
     lq = random_lq(d, 0)
     prob = lq.to_fixed_policy(RealSpace(d))
@@ -87,7 +87,7 @@ def step_cost(d: int, trace: str, dtype: str = "float64", steps: int = 60, chunk
     return (times[-1] - times[0]) / (steps - chunk) / 256 * 1e6
 
 
-def d50(quick: bool) -> list[dict]:
+def d50(quick: bool, net_steps: int) -> list[dict]:
     d = 50
     lq = random_lq(d, 0)
     prob = lq.to_fixed_policy(RealSpace(d))
@@ -102,9 +102,10 @@ def d50(quick: bool) -> list[dict]:
                      detail=f"rows {sol.seconds['rows']:.1f} s, QR solve {sol.seconds['solve']:.1f} s"))
     if not quick:
         t0 = time.perf_counter()
-        net = solve_network(prob, stationary_states(lq, 4096, 1), key=jax.random.PRNGKey(0))
+        net = solve_network(prob, stationary_states(lq, 4096, 1), key=jax.random.PRNGKey(0), steps=net_steps)
         wall = time.perf_counter() - t0
-        rows.append(dict(method="network (64, 64) tanh, defaults: 3000 Adam + 500 L-BFGS, exact trace", wall=wall,
+        rows.append(dict(method=f"network (64, 64) tanh + quadratic head, {net_steps} Adam steps (batch 256), "
+                                f"exact trace", wall=wall,
                          error=value_errors(net(held), lq.value(held))["relative"],
                          detail=f"Adam {net.seconds['adam']:.0f} s, L-BFGS {net.seconds['lbfgs']:.0f} s"))
     return rows
@@ -113,12 +114,14 @@ def d50(quick: bool) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--dims", type=int, nargs="+", default=[1, 2, 5, 10, 20, 50, 100], help="d of the cost table")
+    ap.add_argument("--net-steps", type=int, default=2000, help="Adam steps of the d = 50 network (default 2000)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "meshfree.md")
     args = ap.parse_args(argv)
-    command = "python benchmarks/bench_meshfree.py" + (" --quick" if args.quick else "")
+    command = "python " + " ".join(["benchmarks/bench_meshfree.py"] + (argv if argv is not None else sys.argv[1:]))
     started = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     load_before = _load()
-    dims = (1, 2, 5, 10, 20) if args.quick else (1, 2, 5, 10, 20, 50, 100)
+    dims = tuple(d for d in args.dims if d <= 20) if args.quick else tuple(args.dims)
     cost = []
     for d in dims:
         row = dict(d=d, exact=step_cost(d, "exact"), hutchinson=step_cost(d, "hutchinson"))
@@ -126,7 +129,7 @@ def main(argv=None) -> int:
         cost.append(row)
     f32 = dict(d=dims[-1], float32=step_cost(dims[-1], "exact", "float32"), float64=cost[-1]["exact"])
     print(f32, flush=True)
-    rows = d50(args.quick)
+    rows = d50(args.quick, args.net_steps)
     print(rows, flush=True)
     load_after = _load()
     lines = ["# Mesh-free HJB solvers: cost per state against d, error and wall time at d = 50", "",

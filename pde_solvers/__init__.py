@@ -13,6 +13,10 @@
   scored against (:class:`ExactReference`: the LQ closed form or the P2 FEM solution, where it is
   valid, and the metric weights).
 
+- :func:`solve_features`, :func:`solve_network` (:mod:`pde_solvers.meshfree`): mesh-free solves in
+  any dimension on states from a distribution: least squares with monomial features, and residual
+  minimisation with an MLP (exact or Hutchinson trace), for a true or a fitted problem.
+
 - :func:`policy_iteration`: the optimal value V* and feedback a*(s) of a controlled SDE, by
   Howard's algorithm with FEM policy evaluations (:mod:`pde_solvers.optimal`).
 
@@ -35,3 +39,6 @@ __all__ += ["PolicyIterationResult", "policy_iteration"]
 from pde_solvers.reference import ExactReference, exact_reference
 
 __all__ += ["ExactReference", "exact_reference"]
+from pde_solvers.meshfree import FeatureSolution, NetworkSolution, hjb_residual, solve_features, solve_network
+
+__all__ += ["FeatureSolution", "NetworkSolution", "hjb_residual", "solve_features", "solve_network"]

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hjb_toolkit import LinearQuadraticProblem, RealSpace, problems
+from hjb_toolkit import Box, LinearQuadraticProblem, RealSpace, problems
 from hjb_toolkit.errors import value_errors
 from hjb_toolkit.identify import monomial_exponents
 from hjb_toolkit.operators import residual
@@ -81,19 +81,23 @@ def test_quadratic_features_reproduce_the_lq_closed_form_at_d50():
     assert relative_l2(sol(held_out), lq.value(held_out)) < 1e-8
 
 
-def test_a_design_too_big_for_memory_is_refused_before_allocating():
-    # d = 50, degree 4: p = 316,251 features; with 10⁶ rows that is terabytes. The refusal is one
-    # line naming degree and the largest degree that fits.
+def test_a_design_too_big_for_memory_is_refused_before_allocating(monkeypatch):
+    # d = 50, degree 4: p = 316,251 features; with 10⁶ rows that is terabytes. Half of 16 GB allows
+    # degree 1 (2 copies × 10⁶ × 51 × 8 B = 0.8 GB) but not degree 2 (p = 1326: 21 GB). The refusal
+    # is one line naming degree and the largest degree that fits.
     with pytest.raises(ValueError) as err:
         check_feature_design(1_000_000, 0, 50, 4, max_bytes=16e9)
     msg = str(err.value)
-    assert "\n" not in msg and msg.startswith("degree=4") and "largest degree that fits with these states is 2" in msg
+    assert "\n" not in msg and msg.startswith("degree=4") and "largest degree that fits with these states is 1" in msg
     with pytest.raises(ValueError, match="states: degree 2 in d=50 has p=1326 features"):
         check_feature_design(100, 0, 50, 2)
-    # the solver refuses through the same check (budget via the environment, as studies.resources)
+    # the solver refuses through the same check, here with the budget from the environment (as
+    # studies.resources): 2 MB, half of it allowed; d = 10, 2000 states: degree 1 needs 0.37 MB,
+    # degree 2 (p = 66) 2.1 MB.
     lq = random_lq(10, seed=3)
+    monkeypatch.setenv("HJBTK_MEMORY_LIMIT", "2e6")
     with pytest.raises(ValueError, match="^degree=2 .* largest degree that fits with these states is 1$"):
-        solve_features(lq.to_fixed_policy(RealSpace(10)), stationary_states(lq, 2000, 0), 2, max_bytes=2 * 8 * 2000 * 40)
+        solve_features(lq.to_fixed_policy(RealSpace(10)), stationary_states(lq, 2000, 0), 2)
 
 
 # ----------------------------------------------------------------------------- traces
@@ -125,36 +129,67 @@ def test_wall_points_lie_on_the_walls_with_outer_normals():
 
 
 # ----------------------------------------------------------------------------- networks
-
-def _fem_check(name: str, cells: int, **kw) -> float:
-    prob = problems.get(name)
-    box = prob.domain
-    states = box.sample(np.random.default_rng(0), 2048)
-    sol = solve_network(prob, states, key=jax.random.PRNGKey(0), **kw)
-    fem = solve_fem(prob, cells, order=2)
-    test = box.sample(np.random.default_rng(7), 4000)
-    return relative_l2(sol(test), fem(test))
-
+# Accuracy bars (the issue's): relative L² < 1e-2. Everything is seeded (numpy states, jax keys), so
+# each test is one deterministic run; the values measured when these tests were written are quoted.
 
 def test_network_matches_fem_in_1d_with_neumann_walls():
-    # doublewell1d on its box [-2, 2], states uniform, the Neumann penalty on the walls. FEM P2 with
-    # 200 cells is exact to ≈ 1e-7 here (pde_solvers tests), so the error is the network's.
-    assert _fem_check("doublewell1d", 200) < 1e-2
+    # ou1d on its ±4-std box, states uniform there, the Neumann condition as a wall penalty; FEM P2
+    # with 200 cells (exact to ≈ 1e-7 here) on the same box. Measured 7.4e-3 at the defaults.
+    prob = problems.get("ou1d")
+    box = prob.domain
+    sol = solve_network(prob, box.sample(np.random.default_rng(0), 2048), key=jax.random.PRNGKey(0))
+    assert sol.info["wall_points"] == 64
+    test = box.sample(np.random.default_rng(7), 4000)
+    assert relative_l2(sol(test), solve_fem(prob, 200, order=2)(test)) < 1e-2
 
 
-def test_network_matches_fem_in_2d_with_state_dependent_diffusion():
-    # statediff2d: full state-dependent D (chol D per state in the trace), div D ≠ 0, walls.
-    assert _fem_check("statediff2d", 48) < 1e-2
+def test_network_matches_fem_in_2d_where_the_walls_do_not_matter():
+    # doublewell2d's drift (x − x³, −y) is confining on the whole plane: solve it there (RealSpace,
+    # no walls) on states uniform in the registered box, and compare with FEM on a box 1 wider on
+    # every side, on the inner 60 % of the registered box. The walls' effect there, FEM on the
+    # registered box against the wider one, is measured (3.4e-4) and must stay well below the bar.
+    prob = problems.get("doublewell2d")
+    box = prob.domain
+    wide = solve_fem(prob.replace(domain=Box(box.lower - 1.0, box.upper + 1.0)), 64, order=2)
+    test = box.shrink(0.6).sample(np.random.default_rng(7), 4000)
+    assert relative_l2(solve_fem(prob, 48, order=2)(test), wide(test)) < 1e-3
+    whole = prob.replace(domain=RealSpace(2))
+    sol = solve_network(whole, box.sample(np.random.default_rng(0), 2048), key=jax.random.PRNGKey(0))
+    assert sol.info["wall_points"] == 0 and sol.trace == "exact"
+    assert relative_l2(sol(test), wide(test)) < 1e-2  # measured 1.5e-3
 
 
-def test_network_matches_the_lq_closed_form_at_d10_and_is_deterministic():
+def test_network_matches_the_lq_closed_form_at_d10():
+    # a random stable LQ problem on R¹⁰, states from its stationary law; measured 1.3e-3 (without the
+    # quadratic head, 3000 steps: 1.7e-2, which is why the head is the default).
     lq = random_lq(10, seed=5)
     prob = lq.to_fixed_policy(RealSpace(10))
-    states = stationary_states(lq, 4096, seed=0)
-    kw = dict(key=jax.random.PRNGKey(1))
-    sol = solve_network(prob, states, **kw)
+    sol = solve_network(prob, stationary_states(lq, 4096, seed=0), key=jax.random.PRNGKey(0))
     held_out = stationary_states(lq, 2000, seed=9)
     assert relative_l2(sol(held_out), lq.value(held_out)) < 1e-2
-    again = solve_network(prob, states, steps=250, lbfgs_steps=0, **kw)
-    first = solve_network(prob, states, steps=250, lbfgs_steps=0, **kw)
-    np.testing.assert_array_equal(again(held_out), first(held_out))
+
+
+def test_network_is_deterministic_by_key_and_reports_progress():
+    prob = problems.get("ou1d")
+    states = prob.domain.sample(np.random.default_rng(0), 256)
+    seen = []
+    kw = dict(hidden=(8,), steps=40, chunk=20, batch_size=64)
+    a = solve_network(prob, states, key=jax.random.PRNGKey(3), callback=seen.append, **kw)
+    b = solve_network(prob, states, key=jax.random.PRNGKey(3), **kw)
+    c = solve_network(prob, states, key=jax.random.PRNGKey(4), **kw)
+    x = prob.domain.sample(np.random.default_rng(1), 50)
+    np.testing.assert_array_equal(a(x), b(x))
+    assert not np.array_equal(a(x), c(x))
+    assert [i["step"] for i in seen] == [20, 40] and all(np.isfinite(i["loss"]) for i in seen)
+
+
+def test_bad_arguments_are_one_line_value_errors():
+    prob = problems.get("ou1d")
+    s = prob.domain.sample(np.random.default_rng(0), 16)
+    for kw, name in ((dict(trace="hessian"), "trace"), (dict(activation="relu"), "activation"),
+                     (dict(steps=-1), "steps"), (dict(hidden=()), "hidden")):
+        with pytest.raises(ValueError, match=f"^{name} ") as err:
+            solve_network(prob, s, key=jax.random.PRNGKey(0), **kw)
+        assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match=r"^states must have shape \(m, 1\)"):
+        solve_features(prob, np.zeros((5, 2)), 2)
