@@ -40,7 +40,22 @@ columns σ_l), ½ D:∇²V = ½ Σ_l σ_lᵀ∇²V σ_l = ½ Σ_l (σ_l·∇)²V
     and its gradient is unbiased for ∇(r²) (double sampling). 2·``probes`` HVPs per state.
   - ``"auto"``: exact up to d = :data:`EXACT_TRACE_MAX_DIM`, Hutchinson beyond.
 
-Measured costs (d = 1 … 200) and the d = 50 errors and wall times are in BENCHMARKS.md
+**Walls: measured limits.** On a box the Neumann penalty is enough where the solution's wall
+layers are wide: ou1d (relative L² error 7.4e-3 against FEM, defaults). Where the drift is strong at
+a wall the Neumann solution bends within a layer of width ≈ D/|μ̄·n| that these budgets do not
+resolve: doublewell1d 6.6e-3 (2000 Adam + 250 L-BFGS steps), statediff2d 2.0e-2 to 2.4e-2,
+lq2d 7.0e-2 (2000 to 3000 Adam steps; wall weight 10 did not help: 2.7e-2 on statediff2d). For a
+confining drift, solve on :class:`hjb_toolkit.RealSpace` instead and score where the walls do not
+matter: doublewell2d on the plane, against FEM on a wider box in the inner 60 % of its registered
+box (walls' effect there 3.4e-4), has error 1.5e-3 (tests/pde_solvers/test_meshfree.py).
+
+**Uniqueness.** Without walls, the residual on ν's support does not by itself pin V down
+(solutions of (γ − L)h = 0 that grow away from ν exist); a network with few states per parameter
+can drive the training residual to 0 away from V^π. Measured on the d = 10 LQ test problem: 300
+L-BFGS steps on 1024 fixed states after 1000 Adam steps lowered the loss 200-fold, to 1.4e-4, and
+ended at an error of 2.7e-2, against 1.7e-2 for 3000 Adam steps alone (no quadratic head in either). Hence fresh minibatches (Adam) by default, and L-BFGS only with many states.
+
+Measured costs (d = 1 … 100) and the d = 50 errors and wall times are in BENCHMARKS.md
 (``python benchmarks/bench_meshfree.py``).
 
 Layering: this module imports hjb_toolkit only (the problem, the monomial exponents); the
@@ -567,9 +582,9 @@ def solve_network(problem, states, *, key: jax.Array, hidden: Sequence[int] = (6
       lbfgs_steps: L-BFGS iterations after Adam (0, the default: none) on ``lbfgs_states`` states
         (the first ones of the array, or one draw of the sampler) and fixed wall points and probes.
         Measured: on the d = 10 LQ problem 300 L-BFGS steps on 1024 fixed states drove the training
-        loss from 3e-2 to 1.4e-4 while the error against the closed form GREW to 2.7e-2 (the network
-        fits the residual on the fixed states, not V elsewhere); on statediff2d they did not lower
-        the loss below Adam's plateau. Use it with many states (≫ the parameter count).
+        loss from 3e-2 to 1.4e-4 and ended at an error of 2.7e-2 against the closed form, worse than
+        3000 Adam steps alone (1.7e-2): the network fits the residual on the fixed states, not V
+        elsewhere; on statediff2d they did not lower the loss below Adam's plateau. Use it with many states (≫ the parameter count).
       trace: ``"exact"``, ``"hutchinson"`` or ``"auto"`` (exact up to d = :data:`EXACT_TRACE_MAX_DIM`).
       probes: Rademacher probes per Hutchinson estimate (two independent estimates per state).
       wall_points_count: Neumann penalty points per step on a Box (default max(64, batch/4)).
