@@ -553,7 +553,9 @@ def _normalisation(problem: FixedPolicyProblem, s: np.ndarray) -> tuple[np.ndarr
     std of ρ̄/γ on the states, the value of "staying put"; its std floored at 1e-3·(|mean| + 1e-12))."""
     center = s.mean(axis=0)
     width = np.maximum(s.std(axis=0), 1e-6 * (np.abs(center) + 1.0))
-    rho = problem.coefficients(s[: min(len(s), 4096)], check=False).reward_rate / problem.discount_rate
+    with jax.enable_x64(True):  # ρ̄ alone (problem.coefficients would also build div D: d³ per state)
+        rho = np.asarray(jax.jit(jax.vmap(problem.reward_rate))(jnp.asarray(s[:4096], jnp.float64)))
+    rho = rho / problem.discount_rate
     offset = float(rho.mean())
     scale = float(max(rho.std(), 1e-3 * (abs(offset) + 1e-12), 1e-12))
     return center, width, offset, scale
