@@ -28,7 +28,15 @@ def check_positive_real(name: str, value, meaning: str = "") -> float:
 
 def available_memory() -> int:
     """Bytes of memory available to a new allocation now: ``MemAvailable`` of /proc/meminfo (Linux),
-    else the free physical pages (``os.sysconf``); 8 GiB when neither can be read."""
+    else the free physical pages (``os.sysconf``); 8 GiB when neither can be read.
+
+    ``HJBTK_MEMORY_LIMIT`` (bytes, e.g. ``4e9``) overrides it (a container's limit, or a test). This
+    is the one reading of free memory: every memory guard of the toolkit calls it."""
+    import os
+
+    override = os.environ.get("HJBTK_MEMORY_LIMIT")
+    if override:
+        return int(float(override))
     try:
         with open("/proc/meminfo") as f:
             for line in f:
@@ -37,8 +45,6 @@ def available_memory() -> int:
     except OSError:
         pass
     try:
-        import os
-
         return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
     except (ValueError, OSError, AttributeError):
         return 8 * 2 ** 30

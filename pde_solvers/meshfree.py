@@ -65,7 +65,6 @@ Layering: this module imports hjb_toolkit only (the problem, the monomial expone
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -78,6 +77,7 @@ import optax
 import scipy.linalg
 
 from hjb_toolkit import Box, FixedPolicyProblem, RealSpace
+from hjb_toolkit.checks import available_memory
 from hjb_toolkit.identify import monomial_exponents
 
 TRACES = ("auto", "exact", "hutchinson")
@@ -95,19 +95,9 @@ BLOCK_BYTES = 64 << 20
 # ----------------------------------------------------------------------------- inputs
 
 def available_bytes() -> int:
-    """MemAvailable of /proc/meminfo in bytes; ``HJBTK_MEMORY_LIMIT`` (bytes, e.g. ``4e9``) overrides
-    it, as in ``studies.resources`` (which this layer may not import)."""
-    override = os.environ.get("HJBTK_MEMORY_LIMIT")
-    if override:
-        return int(float(override))
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    """Free memory in bytes (:func:`hjb_toolkit.checks.available_memory`, which honours
+    ``HJBTK_MEMORY_LIMIT``)."""
+    return available_memory()
 
 
 def _check_problem(problem) -> FixedPolicyProblem:
