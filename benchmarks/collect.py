@@ -11,6 +11,7 @@ SECTIONS = (("fem", "FEM ground truth: assemble + solve time against DOFs"),
             ("update", "One PPO update on CPU: rollout, advantages, SGD"),
             ("ppo", "PPO on Brax hopper: training throughput"),
             ("tune", "Tuning: per-trial overhead"),
+            ("meshfree", "Mesh-free HJB solver: features and residual networks against d"),
             ("main_job", "The main job (hjbtk demo) and the test suite"))
 HEADER = """# Benchmarks
 
