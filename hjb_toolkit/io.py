@@ -5,16 +5,31 @@ Every writer puts the bytes into a temporary file in the destination's directory
 Parent directories are created as needed. Files get the normal mode (0666 less the umask), not
 the 0600 of ``mkstemp``: results are meant to be shared.
 
-One NaN convention: JSON has no NaN or infinity, so a non-finite float is written as the string
-``"nan"``, ``"inf"`` or ``"-inf"`` (:func:`to_jsonable`); :func:`read_json` turns them back into
-floats. CSV cells hold Python's ``repr`` of the float (``nan``, ``inf``), which ``float()`` reads.
+Errors of the operating system (a full disk ``ENOSPC``, a read-only file system ``EROFS``, a
+missing permission ``EACCES``/``EPERM``, a name or path too long ``ENAMETOOLONG``, a quota
+``EDQUOT``, ...) while creating the folder or writing the file raise :class:`OutputError`, a
+``ValueError`` whose message is one line naming the destination, the cause and what to do (the
+command line prints it and exits with status 2). The temporary file is removed first, so a failed
+write leaves the destination as it was (absent, or its previous content) and no partial file.
+
+One NaN convention (valid JSON, :func:`to_jsonable`): JSON has no NaN or infinity, so a non-finite
+float is written as the tagged object ``{"$float": "nan"}``, ``{"$float": "inf"}`` or
+``{"$float": "-inf"}`` (:data:`FLOAT_TAG`); :func:`read_json` and :func:`from_jsonable` turn them
+back into floats. A tag is unambiguous (JSON ``null`` would be: it also stands for ``None``), every
+JSON reader can parse the file, and :func:`write_json` refuses to write the non-standard tokens
+``NaN``/``Infinity`` (``allow_nan=False``). Files written before this convention stored the bare
+strings ``"nan"``, ``"inf"``, ``"-inf"``; :func:`from_jsonable` still reads those back as floats
+(results already on disk resume), but nothing writes them any more. CSV cells hold Python's
+``repr`` of the float (``nan``, ``inf``), which ``float()`` reads.
 
 It lives in ``hjb_toolkit``, below both ``rl`` and ``studies``, so that the layering stays one-way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
 import io
 import json
 import os
@@ -35,29 +50,88 @@ def _default_mode() -> int:
 _FILE_MODE = _default_mode()
 
 
+class OutputError(ValueError):
+    """A result file could not be written (an OS error): a user error, one line (module docstring).
+
+    Attributes: ``path`` (the destination), ``errno`` and ``strerror`` of the OS error.
+    """
+
+    def __init__(self, path: Path, error: OSError):
+        self.path, self.errno, self.strerror = Path(path), error.errno, error.strerror or str(error)
+        super().__init__(_output_message(self.path, error))
+
+
+_HINTS = {
+    errno.ENOSPC: "the disk is full: free some space or write to another folder (--out)",
+    errno.EDQUOT: "the disk quota is exceeded: free some space or write to another folder (--out)",
+    errno.EROFS: "the file system is read-only: write to a writable folder (--out)",
+    errno.EACCES: "permission denied: write to a folder you may write in (--out)",
+    errno.EPERM: "operation not permitted: write to a folder you may write in (--out)",
+    errno.ENAMETOOLONG: "a file name or the path is too long for the file system: use a shorter --out",
+    errno.ENOTDIR: "a part of the path is a file, not a folder: use another --out",
+    errno.EISDIR: "the destination is a folder: use another --out",
+}
+
+
+def _output_message(path: Path, error: OSError) -> str:
+    code = errno.errorcode.get(error.errno, "") if error.errno is not None else ""
+    cause = error.strerror or type(error).__name__
+    cause = f"{cause} [{code}]" if code else cause
+    hint = _HINTS.get(error.errno, "check the folder (--out) and try again")
+    text = str(path)
+    shown = text if len(text) <= 200 else f"{text[:90]}…{text[-90:]}"  # one readable line, even for ENAMETOOLONG
+    return f"cannot write {shown!r}: {cause}; {hint} (nothing was written)"
+
+
+_TEMP_STEM = 32
+"""Characters of the destination's name kept in the temporary file's name, so that a name close to
+the file system's limit (255 bytes) does not fail for the temporary file alone."""
+
+
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file + ``os.replace``), normal file mode."""
+    """Write ``data`` to ``path`` atomically (temporary file + ``os.replace``), normal file mode.
+
+    Raises:
+      OutputError: an OS error while creating the folder or writing (module docstring); the
+        temporary file is removed, the destination is untouched.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name[:_TEMP_STEM]}.", suffix=".tmp")
+    except OSError as e:
+        raise OutputError(path, e) from None
+    try:
+        try:
+            f = os.fdopen(fd, "wb")
+        except BaseException:
+            os.close(fd)
+            raise
+        with f:
             f.write(data)
         os.chmod(tmp, _FILE_MODE)  # mkstemp makes 0600; results are meant to be shared
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as e:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise OutputError(path, e) from None
         raise
     return path
 
 
 def to_jsonable(obj: Any) -> Any:
-    """Recursively convert NumPy (and JAX) scalars/arrays, tuples, sets and Paths to JSON types."""
+    """Recursively convert NumPy (and JAX) scalars/arrays, tuples, sets and Paths to JSON types;
+    non-finite floats to the tagged form ``{"$float": ...}`` (module docstring)."""
+    return _convert(obj, _float)
+
+
+def _convert(obj: Any, real) -> Any:
+    """:func:`to_jsonable` with ``real`` applied to every float (the tag for JSON, identity for CSV)."""
     if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
+        return {str(k): _convert(v, real) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, set, frozenset)):
-        return [to_jsonable(v) for v in obj]
+        return [_convert(v, real) for v in obj]
     if isinstance(obj, Path):
         return str(obj)
     if isinstance(obj, (np.bool_,)):
@@ -65,25 +139,33 @@ def to_jsonable(obj: Any) -> Any:
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, np.floating):
-        return _float(float(obj))
+        return real(float(obj))
     if isinstance(obj, float):
-        return _float(obj)
+        return real(obj)
     if isinstance(obj, np.ndarray) or hasattr(obj, "__array__") and not isinstance(obj, (str, bytes)):
-        return to_jsonable(np.asarray(obj).tolist())
+        return _convert(np.asarray(obj).tolist(), real)
     return obj
 
 
-def _float(x: float):
-    # JSON has no NaN/inf; write them as strings rather than produce invalid JSON.
-    return x if np.isfinite(x) else str(x)
-
+FLOAT_TAG = "$float"
+"""The key of the tagged form of a non-finite float: ``{"$float": "nan" | "inf" | "-inf"}``."""
 
 _NON_FINITE = {"nan": float("nan"), "inf": float("inf"), "-inf": float("-inf")}
 
 
+def _float(x: float):
+    # JSON has no NaN/inf: write the tagged form (module docstring), valid JSON that reads back.
+    if np.isfinite(x):
+        return x
+    return {FLOAT_TAG: "nan" if np.isnan(x) else ("inf" if x > 0 else "-inf")}
+
+
 def from_jsonable(obj: Any) -> Any:
-    """Inverse of the NaN convention of :func:`to_jsonable`: ``"nan"``/``"inf"``/``"-inf"`` → float."""
+    """Inverse of the NaN convention of :func:`to_jsonable`: ``{"$float": "nan"|"inf"|"-inf"}`` → float
+    (and the bare strings ``"nan"``/``"inf"``/``"-inf"`` of files written before it, module docstring)."""
     if isinstance(obj, dict):
+        if len(obj) == 1 and isinstance(obj.get(FLOAT_TAG), str) and obj[FLOAT_TAG] in _NON_FINITE:
+            return _NON_FINITE[obj[FLOAT_TAG]]
         return {k: from_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list):
         return [from_jsonable(v) for v in obj]
@@ -99,7 +181,7 @@ def read_json(path: str | os.PathLike) -> Any:
 
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write ``obj`` as indented JSON (NumPy scalars/arrays converted), atomically."""
-    text = json.dumps(to_jsonable(obj), indent=2, sort_keys=False) + "\n"
+    text = json.dumps(to_jsonable(obj), indent=2, sort_keys=False, allow_nan=False) + "\n"
     return write_bytes(path, text.encode("utf-8"))
 
 
@@ -109,7 +191,7 @@ def write_csv(path: str | os.PathLike, rows: Iterable[dict | Sequence], header: 
     Rows are dicts (columns: ``header`` if given, else the union of keys in first-seen order) or,
     with ``header`` given, sequences in the order of ``header``.
     """
-    rows = [to_jsonable(r) for r in rows]
+    rows = [_convert(r, float) for r in rows]  # floats stay floats: the cell is their repr (nan, inf)
     if header is not None:
         rows = [r if isinstance(r, dict) else dict(zip(header, r, strict=True)) for r in rows]
     fields: list[str] = list(header) if header is not None else []
@@ -150,5 +232,5 @@ def save_figure(fig, path_stem: str | os.PathLike, formats: Sequence[str] = ("pn
     return written
 
 
-__all__ = ["from_jsonable", "read_json", "save_figure", "to_jsonable", "write_bytes", "write_csv", "write_json",
+__all__ = ["FLOAT_TAG", "OutputError", "from_jsonable", "read_json", "save_figure", "to_jsonable", "write_bytes", "write_csv", "write_json",
            "write_text"]

@@ -582,6 +582,42 @@ class ExpectedDynamics:
                 "n_rows": self.n_rows, "nodes_per_axis": self.nodes_per_axis, "seconds": self.seconds}
 
 
+def gram_rank(G: np.ndarray) -> int:
+    """The numerical rank of the Gram matrix G = E_ν[φφᵀ] (symmetric, positive semi-definite): its
+    eigenvalues above p·ε·λ_max (NumPy's ``matrix_rank`` tolerance: below it, G⁻¹ is rounding noise)."""
+    lam = np.linalg.eigvalsh(0.5 * (G + G.T))
+    top = float(lam[-1]) if lam.size else 0.0
+    return int(np.sum(lam > max(top, 0.0) * G.shape[0] * np.finfo(np.float64).eps)) if top > 0 else 0
+
+
+def _gram_solve(G: np.ndarray, A: np.ndarray, features: FeatureMap, states: StateDistribution) -> np.ndarray:
+    """G⁻¹A, the flow's matrix in the metric of ν; a singular G is refused with what to change.
+
+    G = E_ν[φφᵀ] is singular when some combination of the features vanishes at every state of ν:
+    a FEM basis function whose support holds no state (cells finer than ν fills, e.g. the corners
+    of the box, which the paths leave), or more polynomial features than distinct states. Then
+    the rate of the flow in L²(ν) is undefined (G⁻¹A does not exist).
+    """
+    p = G.shape[0]
+    rank = gram_rank(G)
+    if rank < p:
+        empty = int(np.sum(np.diag(G) <= 0.0))
+        where = (f"; {empty} of the {p} features vanish at every state of ν (no state in their support)"
+                 if empty else "")
+        raise ValueError(
+            f"the Gram matrix G = E_ν[φφᵀ] of the features ({features.label or 'linear features'}, p={p}) is "
+            f"singular on the {states.points.shape[0]} states of ν (rank {rank} < {p}{where}), so the flow's rate "
+            f"(the spectrum of G⁻¹A) is undefined; use fewer features (fewer FEM cells per axis: --fem-cells, or a "
+            f"lower --degree) or more states of ν (--max-points)")
+    try:
+        return np.linalg.solve(G, A)
+    except np.linalg.LinAlgError:  # singular in the LU although above the rank tolerance: the same cause
+        raise ValueError(
+            f"the Gram matrix G = E_ν[φφᵀ] of the features ({features.label or 'linear features'}, p={p}) is "
+            f"numerically singular on the {states.points.shape[0]} states of ν; use fewer features (--fem-cells, "
+            f"--degree) or more states of ν (--max-points)") from None
+
+
 def analyse(problem: FixedPolicyProblem, loss, dt: float, features: FeatureMap, *, beta: float | None = None,
             states: StateDistribution | None = None, exact: Callable | None = None,
             exact_grad: Callable | None = None, nodes_per_axis: int | None = None,
@@ -613,7 +649,7 @@ def analyse(problem: FixedPolicyProblem, loss, dt: float, features: FeatureMap, 
     b_norm = float(np.linalg.norm(b))
     residual = float(np.linalg.norm(A @ theta - b)) / b_norm if b_norm > 0 else 0.0
     lam = _sorted(np.linalg.eigvals(A))
-    flow = _sorted(np.linalg.eigvals(np.linalg.solve(G, A))) / dt
+    flow = _sorted(np.linalg.eigvals(_gram_solve(G, A, features, states))) / dt
     lam_active = _non_null(lam, null_dim)
     flow_active = _non_null(flow, null_dim)
     stable = bool(np.all(lam_active.real > 0))
