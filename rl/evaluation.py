@@ -41,8 +41,9 @@ level; their gradient's signal-to-noise ratio per sample is O(Δt), so they need
 
 Divergence guard: after every chunk of ``log_every`` updates (inside the jitted scan) the fit stops
 when the loss or the parameters are non-finite or the fit runs away (:data:`RUNAWAY_FACTOR`,
-:data:`VALUE_BOUND_FACTOR`, :data:`SURROGATE_FACTOR`); it then returns the best iterate seen (the
-smallest chunk mean of :func:`watched_quantity` after the warm-up) and ``FitResult.diverged``,
+:data:`VALUE_BOUND_FACTOR`, :data:`SURROGATE_FACTOR`, and for oracle-dTD, whose loss is the squared
+HJB residual, :data:`RESIDUAL_RISE`); it then returns the best iterate seen (the smallest chunk mean
+of :func:`watched_quantity` after the warm-up) and ``FitResult.diverged``,
 ``stopped_at``, ``best_chunk`` and a one-line ``message``. A fit that does not diverge returns its
 last iterate, as before. Measured case: ``hjbtk evaluate ou1d --loss iv-dtd --dt 0.01`` (iv-dTD's
 flow is unstable there, rl.expected) ran to a relative error of 1.93 with its loss at −4.9·10³;
@@ -234,12 +235,29 @@ times the data's mean ρ². In fit_value's units their loss is E[δ·z]/Δt² �
 needs ‖(γ − L)V − ρ̄‖·‖(γ − L̃)V‖ > 10‖ρ̄‖², i.e. V's HJB residual or its operator image several times
 the size of the reward: a flow running off along an unstable mode, as iv-dTD's does on ou1d
 (rl.expected: its rate is negative there)."""
+RESIDUAL_FACTOR = 4.0
+RESIDUAL_RISE = 2.0
+"""Runaway test 4 (oracle-dtd, whose loss is the squared HJB residual itself): a chunk's watched mean
+above :data:`RESIDUAL_RISE` times its best (after the warm-up) *and* above :data:`RESIDUAL_FACTOR`
+times the data's mean ρ², the residual of V ≡ 0. In fit_value's units oracle-dTD's loss is
+E[(LV(s) + ρ̄(s) − γV̄(s′))²] = E[((L − γ)V + ρ̄)²] + O(Δt): its prediction carries no Itô noise, so
+(unlike TD's and dTD's, whose noise floor |σᵀ∇V|² grows as V is learned, hence test 1's wide
+factor) a converging fit's residual only falls to its approximation floor; a chunk mean (over
+``log_every`` updates, minibatch noise averaged out) that doubles its best while the fit is
+worse than doing nothing (residual RMS twice that of V ≡ 0) is a flow running away. Measured:
+``hjbtk evaluate lq2d --loss oracle-dtd --dt 0.01`` ran its loss from 58 up to 632 (×11, not the
+10³ of test 1; V stayed inside test 2's bound) and ended with a relative error of 73, centred 62,
+``diverged: false``; the issue's case ran from 421 up to 2242."""
+RESIDUAL_LOSSES = ("oracle-dtd",)
+"""The losses whose watched quantity is the squared HJB residual with no noise floor (test 4)."""
 _WARMUP_CHUNKS = 1
 """Chunks before the runaway tests apply and the best iterate is tracked."""
 _REASONS = {1: "the loss or the parameters became non-finite",
             2: f"the watched loss exceeded {RUNAWAY_FACTOR:g} times its best",
             3: f"the value's RMS exceeded {VALUE_BOUND_FACTOR:g} times the bound max|r|/(1 − γ_d) of any value",
-            4: f"the surrogate loss exceeded {SURROGATE_FACTOR:g} times the mean squared reward rate in size"}
+            4: f"the surrogate loss exceeded {SURROGATE_FACTOR:g} times the mean squared reward rate in size",
+            5: f"the squared HJB residual (the loss) rose above {RESIDUAL_RISE:g} times its best and "
+               f"{RESIDUAL_FACTOR:g} times that of V ≡ 0 (the mean squared reward rate)"}
 
 
 @dataclass(frozen=True)
@@ -330,9 +348,12 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
             return carry, jnp.mean(losses), jnp.mean(watch)
 
         surrogate = loss_name in ("iv-dtd", "ds-dtd")
+        residual = loss_name in RESIDUAL_LOSSES
         # every value of this reward is bounded by max|r|/(1 − γ_d) (≥ ‖ρ̄‖∞/γ)
         bound = jnp.max(used * jnp.abs(data["reward"])) / (1.0 - discount)
         mean_rho2 = jnp.sum(used * (data["reward"] / dt) ** 2) / jnp.sum(used)
+        # the residual of V ≡ 0 in the units of the watched loss (Δt^order · ρ² without normalize_loss)
+        rho2_watched = mean_rho2 * (1.0 if config.normalize_loss else dt ** power)
         v_states = jax.vmap(value_fn, in_axes=(None, 0))
 
         def chunk(state, xs):
@@ -346,7 +367,9 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
             reason = jnp.select(
                 [~finite, warm & (watch_c > RUNAWAY_FACTOR * guard["best_watch"]),
                  v_rms > VALUE_BOUND_FACTOR * bound,
-                 warm & surrogate & (jnp.abs(loss_c) > SURROGATE_FACTOR * mean_rho2)], [1, 2, 3, 4], 0)
+                 warm & surrogate & (jnp.abs(loss_c) > SURROGATE_FACTOR * mean_rho2),
+                 warm & residual & (watch_c > RESIDUAL_RISE * guard["best_watch"])
+                 & (watch_c > RESIDUAL_FACTOR * rho2_watched)], [1, 2, 3, 4, 5], 0)
             stop = ~guard["stopped"] & (reason > 0)
             stopped = guard["stopped"] | stop
             better = ~stopped & warm & (watch_c < guard["best_watch"])

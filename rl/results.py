@@ -5,7 +5,7 @@ mean/std across seeds of the mean return of the training episodes that ended in 
 carried forward over chunks where a seed finished none), ``returns_seed<k>.csv`` (x, return,
 episodes and the chunk's mean losses), ``train.json`` (config, final return, steps/s, compile and
 wall time, versions, peak RSS, each metric's last finite value per seed) and ``returns.png``.
-Everything goes through `hjb_toolkit.io` (atomic, normal file modes, NaN written as "nan").
+Everything goes through `hjb_toolkit.io` (atomic, normal file modes, NaN written as its tag {"$float": "nan"}).
 """
 
 from __future__ import annotations

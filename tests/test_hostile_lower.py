@@ -169,3 +169,26 @@ def test_issue30_a_nan_field_of_the_rates_record_is_tagged_not_a_string(tmp_path
     raw = json.loads((tmp_path / "rates.json").read_text())
     assert raw["paper_rate"] == {"$float": "nan"}
     assert math.isnan(io.read_json(tmp_path / "rates.json")["paper_rate"])
+
+
+# --- 5. oracle-dTD's runaway: diverged, with a warning -------------------------------------------------
+
+def test_issue30_an_oracle_dtd_runaway_is_reported_diverged_with_a_warning(tmp_path, capsys):
+    # The issue's `hjbtk evaluate … --loss oracle-dtd` case, small: on lq2d at Δt = 0.01 oracle-dTD's
+    # flow runs away slowly (measured, unguarded: chunk means 58, 158, 277, 393, 476, 506 over the
+    # first 1200 updates, against E[ρ̄²] ≈ 3 of V ≡ 0; 6000 updates end at a relative error of 73
+    # with `diverged: false`). The residual test stops it once a chunk mean doubles its best.
+    from rl.evaluation import RESIDUAL_RISE
+
+    out = tmp_path / "ev"
+    rc, _, err = _run(capsys, ["evaluate", "lq2d", "--loss", "oracle-dtd", "--dt", "0.01", "--updates", "1200",
+                               "--out", str(out)])
+    assert rc == 0, err
+    warnings_ = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert len(warnings_) == 1 and "diverged: oracle-dtd" in warnings_[0] and "HJB residual" in warnings_[0], err
+    record = io.read_json(out / "evaluation.json")
+    assert record["diverged"] is True and record["warning"] == warnings_[0][len("warning: "):]
+    watch = np.asarray(record["history"]["watch"], np.float64)
+    stop = int(np.flatnonzero(np.isnan(watch))[0]) if np.isnan(watch).any() else len(watch)
+    assert stop < len(watch)  # stopped before the end: the chunks after the stop are NaN
+    assert watch[stop - 1] > RESIDUAL_RISE * np.min(watch[1:stop - 1])  # the rise that stopped it

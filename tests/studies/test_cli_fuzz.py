@@ -54,8 +54,8 @@ ROOT = Path(__file__).resolve().parents[2]
 CASE_SECONDS = 10.0
 """Wall-clock limit of one in-process case in the default suite (slow: :data:`SLOW_CASE_SECONDS`)."""
 SLOW_CASE_SECONDS = 60.0
-DEFAULT_BUDGET = 50.0
-"""Seconds of cases in the default suite (the issue's limit is 60 s for the fuzz test)."""
+DEFAULT_BUDGET = 40.0
+"""Seconds of cases in the default suite (the issue allows 60 s; the parser is built once before, outside it)."""
 SLOW_BUDGET = 630.0
 """Seconds of cases under ``-m slow`` (the issue asks for at least 10 minutes)."""
 
@@ -227,9 +227,14 @@ def sandbox(tmp_path_factory):
             os.environ["HJBTK_DEBUG"] = old_debug
 
 
-def _fuzz(sandbox, budget: float, limit: float, max_examples: int, report: str | None = None):
+def _fuzz(sandbox, budget: float, limit: float, max_examples: int, report: str | None = None,
+          survey: bool = False):
+    """Run fuzzed cases for ``budget`` seconds. ``survey``: record every failing case (argv and the
+    first line of its error, one per kind of error) and go on, instead of stopping at the first and
+    shrinking it; the test then fails at the end listing them."""
     base, paths = sandbox
     tally = {"cases": 0, "started": 0}
+    findings: dict[str, list[str]] = {}
     end = time.monotonic() + budget
 
     @settings(max_examples=max_examples, **_DEFAULT_SETTINGS)
@@ -237,14 +242,24 @@ def _fuzz(sandbox, budget: float, limit: float, max_examples: int, report: str |
     def case(argv):
         if time.monotonic() > end:
             return  # budget spent: the remaining examples are not run
-        check_case(argv, limit, tally)
+        if not survey:
+            check_case(argv, limit, tally)
+            return
+        try:
+            check_case(argv, limit, tally)
+        except Exception as e:  # noqa: BLE001  (a finding: recorded, the survey goes on)
+            text = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+            kind = f"{type(e).__name__}: {text}" if not isinstance(e, AssertionError) else text.split(";")[0]
+            findings.setdefault(kind[:200], []).append(" ".join(argv))
 
     try:
         case()
     finally:
+        lines = [f"{tally}"] + [f"FINDING {k}\n    e.g. hjbtk {v[0]}  ({len(v)} cases)" for k, v in findings.items()]
         if report:
-            Path(report).write_text(f"{tally}\n")
-        print(f"fuzz: {tally}")
+            Path(report).write_text("\n".join(lines) + "\n")
+        print("fuzz: " + "\n".join(lines))
+    assert not findings, "\n".join(lines)
     return tally
 
 
@@ -255,7 +270,9 @@ def test_fuzzed_command_lines_exit_0_or_2(sandbox):
 
 @pytest.mark.slow
 def test_fuzzed_command_lines_for_ten_minutes(sandbox):
-    tally = _fuzz(sandbox, SLOW_BUDGET, SLOW_CASE_SECONDS, 100_000, os.environ.get("HJBTK_FUZZ_REPORT"))
+    """The survey: ten minutes of cases, every kind of failure listed (HJBTK_FUZZ_REPORT=FILE writes them)."""
+    tally = _fuzz(sandbox, SLOW_BUDGET, SLOW_CASE_SECONDS, 100_000, os.environ.get("HJBTK_FUZZ_REPORT"),
+                  survey=True)
     assert tally["cases"] > 0
 
 
