@@ -54,6 +54,8 @@ ROOT = Path(__file__).resolve().parents[2]
 CASE_SECONDS = 10.0
 """Wall-clock limit of one in-process case in the default suite (slow: :data:`SLOW_CASE_SECONDS`)."""
 SLOW_CASE_SECONDS = 60.0
+ALARM_REPEAT = 2.0
+"""Seconds between repeated alarms once a case is past its limit (:func:`run_case`)."""
 DEFAULT_BUDGET = 40.0
 """Seconds of cases in the default suite (the issue allows 60 s; the parser is built once before, outside it)."""
 SLOW_BUDGET = 630.0
@@ -181,7 +183,9 @@ def run_case(argv: list[str], limit: float) -> tuple[int | None, str, str]:
     Any exception other than SystemExit propagates: that is a finding."""
     out, err = io.StringIO(), io.StringIO()
     old = signal.signal(signal.SIGALRM, _on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, limit)
+    # Repeating (every ALARM_REPEAT s after the limit): an alarm that lands in a finaliser or a weakref
+    # callback is swallowed by Python ("Exception ignored in ..."); the next one stops the case.
+    signal.setitimer(signal.ITIMER_REAL, limit, ALARM_REPEAT)
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             try:
@@ -254,6 +258,8 @@ def _fuzz(sandbox, budget: float, limit: float, max_examples: int, report: str |
 
     try:
         case()
+        while survey and time.monotonic() < end:  # another run of max_examples fresh cases, until the budget
+            case()
     finally:
         lines = [f"{tally}"] + [f"FINDING {k}\n    e.g. hjbtk {v[0]}  ({len(v)} cases)" for k, v in findings.items()]
         if report:
@@ -271,8 +277,7 @@ def test_fuzzed_command_lines_exit_0_or_2(sandbox):
 @pytest.mark.slow
 def test_fuzzed_command_lines_for_ten_minutes(sandbox):
     """The survey: ten minutes of cases, every kind of failure listed (HJBTK_FUZZ_REPORT=FILE writes them)."""
-    tally = _fuzz(sandbox, SLOW_BUDGET, SLOW_CASE_SECONDS, 100_000, os.environ.get("HJBTK_FUZZ_REPORT"),
-                  survey=True)
+    tally = _fuzz(sandbox, SLOW_BUDGET, SLOW_CASE_SECONDS, 300, os.environ.get("HJBTK_FUZZ_REPORT"), survey=True)
     assert tally["cases"] > 0
 
 
