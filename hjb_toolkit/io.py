@@ -80,7 +80,7 @@ def _output_message(path: Path, error: OSError) -> str:
     hint = _HINTS.get(error.errno, "check the folder (--out) and try again")
     text = str(path)
     shown = text if len(text) <= 200 else f"{text[:90]}…{text[-90:]}"  # one readable line, even for ENAMETOOLONG
-    return f"cannot write {shown!r}: {cause}; {hint} (nothing was written)"
+    return f"cannot write {shown!r}: {cause}; {hint} (that file is left as it was)"
 
 
 _TEMP_STEM = 32

@@ -173,30 +173,42 @@ class _Overtime(BaseException):
     """Raised by the alarm: the case got past validation and is still working (module docstring)."""
 
 
-def _on_alarm(signum, frame):
-    raise _Overtime
-
-
 def run_case(argv: list[str], limit: float) -> tuple[int | None, str, str]:
     """``(exit status or None if stopped at the limit, stdout, stderr)`` of ``main(argv)``.
 
     Any exception other than SystemExit propagates: that is a finding."""
     out, err = io.StringIO(), io.StringIO()
-    old = signal.signal(signal.SIGALRM, _on_alarm)
+    armed = [True]
+
+    def on_alarm(signum, frame):
+        if armed[0]:
+            raise _Overtime
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
     # Repeating (every ALARM_REPEAT s after the limit): an alarm that lands in a finaliser or a weakref
     # callback is swallowed by Python ("Exception ignored in ..."); the next one stops the case.
     signal.setitimer(signal.ITIMER_REAL, limit, ALARM_REPEAT)
+    rc = None
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                rc = main(argv)
-            except SystemExit as e:
-                rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                try:
+                    rc = main(argv)
+                except SystemExit as e:
+                    rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+        finally:
+            armed[0] = False
     except _Overtime:
         rc = None
     finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+        while True:  # an alarm between the lines above is caught here; once disarmed, none is raised
+            try:
+                armed[0] = False
+                signal.setitimer(signal.ITIMER_REAL, 0)
+                signal.signal(signal.SIGALRM, old)
+                break
+            except _Overtime:
+                rc = None
         held = sys.modules.get("studies.outdir")
         if held is not None:
             held.release()  # a case stopped at the limit may still hold its --out
