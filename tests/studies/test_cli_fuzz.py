@@ -312,3 +312,24 @@ def test_hostile_command_lines_as_processes_exit_2_with_one_line(tmp_path, argv)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "Traceback" not in p.stderr
     assert [line for line in p.stderr.splitlines() if line.startswith("hjbtk: error:")]
+
+
+# --- what the fuzzer found in studies/ (kept until fixed: strict xfail, so a fix turns them green) --
+
+LONG_NAME = "n" * 300  # a folder name longer than NAME_MAX (255 bytes on Linux file systems)
+
+STUDIES_FINDINGS = [
+    pytest.param(["solve", "ou1d", "--out", "{tmp}/" + LONG_NAME], id="out-name-too-long",
+                 marks=pytest.mark.xfail(strict=True, raises=OSError, reason=(
+                     "studies/paths.py check_out: Path.exists() raises OSError ENAMETOOLONG for an --out whose "
+                     "name is longer than NAME_MAX (found by the slow fuzz run: `hjbtk solve oracle-dtd --out "
+                     "<300 characters>`); it should be one line naming --out and exit 2"))),
+]
+
+
+@pytest.mark.parametrize("argv", STUDIES_FINDINGS)
+def test_fuzz_findings_in_studies_exit_2_with_one_line(tmp_path, argv):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    tally = {"cases": 0, "started": 0}
+    check_case(argv, SLOW_CASE_SECONDS, tally)
+    assert tally.get(2) == 1, tally
