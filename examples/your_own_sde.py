@@ -70,7 +70,7 @@ def main(out: str = "your_own_sde") -> dict:
     """Check the problem through the API, then run the command line on it; returns the numbers."""
     from hjb_toolkit import problems, theory
     from pde_solvers import solve_fem
-    from studies.cli import main as hjbtk
+    from studies.cli.main import main as hjbtk
 
     out = Path(out)
     ref = f"{Path(__file__).resolve()}:make"

@@ -1,5 +1,5 @@
 import sys
 
-from studies.cli import main
+from studies.cli.main import main
 
 sys.exit(main())

@@ -13,7 +13,7 @@
 - every flag defaults to None, "not given": the caller's defaults (a preset file, the
   dataclass's own defaults) apply unless a flag overrides them.
 
-No dependency beyond argparse, ast and typing.
+No dependency beyond argparse, ast and typing (and `studies.runtime.contract` for ``check_names``).
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ import textwrap
 import types
 import typing
 from typing import Callable, Mapping, Sequence
+
+from studies.runtime.contract import check_names  # noqa: F401  (kept importable from here)
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -138,16 +140,6 @@ def split_words(values: str | Sequence[str]) -> tuple[str, ...]:
     """Words of a list flag, commas read as spaces: ``["td,beta-dtd", "x"]`` → ("td", "beta-dtd", "x")."""
     text = values if isinstance(values, str) else " ".join(values)
     return tuple(text.replace(",", " ").split())
-
-
-def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None:
-    """A study grid's list of names: not empty, every entry among ``valid`` (ValueError naming
-    ``param`` and the valid names otherwise)."""
-    if not values:
-        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
-    for v in values:
-        if v not in valid:
-            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
 
 
 __all__ = ["PROBLEM_HELP", "add_config_arguments", "add_problem_argument", "add_problem_command",

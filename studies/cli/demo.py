@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import Callable
 
 from hjb_toolkit.io import write_text
-from studies import control, convergence, locomotion, outdir, sample_efficiency, value_error
-from studies.contract import Progress, StudyResult
+from studies.registry import STUDIES
+from studies.runtime import outdir
+from studies.runtime.contract import Progress, StudyResult
 
 STUDY = "demo"
 
@@ -58,23 +59,27 @@ class Part:
     figure: str
 
 
+def _quick_run(name: str, **changes) -> Callable[[Path, Progress], StudyResult]:
+    """``run(folder, progress)`` of the registered study ``name`` (`studies.registry.STUDIES`) on its
+    ``quick()`` preset (with ``changes``)."""
+    study = STUDIES[name]
+    return lambda d, log: study.run(study.quick(**changes), d, progress=log)
+
+
 def parts() -> tuple[Part, ...]:
-    """The five parts; each is one study's ``run`` on its ``quick()`` config (locomotion shortened)."""
-    quick_locomotion = dataclasses.replace(locomotion.LocomotionConfig.quick(), timesteps=LOCOMOTION_STEPS)
+    """The five parts; each is one registered study's ``run`` on its ``quick()`` config (locomotion
+    shortened)."""
     return (
         Part("convergence", "Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
-             lambda d, log: convergence.run(convergence.ConvergenceStudyConfig.quick(), d, progress=log),
-             "rates_vs_gamma.png"),
+             _quick_run("convergence"), "rates_vs_gamma.png"),
         Part("value_error", "Model-free vs exact: what do TD and dTD learn?", "value_error",
-             lambda d, log: value_error.run(value_error.ValueErrorConfig.quick(), d, progress=log), "value_ou1d.png"),
+             _quick_run("value-error"), "value_ou1d.png"),
         Part("control", "Model-free against model-based control: PPO where the optimum is known", "control",
-             lambda d, log: control.run(control.ControlConfig.quick(), d, progress=log), "figure_lq2d.png"),
+             _quick_run("control"), "figure_lq2d.png"),
         Part("locomotion", "Locomotion: PPO with TD, β-naive-dTD and β-dTD critics", "locomotion",
-             lambda d, log: locomotion.run(quick_locomotion, d, progress=log), "figure1.png"),
+             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS), "figure1.png"),
         Part("sample_efficiency", "Same samples: learn V, fit features, or learn the SDE and solve its HJB?",
-             "sample_efficiency",
-             lambda d, log: sample_efficiency.run(sample_efficiency.SampleEfficiencyConfig.quick(), d, progress=log),
-             "error_vs_n_ou1d.png"),
+             "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png"),
     )
 
 

@@ -1,6 +1,6 @@
 """The ``hjbtk`` command line.
 
-Each subcommand lives in its own module under :mod:`studies.commands` and defines
+Each subcommand lives in its own module under :mod:`studies.cli.commands` and defines
 ``register(subparsers)`` and ``run(args)``; modules named ``study_*.py`` register under
 ``hjbtk study``. A command's name is its module's name with ``_`` read as ``-``. Only the module
 of the command being run is imported (its imports, jax and Brax included, sit at its top): the
@@ -8,9 +8,9 @@ others appear in ``--help`` with the first line of their docstring, read without
 so ``hjbtk --help`` and ``hjbtk problems`` start quickly.
 
 Errors a user can cause (bad names, bad ranges, an ``--out`` that cannot be written, a request
-larger than the free memory — :mod:`studies.resources`) exit with status 2 and one line on stderr,
+larger than the free memory — :mod:`studies.runtime.resources`) exit with status 2 and one line on stderr,
 and so does an environment that cannot be built or stepped (a broken MuJoCo/Brax install: the
-line points to ``hjbtk doctor``). ``--out`` is checked (:func:`studies.paths.check_out`) before a
+line points to ``hjbtk doctor``). ``--out`` is checked (:func:`studies.runtime.paths.check_out`) before a
 command starts its work. ``HJBTK_DEBUG=1`` shows the traceback instead.
 
 On the real command line (``main()`` without ``argv``) the two "PjRt-IFRT does not track XLA
@@ -33,12 +33,9 @@ import sys
 import threading
 from pathlib import Path
 
-from studies import commands as _commands
-from studies import interrupts
-
-
-class CLIError(Exception):
-    """A user error: printed as one line, exit status 2."""
+from studies.cli import commands as _commands
+from studies.cli.errors import CLIError
+from studies.runtime import interrupts
 
 
 class _Parser(argparse.ArgumentParser):
@@ -206,10 +203,10 @@ USER_ERRORS = (CLIError, ValueError, TypeError, OverflowError, FileNotFoundError
 
 
 def _check_common(args) -> None:
-    """The flags many commands share, checked before any work: ``--out`` (studies.paths.check_out:
+    """The flags many commands share, checked before any work: ``--out`` (studies.runtime.paths.check_out:
     a bad folder fails now, not after the run) and ``--seed`` (hjb_toolkit.simulate.check_seed)."""
     if getattr(args, "out", None) is not None:
-        from studies.paths import check_out
+        from studies.runtime.paths import check_out
 
         check_out(args.out)
     if getattr(args, "seed", None) is not None:
@@ -219,7 +216,7 @@ def _check_common(args) -> None:
 
 
 GRACEFUL = ("train",)
-"""Commands that stop cleanly on SIGINT/SIGTERM (:mod:`studies.interrupts`, active from before their
+"""Commands that stop cleanly on SIGINT/SIGTERM (:mod:`studies.runtime.interrupts`, active from before their
 imports); the others stop at once (KeyboardInterrupt, exit status 130)."""
 
 
@@ -264,8 +261,8 @@ def _main(argv: list[str]) -> int:
     except KeyboardInterrupt:
         print("hjbtk: interrupted", file=sys.stderr)
         return 130
-    finally:  # the --out folder claimed by the command (studies.outdir.hold), if it took one
-        held = sys.modules.get("studies.outdir")
+    finally:  # the --out folder claimed by the command (studies.runtime.outdir.hold), if it took one
+        held = sys.modules.get("studies.runtime.outdir")
         if held is not None:
             held.release()
     return int(rc or 0)

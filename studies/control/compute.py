@@ -36,18 +36,18 @@ PPO trains on an ``sde:<problem>`` environment (`rl.sde_env`); after every chunk
 The critic estimates the discrete value Σ_k γ_d^k r_k with r = ρΔt, which approximates V^π in
 continuous units to O(Δt): the two are compared directly.
 
-Beside PPO, the model-based learner (`studies.control_learned`) fits the controlled SDE from N env
+Beside PPO, the model-based learner (`studies.control.learned`) fits the controlled SDE from N env
 steps, solves the fitted HJB by policy iteration and is evaluated exactly on the true problem:
 regret against env steps on the same axes.
 
-:func:`run` is ``hjbtk study control`` (the study contract, `studies.contract`): problems × Δt ×
+:func:`run` is ``hjbtk study control`` (the study contract, `studies.runtime.contract`): problems × Δt ×
 (critics + the learner), each run ``seeds`` seeds (PPO's vmapped), through the shared run grid
-(`studies.rungrid`: resumable runs, a local or Ray executor); tables (:func:`make_tables`:
+(`studies.runtime.rungrid`: resumable runs, a local or Ray executor); tables (:func:`make_tables`:
 ``curves.csv`` against environment steps, per-seed ``final.csv``, ``steps_to_threshold.csv`` — the
 env steps each learner needs to reach a regret of ``threshold``, median over seeds, bootstrap
 interval, censored at the budget —, ``run_info.csv`` and ``references.csv``); figures of regret,
 critic error and action gap on log axes with log-scale bands and a summary with Welch intervals of
-each critic against TD, drawn from the tables by `studies.control_render`. ``hjbtk train --env sde:P`` records the same columns through
+each critic against TD, drawn from the tables by `studies.control.render`. ``hjbtk train --env sde:P`` records the same columns through
 :class:`PeriodicEvaluation` (``--exact-every K``). Measured numbers live in the committed results
 (docs/results/control/), not here.
 """
@@ -58,7 +58,7 @@ import dataclasses
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -76,149 +76,20 @@ from pde_solvers import policy_iteration, solve_fem
 from pde_solvers.optimal import feedback_evaluator
 from pde_solvers.reference import nodal_gradient, node_grid
 from rl import envs as rl_envs
-from rl import losses as rl_losses
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies import resources, rungrid
-from studies.configargs import check_names
-from studies.contract import Progress, StudyResult, format_value
-from studies.control_learned import LEARNER, LearnerConfig
-from studies.locomotion import FINAL_FRACTION
-from studies.stats import mean_interval
-
-STUDY = "control"
-DEFAULT_CRITICS = tuple(c for c in ("td", "beta-dtd", "beta-iv-dtd", "beta-naive-dtd") if c in rl_losses.critic_names())
-"""The critics of the study: td, beta-dtd, beta-iv-dtd (where registered), beta-naive-dtd. Final values
-are means over the last ``FINAL_FRACTION`` of a run's steps (`studies.locomotion`)."""
-
-
-# ----------------------------------------------------------------------------- configuration
-
-@dataclass(frozen=True)
-class EvaluationConfig:
-    """How the current policy is evaluated between chunks.
-
-    Fields:
-      cells: FEM cells per axis (P1) for V^{π_k}; 3-D problems use ``cells_3d``.
-      cells_3d: cells per axis in 3-D.
-      initial_states: fixed draws of the initial-state distribution for J.
-      mc_paths: Monte-Carlo episodes for J_mc and the on-policy states (one per initial state
-        draw, cycled).
-      onpolicy_points: the on-policy states the errors and the action gap are weighted by: the
-        Monte-Carlo episodes' states, thinned evenly to at most this many.
-      reference_cells: cells per axis of the policy iteration for J* on non-LQ problems.
-      seed: seed of the initial-state draws and the Monte-Carlo noise.
-    """
-
-    cells: int = 32
-    cells_3d: int = 12
-    initial_states: int = 256
-    mc_paths: int = 256
-    onpolicy_points: int = 2048
-    reference_cells: int = 48
-    seed: int = 0
-
-    def __post_init__(self):
-        for name in ("cells", "cells_3d", "initial_states", "mc_paths", "onpolicy_points", "reference_cells"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 2:
-                raise ValueError(f"{name} must be an integer >= 2, got {value!r}")
-
-    def cells_for(self, dim: int) -> int:
-        return self.cells_3d if dim >= 3 else self.cells
-
-
-@dataclass(frozen=True)
-class ControlConfig:
-    """``hjbtk study control``: problems × critics × Δt, ``seeds`` seeds each (vmapped); every field
-    but ``evaluation``, ``overrides`` and ``learner`` is a flag (`studies.commands.study_control`)."""
-
-    problems: tuple[str, ...] = ("lq2d", "pendulum", "doublewell1d")
-    """problems with an sde env (rl.sde_env.problem_names())"""
-    critics: tuple[str, ...] = DEFAULT_CRITICS
-    """PPO critics (rl.losses.critic_names())"""
-    dts: tuple[float | None, ...] = (0.01, 0.05, 0.1)
-    """Δt values; None entries are the problem's default"""
-    seeds: int = 5
-    """seeds per run (≥ 2 for intervals)"""
-    timesteps: int = 200_000
-    """environment steps per seed of every run"""
-    eval_every: int = 20
-    """K: PPO updates between two exact evaluations (the chunk length)"""
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
-    """the EvaluationConfig of the exact evaluation"""
-    overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
-    """extra PPOConfig fields for every run, (name, value) pairs (hashable)"""
-    learner: LearnerConfig | None = field(default_factory=LearnerConfig)
-    """the model-based learner (studies.control_learned.LearnerConfig) run beside PPO on every problem
-    and Δt, ``seeds`` seeds; None: PPO only"""
-    threshold: float = 0.05
-    """the regret whose first crossing the summary reports (env steps to reach it)"""
-
-    @classmethod
-    def quick(cls, **overrides) -> "ControlConfig":
-        """One problem (lq2d at its default Δt), td and beta-dtd, three seeds, 81 920 steps, no
-        model-based learner: the demo's share."""
-        kw = dict(problems=("lq2d",), critics=("td", "beta-dtd"), dts=(None,), seeds=3, timesteps=81_920,
-                  eval_every=20, evaluation=EvaluationConfig(cells=24, initial_states=128, mc_paths=128,
-                                                             reference_cells=32), learner=None)
-        kw.update(overrides)
-        return cls(**kw)
-
-    def __post_init__(self):
-        check_names("problems", self.problems, sde_env.problem_names())
-        check_names("critics", self.critics, rl_losses.critic_names())
-        if not self.dts:
-            raise ValueError("dts must name at least one Δt (None: the problem's default)")
-        for dt in self.dts:
-            if dt is not None and not (np.isfinite(dt) and dt > 0):
-                raise ValueError(f"dts must be finite and > 0 (or None), got {dt!r}")
-        for name in ("seeds", "timesteps", "eval_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        if isinstance(self.evaluation, dict):
-            object.__setattr__(self, "evaluation", EvaluationConfig(**self.evaluation))
-        if isinstance(self.learner, dict):
-            object.__setattr__(self, "learner", LearnerConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                                 for k, v in self.learner.items()}))
-        if not (math.isfinite(self.threshold) and 0 < self.threshold < 1):
-            raise ValueError(f"threshold must be a regret in (0, 1), got {self.threshold!r}")
-
-    def runs(self) -> list["Run"]:
-        learners = (LEARNER,) if self.learner is not None else ()
-        return [Run(p, c, sde_env.env_name(p, dt)) for p in self.problems for dt in self.dts
-                for c in self.critics + learners]
-
-    def shared(self) -> dict:
-        """Settings every run depends on: a rerun into the same folder must keep them."""
-        return {"seeds": int(self.seeds), "timesteps": int(self.timesteps), "eval_every": int(self.eval_every),
-                "evaluation": dataclasses.asdict(self.evaluation), "overrides": [list(kv) for kv in self.overrides],
-                "learner": None if self.learner is None else dataclasses.asdict(self.learner)}
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-@dataclass(frozen=True)
-class Run:
-    problem: str
-    critic: str
-    env: str
-
-    @property
-    def key(self) -> str:
-        return f"{self.env.removeprefix(sde_env.PREFIX).replace('@dt=', '-dt')}-{self.critic}"
-
-
-"""The quick preset as a constant: `studies.demo` reads its runs (prefer :meth:`ControlConfig.quick`)."""
+from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, STUDY, ControlConfig, EvaluationConfig,
+                                    LearnerConfig, Run)
+from studies.control.tables import (curve_rows, final_rows, format_log, headline, info_row, log_interval,
+                                    median_interval, steps_text, steps_to_threshold, threshold_rows)
+from studies.runtime import resources, rungrid
+from studies.runtime.contract import Progress, Render, StudyResult
+from studies.runtime.rungrid import FINAL_FRACTION
+from studies.runtime.stats import mean_interval
 
 
 # ----------------------------------------------------------------------------- the reference
-
-BASELINE = "zero action"
-"""J_ref of the normalised regret: the policy a ≡ 0 (no control), evaluated on the same box."""
 
 
 @dataclass(frozen=True)
@@ -725,7 +596,7 @@ def run_one(task: dict) -> dict:
 def run_learner(task: dict) -> dict:
     """The model-based learner on one env, ``seeds`` seeds: ``learned.csv`` (a row per seed and
     budget) and ``run.json`` (final = the largest budget's values per seed)."""
-    from studies import control_learned  # fits through hjb_toolkit.identify
+    from studies.control import learned as control_learned  # fits through hjb_toolkit.identify
 
     d = Path(task["dir"])
     d.mkdir(parents=True, exist_ok=True)
@@ -779,7 +650,7 @@ def _report(summary: dict) -> str:
 
 
 def grid(config: ControlConfig) -> rungrid.Grid:
-    """The study's run grid (`studies.rungrid`)."""
+    """The study's run grid (`studies.runtime.rungrid`)."""
     detail = f"{config.seeds} seeds × {config.timesteps} steps, exact evaluation every {config.eval_every} updates"
     return rungrid.Grid(study=STUDY, settings=config.to_dict(), runs=config.runs(),
                         task=lambda run, d, verbose: _task(config, run, d, verbose), worker=run_one,
@@ -787,7 +658,7 @@ def grid(config: ControlConfig) -> rungrid.Grid:
 
 
 def check_memory(config: ControlConfig, run: Run) -> None:
-    """Refuse (`studies.resources.ResourceError`, naming --seeds) a PPO run whose seeds would not fit in
+    """Refuse (`studies.runtime.resources.ResourceError`, naming --seeds) a PPO run whose seeds would not fit in
     memory, before the grid writes or starts anything (the learner's fits are small)."""
     if run.critic != LEARNER:
         cfg = run_config(_task(config, run, Path("."), False))
@@ -795,134 +666,25 @@ def check_memory(config: ControlConfig, run: Run) -> None:
 
 
 def run(config: ControlConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,
-        ray_address: str | None = None) -> StudyResult:
-    """Run (or resume) the grid into ``out`` (``executor``: "local", "ray" or a `studies.executor`
-    executor; ``ray_address`` for "ray"), write its tables, figures and summary; return them."""
-    from studies import control_render
-
+        ray_address: str | None = None, render: Render | None = None) -> StudyResult:
+    """Run (or resume) the grid into ``out`` (``executor``: "local", "ray" or a `studies.runtime.executor`
+    executor; ``ray_address`` for "ray") and write its tables; ``render(tables, out, config)`` (the
+    study's `studies.control.render.render`, passed in by `studies.control.run`: compute never imports
+    render) draws the figures and summary.md. None: tables only."""
     g = grid(config)
 
     def finish(out: Path, done: dict) -> StudyResult:
         tables = make_tables(config, out, g.runs, done)
         for name, rows in tables.items():
             write_csv(out / f"{name}.csv", rows)
-        figures = control_render.render(tables, out, config)
+        figures = render(tables, out, config) if render is not None else []
         return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
-                           summary=out / "summary.md")
+                           summary=out / "summary.md" if render is not None else None)
 
     return rungrid.run_grid(g, out, finish, progress=progress, executor=executor, ray_address=ray_address)
 
 
-CURVE_COLUMNS = ("regret", "regret_mean", "J_ratio", "critic_relative_onpolicy", "critic_centred_onpolicy",
-                 "critic_h1_onpolicy", "action_gap", "dt_gap")
-"""The quantities of ``curves.csv``."""
-FINAL_COLUMNS = ("J_ratio", "regret", "regret_mean", "critic_relative_onpolicy", "critic_centred_onpolicy",
-                 "critic_h1_onpolicy", "critic_relative_grid", "critic_centred_grid", "critic_h1_grid", "action_gap",
-                 "action_gap_rel", "J", "J_env", "J_env_se", "dt_gap", "policy_std")
-"""The per-seed columns of ``final.csv``."""
-LOG_FLOOR = 1e-4
-"""Non-negative quantities are averaged and banded on the log scale, floored here (a regret
-within the mesh error of 0 can come out ≤ 0)."""
-
-
-def log_interval(values, level: float = 0.95) -> tuple[float, float, float]:
-    """Geometric mean and its Student-t interval on the log scale of non-negative ``values``
-    (floored at :data:`LOG_FLOOR`; NaNs dropped): (centre, low, high), all ≥ 0."""
-    from scipy import stats as st
-
-    v = np.log(np.maximum(np.asarray(values, float)[np.isfinite(values)], LOG_FLOOR))
-    if v.size == 0:
-        return math.nan, math.nan, math.nan
-    if v.size == 1:
-        return float(np.exp(v[0])), math.nan, math.nan
-    half = st.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)
-    return float(np.exp(v.mean())), float(np.exp(v.mean() - half)), float(np.exp(v.mean() + half))
-
-
-def format_log(values) -> str:
-    """Geometric mean [95 % log-scale interval] of ``values`` (3 significant digits)."""
-    c, lo, hi = log_interval(values)
-    return f"{format_value(c, 3)} [{format_value(lo, 3)}, {format_value(hi, 3)}]" if math.isfinite(lo) else \
-        format_value(c, 3)
-
-
-def steps_to_threshold(x: np.ndarray, regret: np.ndarray, threshold: float) -> np.ndarray:
-    """Per seed (rows of ``regret``, (seeds, P) at env steps ``x``): the first x whose regret is
-    ≤ ``threshold``; inf where it never is (censored at the budget)."""
-    hit = np.asarray(regret) <= threshold
-    first = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
-    return np.where(first >= 0, np.asarray(x, float)[np.maximum(first, 0)], np.inf)
-
-
-def median_interval(values: np.ndarray, level: float = 0.95, resamples: int = 2000, seed: int = 0) -> tuple:
-    """Median of ``values`` (inf allowed: censored) and its percentile-bootstrap interval over
-    seeds (order statistics, so infinities stay infinities): (median, low, high)."""
-    v = np.asarray(values, float)
-    rng = np.random.default_rng(seed)
-    boot = np.sort(v[rng.integers(0, v.size, (resamples, v.size))], axis=1)[:, (v.size - 1) // 2]
-    med = np.sort(v)[(v.size - 1) // 2]
-    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2], method="inverted_cdf")
-    return float(med), float(lo), float(hi)
-
-
-def steps_text(v: float) -> str:
-    """Env steps as ``steps_to_threshold.csv``'s ``per_seed`` column writes them ('> budget': censored)."""
-    return "> budget" if not math.isfinite(v) else f"{v:,.0f}"
-
-
 # ----------------------------------------------------------------------------- tables (from the run folders)
-
-def _ids(r: Run) -> dict:
-    return {"problem": r.problem, "env": r.env, "critic": r.critic}
-
-
-def curve_rows(r: Run, curves: dict[str, np.ndarray]) -> list[dict]:
-    """``curves.csv`` rows of one run: per quantity and x, the seeds' centre and 95 % interval
-    (J_ratio, dt_gap: Student; the rest: geometric, log scale) and how many seeds were finite."""
-    rows = []
-    for name in CURVE_COLUMNS:
-        if name not in curves:
-            continue
-        for i, x in enumerate(curves["x"]):
-            col = curves[name][:, i]
-            col = col[np.isfinite(col)]
-            if name in ("J_ratio", "dt_gap"):
-                iv = mean_interval(col) if col.size > 1 else None
-                centre, lo, hi = (iv.mean, iv.low, iv.high) if iv else (float(np.mean(col)) if col.size else
-                                                                        math.nan, math.nan, math.nan)
-            else:
-                centre, lo, hi = log_interval(col)
-            rows.append({**_ids(r), "quantity": name, "x": int(x), "centre": centre, "low": lo, "high": hi,
-                         "n_seeds": int(col.size)})
-    return rows
-
-
-def final_rows(r: Run, summary: dict) -> list[dict]:
-    """``final.csv`` rows of one run: one per seed, :data:`FINAL_COLUMNS` (NaN where not recorded)."""
-    final = summary["final"]
-    return [{**_ids(r), "seed": k, **{c: final[c][k] if c in final else math.nan for c in FINAL_COLUMNS}}
-            for k in range(summary["seeds"])]
-
-
-def threshold_rows(r: Run, curves: dict[str, np.ndarray], threshold: float) -> list[dict]:
-    """``steps_to_threshold.csv`` rows of one run: π_k's (and PPO's μ_k's) env steps to the regret
-    ``threshold``, median over seeds with its bootstrap interval."""
-    rows = []
-    for which in (("regret",) if r.critic == LEARNER else ("regret", "regret_mean")):
-        steps = steps_to_threshold(curves["x"], curves[which], threshold)
-        med, lo, hi = median_interval(steps)
-        rows.append({**_ids(r), "quantity": which, "threshold": threshold, "median": med, "low": lo, "high": hi,
-                     "reached": int(np.isfinite(steps).sum()), "seeds": int(steps.size),
-                     "per_seed": " ".join(steps_text(v) for v in steps)})
-    return rows
-
-
-def info_row(r: Run, summary: dict) -> dict:
-    """``run_info.csv``: what the summary quotes of a run beside its curves (NaN for the learner)."""
-    return {**_ids(r), "seeds": summary["seeds"], "reference": summary.get("reference", ""),
-            "exploration_regret": summary.get("exploration", {}).get("exploration_regret", math.nan),
-            "evaluation_overhead": summary.get("evaluation_overhead", math.nan),
-            "wall_seconds": summary.get("wall_seconds", math.nan)}
 
 
 def reference_rows(config: ControlConfig, runs: list[Run], done: dict) -> list[dict]:
@@ -948,27 +710,6 @@ def make_tables(config: ControlConfig, out: Path, runs: list[Run], done: dict) -
         tables["run_info"].append(info_row(r, done[r.key]))
     tables["references"] = reference_rows(config, runs, done)
     return tables
-
-
-HEADLINE_QUANTITIES = ("J_ratio", "critic_relative_onpolicy")
-"""What the headline quotes of every run: the mean over seeds of these final values."""
-
-
-def headline(tables) -> dict[str, float]:
-    """``<quantity> <critic>`` (``<quantity> <env> <critic>`` when the grid has several envs): the mean
-    over seeds of the final J/J* and critic error (on-policy) of each run, from ``final.csv``."""
-    final = list(tables["final"])
-    several = len({r["env"] for r in final}) > 1
-    groups: dict[str, list[dict]] = {}
-    for r in final:
-        groups.setdefault(f"{r['env']} {r['critic']}" if several else r["critic"], []).append(r)
-    out: dict[str, float] = {}
-    for name, rows in groups.items():
-        for q in HEADLINE_QUANTITIES:
-            values = [float(r[q]) for r in rows]
-            if all(math.isfinite(v) for v in values):
-                out[f"{q} {name}"] = sum(values) / len(values)
-    return out
 
 
 __all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EXACT_COLUMNS", "EvaluationConfig", "ExactEvaluation",

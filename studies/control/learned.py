@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -39,45 +38,7 @@ from pde_solvers import policy_iteration
 from pde_solvers.optimal import feedback_evaluator
 from rl import envs as rl_envs
 from rl import sde_env
-
-LEARNER = "model-based"
-"""The learner's name in the study's tables and figures."""
-
-
-@dataclass(frozen=True)
-class LearnerConfig:
-    """The model-based learner.
-
-    Fields:
-      budgets: N, environment steps of data per fit (each an independent collection).
-      behaviour_std: exploration noise of the behaviour policy, agent units (|a| ≤ 1 after clip).
-      degree: total degree of the polynomial class (non-LQ problems).
-      cells: FEM cells per axis of the policy iteration on the fitted model.
-      tol: policy iteration's stopping tolerance (relative value change).
-      max_iterations: policy iteration's most evaluations.
-    """
-
-    budgets: tuple[int, ...] = (1_000, 4_000, 16_000)
-    behaviour_std: float = 0.5
-    degree: int = 3
-    cells: int = 24
-    tol: float = 1e-4
-    max_iterations: int = 10
-
-    def __post_init__(self):
-        if not self.budgets:
-            raise ValueError("budgets must name at least one number of env steps")
-        for n in self.budgets:
-            if isinstance(n, bool) or int(n) != n or n < 2:
-                raise ValueError(f"budgets must be integers >= 2 (env steps), got {n!r}")
-        if not (math.isfinite(self.behaviour_std) and self.behaviour_std > 0):
-            raise ValueError(f"behaviour_std must be finite and > 0, got {self.behaviour_std!r}")
-        for name, low in (("degree", 1), ("cells", 2), ("max_iterations", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        if not (math.isfinite(self.tol) and self.tol > 0):
-            raise ValueError(f"tol must be finite and > 0, got {self.tol!r}")
+from studies.control.config import LEARNER, LearnerConfig
 
 
 def behaviour_policy(env: sde_env.SDEEnv, std: float) -> GaussianPolicy:

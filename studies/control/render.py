@@ -21,12 +21,11 @@ from matplotlib.figure import Figure
 
 from hjb_toolkit.io import save_figure, write_text
 from rl import sde_env
-from studies.contract import format_value
-from studies.control import BASELINE, format_log
-from studies.control_learned import LEARNER
-from studies.locomotion import FINAL_FRACTION
-from studies.rungrid import mean_text, read_table
-from studies.stats import difference_interval
+from studies.control.config import BASELINE, LEARNER
+from studies.control.tables import format_log
+from studies.runtime.contract import format_value
+from studies.runtime.rungrid import FINAL_FRACTION, mean_text, read_table
+from studies.runtime.stats import difference_interval
 
 TABLES = ("curves", "final", "steps_to_threshold", "run_info", "references")
 CURVES = (("regret", "regret (J* − J(π_k))/(J* − J_ref)"),

@@ -20,92 +20,19 @@ not import ``pde_solvers``, this module joins them.
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass
 from typing import Callable
 
 import jax.numpy as jnp
 import numpy as np
 
-import studies.figures  # noqa: F401  (sets the Agg backend before pyplot is imported)
-
-import matplotlib.pyplot as plt  # noqa: E402
-
-from hjb_toolkit import problems  # noqa: E402
-from hjb_toolkit.domain import Box  # noqa: E402
-from hjb_toolkit.io import save_figure  # noqa: E402
-from pde_solvers.fem import tensor_mesh  # noqa: E402
-from pde_solvers.reference import ExactReference, exact_reference  # noqa: E402
-from rl import expected as E  # noqa: E402
-from rl import losses as L  # noqa: E402
-from studies.contract import format_value  # noqa: E402
-
-QUICK_PROBLEMS = ("ou1d", "statediff1d")
-FULL_PROBLEMS = ("ou1d", "statediff1d", "doublewell1d", "doublewell2d")
-DTS = (0.1, 0.01, 0.001)
-
-
-@dataclass(frozen=True)
-class DynamicsConfig:
-    """The per-loss expected-dynamics sweep (field by field).
-
-    Fields:
-      problems: registry names.
-      losses: registry names; empty = every registered loss.
-      beta: β of the losses that take one.
-      dts: the Δt sweep.
-      degree_1d, degree_2d, degree_3d: total degree of the polynomial features by dimension.
-      max_points: states of ν (thinned from fit_value's).
-      truth_cells_1d, truth_cells_2d, truth_cells_3d: cells of the P2 FEM solution used as V^π.
-      seed: fit_value's seed whose states are ν.
-    """
-
-    problems: tuple[str, ...] = FULL_PROBLEMS
-    losses: tuple[str, ...] = ()
-    beta: float = 0.5
-    dts: tuple[float, ...] = DTS
-    degree_1d: int = 6
-    degree_2d: int = 4
-    degree_3d: int = 2
-    max_points: int = 1000
-    truth_cells_1d: int = 256
-    truth_cells_2d: int = 48
-    truth_cells_3d: int = 12
-    seed: int = 0
-
-    @classmethod
-    def quick(cls, **changes) -> "DynamicsConfig":
-        kw = dict(problems=QUICK_PROBLEMS, max_points=400, truth_cells_1d=128)
-        kw.update(changes)
-        return cls(**kw)
-
-    def loss_names(self) -> tuple[str, ...]:
-        return tuple(self.losses) or L.loss_names()
-
-    def degree_for(self, dim: int) -> int:
-        return {1: self.degree_1d, 2: self.degree_2d, 3: self.degree_3d}[dim]
-
-    def truth_cells_for(self, dim: int) -> int:
-        return {1: self.truth_cells_1d, 2: self.truth_cells_2d, 3: self.truth_cells_3d}[dim]
-
-    def validate(self) -> "DynamicsConfig":
-        for name in self.problems:
-            problems.spec(name)
-        for name in self.loss_names():
-            L.spec(name)
-        L.check_beta_for("beta-dtd", self.beta)
-        if not self.dts:
-            raise ValueError("dts must hold at least one Δt > 0")
-        for d in self.dts:
-            if not (math.isfinite(d) and d > 0):
-                raise ValueError(f"dts must be finite and > 0, got {d!r}")
-        for fname in ("degree_1d", "degree_2d", "degree_3d", "max_points", "truth_cells_1d", "truth_cells_2d",
-                      "truth_cells_3d"):
-            v = getattr(self, fname)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{fname} must be a positive integer, got {v!r}")
-        return self
+from hjb_toolkit import problems
+from hjb_toolkit.domain import Box
+from pde_solvers.fem import tensor_mesh
+from pde_solvers.reference import ExactReference, exact_reference
+from rl import expected as E
+from rl import losses as L
+from studies.convergence.config import DynamicsConfig
 
 
 def beta_for(name: str, beta: float) -> float | None:
@@ -204,76 +131,4 @@ def fem_features(box: Box, cells, order: int = 1) -> E.FeatureMap:
     return E.FeatureMap(fn=fn, size=size, dim=box.dim, label=f"P{order} FEM basis, cells {cells}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Outputs
-
-
-_STYLES = {"td": ("k", "o"), "naive-dtd": ("tab:green", "s"), "dtd": ("tab:red", "^"),
-           "beta-dtd": ("tab:purple", "v"), "beta-naive-dtd": ("tab:olive", "D")}
-
-
-def _style(name: str, i: int):
-    colors = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:cyan", "tab:gray")
-    return _STYLES.get(name, (colors[i % len(colors)], "x"))
-
-
-def plot_dynamics(pname: str, rows: list[dict], path_stem) -> list:
-    """Rate of the expected flow against Δt, and the fixed point's bias against Δt, one line per loss."""
-    rs = [r for r in rows if r["problem"] == pname]
-    fig, (ax_rate, ax_bias) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
-    for i, name in enumerate(dict.fromkeys(r["loss"] for r in rs)):
-        sel = sorted((r for r in rs if r["loss"] == name), key=lambda r: r["dt"])
-        dt = np.array([r["dt"] for r in sel])
-        color, marker = _style(name, i)
-        rate = np.array([r["rate"] for r in sel])
-        ax_rate.loglog(dt, np.where(rate > 0, rate, np.nan), color=color, marker=marker, label=name)
-        if np.any(rate <= 0):
-            ax_rate.loglog(dt[rate <= 0], np.abs(rate[rate <= 0]), color=color, marker=marker, ls="none", mfc="none")
-        ax_bias.loglog(dt, [r["error_relative"] for r in sel], color=color, marker=marker, label=f"{name} relative")
-        ax_bias.loglog(dt, [r["error_centred"] for r in sel], color=color, marker=marker, ls=":", mfc="none")
-    floor = sorted({(r["dt"], r["projection_relative"]) for r in rs})
-    if floor:
-        ax_bias.loglog([f[0] for f in floor], [f[1] for f in floor], color="0.6", lw=3, alpha=0.5,
-                       label="best in the span (L²(ν) projection)")
-    ax_rate.set_xlabel("Δt")
-    ax_rate.set_ylabel("rate of the expected flow (1/simulated time)")
-    ax_rate.set_title("rate: min Re eig(G⁻¹A)/Δt (hollow: |rate| of an unstable flow)", fontsize=9)
-    ax_bias.set_xlabel("Δt")
-    ax_bias.set_ylabel("fixed-point error against V^π on ν")
-    ax_bias.set_title("bias: relative (solid), centred (dotted)", fontsize=9)
-    for ax in (ax_rate, ax_bias):
-        ax.grid(alpha=0.3, which="both")
-    ax_rate.legend(fontsize=7)
-    ax_bias.legend(fontsize=6)
-    feats = rs[0]["features"] if rs else ""
-    fig.suptitle(f"{pname}: expected dynamics of each critic loss ({feats}, ν = fit_value's states)")
-    return save_figure(fig, path_stem)
-
-
-def _cell(x) -> str:
-    return format_value(x if isinstance(x, (str, bool)) else float(x), 3)
-
-
-def dynamics_markdown(rows: list[dict]) -> list[str]:
-    """The per-loss table for summary.md."""
-    lines = ["## Per-loss expected dynamics (rl.expected)", "",
-             "Exact expected semi-gradient Aθ − b of each registered loss (Gauss–Hermite in the increment, "
-             "through the simulator's reflection), polynomial features, ν = the states fit_value trains on. "
-             "rate = min Re eig(G⁻¹A)/Δt, per unit of simulated time with one unit-step update per transition "
-             "(loss in the paper's discrete units); eta_max = largest stable step of expected SGD on θ; "
-             "contraction = e-folds per update at eta_max/2; errors of the fixed point against the P2 FEM V^π on ν; "
-             "null = dimension of A's null space (dTD: the level of V, which no gradient moves); floor = the "
-             "relative error of the L²(ν) projection of V^π onto the features (what no loss can beat).", "",
-             "| problem | loss | Δt | rate | eta_max | contraction | relative | centred | h1 | floor | null |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        beta = f" (β={r['beta']:g})" if r.get("beta") is not None else ""
-        lines.append(f"| {r['problem']} | {r['loss']}{beta} | {_cell(r['dt'])} | {_cell(r['rate'])} | "
-                     f"{_cell(r['eta_max'])} | {_cell(r['contraction'])} | {_cell(r['error_relative'])} | "
-                     f"{_cell(r['error_centred'])} | {_cell(r['error_h1'])} | {_cell(r['projection_relative'])} | "
-                     f"{r['null_dim']} |")
-    return lines + [""]
-
-
-__all__ = ["DTS", "DynamicsConfig", "analyse_loss", "beta_for", "dynamics_markdown", "fem_features",
-           "plot_dynamics", "run_dynamics", "TRUTH_REL_STEP", "truth"]
+__all__ = ["analyse_loss", "beta_for", "fem_features", "run_dynamics", "truth", "TRUTH_REL_STEP"]

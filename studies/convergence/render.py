@@ -8,9 +8,9 @@
 - ``rates_vs_gamma``: every rate against γ, one panel per problem, the threshold b²/α dotted;
 - ``worst_case``: the worst-case decay ‖exp(−tA)‖_M on the small meshes against e^{−(c/γ)t}
   (table ``worst_case``);
-- ``dynamics_<problem>``: the per-loss expected dynamics (:func:`studies.dynamics.plot_dynamics`);
+- ``dynamics_<problem>``: the per-loss expected dynamics (:func:`plot_dynamics`);
 - ``summary.md``: the rates table, a statement per problem, the verdict table and the per-loss
-  dynamics table (:func:`studies.dynamics.dynamics_markdown`).
+  dynamics table (:func:`dynamics_markdown`).
 """
 
 from __future__ import annotations
@@ -20,16 +20,15 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import studies.figures  # noqa: F401  (the one place that sets the matplotlib backend)
+import studies.runtime.figures  # noqa: F401  (the one place that sets the matplotlib backend)
 
-import matplotlib.pyplot as plt  # noqa: E402  (after studies.figures)
+import matplotlib.pyplot as plt  # noqa: E402  (after studies.runtime.figures)
 import numpy as np  # noqa: E402
 
 from hjb_toolkit import problems  # noqa: E402
 from hjb_toolkit.io import save_figure, write_text  # noqa: E402
 from pde_solvers.rates import VERDICTS  # noqa: E402
-from studies import dynamics  # noqa: E402
-from studies.contract import format_value, parse_cell  # noqa: E402
+from studies.runtime.contract import format_value, parse_cell  # noqa: E402
 
 TABLES = ("rates", "trajectories", "worst_case", "dynamics")
 
@@ -58,7 +57,7 @@ def read_tables(out: str | Path) -> dict[str, list[dict]]:
 
 
 def _num(x, digits: int = 4) -> str:
-    """A number of a table cell via :func:`studies.contract.format_value`; "–" where there is none (None, NaN)."""
+    """A number of a table cell via :func:`studies.runtime.contract.format_value`; "–" where there is none (None, NaN)."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "–"
     return format_value(x, digits)
@@ -169,7 +168,7 @@ def markdown(tables: Mapping[str, Sequence[Mapping]], config, seconds: float | N
     lines += ["", _READING, ""]
     lines += verdict_table(rates)
     if tables.get("dynamics"):
-        lines += dynamics.dynamics_markdown(list(tables["dynamics"]))
+        lines += dynamics_markdown(list(tables["dynamics"]))
     return "\n".join(lines)
 
 
@@ -348,10 +347,77 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, *, config,
         figures += plot_worst_case(rates, tables["worst_case"], out / "worst_case")
     dyn = list(tables.get("dynamics", ()))
     for name in dict.fromkeys(r["problem"] for r in dyn):
-        figures += dynamics.plot_dynamics(name, dyn, out / f"dynamics_{problems.file_label(name)}")
+        figures += plot_dynamics(name, dyn, out / f"dynamics_{problems.file_label(name)}")
     return figures
 
 
 __all__ = ["TABLES", "draw_error_panel", "markdown", "plot_error", "plot_error_results", "plot_rates_vs_gamma",
            "plot_worst_case", "problem_statement", "rates_table", "read_tables", "render", "verdict_counts",
            "verdict_table"]
+
+
+_STYLES = {"td": ("k", "o"), "naive-dtd": ("tab:green", "s"), "dtd": ("tab:red", "^"),
+           "beta-dtd": ("tab:purple", "v"), "beta-naive-dtd": ("tab:olive", "D")}
+
+
+def _style(name: str, i: int):
+    colors = ("tab:blue", "tab:orange", "tab:brown", "tab:pink", "tab:cyan", "tab:gray")
+    return _STYLES.get(name, (colors[i % len(colors)], "x"))
+
+
+def plot_dynamics(pname: str, rows: list[dict], path_stem) -> list:
+    """Rate of the expected flow against Δt, and the fixed point's bias against Δt, one line per loss."""
+    rs = [r for r in rows if r["problem"] == pname]
+    fig, (ax_rate, ax_bias) = plt.subplots(1, 2, figsize=(10, 3.8), layout="constrained")
+    for i, name in enumerate(dict.fromkeys(r["loss"] for r in rs)):
+        sel = sorted((r for r in rs if r["loss"] == name), key=lambda r: r["dt"])
+        dt = np.array([r["dt"] for r in sel])
+        color, marker = _style(name, i)
+        rate = np.array([r["rate"] for r in sel])
+        ax_rate.loglog(dt, np.where(rate > 0, rate, np.nan), color=color, marker=marker, label=name)
+        if np.any(rate <= 0):
+            ax_rate.loglog(dt[rate <= 0], np.abs(rate[rate <= 0]), color=color, marker=marker, ls="none", mfc="none")
+        ax_bias.loglog(dt, [r["error_relative"] for r in sel], color=color, marker=marker, label=f"{name} relative")
+        ax_bias.loglog(dt, [r["error_centred"] for r in sel], color=color, marker=marker, ls=":", mfc="none")
+    floor = sorted({(r["dt"], r["projection_relative"]) for r in rs})
+    if floor:
+        ax_bias.loglog([f[0] for f in floor], [f[1] for f in floor], color="0.6", lw=3, alpha=0.5,
+                       label="best in the span (L²(ν) projection)")
+    ax_rate.set_xlabel("Δt")
+    ax_rate.set_ylabel("rate of the expected flow (1/simulated time)")
+    ax_rate.set_title("rate: min Re eig(G⁻¹A)/Δt (hollow: |rate| of an unstable flow)", fontsize=9)
+    ax_bias.set_xlabel("Δt")
+    ax_bias.set_ylabel("fixed-point error against V^π on ν")
+    ax_bias.set_title("bias: relative (solid), centred (dotted)", fontsize=9)
+    for ax in (ax_rate, ax_bias):
+        ax.grid(alpha=0.3, which="both")
+    ax_rate.legend(fontsize=7)
+    ax_bias.legend(fontsize=6)
+    feats = rs[0]["features"] if rs else ""
+    fig.suptitle(f"{pname}: expected dynamics of each critic loss ({feats}, ν = fit_value's states)")
+    return save_figure(fig, path_stem)
+
+
+def _cell(x) -> str:
+    return format_value(x if isinstance(x, (str, bool)) else float(x), 3)
+
+
+def dynamics_markdown(rows: list[dict]) -> list[str]:
+    """The per-loss table for summary.md."""
+    lines = ["## Per-loss expected dynamics (rl.expected)", "",
+             "Exact expected semi-gradient Aθ − b of each registered loss (Gauss–Hermite in the increment, "
+             "through the simulator's reflection), polynomial features, ν = the states fit_value trains on. "
+             "rate = min Re eig(G⁻¹A)/Δt, per unit of simulated time with one unit-step update per transition "
+             "(loss in the paper's discrete units); eta_max = largest stable step of expected SGD on θ; "
+             "contraction = e-folds per update at eta_max/2; errors of the fixed point against the P2 FEM V^π on ν; "
+             "null = dimension of A's null space (dTD: the level of V, which no gradient moves); floor = the "
+             "relative error of the L²(ν) projection of V^π onto the features (what no loss can beat).", "",
+             "| problem | loss | Δt | rate | eta_max | contraction | relative | centred | h1 | floor | null |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        beta = f" (β={r['beta']:g})" if r.get("beta") is not None else ""
+        lines.append(f"| {r['problem']} | {r['loss']}{beta} | {_cell(r['dt'])} | {_cell(r['rate'])} | "
+                     f"{_cell(r['eta_max'])} | {_cell(r['contraction'])} | {_cell(r['error_relative'])} | "
+                     f"{_cell(r['error_centred'])} | {_cell(r['error_h1'])} | {_cell(r['projection_relative'])} | "
+                     f"{r['null_dim']} |")
+    return lines + [""]

@@ -12,11 +12,11 @@ episodes of the deterministic policy (`rl.eval_episodes`). The per-seed columns 
   ‖s.e.‖/‖V_MC‖, and the last deterministic evaluation return;
 - :func:`accuracy_rows` → ``critic_accuracy.csv``: one row per run with 95 % intervals over seeds
   (the relative errors and the noise floor: geometric mean, log-scale interval,
-  `studies.stats.log_interval`; the bias, the rank correlation and the return: Student t,
-  `studies.stats.mean_interval`) and, for the β critics, the Welch interval of the difference to
+  `studies.runtime.stats.log_interval`; the bias, the rank correlation and the return: Student t,
+  `studies.runtime.stats.mean_interval`) and, for the β critics, the Welch interval of the difference to
   TD's mean relative error;
 - :func:`accuracy_curve_rows` → ``accuracy_curves.csv``: the relative error against environment steps,
-  mean and std over seeds per run at the checks every seed made; `studies.locomotion_render` draws
+  mean and std over seeds per run at the checks every seed made; `studies.locomotion.render` draws
   ``critic_accuracy.png``/``.pdf`` and the summary section from these two tables.
 """
 
@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from studies import rungrid
-from studies.stats import difference_interval, log_interval, mean_interval
+from studies.runtime import rungrid
+from studies.runtime.stats import difference_interval, log_interval, mean_interval
 
 #: run.json fields of :func:`seed_accuracy` (lists over seeds).
 FIELDS = ("mc_relative_final", "mc_relative_mean", "mc_bias_final", "mc_spearman_final", "mc_relative_se_final",

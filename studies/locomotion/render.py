@@ -22,10 +22,11 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from hjb_toolkit.io import save_figure, write_text
-from studies.contract import format_value
-from studies.locomotion import (ABLATIONS, FINAL_FRACTION, POWER_EFFECTS, Run, paper_elsewhere, critic_color)
-from studies.rungrid import interval_text, mean_text, read_table
-from studies.stats import difference_interval, performance_profile
+from rl import losses as rl_losses
+from studies.locomotion.config import ABLATIONS, POWER_EFFECTS, Run, paper_elsewhere
+from studies.runtime.contract import format_value
+from studies.runtime.rungrid import FINAL_FRACTION, interval_text, mean_text, read_table
+from studies.runtime.stats import difference_interval, performance_profile
 
 TABLES = ("runs", "aggregates", "power", "critic_accuracy", "curves", "accuracy_curves", "run_info")
 _RUN_FIELDS = tuple(f.name for f in dataclasses.fields(Run))
@@ -343,3 +344,13 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config) -> 
 __all__ = ["TABLES", "ablation_axes", "accuracy_markdown", "aggregates_markdown", "figure_ablation",
            "figure_accuracy", "figure_grid", "figure_profiles", "per_run", "read_tables", "render", "run_of",
            "summary_markdown"]
+
+
+CRITIC_COLORS = {"td": "tab:blue", "beta-naive-dtd": "tab:orange", "beta-dtd": "tab:green"}
+
+
+def critic_color(critic: str) -> str:
+    """The critic's colour in every figure: the paper's three fixed, the others from tab10."""
+    if critic in CRITIC_COLORS:
+        return CRITIC_COLORS[critic]
+    return f"C{3 + rl_losses.critic_names().index(critic) % 7}"

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from rl.critic_accuracy import CriticAccuracy, CriticAccuracyConfig
 from rl.eval_episodes import EvalConfig, EvalEpisodes, combine
-from studies.cli import CLIError
 
 _EVAL = EvalConfig()
 _CA = CriticAccuracyConfig()
@@ -40,7 +39,8 @@ def add_arguments(parser) -> None:
 
 
 def configs(args) -> tuple[EvalConfig, CriticAccuracyConfig]:
-    """The two configurations of the flags; a CLIError naming the flag for a bad value."""
+    """The two configurations of the flags; a ValueError naming the flag for a bad value (one line and
+    exit status 2 on the command line, as every user error)."""
     checks = (("--eval-every", args.eval_every, 0), ("--eval-episodes", args.eval_episodes, 1),
               ("--critic-accuracy-every", args.critic_accuracy_every, 0),
               ("--critic-accuracy-states", args.critic_accuracy_states, 2),
@@ -48,7 +48,7 @@ def configs(args) -> tuple[EvalConfig, CriticAccuracyConfig]:
               ("--critic-accuracy-horizon", args.critic_accuracy_horizon, 0))
     for flag, value, low in checks:
         if value < low:
-            raise CLIError(f"{flag} must be an integer >= {low}, got {value}")
+            raise ValueError(f"{flag} must be an integer >= {low}, got {value}")
     return (EvalConfig(every=args.eval_every, episodes=args.eval_episodes, stochastic=args.eval_stochastic),
             CriticAccuracyConfig(every=args.critic_accuracy_every, states=args.critic_accuracy_states,
                                  rollouts=args.critic_accuracy_rollouts, horizon=args.critic_accuracy_horizon))
@@ -57,7 +57,7 @@ def configs(args) -> tuple[EvalConfig, CriticAccuracyConfig]:
 def make_hook(evaluation: EvalConfig, accuracy: CriticAccuracyConfig, num_envs: int | None = None):
     """The ``on_chunk`` hook of the two checks, or None when both are off."""
     if accuracy.every and num_envs is not None and accuracy.states > num_envs:
-        raise CLIError(f"--critic-accuracy-states must be <= num_envs ({num_envs}), got {accuracy.states}")
+        raise ValueError(f"--critic-accuracy-states must be <= num_envs ({num_envs}), got {accuracy.states}")
     return combine(EvalEpisodes(evaluation) if evaluation.every else None,
                    CriticAccuracy(accuracy) if accuracy.every else None)
 

@@ -7,7 +7,9 @@ A study is
 - a ``run(config, out, *, progress=None, executor=None) -> StudyResult`` that computes tidy
   tables (lists of flat dicts, one row per measurement), writes them and its figures into ``out``,
   and returns them;
-- a sibling ``<study>_render`` module that draws figures and ``summary.md`` from the tables only.
+- a ``render`` module in the study's package (``studies/<study>/render.py``) that draws figures and
+  ``summary.md`` from the tables only. The compute module never imports it: the study's package
+  (``studies/<study>/__init__.py``) passes ``render`` to ``compute.run`` (:data:`Render`).
 
 The demo and the README quote :attr:`StudyResult.headline`, never a parsed file.
 """
@@ -22,6 +24,11 @@ from typing import Callable, Mapping, Sequence
 #: One progress callable type for studies, the executor, the CLI and the demo: it receives a
 #: single human-readable line (no trailing newline). ``None`` means silent.
 Progress = Callable[[str], None]
+
+
+#: A study's renderer as its compute module receives it: ``render(tables, out, config, ...)`` draws
+#: the figures (PNG and PDF) and ``summary.md`` into ``out`` from the tables and returns the figures.
+Render = Callable[..., Sequence[Path]]
 
 
 def silent(_: str) -> None:
@@ -105,4 +112,15 @@ def parse_cell(value: str, empty=None):
         return value
 
 
-__all__ = ["Progress", "StudyResult", "format_value", "parse_cell", "printer", "resolve_progress", "silent"]
+def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None:
+    """A study grid's list of names: not empty, every entry among ``valid`` (ValueError naming
+    ``param`` and the valid names otherwise)."""
+    if not values:
+        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(valid)}")
+    for v in values:
+        if v not in valid:
+            raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
+
+
+__all__ = ["check_names", "format_value", "parse_cell", "printer", "Progress", "Render", "resolve_progress",
+           "silent", "StudyResult"]

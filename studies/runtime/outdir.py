@@ -59,7 +59,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from hjb_toolkit.io import read_json, to_jsonable, write_bytes, write_json
-from studies.paths import check_out, read_config
+from studies.runtime.paths import check_out, read_config
 
 LOCK_NAME = ".hjbtk.lock"
 """The lock file inside a claimed folder (it records the holder's PID)."""
@@ -87,7 +87,7 @@ def check(out: str | os.PathLike, kind: str, settings: dict) -> Path:
     Use it to refuse a wrong folder before costly work (e.g. building an executor) that precedes
     :func:`claim`. :func:`claim` checks again under the lock.
     """
-    out = check_out(out)  # empty, a file, below a file, not writable (studies.paths)
+    out = check_out(out)  # empty, a file, below a file, not writable (studies.runtime.paths)
     cfg_path = out / "config.json"
     if cfg_path.exists():
         old = read_config(cfg_path)  # unreadable or not a JSON object

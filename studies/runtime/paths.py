@@ -1,7 +1,7 @@
 """Checks of an output folder before any work: one line naming the flag, instead of a traceback later.
 
 :func:`check_out` is what every command calls on ``--out`` first (and what
-:func:`studies.outdir.claim` can call): it refuses an empty path (which would write into the
+:func:`studies.runtime.outdir.claim` can call): it refuses an empty path (which would write into the
 current folder), a path that is a file, a path below a file, and a folder that cannot be written
 (probed by creating and deleting a file in the nearest existing folder, so that a read-only file
 system or a missing permission is found even when running as root, where ``os.access`` says yes).

@@ -4,22 +4,26 @@ A study builds a list of *runs* (any frozen record with a ``key``: problem/env �
 critic × …); each run trains all its seeds (vmapped) in one call of a module-level worker, in
 ``OUT/runs/<key>/``, and writes ``run.json`` there last, which marks it finished. :func:`run_grid`
 
-- refuses a wrong folder before starting an executor (`studies.outdir.check`), then claims it
-  (`studies.outdir.claim`: ``config.json``, the lock, the resume rules);
+- refuses a wrong folder before starting an executor (`studies.runtime.outdir.check`), then claims it
+  (`studies.runtime.outdir.claim`: ``config.json``, the lock, the resume rules);
 - skips the finished runs (their ``run.json`` is read back), reports the grid and each run as it
-  finishes through a `studies.contract.Progress`;
-- dispatches the others to the executor (`studies.executor`: local or Ray, or one given);
+  finishes through a `studies.runtime.contract.Progress`;
+- dispatches the others to the executor (`studies.runtime.executor`: local or Ray, or one given);
 - calls the study's ``finish(out, done)`` inside the claim (tables, figures, summary).
 
 :func:`read_seed_curves` is the one reader of a run's per-seed curves (the trainer's
 ``returns_seed<k>.csv``, one column per recorded quantity), :func:`read_long_curves` the one for a
 long table with a ``seed`` and an ``x`` column (the model-based learner's ``learned.csv``).
+:func:`curve_statistics` is the one reduction of a training curve to per-seed final return and AUC
+(the final values: the last :data:`FINAL_FRACTION` of the steps), shared by locomotion, control and
+tune.
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -27,10 +31,10 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from hjb_toolkit.io import read_json
-from studies import outdir
-from studies.contract import Progress, format_value, parse_cell, resolve_progress
-from studies.executor import Executor, LocalExecutor, make_executor
-from studies.stats import mean_interval
+from studies.runtime import outdir
+from studies.runtime.contract import Progress, format_value, parse_cell, resolve_progress
+from studies.runtime.executor import Executor, LocalExecutor, make_executor
+from studies.runtime.stats import mean_interval
 
 MARKER = "run.json"
 """The file a finished run leaves in its folder (written last)."""
@@ -66,7 +70,7 @@ class Grid:
       detail: what each run is (e.g. "5 seeds × 200000 steps"), in the first progress line.
       report: a finished run's summary → what its progress line says (before the wall time).
       names: pass the run keys to the executor as task names.
-      preflight: a run → None, or raises (a `studies.resources.ResourceError`) for a run the machine
+      preflight: a run → None, or raises (a `studies.runtime.resources.ResourceError`) for a run the machine
         cannot hold; called for every run still to do, before anything is written or started.
     """
 
@@ -84,7 +88,7 @@ class Grid:
 @contextlib.contextmanager
 def _executor(executor, ray_address: str | None) -> Iterator[tuple[Executor, str]]:
     """An executor and its kind: a name ("local", "ray"; None: local) is built (and closed here), an
-    `studies.executor.Executor` is used as it is (its owner closes it)."""
+    `studies.runtime.executor.Executor` is used as it is (its owner closes it)."""
     if executor is None or isinstance(executor, str):
         kind = executor or "local"
         with make_executor(kind, address=ray_address) as ex:
@@ -171,7 +175,7 @@ def read_long_curves(path: str | Path, columns: Sequence[str]) -> dict[str, np.n
 # ----------------------------------------------------------------------------- shared by the renders
 
 def parse(value: str):
-    """A CSV cell back as the value written (`studies.contract.parse_cell`; an empty cell stays '')."""
+    """A CSV cell back as the value written (`studies.runtime.contract.parse_cell`; an empty cell stays '')."""
     return parse_cell(value, empty="")
 
 
@@ -182,7 +186,7 @@ def read_table(path: str | Path) -> list[dict]:
 
 
 def interval_text(iv, digits: int = 3) -> str:
-    """A `studies.stats.Interval` as ``mean ± half-width`` (``mean (n=1)`` for one value)."""
+    """A `studies.runtime.stats.Interval` as ``mean ± half-width`` (``mean (n=1)`` for one value)."""
     if iv.n < 2:
         return f"{format_value(iv.mean, digits)} (n={iv.n})"
     return f"{format_value(iv.mean, digits)} ± {format_value(iv.half_width, digits)}"
@@ -195,3 +199,30 @@ def mean_text(values, digits: int = 3) -> str:
 
 __all__ = ["Grid", "MARKER", "interval_text", "mean_text", "parse", "read_long_curves", "read_seed_curves",
            "read_table", "run_dir", "run_grid", "seed_files", "split_finished"]
+
+
+FINAL_FRACTION = 0.1
+"""The share of a run's steps its final values are averaged over (the last 10 %)."""
+
+
+def curve_statistics(x: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed: (final return = mean over the last 10 % of steps, AUC = mean return over training).
+
+    The training return is NaN until a seed's first episode ends (halfcheetah's 1000-step episodes:
+    the first 64k steps at 64 envs); the AUC is the mean return over the steps where it is defined,
+    from the first finished episode to the end (NaN when fewer than two points are). A curve that
+    is finite throughout (hopper, ant) gets the plain mean over training."""
+    x = np.asarray(x, float)
+    ys = np.asarray(ys, float)
+    if x.size == 1:
+        return ys[:, 0].copy(), ys[:, 0].copy()
+    last = x >= x[-1] - FINAL_FRACTION * (x[-1] - x[0])
+    with warnings.catch_warnings():  # a diverged seed's last chunks can all be NaN: its final is NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        final = np.nanmean(ys[:, last], axis=1)
+    auc = np.full(ys.shape[0], np.nan)
+    for k, y in enumerate(ys):
+        ok = np.isfinite(y)
+        if ok.sum() >= 2:
+            auc[k] = np.trapezoid(y[ok], x[ok]) / (x[ok][-1] - x[ok][0])
+    return final, auc

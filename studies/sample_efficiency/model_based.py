@@ -8,7 +8,7 @@ the exact value. The composition lives here because only ``studies`` sees both t
 the solvers.
 
 Scoring (:func:`model_based_metrics`) uses exactly the metrics of ``hjbtk evaluate``
-(:func:`studies.value_error.value_metrics` against :func:`studies.value_error.reference`: relative,
+(:func:`studies.runtime.values.value_metrics` against :func:`studies.runtime.values.reference`: relative,
 centred and H¹ errors on the evaluation grid and weighted by the training states), with the FEM
 solution in the place of a network (its gradient by central differences inside each element,
 as for the exact FEM value), and beside them the fitted coefficients' relative L² errors on the
@@ -41,7 +41,7 @@ from hjb_toolkit.identify import IdentifiedModel, coefficient_errors, fit_drift_
 from hjb_toolkit.simulate import Transitions, simulate
 from pde_solvers import solve_fem
 from pde_solvers.solution import ValueSolution
-from studies.value_error import Reference, value_metrics
+from studies.runtime.values import Reference, value_metrics
 
 _STATE_SAMPLE = 4096  # training states kept for the training-weighted errors (as rl.evaluation)
 _COEFF_POINTS = 4096  # check points of the coefficient errors (a tensor grid of the box)
@@ -83,7 +83,7 @@ def model_based_value(problem, transitions: Transitions, *, model_class: str = "
 def fit_like(solution: ValueSolution, states) -> SimpleNamespace:
     """What value_metrics reads from a fit (rl.evaluation.FitResult): ``value``, ``gradient`` and
     the training ``states``, for a FEM solution (gradient: central differences well inside an
-    element, as studies.value_error.reference does for the exact FEM value)."""
+    element, as studies.runtime.values.reference does for the exact FEM value)."""
     box = solution.domain
     step = 0.05 * float(np.min(np.asarray(box.widths))) / max(solution.cells)
     return SimpleNamespace(value=solution, gradient=finite_difference_gradient(solution, step, box.lower, box.upper),

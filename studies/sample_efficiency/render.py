@@ -19,7 +19,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from hjb_toolkit import io
-from studies.figures import pyplot
+from studies.runtime.figures import pyplot
+from studies.sample_efficiency.tables import headline as make_headline
 
 TABLES = ("results", "summary", "n_slopes", "dt_slopes", "tradeoff", "winners")
 _FAMILY_STYLE = {"network": ":", "least-squares": "-", "model-based": "--"}
@@ -166,8 +167,6 @@ def _ci(m, lo, hi) -> str:
 def markdown(tables: Mapping[str, Sequence[Mapping]], settings: Mapping | None = None,
              headline: Mapping[str, str] | None = None) -> str:
     """summary.md from the tables (``settings``: the run's config and timing, for the setup lines)."""
-    from studies.sample_efficiency import headline as make_headline
-
     settings = dict(settings or {})
     summary = tables.get("summary", [])
     headline = make_headline(tables) if headline is None else headline

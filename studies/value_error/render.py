@@ -18,14 +18,15 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from studies.figures import plot_value, tabulated  # sets the Agg backend before pyplot is imported
+from studies.runtime.figures import plot_value, tabulated  # sets the Agg backend before pyplot is imported
 
 import matplotlib.pyplot as plt  # noqa: E402
 
 from hjb_toolkit import Box, io, problems  # noqa: E402
-from studies.contract import format_value  # noqa: E402
-from studies.stats import difference_interval  # noqa: E402
-from studies.value_error import AGREEMENT_VERDICTS, label  # noqa: E402
+from studies.runtime.contract import format_value  # noqa: E402
+from studies.runtime.stats import difference_interval  # noqa: E402
+from studies.value_error.config import AGREEMENT_VERDICTS  # noqa: E402
+from studies.value_error.tables import label  # noqa: E402
 
 #: Significant digits of the numbers in summary.md.
 DIGITS = 3

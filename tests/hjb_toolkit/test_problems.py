@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hjb_toolkit import FixedPolicyProblem, problems, theory
-from studies.cli import main
+from studies.cli.main import main
 
 EXPECTED = ["ou1d", "lq2d", "lq3d", "doublewell1d", "doublewell2d", "pendulum", "statediff1d", "statediff2d"]
 

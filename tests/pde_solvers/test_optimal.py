@@ -8,7 +8,7 @@ import pytest
 
 from hjb_toolkit import RealSpace, problems
 from pde_solvers.optimal import feedback_evaluator, policy_iteration
-from studies.cli import main
+from studies.cli.main import main
 
 
 

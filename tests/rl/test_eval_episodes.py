@@ -14,7 +14,7 @@ from rl import networks as nets
 from rl import train_loop
 from rl.eval_episodes import EvalConfig, EvalEpisodes, combine, episode_returns
 from rl.sde_env import SDEState
-from studies.cli import main
+from studies.cli.main import main
 
 SMALL = ["--num-envs", "8", "--num-steps", "16", "--minibatch-size", "64", "--num-epochs", "1",
          "--updates-per-chunk", "2", "--timesteps", "512", "--seeds", "2"]

@@ -126,8 +126,8 @@ def test_guard_stops_a_runaway_fit_and_keeps_the_best_iterate():
 
 
 def test_evaluate_warns_on_stderr_and_records_the_guard(tmp_path, capsys, monkeypatch):
-    from studies.cli import main
-    from studies.commands import evaluate
+    from studies.cli.main import main
+    from studies.cli.commands import evaluate
 
     real = evaluate.fit_value
     monkeypatch.setattr(evaluate, "fit_value", lambda *a, **k: real(*a, **{**k, "config": TINY}, learning_rate=1e4))

@@ -11,7 +11,7 @@ import pytest
 from rl import envs, presets, sde_env, train_loop
 from rl.envs import make_env
 from rl.presets import from_preset
-from studies.cli import main
+from studies.cli.main import main
 
 
 def test_registry_lists_the_sde_family_and_resolves_dt_variants():

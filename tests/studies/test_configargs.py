@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from studies.configargs import add_config_arguments, config_overrides, field_docs
+from studies.cli.configargs import add_config_arguments, config_overrides, field_docs
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ def test_generated_help_shows_each_fields_default():
     import argparse
     from dataclasses import dataclass, field
 
-    from studies.configargs import add_config_arguments
+    from studies.cli.configargs import add_config_arguments
 
     @dataclass(frozen=True)
     class Demo:

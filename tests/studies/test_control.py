@@ -16,7 +16,7 @@ from rl import envs as rl_envs
 from rl import sde_env, train_loop
 from rl.presets import from_preset
 from studies import control
-from studies.cli import main
+from studies.cli.main import main
 from studies.control import ControlConfig, EvaluationConfig, ExactEvaluation
 from golden_tables import assert_same_table
 
@@ -167,7 +167,7 @@ def test_quick_preset_gives_the_golden_tables(tmp_path):
 
 def test_render_reads_the_tables_back(tmp_path):
     """control_render draws the same summary from the CSVs read back as from the tables in memory."""
-    from studies import control_render
+    from studies.control import render as control_render
 
     out = tmp_path / "c"
     result = control.run(TINY, out)
@@ -234,7 +234,7 @@ def test_the_model_based_learner_improves_with_data_on_lq2d():
     the regret of π̂_N falls from N = 200 env steps (one episode) to 4000 and is then below 5 %
     (measured, 12-cell solve: seed 0 0.044 → 0.009; seed 1 0.28 → 0.017 at N = 2000)."""
     pytest.importorskip("hjb_toolkit.identify")
-    from studies.control_learned import LearnerConfig, learning_curve
+    from studies.control.learned import LearnerConfig, learning_curve
 
     ref = control.reference("lq2d", (0, 128), 32)
     env = rl_envs.make_env("sde:lq2d")

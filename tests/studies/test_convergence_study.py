@@ -15,8 +15,10 @@ from pathlib import Path
 import matplotlib.image as mpimg
 import pytest
 
-from studies import convergence, convergence_render, dynamics
-from studies.cli import main
+from studies import convergence
+from studies.convergence import dynamics
+from studies.convergence import render as convergence_render
+from studies.cli.main import main
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 GOLDEN = Path(__file__).parent / "golden" / "convergence"

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from studies.contract import StudyResult
+from studies.runtime.contract import StudyResult
 
 DESIGN = Path(__file__).resolve().parents[2] / "docs" / "DESIGN.md"
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from studies import demo, doctor
-from studies.cli import main
+from studies.cli import demo, doctor
+from studies.cli.main import main
 
 BROKEN_MUJOCO = "'mujoco._structs.MjModel' object has no attribute 'geom_solmix'"
 
@@ -121,7 +121,7 @@ def test_debug_keeps_the_traceback(broken_brax, tmp_path, monkeypatch):
 
 
 def test_demo_writes_its_report_when_a_part_fails(monkeypatch, tmp_path, capsys):
-    from studies.contract import StudyResult
+    from studies.runtime.contract import StudyResult
 
     def good(folder: Path, log) -> StudyResult:
         folder.mkdir(parents=True, exist_ok=True)

@@ -14,8 +14,8 @@ from pde_solvers.fem import assemble_fem, solve_fem
 from pde_solvers.rates import spectrum
 from rl import expected as E
 from rl import losses as L
-from studies import dynamics as D
-from studies.cli import main
+from studies.convergence import dynamics as D
+from studies.cli.main import main
 
 
 

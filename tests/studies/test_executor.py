@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from studies.executor import TaskError, LocalExecutor, RayExecutor, make_executor
+from studies.runtime.executor import TaskError, LocalExecutor, RayExecutor, make_executor
 
 ray = pytest.importorskip("ray")
 

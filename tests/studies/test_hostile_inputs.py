@@ -19,8 +19,8 @@ from types import SimpleNamespace
 import pytest
 
 from hjb_toolkit import io
-from studies import resources
-from studies.cli import drop_stderr_lines, main  # noqa: F401  (drop_stderr_lines: run in a subprocess below)
+from studies.runtime import resources
+from studies.cli.main import drop_stderr_lines, main  # noqa: F401  (drop_stderr_lines: run in a subprocess below)
 
 ROOT = Path(__file__).resolve().parents[2]
 EARLIER = {"earlier": "results", "value": 1.5}

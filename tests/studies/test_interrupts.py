@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from studies import convergence, outdir, value_error
-from studies.cli import main
+from studies import convergence, value_error
+from studies.runtime import outdir
+from studies.cli.main import main
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL_PPO = dict(num_envs=16, num_steps=16, minibatch_size=128, num_epochs=2, hidden_sizes=[32, 32],

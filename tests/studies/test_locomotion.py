@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from rl import train_loop
-from studies import locomotion, locomotion_render, outdir
-from studies.cli import main
+from studies import locomotion
+from studies.locomotion import render as locomotion_render
+from studies.runtime import outdir
+from studies.cli.main import main
 from golden_tables import assert_same_table
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -43,7 +45,7 @@ def test_quick_grid_gives_the_golden_tables(quick_grid):
 
 def test_render_reads_the_tables_back(quick_grid, tmp_path):
     """locomotion_render draws the same summary from the CSVs read back as from the tables in memory."""
-    from studies import locomotion_render
+    from studies.locomotion import render as locomotion_render
 
     out, result = quick_grid
     tables = locomotion_render.read_tables(out)

@@ -9,8 +9,8 @@ import pytest
 
 from hjb_toolkit.io import write_csv
 from studies.locomotion import Run
-from studies.locomotion_accuracy import accuracy_curve_rows, accuracy_rows, seed_accuracy
-from studies.locomotion_render import accuracy_markdown, figure_accuracy
+from studies.locomotion.accuracy import accuracy_curve_rows, accuracy_rows, seed_accuracy
+from studies.locomotion.render import accuracy_markdown, figure_accuracy
 
 NAN = float("nan")
 
@@ -69,7 +69,7 @@ def test_rows_give_intervals_and_the_difference_to_td_and_the_figure_renders(tmp
 
 @pytest.mark.slow
 def test_quick_study_with_checks_writes_the_accuracy_column(tmp_path):
-    from studies.cli import main
+    from studies.cli.main import main
 
     out = tmp_path / "loco"
     assert main(["study", "locomotion", "--quick", "--critics", "td", "beta-dtd", "--critic-accuracy-every", "2",

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from rl.presets import from_preset
-from studies import locomotion_plan as lp
-from studies.cli import main
+from studies.locomotion import plan as lp
+from studies.cli.main import main
 from studies.locomotion import LocomotionConfig
 
 PAPER = ["--envs", "hopper", "halfcheetah", "ant", "humanoid", "--noise", "0", "0.01", "0.05",
@@ -78,7 +78,7 @@ def test_memory_estimate_counts_parameters_adam_batch_and_states():
 
 def test_auc_of_a_curve_that_begins_before_the_first_episode_ends():
     # halfcheetah: the training return is NaN until the first 1000-step episodes end
-    from studies.locomotion import curve_statistics
+    from studies.runtime.rungrid import curve_statistics
 
     x = np.array([10.0, 20.0, 30.0, 40.0, 50.0])
     ys = np.array([[np.nan, np.nan, 1.0, 3.0, 5.0],   # mean over [30, 50] of a line from 1 to 5: 3

@@ -9,10 +9,10 @@ from hjb_toolkit import problems
 from hjb_toolkit.identify import model_from_coefficients
 from hjb_toolkit.simulate import Transitions
 from pde_solvers import solve_fem
-from studies.cli import main
-from studies.model_based import (evaluate_model_based, model_based_metrics, model_based_value, simulate_transitions,
-                                 solve_identified, training_states)
-from studies.value_error import reference
+from studies.cli.main import main
+from studies.runtime.values import reference
+from studies.sample_efficiency.model_based import (evaluate_model_based, model_based_metrics, model_based_value,
+                                                   simulate_transitions, solve_identified, training_states)
 
 
 @pytest.mark.parametrize("name,cells", [("ou1d", 200), ("lq2d", 24)])

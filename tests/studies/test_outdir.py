@@ -11,8 +11,8 @@ import os
 import numpy as np
 import pytest
 
-from studies import outdir
-from studies.cli import main
+from studies.runtime import outdir
+from studies.cli.main import main
 
 
 def test_claim_writes_config_and_allows_the_same_settings(tmp_path):

@@ -10,7 +10,7 @@ from hjb_toolkit import problems
 from rl import expected as E
 from rl.evaluation import FitConfig
 from studies import sample_efficiency as S
-from studies import sample_efficiency_render as R
+from studies.sample_efficiency import render as R
 from studies.value_error import COLUMNS
 
 RESULT_COLUMNS = ("problem", "method", "family", "order", "dt", "n_transitions", "n_paths", "steps_per_path", "seed",
@@ -149,7 +149,7 @@ def test_quick_preset_is_valid_and_small():
 
 
 def test_demo_headline_quotes_the_study_headline(tiny):
-    from studies import demo
+    from studies.cli import demo
 
     _, out, result, _, _ = tiny
     part = next(p for p in demo.parts() if p.key == "sample_efficiency")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hjb_toolkit import problems
-from studies.cli import main
+from studies.cli.main import main
 
 
 def _read(out):

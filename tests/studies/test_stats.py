@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from studies.stats import difference_interval, mean_interval
+from studies.runtime.stats import difference_interval, mean_interval
 
 
 def test_mean_interval_matches_hand_computation():
@@ -28,14 +28,14 @@ def test_single_sample_is_degenerate_and_nans_dropped():
 # ----------------------------------------------------------------------------- rliable aggregates
 
 def test_iqm_by_hand():
-    from studies.stats import iqm
+    from studies.runtime.stats import iqm
     assert iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
     assert iqm([[1, 2, 3, 4], [5, 6, 7, 8]]) == pytest.approx(4.5)  # runs of all tasks pooled
     assert iqm([1.0, 2.0, 30.0]) == pytest.approx(11.0)  # 3 runs: nothing trimmed
 
 
 def test_probability_of_improvement_by_hand():
-    from studies.stats import probability_of_improvement
+    from studies.runtime.stats import probability_of_improvement
     # pairs (x > y): 1 beats 0; 2 beats 0, ties 2 (½); 3 beats 0 and 2: 4.5 of 9
     assert probability_of_improvement([1, 2, 3], [0, 2, 4]) == pytest.approx(0.5)
     assert probability_of_improvement([5, 6], [1, 2]) == 1.0
@@ -44,7 +44,7 @@ def test_probability_of_improvement_by_hand():
 
 
 def test_stratified_bootstrap_interval_contains_estimate_and_resamples_within_tasks():
-    from studies.stats import iqm_interval, probability_of_improvement_interval
+    from studies.runtime.stats import iqm_interval, probability_of_improvement_interval
     rng = np.random.default_rng(0)
     tasks = [rng.normal(0, 1, 10), rng.normal(100, 1, 10)]
     iv = iqm_interval(tasks)
@@ -57,14 +57,14 @@ def test_stratified_bootstrap_interval_contains_estimate_and_resamples_within_ta
 
 
 def test_performance_profile():
-    from studies.stats import performance_profile
+    from studies.runtime.stats import performance_profile
     np.testing.assert_allclose(performance_profile([[1, 2], [3, 4]], [0, 1, 2.5, 4]), [1, 0.75, 0.5, 0])
 
 
 def test_seeds_for_power_matches_the_textbook_value():
     """Cohen's table: effect size d = 0.5 at two-sided α = 0.05 and 80 % power needs 64 per group
     (d = 0.8: 26; d = 0.2: 394)."""
-    from studies.stats import seeds_for_power
+    from studies.runtime.stats import seeds_for_power
     assert seeds_for_power(1.0, 0.5) == 64
     assert seeds_for_power(2.0, 1.6) == 26
     assert seeds_for_power(1.0, 0.2) == 394

@@ -14,8 +14,8 @@ import pytest
 
 from rl.ppo import PPOConfig
 from rl.train_loop import read_tensorboard
-from studies.cli import build_parser, main
-from studies.commands import train
+from studies.cli.main import build_parser, main
+from studies.cli.commands import train
 
 SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128, num_epochs=4,
              hidden_sizes=[64, 64], updates_per_chunk=3, learning_rate=1e-3)

@@ -18,8 +18,8 @@ import pytest
 from rl.presets import from_preset, load_preset
 from rl import train_loop
 from studies import tune
-from studies.cli import main
-from studies.executor import make_executor
+from studies.cli.main import main
+from studies.runtime.executor import make_executor
 
 pytest.importorskip("dehb")
 

@@ -34,7 +34,7 @@ import pytest
 
 from hjb_toolkit import problems
 from rl.evaluation import FitConfig, fit_values
-from studies.stats import log_interval
+from studies.runtime.stats import log_interval
 from studies.value_error import reference, value_metrics
 
 BUDGET = FitConfig(n_paths=20_000, batch_size=1024)  # 2·10⁶ transitions (100 steps per path)

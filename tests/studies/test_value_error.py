@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from studies.cli import main
-from studies.contract import StudyResult
-from studies.stats import mean_interval
-from studies.stats import log_interval
+from studies.cli.main import main
+from studies.runtime.contract import StudyResult
+from studies.runtime.stats import mean_interval
+from studies.runtime.stats import log_interval
 from studies.value_error import COLUMNS, TIMING_COLUMNS, ValueErrorConfig, headline, run
 
 

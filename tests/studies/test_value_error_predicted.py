@@ -12,8 +12,8 @@ import pytest
 
 from hjb_toolkit import Box, FixedPolicyProblem, RealSpace
 from rl import expected as E
-from studies.cli import main
-from studies.commands import study_value_error
+from studies.cli.main import main
+from studies.cli.commands import study_value_error
 from pde_solvers import ExactReference
 from studies.value_error import (AGREEMENT_VERDICTS, COLUMNS, ValueErrorConfig, compare, disagreement, predict, run,
                                  with_noise)
@@ -157,7 +157,7 @@ def test_study_compares_every_cell_with_the_analyser(tmp_path):
 
 
 def test_cli_passes_the_sweep_and_prediction_flags(monkeypatch, tmp_path, capsys):
-    from studies.contract import StudyResult
+    from studies.runtime.contract import StudyResult
 
     seen = {}
 

@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("wandb", reason="the [wandb] extra is not installed")
 
 from rl import loggers  # noqa: E402
-from studies.cli import main  # noqa: E402
+from studies.cli.main import main  # noqa: E402
 
 # The flags of tests/rl/test_eval_episodes.py: in one pytest process the compiled chunk is shared.
 SMALL = ["--num-envs", "8", "--num-steps", "16", "--minibatch-size", "64", "--num-epochs", "1",

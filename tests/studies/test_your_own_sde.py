@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hjb_toolkit import io
-from studies.cli import main
+from studies.cli.main import main
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "your_own_sde.py"

@@ -2,7 +2,7 @@
 and the whole-space LQR J, on the env's initial states (inner half of the ±4 box)."""
 import time, numpy as np, jax, jax.numpy as jnp
 from rl import envs as rl_envs, sde_env
-from studies import control
+from studies.control import compute as control
 from pde_solvers import policy_iteration
 from pde_solvers.optimal import feedback_evaluator
 env = rl_envs.make_env(sde_env.env_name("lq2d"))

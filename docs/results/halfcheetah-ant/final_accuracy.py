@@ -25,7 +25,7 @@ import jax
 from rl import checkpoints, train_loop
 from rl.critic_accuracy import CriticAccuracy, CriticAccuracyConfig, accuracy_metrics
 from studies.locomotion import run_config
-from studies.stats import difference_interval, log_interval
+from studies.runtime.stats import difference_interval, log_interval
 
 CHECK = CriticAccuracyConfig(every=1, states=16, rollouts=8)
 HERE = Path(__file__).parent

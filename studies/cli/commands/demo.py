@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from studies.demo import run_demo
+from studies.cli.demo import run_demo
 
 
 def register(sub) -> None:

@@ -8,7 +8,7 @@ Exit status 1 on any FAIL. ``--full`` steps every Brax environment, not only Hop
 
 from __future__ import annotations
 
-from studies.doctor import doctor
+from studies.cli.doctor import doctor
 
 
 def register(subparsers) -> None:

@@ -2,7 +2,7 @@
 
 ``--method model-based`` instead fits the SDE from the same kind of transitions (paths started
 uniformly in the box, ``--paths`` × FitConfig.n_steps, Δt) on ``--model-class``/``--degree``/
-``--order`` and solves the fitted HJB by FEM (studies.model_based); evaluation.json then carries
+``--order`` and solves the fitted HJB by FEM (studies.sample_efficiency.model_based); evaluation.json then carries
 the same error fields plus the coefficient errors, the clipping report and the dropped rows.
 
 Any registered loss (rl.losses.LOSSES) can be chosen; what it needs besides transitions (the
@@ -26,11 +26,11 @@ from hjb_toolkit import io, problems
 from hjb_toolkit.identify import MODEL_CLASSES, ORDERS
 from rl import losses as L
 from rl.evaluation import FitConfig, check_fit_dt, fit_value
-from studies import outdir
-from studies.configargs import add_problem_command
-from studies.figures import plot_value
-from studies.model_based import evaluate_model_based
-from studies.value_error import reference, value_metrics
+from studies.cli.configargs import add_problem_command
+from studies.runtime import outdir
+from studies.runtime.figures import plot_value
+from studies.runtime.values import reference, value_metrics
+from studies.sample_efficiency.model_based import evaluate_model_based
 
 DEGREES = range(0, 9)  # the polynomial class's total degree on the command line
 
@@ -43,7 +43,7 @@ def register(subparsers) -> None:
                                         "weighted by the training states.")
     p.add_argument("--method", choices=("model-free", "model-based"), default="model-free",
                    help="model-free: a critic loss (--loss); model-based: fit the SDE from the transitions and "
-                        "solve its HJB by FEM (studies.model_based)")
+                        "solve its HJB by FEM (studies.sample_efficiency.model_based)")
     p.add_argument("--model-class", choices=MODEL_CLASSES, default="polynomial",
                    help="model-based: the class of the fitted drift and diffusion (default polynomial)")
     p.add_argument("--degree", type=int, default=2, help="model-based: total degree of the polynomial class, "

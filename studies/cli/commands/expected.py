@@ -18,8 +18,9 @@ from hjb_toolkit import problems
 from hjb_toolkit.io import write_json
 from rl import expected as E
 from rl import losses as L
-from studies import dynamics, outdir, resources
-from studies.configargs import add_problem_command
+from studies.cli.configargs import add_problem_command
+from studies.convergence import dynamics
+from studies.runtime import outdir, resources
 
 
 def register(subparsers) -> None:
@@ -42,7 +43,7 @@ def register(subparsers) -> None:
     p.add_argument("--max-points", type=int, default=1000, help="states of nu (thinned from fit_value's; default 1000)")
     p.add_argument("--seed", type=int, default=0, help="fit_value seed whose states are nu")
     p.add_argument("--max-minutes", type=float, default=60.0,
-                   help="refuse a request whose estimated time (studies.resources) exceeds this (default 60)")
+                   help="refuse a request whose estimated time (studies.runtime.resources) exceeds this (default 60)")
     p.add_argument("--out", default=None, help="optional output directory for expected.json")
     p.set_defaults(func=run)
 

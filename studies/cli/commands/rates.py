@@ -17,10 +17,10 @@ from hjb_toolkit import problems
 from hjb_toolkit.io import write_json
 from pde_solvers.fem import assemble_fem
 from pde_solvers.rates import _WORST_CASE_MAX_DOFS, convergence_rates, step_bound_from_matrices
-from studies import outdir, resources
-from studies.configargs import add_problem_command
+from studies.cli.configargs import add_problem_command
 from studies.convergence import worst_case
-from studies.convergence_render import plot_error_results
+from studies.convergence.render import plot_error_results
+from studies.runtime import outdir, resources
 
 _DEFAULT_CELLS = {1: 128, 2: 32, 3: 12}
 _DEFAULT_WORST_CELLS = {1: 48, 2: 12, 3: 5}

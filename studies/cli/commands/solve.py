@@ -23,10 +23,10 @@ from hjb_toolkit import problems
 from hjb_toolkit.io import write_json
 from pde_solvers import solve_fd, solve_fem
 from pde_solvers.optimal import policy_iteration
-from studies import outdir, resources
-from studies.cli import CLIError
-from studies.configargs import add_problem_command
-from studies.figures import plot_value
+from studies.cli.configargs import add_problem_command
+from studies.cli.errors import CLIError
+from studies.runtime import outdir, resources
+from studies.runtime.figures import plot_value
 
 METHODS = ("fem", "fd", "lqr", "optimal")
 
@@ -96,7 +96,7 @@ def _optimal(args, spec, problem):
 
 
 def _check_memory(args, spec) -> None:
-    """Refuse a mesh that would not fit in memory (studies.resources), before assembling it."""
+    """Refuse a mesh that would not fit in memory (studies.runtime.resources), before assembling it."""
     if args.method == "lqr":
         return
     if args.method == "fd":

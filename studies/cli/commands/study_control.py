@@ -1,7 +1,7 @@
 """``hjbtk study control``: PPO critics on the registry's SDEs against the exact V^{π_k} and the optimum (studies.control).
 
 Every field of :class:`~studies.control.ControlConfig` but ``dts``, ``evaluation``, ``overrides`` and
-``learner`` is a flag generated from the dataclass (`studies.configargs`); ``--dts`` (numbers or
+``learner`` is a flag generated from the dataclass (`studies.cli.configargs`); ``--dts`` (numbers or
 'default'), ``--cells``, ``--budgets`` and ``--no-learner`` reach the nested settings.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 from studies import control
-from studies.configargs import add_config_arguments, config_overrides, split_words
+from studies.cli.configargs import add_config_arguments, config_overrides, split_words
 
 DEFAULTS = control.ControlConfig()
 #: The fields without a generated flag (their flags are written below).

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from studies.configargs import add_config_arguments, config_overrides
-from studies.convergence import ConvergenceStudyConfig
+from studies.cli.configargs import add_config_arguments, config_overrides
 from studies.convergence import run as run_study
+from studies.convergence import ConvergenceStudyConfig
 
 _SKIP = ("dynamics",)  # a nested config: the flags below set its parts
 

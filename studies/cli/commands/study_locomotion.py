@@ -1,7 +1,7 @@
 """``hjbtk study locomotion``: the paper's Figure-1 grid (see studies.locomotion).
 
 Every field of :class:`~studies.locomotion.LocomotionConfig` but ``overrides`` is a flag generated from
-the dataclass (`studies.configargs`); ``--noise`` (also ``--noise-levels``) is written below so that
+the dataclass (`studies.cli.configargs`); ``--noise`` (also ``--noise-levels``) is written below so that
 "0,0.01" keeps working. List flags take "a b" or "a,b".
 """
 
@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 
-from studies import locomotion, locomotion_plan
-from studies.cli import CLIError
-from studies.configargs import add_config_arguments, config_overrides, split_words
+from studies import locomotion
+from studies.cli.configargs import add_config_arguments, config_overrides, split_words
+from studies.cli.errors import CLIError
+from studies.locomotion import plan as locomotion_plan
 
 DEFAULTS = locomotion.LocomotionConfig()
 #: The fields without a generated flag (--noise is written below).

@@ -6,9 +6,9 @@ See :mod:`studies.sample_efficiency` for what is measured and written; every fie
 
 from __future__ import annotations
 
-from studies.configargs import add_config_arguments, config_overrides
-from studies.sample_efficiency import SampleEfficiencyConfig
+from studies.cli.configargs import add_config_arguments, config_overrides
 from studies.sample_efficiency import run as run_study
+from studies.sample_efficiency import SampleEfficiencyConfig
 
 
 def register(subparsers) -> None:

@@ -9,7 +9,7 @@ is a flag; the older spellings ``--updates`` (``--n-updates``) and ``--no-predic
 from __future__ import annotations
 
 from rl.evaluation import FitConfig
-from studies.configargs import add_config_arguments, config_overrides
+from studies.cli.configargs import add_config_arguments, config_overrides
 from studies.value_error import SWEEPS, ValueErrorConfig, run
 
 #: Fields whose flags are written here: ``fit`` is a nested dataclass (its fields are flags of their

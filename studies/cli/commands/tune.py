@@ -13,7 +13,7 @@ from __future__ import annotations
 from rl import envs as rl_envs
 from rl import losses as rl_losses
 from studies import tune
-from studies.executor import make_executor
+from studies.runtime.executor import make_executor
 
 
 def register(subparsers) -> None:

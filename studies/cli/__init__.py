@@ -1,0 +1,1 @@
+"""The ``hjbtk`` command line (`studies.cli.main`): flags from configs, commands, demo, doctor."""

@@ -1,0 +1,92 @@
+"""The locomotion study's tables (docs/DESIGN.md §5): the rliable aggregates, the power rows and the
+headline, from the finished runs' summaries. No JAX, no pyplot."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from studies.locomotion.config import POWER_EFFECTS, Run
+from studies.runtime.contract import format_value
+from studies.runtime.stats import (iqm_interval, mean_over_runs, probability_of_improvement_interval,
+                                   seeds_for_power, stratified_bootstrap)
+
+
+def run_fields(run: Run) -> dict:
+    return dataclasses.asdict(run)
+
+
+def headline(tables) -> dict[str, float]:
+    """``final_return <critic>``: the mean final return over the seeds (and runs) of each critic, from
+    ``runs.csv`` (``final_return <env> noise <noise> <critic>`` when the grid has several cells)."""
+    rows = list(tables["runs"])
+    several = len({(r["env"], r["noise"]) for r in rows}) > 1
+    groups: dict[str, list[float]] = {}
+    for r in rows:
+        name = f"{r['env']} noise {format_value(float(r['noise']))} {r['critic']}" if several else r["critic"]
+        groups.setdefault(f"final_return {name}", []).append(float(r["final_return"]))
+    return {k: sum(v) / len(v) for k, v in groups.items()}
+
+
+def power_rows(runs: list[Run], done: dict) -> list[dict]:
+    """Per (env, noise) with a TD run and ≥ 2 seeds: from the AUC's standard deviation pooled over the
+    cell's paper-variant critics, the seeds per critic that a two-sided two-sample t-test at α = 0.05
+    needs to detect an AUC difference of each fraction in POWER_EFFECTS of TD's mean AUC at 80 %
+    power (studies.runtime.stats.seeds_for_power). One row per (env, noise, effect)."""
+    rows = []
+    main = [c for c in runs if c.is_paper and c.key in done]
+    for env, noise in sorted({(c.env, c.noise) for c in main}):
+        cell = [c for c in main if (c.env, c.noise) == (env, noise)]
+        td = next((c for c in cell if c.critic == "td"), None)
+        aucs = [np.asarray(done[c.key]["auc"], float) for c in cell]
+        dof = sum(a.size - 1 for a in aucs)
+        if td is None or dof < 1:
+            continue
+        sd = float(np.sqrt(sum(((a - a.mean()) ** 2).sum() for a in aucs) / dof))
+        td_mean = float(np.mean(done[td.key]["auc"]))
+        for effect in POWER_EFFECTS:
+            n = seeds_for_power(sd, effect * abs(td_mean)) if sd > 0 else 2
+            rows.append({"env": env, "noise": noise, "td_mean_auc": td_mean, "pooled_sd_auc": sd,
+                         "critics_pooled": len(cell), "effect": effect, "seeds_needed": n})
+    return rows
+
+
+AGGREGATE_COLUMNS = ("env", "noise", "critic", "quantity", "seeds", "iqm", "iqm_low", "iqm_high", "mean", "mean_low",
+                     "mean_high", "p_improvement", "p_improvement_low", "p_improvement_high")
+"""The columns of ``aggregates.csv``."""
+
+
+def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
+    """Few-seed aggregates per (env, noise) of the paper-variant runs (studies.runtime.stats, rliable's
+    estimators): for every critic the IQM and the mean of the final return and of the AUC with 95 %
+    stratified-bootstrap intervals; for every β critic the probability that its AUC (and final return)
+    beats TD's, with its interval. One tidy row per (env, noise, critic, quantity)."""
+    rows = []
+    main = [c for c in runs if c.is_paper and c.key in done]
+    for env, noise in sorted({(c.env, c.noise) for c in main}):
+        cell = [c for c in main if (c.env, c.noise) == (env, noise)]
+        td = next((c for c in cell if c.critic == "td"), None)
+        for c in cell:
+            for quantity in ("final_return", "auc"):
+                x = np.asarray(done[c.key][quantity], float)
+                if not np.isfinite(x).any():  # every seed diverged before it had a value: no aggregate
+                    rows.append({**dict.fromkeys(AGGREGATE_COLUMNS, float("nan")), "env": env, "noise": noise,
+                                 "critic": c.critic, "quantity": quantity, "seeds": 0})
+                    continue
+                iq = iqm_interval([x])
+                mean = stratified_bootstrap(mean_over_runs, [x])
+                row = {"env": env, "noise": noise, "critic": c.critic, "quantity": quantity, "seeds": int(x.size),
+                       "iqm": iq.estimate, "iqm_low": iq.low, "iqm_high": iq.high,
+                       "mean": mean.estimate, "mean_low": mean.low, "mean_high": mean.high,
+                       "p_improvement": float("nan"), "p_improvement_low": float("nan"),
+                       "p_improvement_high": float("nan")}
+                x_td = np.asarray(done[td.key][quantity], float) if td is not None else None
+                if c.critic != "td" and x_td is not None and np.isfinite(x_td).any():
+                    p = probability_of_improvement_interval([x], [x_td])
+                    row.update(p_improvement=p.estimate, p_improvement_low=p.low, p_improvement_high=p.high)
+                rows.append(row)
+    return rows
+
+
+__all__ = ["AGGREGATE_COLUMNS", "aggregate_rows", "headline", "power_rows", "run_fields"]

@@ -1,0 +1,111 @@
+"""The value-error study's tables (docs/DESIGN.md §5): pure functions of the fitted rows (the summary,
+the value curves, the comparison with the prediction) and the headline. No JAX, no pyplot."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from studies.runtime.figures import value_points
+from studies.runtime.stats import log_interval
+from studies.runtime.values import COLUMNS
+from studies.value_error.config import ValueErrorConfig, beta_of, cell_key
+
+
+def summarise(cells: list[dict], rows: list[dict]) -> list[dict]:
+    """One row per cell: its seeds' geometric mean and 95 % log-scale interval of every COLUMNS metric."""
+    by_key: dict[tuple, list[dict]] = {}
+    for r in rows:
+        by_key.setdefault((r["problem"], r["loss"], r["beta"] if r["beta"] != "" else None, r["dt"], r["noise"],
+                           r["n_paths"]), []).append(r)
+    out = []
+    for c in cells:
+        rs = by_key[cell_key(c)]
+        row = dict(problem=c["problem"], sweep=c["sweep"], loss=c["loss"],
+                   beta=c["beta"] if c["beta"] is not None else "", dt=c["dt"], noise=c["noise"],
+                   n_paths=c["n_paths"], n_transitions=rs[0]["n_transitions"], n_seeds=len(rs))
+        for col in COLUMNS:
+            i = log_interval([r[col] for r in rs])
+            row.update({f"{col}_gmean": i.mean, f"{col}_low": i.low, f"{col}_high": i.high})
+        out.append(row)
+    return out
+
+
+def label(row) -> str:
+    """A loss with its β where it takes one: ``td``, ``beta-dtd (β=0.5)``."""
+    return row["loss"] if row["beta"] in ("", None) else f"{row['loss']} (β={row['beta']:g})"
+
+
+def value_table(config: ValueErrorConfig, refs: dict, curves: dict) -> list[dict]:
+    """The value figure's curves, one row per problem × curve × point (s1, …, sn, value): the exact
+    V ("exact (<method>)") and each loss's seed-0 fit at the reference cell, on
+    studies.runtime.figures.value_points of the reference's region."""
+    out = []
+    for prob in config.problems:
+        ref = refs.get((prob, 1.0))
+        if ref is None:
+            continue
+        points = value_points(ref.region)
+        named = {f"exact ({ref.method})": np.asarray(ref.exact(points), np.float64)}
+        for loss in config.losses:
+            beta = beta_of(config, loss)
+            key = (prob, loss, beta, config.dt, 1.0, config.fit.n_paths)
+            if key in curves:
+                named[label(dict(loss=loss, beta=beta))] = curves[key][1]
+        for curve, vals in named.items():
+            out += [dict(problem=prob, curve=curve, **{f"s{d + 1}": float(x) for d, x in enumerate(p)},
+                         value=float(v)) for p, v in zip(points, vals)]
+    return out
+
+
+def headline(tables) -> dict[str, object]:
+    """The Δt sweep's relative L² error on the grid (geometric mean over seeds) per problem, loss and
+    Δt, keyed ``"<problem> <loss> Δt=<dt>"``; with the prediction, how many of those settings agree
+    with it (``"prediction agrees (Δt sweep)"``) of how many compared (``"prediction compared (Δt sweep)"``)."""
+    out: dict[str, object] = {}
+    for r in tables.get("summary", ()):
+        if r["sweep"] == "dt":
+            out[f"{r['problem']} {label(r)} Δt={float(r['dt']):g}"] = float(r["relative_grid_gmean"])
+    if "comparison" in tables:
+        rows = [r for r in tables["comparison"] if r["metric"] == "relative_grid" and r["sweep"] == "dt"]
+        out["prediction agrees (Δt sweep)"] = sum(r["verdict"] == "agrees" for r in rows)
+        out["prediction compared (Δt sweep)"] = len(rows)
+    return out
+
+
+def disagreement(predicted: float, measured: float, low: float, high: float) -> dict:
+    """How a measured error (geometric mean, 95 % interval [low, high]) stands against a prediction.
+
+    Returns ``ratio`` = measured/predicted, ``inside`` (low ≤ predicted ≤ high) and ``verdict``:
+    "agrees" (inside), "measured above" (low > predicted), "measured below" (high < predicted), or
+    "not compared" when a number is missing (NaN, or no interval: fewer than two seeds).
+    """
+    values = (predicted, measured, low, high)
+    if not all(isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) for v in values):
+        return {"ratio": math.nan, "inside": False, "verdict": "not compared"}
+    ratio = measured / predicted if predicted > 0 else (math.inf if measured > 0 else math.nan)
+    inside = low <= predicted <= high
+    verdict = "agrees" if inside else "measured above" if low > predicted else "measured below"
+    return {"ratio": float(ratio), "inside": bool(inside), "verdict": verdict}
+
+
+def compare(summary: list[dict], predicted: list[dict]) -> list[dict]:
+    """One row per cell of ``summary`` and metric of COLUMNS: the prediction (``predicted``, as
+    :func:`predict_cells` gives it) next to the measured geometric mean and interval, with
+    :func:`disagreement` and the analyser's rate, eta_max, stable and null_dim."""
+    by_key = {(p["problem"], p["loss"], p["beta"], p["dt"], p["noise"]): p for p in predicted}
+    out = []
+    for s in summary:
+        p = by_key[(s["problem"], s["loss"], s["beta"], s["dt"], s["noise"])]
+        cell = {k: s[k] for k in ("problem", "sweep", "loss", "beta", "dt", "noise", "n_paths", "n_transitions",
+                                  "n_seeds")}
+        for col in COLUMNS:
+            m, lo, hi = s[f"{col}_gmean"], s[f"{col}_low"], s[f"{col}_high"]
+            out.append(dict(cell, metric=col, predicted=p[col], measured=m, measured_low=lo, measured_high=hi,
+                            **disagreement(p[col], m, lo, hi),
+                            **{k: p[k] for k in ("rate", "eta_max", "stable", "null_dim", "features")}))
+    return out
+
+
+__all__ = ["compare", "disagreement", "headline", "label", "summarise", "value_table"]
