@@ -36,7 +36,7 @@ from packaging.version import Version
 PACKAGES = ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "orbax-checkpoint", "numpy",
             "scipy", "scikit-fem", "pyamg", "control", "casadi", "matplotlib", "tensorboardX")
 
-LOCK = Path(__file__).resolve().parents[1] / "requirements" / "lock-all.txt"
+LOCK = Path(__file__).resolve().parents[2] / "requirements" / "lock-all.txt"
 REINSTALL = "reinstall the tested set: pip install -c requirements/lock-all.txt -e '.[all]'"
 
 

@@ -38,7 +38,7 @@ from pathlib import Path
 from rl.presets import from_preset
 from rl.results import cpu_name
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
+RESULTS = Path(__file__).resolve().parents[2] / "docs" / "results"
 """Committed results: ``<study>/runs/<key>/{run,train}.json`` give the measured CPU rates."""
 GPU_RATES = RESULTS / "gpu-rates.csv"
 """Committed GPU rates: device, env, critic, noise, ppo_settings, seeds, steps_per_second, date, command."""
