@@ -21,11 +21,17 @@ class Study:
       name: the study's name: ``hjbtk study <name>`` and the ``study`` of its ``config.json``.
       package: the package holding it (``studies.<package>``).
       config: the name of its frozen config dataclass in that package (with a ``quick()`` preset).
+      quick_seconds: the wall time its quick preset must stay within on this project's 2-core CI
+        machine (checked by tests/studies/test_contract.py, a slow test): about ten times the
+        time measured where one is (BENCHMARKS.md, ``hjbtk demo``: convergence 55 s, value-error
+        34 s; tune's docstring: about a minute), room for a machine shared by several jobs and a
+        cold compilation cache, not for a preset that grew tenfold.
     """
 
     name: str
     package: str
     config: str
+    quick_seconds: float
 
     @property
     def module(self) -> ModuleType:
@@ -51,12 +57,12 @@ class Study:
 
 
 STUDIES: dict[str, Study] = {s.name: s for s in (
-    Study("convergence", "convergence", "ConvergenceStudyConfig"),
-    Study("value-error", "value_error", "ValueErrorConfig"),
-    Study("control", "control", "ControlConfig"),
-    Study("locomotion", "locomotion", "LocomotionConfig"),
-    Study("sample-efficiency", "sample_efficiency", "SampleEfficiencyConfig"),
-    Study("tune", "tune", "TuneConfig"),
+    Study("convergence", "convergence", "ConvergenceStudyConfig", quick_seconds=600),
+    Study("value-error", "value_error", "ValueErrorConfig", quick_seconds=300),
+    Study("control", "control", "ControlConfig", quick_seconds=900),
+    Study("locomotion", "locomotion", "LocomotionConfig", quick_seconds=900),
+    Study("sample-efficiency", "sample_efficiency", "SampleEfficiencyConfig", quick_seconds=600),
+    Study("tune", "tune", "TuneConfig", quick_seconds=300),
 )}
 """Every study, in the order of the demo and the README."""
 

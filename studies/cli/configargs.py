@@ -142,5 +142,12 @@ def split_words(values: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(text.replace(",", " ").split())
 
 
-__all__ = ["PROBLEM_HELP", "add_config_arguments", "add_problem_argument", "add_problem_command",
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--executor local|ray`` and ``--ray-address``: where a study's cells run (`studies.runtime.executor`)."""
+    parser.add_argument("--executor", default="local", help="local (default) or ray")
+    parser.add_argument("--ray-address", help="Ray head address host:port (default: start a local Ray instance)")
+
+
+__all__ = ["PROBLEM_HELP", "add_config_arguments", "add_executor_arguments", "add_problem_argument", "add_problem_command",
            "check_names", "config_overrides", "field_docs"]

@@ -47,14 +47,15 @@ class _Parser(argparse.ArgumentParser):
 STUDY_PREFIX = "study_"
 
 
-def command_modules() -> dict[str, tuple[str, bool]]:
-    """``{command name: (module name, is a study)}`` of every command module, none imported."""
+def command_modules() -> dict[tuple[str, bool], str]:
+    """``{(command name, is a study): module name}`` of every command module, none imported (a study
+    and a command may share a name: ``hjbtk tune`` and ``hjbtk study tune``)."""
     out = {}
     for info in sorted(pkgutil.iter_modules(_commands.__path__), key=lambda m: m.name):
         if not info.name.startswith("_"):
             study = info.name.startswith(STUDY_PREFIX)
             name = info.name[len(STUDY_PREFIX):] if study else info.name
-            out[name.replace("_", "-")] = (info.name, study)
+            out[(name.replace("_", "-"), study)] = info.name
     return out
 
 
@@ -81,10 +82,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     command, study_name = (None, None) if everything else _selected(argv)
     parser = _Parser(prog="hjbtk", description="hjb-toolkit: differential TD against exact HJB ground truth")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
-    studies = [n for n, (_, is_study) in modules.items() if is_study]
+    studies = [n for n, is_study in modules if is_study]
     study = sub.add_parser("study", help=f"run a study ({', '.join(studies)})")
     study_sub = study.add_subparsers(dest="study", required=True, parser_class=_Parser, metavar="STUDY")
-    for name, (module, is_study) in modules.items():
+    for (name, is_study), module in modules.items():
         target = study_sub if is_study else sub
         wanted = everything or (study_name == name if is_study else command == name)
         if wanted:

@@ -13,9 +13,8 @@ from studies.control.config import ControlConfig
 from studies.runtime.contract import StudyResult
 
 
-def run(config: ControlConfig, out, *, progress=None, executor=None, ray_address: str | None = None) -> StudyResult:
+def run(config: ControlConfig, out, *, progress=None, executor=None) -> StudyResult:
     """The study contract's ``run``: :func:`studies.control.compute.run` with the study's renderer."""
     from studies.control import render  # pyplot only when a study is drawn
 
-    return _compute.run(config, out, progress=progress, executor=executor, ray_address=ray_address,
-                        render=render.render)
+    return _compute.run(config, out, progress=progress, executor=executor, render=render.render)

@@ -189,8 +189,11 @@ def markdown(tables: Mapping[str, Sequence[Mapping]], config) -> str:
     return "\n".join(lines) + "\n"
 
 
-def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config) -> list[Path]:
-    """Write the figures and ``summary.md`` into ``out``; returns the figure paths."""
+def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config, *, seconds: float | None = None,
+           computed: int | None = None, skipped: int | None = None) -> list[Path]:
+    """Write the figures and ``summary.md`` into ``out``; returns the figure paths. The contract's
+    render signature (`studies.runtime.contract.Render`); the run's wall time and counts are not
+    shown here (``run_info.csv`` has each run's)."""
     out = Path(out)
     figures: list[Path] = []
     for problem in config.problems:

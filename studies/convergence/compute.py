@@ -54,6 +54,7 @@ from studies.convergence.config import FULL_DISCOUNT_RATES, QUICK_DISCOUNT_RATES
 from studies.convergence.tables import WorstCase, co_dim, headline, make_tables
 from studies.runtime import outdir
 from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
+from studies.runtime.executor import Executor, resolve_executor
 
 
 def worst_case(system, problem, discount_rate: float, paper_rate: float, condition_holds: bool, cells: int,
@@ -77,16 +78,18 @@ def run(config: ConvergenceStudyConfig, out: str | Path, *, progress: Progress |
 
     Each problem × γ cell (and the dynamics sweep, as one cell) is recorded in ``out/cells`` as it
     finishes (:class:`studies.runtime.outdir.Cells`); a rerun with the same settings skips the finished
-    cells and writes the same tables; another grid into the same folder is refused. ``executor`` is
-    accepted for the study contract; the cells run here one after another. ``render(tables, out,
+    cells and writes the same tables; another grid into the same folder is refused. The cells run
+    through ``executor`` (a `studies.runtime.executor.Executor`; None: local, one after another): one
+    task per problem and one for the dynamics sweep; local and Ray give the same tables. ``render(tables, out,
     config=, seconds=)`` (`studies.convergence.render.render`, passed in by `studies.convergence.run`:
     compute never imports render) draws the figures and summary.md; None: tables only.
     """
-    return _run(config, out, resolve_progress(progress), render)[0]
+    return _run(config, out, resolve_progress(progress), render, executor)[0]
 
 
-def _run(config: ConvergenceStudyConfig, out, log: Progress, render: Render | None = None
-         ) -> tuple[StudyResult, list]:
+def _run(config: ConvergenceStudyConfig, out, log: Progress, render: Render | None = None,
+         executor: Executor | None = None) -> tuple[StudyResult, list]:
+    ex = resolve_executor(executor)
     names = list(config.problems) or problems.names()
     t_start = time.perf_counter()
     settings = {**dataclasses.asdict(config), "problems": names}
@@ -98,13 +101,16 @@ def _run(config: ConvergenceStudyConfig, out, log: Progress, render: Render | No
         finished = sum(key in cells for key in grid)
         if finished:
             log(f"convergence: {finished} of {len(grid)} problem × γ cells already finished in {out}, skipped")
+        _compute_cells(config, names, cells, log, ex)
         results, constants, extras = [], {}, {}
         for name in names:
-            constants[name], done = _problem_cells(name, config, cells, log)
-            for r, extra in done:
+            constants[name] = theory.coercivity(problems.get(name))
+            for g in config.discount_rates:
+                r, extra = cells.read((name, g))
                 results.append(r)
                 extras[(r.problem, r.discount_rate)] = extra
-        tables = make_tables(results, constants, extras, _dynamics_cell(config, cells, log), config.trajectory_points)
+        dynamics_rows = cells.read("dynamics") if config.dynamics is not None else []
+        tables = make_tables(results, constants, extras, dynamics_rows, config.trajectory_points)
         for name, rows in tables.items():
             write_csv(out / f"{name}.csv", rows)
         figures = render(tables, out, config=config, seconds=time.perf_counter() - t_start) if render else []
@@ -113,47 +119,63 @@ def _run(config: ConvergenceStudyConfig, out, log: Progress, render: Render | No
     return result, results
 
 
-def _problem_cells(name: str, config: ConvergenceStudyConfig, cells: outdir.Cells, log: Progress):
-    """The coercivity constants of problem ``name`` and its (ConvergenceRates, extra) per γ, measuring
-    the cells not finished earlier (each recorded before its progress line)."""
+def _compute_cells(config: ConvergenceStudyConfig, names: list[str], cells: outdir.Cells, log: Progress,
+                   executor: Executor) -> None:
+    """Measure the cells not finished earlier through ``executor``: one task per problem (its γ cells
+    share one assembly) and one for the per-loss dynamics; each cell is recorded in ``out/cells`` as
+    its task finishes, before its progress lines."""
+    tasks = [{"kind": "problem", "config": config, "name": name,
+              "discount_rates": [g for g in config.discount_rates if (name, g) not in cells]} for name in names]
+    tasks = [task for task in tasks if task["discount_rates"]]
+    if config.dynamics is not None:
+        if "dynamics" in cells:
+            log("convergence: the per-loss dynamics already finished, skipped")
+        else:
+            tasks.append({"kind": "dynamics", "config": config})
+
+    def finished(i: int, result: dict) -> None:
+        for key, value in result["cells"]:
+            cells.write_object(key, value)
+        for line in result["lines"]:
+            log(line)
+
+    if tasks:
+        executor.map(convergence_task, tasks, on_result=finished,
+                     names=[task.get("name", "per-loss dynamics") for task in tasks])
+
+
+def convergence_task(task: dict) -> dict:
+    """One executor task (module-level, picklable): a problem's γ cells (``kind="problem"``) or the
+    per-loss dynamics (``kind="dynamics"``). Returns {"cells": [(key, value)], "lines": progress lines}."""
+    config = task["config"]
+    if task["kind"] == "dynamics":
+        lines: list[str] = []
+        rows = dynamics.run_dynamics(config.dynamics, progress=lines.append)
+        return {"cells": [("dynamics", rows)], "lines": lines}
+    return _problem_cells(task["name"], config, task["discount_rates"])
+
+
+def _problem_cells(name: str, config: ConvergenceStudyConfig, discount_rates: list[float]) -> dict:
+    """The (ConvergenceRates, extra) of problem ``name`` at each γ of ``discount_rates``, on one
+    assembly: {"cells": [((name, γ), (rates, extra))], "lines": one progress line per γ}."""
     base = problems.get(name)
     co = theory.coercivity(base)
     cells_n, w_cells = config.cells_for(base.dim), config.worst_cells_for(base.dim)
-    system = small = None
-    if any((name, g) not in cells for g in config.discount_rates):
-        system = assemble_fem(base, cells_n, config.order)
-        small = assemble_fem(base, w_cells, config.order)
-    done = []
-    for g in config.discount_rates:
-        if (name, g) in cells:
-            r, extra = cells.read((name, g))
-            done.append((r, extra))
-            continue
+    system = assemble_fem(base, cells_n, config.order)
+    small = assemble_fem(base, w_cells, config.order)
+    out: dict = {"cells": [], "lines": []}
+    for g in discount_rates:
         r = convergence_rates(base, cells_n, config.order, discount_rate=g, step_size=config.step_size,
                               n_random=config.n_random, seed=config.seed, n_eigs=config.n_eigs,
                               system=system, coercivity=co)
         wc = worst_case(small, base, g, r.paper_rate, bool(r.paper_condition_holds), w_cells, config.worst_times())
         eta = (step_bound_from_matrices(system.K + (g - base.discount_rate) * system.M, system.M, g).eta_max
                if config.step_bound else float("nan"))
-        extra = {"worst": wc, "eta_max_iteration": eta}
-        cells.write_object((name, g), (r, extra))
-        log(f"{name:13s} γ={g:<7g} paper {r.paper_rate:+.4g}  ω {r.numerical_abscissa:+.4g}  "
-            f"{r.verdict:15s} tightness {r.tightness:.3g}  structural {r.spectral_abscissa:.4f}  "
-            f"shape {r.shape_rate:.4g}  η_max {eta:.3g}  ({r.seconds['total']:.1f} s)")
-        done.append((r, extra))
-    return co, done
-
-
-def _dynamics_cell(config: ConvergenceStudyConfig, cells: outdir.Cells, log: Progress) -> list[dict]:
-    """The per-loss dynamics rows: recorded as one cell, read back on a rerun."""
-    if config.dynamics is None:
-        return []
-    if "dynamics" in cells:
-        log("convergence: the per-loss dynamics already finished, skipped")
-        return cells.read("dynamics")
-    rows = dynamics.run_dynamics(config.dynamics, progress=log)
-    cells.write_object("dynamics", rows)
-    return rows
+        out["cells"].append(((name, g), (r, {"worst": wc, "eta_max_iteration": eta})))
+        out["lines"].append(f"{name:13s} γ={g:<7g} paper {r.paper_rate:+.4g}  ω {r.numerical_abscissa:+.4g}  "
+                            f"{r.verdict:15s} tightness {r.tightness:.3g}  structural {r.spectral_abscissa:.4f}  "
+                            f"shape {r.shape_rate:.4g}  η_max {eta:.3g}  ({r.seconds['total']:.1f} s)")
+    return out
 
 
 __all__ = ["ConvergenceStudyConfig", "FULL_DISCOUNT_RATES", "QUICK_DISCOUNT_RATES", "STUDY", "TABLES", "WorstCase",

@@ -333,9 +333,11 @@ def plot_rates_vs_gamma(rates: Sequence[Mapping], path_stem) -> list[Path]:
     return save_figure(fig, path_stem)
 
 
-def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, *, config,
-           seconds: float | None = None) -> list[Path]:
-    """Write summary.md and the figures into ``out`` from the tables; returns the figure paths (PNG and PDF)."""
+def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config=None, *, seconds: float | None = None,
+           computed: int | None = None, skipped: int | None = None) -> list[Path]:
+    """Write summary.md and the figures into ``out`` from the tables; returns the figure paths (PNG and
+    PDF). The contract's render signature (`studies.runtime.contract.Render`); ``computed`` and
+    ``skipped`` (cells) are not shown here."""
     out = Path(out)
     rates = list(tables.get("rates", ()))
     write_text(out / "summary.md", markdown(tables, config, seconds))
@@ -349,11 +351,6 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, *, config,
     for name in dict.fromkeys(r["problem"] for r in dyn):
         figures += plot_dynamics(name, dyn, out / f"dynamics_{problems.file_label(name)}")
     return figures
-
-
-__all__ = ["TABLES", "draw_error_panel", "markdown", "plot_error", "plot_error_results", "plot_rates_vs_gamma",
-           "plot_worst_case", "problem_statement", "rates_table", "read_tables", "render", "verdict_counts",
-           "verdict_table"]
 
 
 _STYLES = {"td": ("k", "o"), "naive-dtd": ("tab:green", "s"), "dtd": ("tab:red", "^"),
@@ -421,3 +418,8 @@ def dynamics_markdown(rows: list[dict]) -> list[str]:
                      f"{_cell(r['error_centred'])} | {_cell(r['error_h1'])} | {_cell(r['projection_relative'])} | "
                      f"{r['null_dim']} |")
     return lines + [""]
+
+
+__all__ = ["draw_error_panel", "dynamics_markdown", "markdown", "plot_dynamics", "plot_error", "plot_error_results",
+           "plot_rates_vs_gamma", "plot_worst_case", "problem_statement", "rates_table", "read_tables", "render",
+           "TABLES", "verdict_counts", "verdict_table"]

@@ -13,9 +13,8 @@ from studies.locomotion.config import LocomotionConfig
 from studies.runtime.contract import StudyResult
 
 
-def run(config: LocomotionConfig, out, *, progress=None, executor=None, ray_address: str | None = None) -> StudyResult:
+def run(config: LocomotionConfig, out, *, progress=None, executor=None) -> StudyResult:
     """The study contract's ``run``: :func:`studies.locomotion.compute.run` with the study's renderer."""
     from studies.locomotion import render  # pyplot only when a study is drawn
 
-    return _compute.run(config, out, progress=progress, executor=executor, ray_address=ray_address,
-                        render=render.render)
+    return _compute.run(config, out, progress=progress, executor=executor, render=render.render)

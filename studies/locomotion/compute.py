@@ -128,9 +128,9 @@ def check_run(config: LocomotionConfig, run: Run) -> None:
 
 
 def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,
-        ray_address: str | None = None, render: Render | None = None) -> StudyResult:
-    """Run (or resume) the grid into ``out`` (``executor``: "local", "ray" or a `studies.runtime.executor`
-    executor; ``ray_address`` for "ray") and write its tables; ``render(tables, out, config)`` (the
+        render: Render | None = None) -> StudyResult:
+    """Run (or resume) the grid into ``out`` (``executor``: a `studies.runtime.executor.Executor`, e.g.
+    ``make_executor("ray", address=...)``; None: local) and write its tables; ``render(tables, out, config)`` (the
     study's `studies.locomotion.render.render`, passed in by `studies.locomotion.run`: compute never
     imports render) draws the figures and summary.md. None: tables only."""
     g = grid(config)
@@ -144,7 +144,7 @@ def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool 
         return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
                            summary=out / "summary.md" if render is not None else None)
 
-    return rungrid.run_grid(g, out, finish, progress=progress, executor=executor, ray_address=ray_address)
+    return rungrid.run_grid(g, out, finish, progress=progress, executor=executor)
 
 
 def with_curve_statistics(out: Path, summary: dict) -> dict:

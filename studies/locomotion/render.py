@@ -319,8 +319,11 @@ def ablation_axes(config) -> list[tuple[str, str]]:
     return [(attr, ABLATIONS[attr][2]) for attr, values in grid_axes.items() if len(values) > 1]
 
 
-def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config) -> list[Path]:
-    """Write the figures and ``summary.md`` into ``out``; returns the figure paths."""
+def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config, *, seconds: float | None = None,
+           computed: int | None = None, skipped: int | None = None) -> list[Path]:
+    """Write the figures and ``summary.md`` into ``out``; returns the figure paths. The contract's
+    render signature (`studies.runtime.contract.Render`); the run's wall time and counts are not
+    shown here (``run_info.csv`` has each run's)."""
     out = Path(out)
     runs, done, curves = config.runs(), per_run(tables), _curves(tables["curves"])
     main = [c for c in runs if c.is_paper] or runs

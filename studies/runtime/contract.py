@@ -26,9 +26,14 @@ from typing import Callable, Mapping, Sequence
 Progress = Callable[[str], None]
 
 
-#: A study's renderer as its compute module receives it: ``render(tables, out, config, ...)`` draws
-#: the figures (PNG and PDF) and ``summary.md`` into ``out`` from the tables and returns the figures.
+#: A study's renderer as its compute module receives it, one signature for every study:
+#: ``render(tables, out, config, *, seconds=None, computed=None, skipped=None) -> list[Path]`` draws
+#: the figures (PNG and PDF) and ``summary.md`` into ``out`` from the tables (and the config; the
+#: run's wall time and the cells it computed / found finished, where the summary quotes them) and
+#: returns the figures. tests/studies/test_contract.py checks every registered study's.
 Render = Callable[..., Sequence[Path]]
+RENDER_PARAMETERS = ("tables", "out", "config", "seconds", "computed", "skipped")
+"""The parameters of every study's ``render``, in order (the last three keyword-only)."""
 
 
 def silent(_: str) -> None:
@@ -122,5 +127,5 @@ def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None
             raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
 
 
-__all__ = ["check_names", "format_value", "parse_cell", "printer", "Progress", "Render", "resolve_progress",
-           "silent", "StudyResult"]
+__all__ = ["check_names", "format_value", "parse_cell", "printer", "Progress", "Render", "RENDER_PARAMETERS",
+           "resolve_progress", "silent", "StudyResult"]

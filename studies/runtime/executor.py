@@ -368,6 +368,19 @@ class RayExecutor(Executor):
             self._ray.shutdown()
 
 
+def resolve_executor(executor: "Executor | None") -> "Executor":
+    """The executor a study's ``run`` was given (the study contract, `studies.runtime.contract`):
+    an :class:`Executor` as it is (its owner closes it), None → a :class:`LocalExecutor`. A name
+    is refused: build the backend with :func:`make_executor` (``make_executor("ray",
+    address=...)``), so that its settings travel with it rather than beside it."""
+    if executor is None:
+        return LocalExecutor()
+    if not isinstance(executor, Executor):
+        raise TypeError(f"executor must be a studies.runtime.executor.Executor (make_executor('local' or 'ray', "
+                        f"address=...)) or None, got {executor!r}")
+    return executor
+
+
 def make_executor(
     kind: str = "local",
     *,
@@ -393,4 +406,4 @@ def make_executor(
     return RayExecutor(address, connect_timeout=connect_timeout, num_cpus=num_cpus, **options)
 
 
-__all__ = ["KINDS", "TaskError", "Executor", "LocalExecutor", "RayExecutor", "make_executor"]
+__all__ = ["KINDS", "TaskError", "Executor", "LocalExecutor", "RayExecutor", "make_executor", "resolve_executor"]

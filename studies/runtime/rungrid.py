@@ -8,7 +8,7 @@ critic × …); each run trains all its seeds (vmapped) in one call of a module-
   (`studies.runtime.outdir.claim`: ``config.json``, the lock, the resume rules);
 - skips the finished runs (their ``run.json`` is read back), reports the grid and each run as it
   finishes through a `studies.runtime.contract.Progress`;
-- dispatches the others to the executor (`studies.runtime.executor`: local or Ray, or one given);
+- dispatches the others to the executor it is given (`studies.runtime.executor`: local or Ray);
 - calls the study's ``finish(out, done)`` inside the claim (tables, figures, summary).
 
 :func:`read_seed_curves` is the one reader of a run's per-seed curves (the trainer's
@@ -21,19 +21,18 @@ tune.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from hjb_toolkit.io import read_json
 from studies.runtime import outdir
 from studies.runtime.contract import Progress, format_value, parse_cell, resolve_progress
-from studies.runtime.executor import Executor, LocalExecutor, make_executor
+from studies.runtime.executor import Executor, LocalExecutor, resolve_executor
 from studies.runtime.stats import mean_interval
 
 MARKER = "run.json"
@@ -85,33 +84,20 @@ class Grid:
     preflight: Callable[[Any], None] | None = None
 
 
-@contextlib.contextmanager
-def _executor(executor, ray_address: str | None) -> Iterator[tuple[Executor, str]]:
-    """An executor and its kind: a name ("local", "ray"; None: local) is built (and closed here), an
-    `studies.runtime.executor.Executor` is used as it is (its owner closes it)."""
-    if executor is None or isinstance(executor, str):
-        kind = executor or "local"
-        with make_executor(kind, address=ray_address) as ex:
-            yield ex, kind
-        return
-    if ray_address is not None:
-        raise ValueError("--ray-address needs --executor ray")
-    yield executor, "local" if isinstance(executor, LocalExecutor) else "ray"
-
-
 def run_grid(grid: Grid, out: str | Path, finish: Callable[[Path, dict], Any], *,
-             progress: Progress | bool | None = None, executor=None, ray_address: str | None = None):
-    """Run (or resume) ``grid`` into ``out`` and return ``finish(out, done)`` (module doc)."""
+             progress: Progress | bool | None = None, executor: Executor | None = None):
+    """Run (or resume) ``grid`` into ``out`` and return ``finish(out, done)`` (module doc); ``executor``
+    as `studies.runtime.executor.resolve_executor` takes it (None: local)."""
     log = resolve_progress(progress)
-    outdir.check(out, grid.study, grid.settings)  # refuse a wrong folder before starting an executor
+    ex = resolve_executor(executor)
+    outdir.check(out, grid.study, grid.settings)  # refuse a wrong folder before anything is written
     for run in split_finished(out, grid.runs)[0] if grid.preflight is not None else ():
         grid.preflight(run)  # the runs still to do (a finished grid renders again whatever today's checks)
-    # a bad --ray-address fails before any write
-    with _executor(executor, ray_address) as (ex, kind), outdir.claim(out, grid.study, grid.settings) as out:
+    with outdir.claim(out, grid.study, grid.settings) as out:
         todo, done = split_finished(out, grid.runs)
         log(f"{grid.study}: {len(grid.runs)} runs, {len(done)} already finished, {len(todo)} to run "
-            f"({grid.detail}, executor={kind})")
-        verbose = progress not in (None, False) and kind == "local"
+            f"({grid.detail}, executor={ex.kind})")
+        verbose = progress not in (None, False) and isinstance(ex, LocalExecutor)
         tasks = [grid.task(run, run_dir(out, run), verbose) for run in todo]
 
         def finished(i: int, summary: dict) -> None:

@@ -72,6 +72,7 @@ from rl import expected as E
 from rl.evaluation import Cell, fit_grid
 from studies.runtime import outdir
 from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
+from studies.runtime.executor import Executor, resolve_executor
 from studies.runtime.values import COLUMNS, Reference, reference, value_metrics
 from studies.sample_efficiency.config import (CLOSED_FORM, METHODS, NETWORKS, PRIMARY, STUDY, Method,
                                               SampleEfficiencyConfig, method)
@@ -169,37 +170,43 @@ def applies(name: str, problem_name: str) -> bool:
     return not method(name).lq_only or problems.spec(problem_name).lq is not None
 
 
-# ----------------------------------------------------------------------------- cells on disk
+# ----------------------------------------------------------------------------- cells (studies.runtime.outdir.Cells)
 
-def cell_path(out: Path, problem: str, name: str, dt: float, n: int) -> Path:
-    return Path(out) / "cells" / problem / name / f"dt{dt:g}_n{n}.json"
-
-
-def _done(out: Path, problem: str, name: str, dt: float, n: int, seeds: int) -> bool:
-    path = cell_path(out, problem, name, dt, n)
-    if not path.is_file():
-        return False
-    try:
-        return sorted(r["seed"] for r in io.read_json(path)["rows"]) == list(range(seeds))
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+def cell_key(problem: str, name: str, dt: float, n: int) -> list:
+    """The key of one cell (problem × method × Δt × N, every seed) in ``out/cells``."""
+    return [problem, name, float(dt), int(n)]
 
 
-def _write_cell(out: Path, rows: list[dict]) -> None:
-    r = rows[0]
-    io.write_json(cell_path(out, r["problem"], r["method"], r["dt"], r["n_transitions"]),
-                  {"problem": r["problem"], "method": r["method"], "dt": r["dt"], "n_transitions": r["n_transitions"],
-                   "rows": rows})
+def grid_keys(config: SampleEfficiencyConfig) -> list[list]:
+    """Every cell of the config's grid: the closed-form methods on problems × Δt × N, then the
+    networks on their own problems × Δt × N."""
+    keys = [cell_key(p, m, d, n) for p in config.problems for d in config.dts for n in config.sizes
+            for m in config.methods if applies(m, p)]
+    if config.network_dts:
+        keys += [cell_key(p, m, d, n) for p in config.network_problems for m in config.network_methods
+                 for n in config.network_sizes for d in config.network_dts]
+    return keys
 
 
-def collect(out: str | Path) -> list[dict]:
-    """Every row of every finished cell under ``out/cells`` (this run's and earlier grids'), sorted."""
-    rows = []
-    for path in sorted((Path(out) / "cells").glob("*/*/*.json")):
-        rows += io.read_json(path)["rows"]
+def collect(out: str | Path, config: SampleEfficiencyConfig) -> list[dict]:
+    """Every row of the grid's finished cells (``out/cells``), sorted."""
+    cells = outdir.Cells(out)
+    rows = [row for key in grid_keys(config) if key in cells for row in cells.read(key)]
     order = {n: i for i, n in enumerate(METHODS)}
     return sorted(rows, key=lambda r: (r["problem"], order.get(r["method"], len(order)), r["method"], r["dt"],
                                        r["n_transitions"], r["seed"]))
+
+
+@functools.lru_cache(maxsize=8)
+def _reference(problem: str, cells: int, grid_points: int) -> Reference:
+    """:func:`studies.runtime.values.reference` of a registered problem (noise 1), once per process
+    (the study and, on a local executor, its cells share it; a Ray worker builds its own)."""
+    return reference(problems.spec(problem), 1.0, cells, grid_points)
+
+
+def reference_of(config: SampleEfficiencyConfig, problem: str) -> Reference:
+    dim = problems.spec(problem).dim
+    return _reference(problem, config.cells_for(dim), config.grid_points_for(dim))
 
 
 def _row(problem: str, name: str, dt: float, n: int, seed: int, config: SampleEfficiencyConfig, metrics: dict,
@@ -216,60 +223,72 @@ def run(config: SampleEfficiencyConfig, out: str | Path, *, progress: Progress |
         executor=None, render: Render | None = None) -> StudyResult:
     """Run the study into ``out`` (resuming per cell); returns the tables and headline.
 
-    ``executor`` is accepted for the study contract; the cells run here one after another (JAX uses
-    every core, and each network cell already vmaps its seeds). ``render(tables, out, settings=)``
+    The cells run through ``executor`` (a `studies.runtime.executor.Executor`; None: local, one after
+    another: JAX uses every core, and each network cell already vmaps its seeds), each recorded in
+    ``out/cells`` (`studies.runtime.outdir.Cells`) as it finishes; local and Ray give the same tables. ``render(tables, out, config, seconds=, computed=, skipped=)``
     (`studies.sample_efficiency.render.render`, passed in by `studies.sample_efficiency.run`: compute
     never imports render) draws the figures and summary.md; None: tables only."""
     log = resolve_progress(progress)
+    ex = resolve_executor(executor)
     # One grid per folder (studies.runtime.outdir): a rerun with the same config resumes, another grid is refused.
     with outdir.claim(out, STUDY, asdict(config)) as out:
-        return _run(config, out, log, render)
+        return _run(config, out, log, ex, render)
 
 
-def _run(config: SampleEfficiencyConfig, out: Path, log: Progress, render: Render | None) -> StudyResult:
+def _run(config: SampleEfficiencyConfig, out: Path, log: Progress, executor: Executor, render: Render | None
+         ) -> StudyResult:
     t_start = time.perf_counter()
-    refs: dict[str, Reference] = {}
-
-    def ref_of(name: str) -> Reference:
-        if name not in refs:
-            spec = problems.spec(name)
-            refs[name] = reference(spec, 1.0, config.cells_for(spec.dim), config.grid_points_for(spec.dim))
-        return refs[name]
-
-    computed, skipped = _closed_form_cells(config, out, log, ref_of)
-    net_computed, net_skipped = _network_cells(config, out, log, ref_of)
+    cells = outdir.Cells(out)
+    computed, skipped = _closed_form_cells(config, cells, log, executor)
+    net_computed, net_skipped = _network_cells(config, cells, log, executor)
     computed, skipped = computed + net_computed, skipped + net_skipped
-    tables = make_tables(collect(out))
+    tables = make_tables(collect(out, config))
     for name, rows in tables.items():
         io.write_csv(out / f"{name}.csv", rows)
     seconds = time.perf_counter() - t_start
-    figures = render(tables, out, settings=dict(asdict(config), seconds=seconds, computed=computed,
-                                                skipped=skipped)) if render else []
+    figures = render(tables, out, config, seconds=seconds, computed=computed, skipped=skipped) if render else []
     log(f"{computed} cells computed, {skipped} finished earlier; {time.perf_counter() - t_start:.0f} s; wrote {out}")
     return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
                        summary=out / "summary.md" if render else None)
 
 
-def _closed_form_cells(config: SampleEfficiencyConfig, out: Path, log: Progress, ref_of) -> tuple[int, int]:
-    """Closed-form methods: one simulation per (problem, Δt, N, seed), shared by every method.
-    Returns (cells computed, cells finished earlier)."""
+def _closed_form_cells(config: SampleEfficiencyConfig, cells: outdir.Cells, log: Progress, executor: Executor
+                       ) -> tuple[int, int]:
+    """Closed-form methods: one simulation per (problem, Δt, N, seed), shared by every method; one
+    executor task per (problem, Δt, N). Returns (cells computed, cells finished earlier)."""
     computed = skipped = 0
     units = [(p, d, n) for p in config.problems for d in config.dts for n in config.sizes]
+    tasks, labels = [], []
     for k, (pname, dt, n) in enumerate(units, 1):
-        todo = [m for m in config.methods if applies(m, pname) and not _done(out, pname, m, dt, n, config.seeds)]
+        todo = [m for m in config.methods if applies(m, pname) and cell_key(pname, m, dt, n) not in cells]
         if not todo:
             skipped += sum(applies(m, pname) for m in config.methods)
             log(f"[{k}/{len(units)}] {pname} Δt={dt:g} N={n}: finished earlier, skipped")
             continue
-        ref = ref_of(pname)
-        t0 = time.perf_counter()
-        rows = _closed_form_unit(config, ref, pname, dt, n, todo)
-        for name in todo:
-            _write_cell(out, rows[name])
-        computed += len(todo)
-        log(f"[{k}/{len(units)}] {pname} Δt={dt:g} N={n}: {len(todo)} methods × {config.seeds} seeds in "
-            f"{time.perf_counter() - t0:.1f} s")
+        tasks.append({"config": config, "problem": pname, "dt": dt, "n": n, "methods": todo})
+        labels.append(f"[{k}/{len(units)}] {pname} Δt={dt:g} N={n}")
+
+    def finished(i: int, result: dict) -> None:
+        nonlocal computed
+        task = tasks[i]
+        for name in task["methods"]:
+            cells.write(cell_key(task["problem"], name, task["dt"], task["n"]), result["rows"][name])
+        computed += len(task["methods"])
+        log(f"{labels[i]}: {len(task['methods'])} methods × {config.seeds} seeds in {result['seconds']:.1f} s")
+
+    if tasks:
+        executor.map(closed_form_task, tasks, on_result=finished, names=labels)
     return computed, skipped
+
+
+def closed_form_task(task: dict) -> dict:
+    """One (problem, Δt, N) of the closed-form methods as an executor task (module-level, picklable):
+    {"rows": method → rows, "seconds"}."""
+    config = task["config"]
+    t0 = time.perf_counter()
+    rows = _closed_form_unit(config, reference_of(config, task["problem"]), task["problem"], task["dt"], task["n"],
+                             task["methods"])
+    return {"rows": rows, "seconds": time.perf_counter() - t0}
 
 
 def _closed_form_unit(config: SampleEfficiencyConfig, ref: Reference, pname: str, dt: float, n: int,
@@ -306,34 +325,53 @@ def _closed_form_fit(name: str, problem, tr, features, config: SampleEfficiencyC
     return metrics, notes
 
 
-def _network_cells(config: SampleEfficiencyConfig, out: Path, log: Progress, ref_of) -> tuple[int, int]:
-    """Networks: one vmapped program per (problem, loss, N) over the pending Δt × seeds.
-    Returns (cells computed, cells finished earlier)."""
+def _network_cells(config: SampleEfficiencyConfig, cells: outdir.Cells, log: Progress, executor: Executor
+                   ) -> tuple[int, int]:
+    """Networks: one vmapped program per (problem, loss, N) over the pending Δt × seeds, one executor
+    task each. Returns (cells computed, cells finished earlier)."""
     computed = skipped = 0
     net_units = [(p, m, n) for p in config.network_problems for m in config.network_methods
                  for n in config.network_sizes] if config.network_dts else []
+    tasks, labels = [], []
     for k, (pname, name, n) in enumerate(net_units, 1):
-        dts = [d for d in config.network_dts if not _done(out, pname, name, d, n, config.seeds)]
+        dts = [d for d in config.network_dts if cell_key(pname, name, d, n) not in cells]
         if not dts:
             skipped += len(config.network_dts)
             log(f"[net {k}/{len(net_units)}] {pname} {name} N={n}: finished earlier, skipped")
             continue
-        ref = ref_of(pname)
-        t0 = time.perf_counter()
-        seeds = list(range(config.seeds))
-        results = fit_grid(ref.problem, method(name).detail, [Cell(dt=d) for d in dts], seeds=seeds,
-                           config=config.fit_config(n))
-        seconds = time.perf_counter() - t0
-        for dt, res in zip(dts, results):
-            rows = [_row(pname, name, dt, n, r.seed, config, value_metrics(r, ref), seconds / (len(dts) * len(seeds)),
-                         final_loss=float(r.history["loss"][-1]), diverged=bool(r.diverged)) for r in res]
-            _write_cell(out, rows)
-        computed += len(dts)
-        log(f"[net {k}/{len(net_units)}] {pname} {name} N={n}: Δt {', '.join(f'{d:g}' for d in dts)} × "
-            f"{len(seeds)} seeds in {seconds:.1f} s")
+        tasks.append({"config": config, "problem": pname, "method": name, "n": n, "dts": dts})
+        labels.append(f"[net {k}/{len(net_units)}] {pname} {name} N={n}")
+
+    def finished(i: int, result: dict) -> None:
+        nonlocal computed
+        task = tasks[i]
+        for dt, rows in zip(task["dts"], result["rows"]):
+            cells.write(cell_key(task["problem"], task["method"], dt, task["n"]), rows)
+        computed += len(task["dts"])
+        log(f"{labels[i]}: Δt {', '.join(f'{d:g}' for d in task['dts'])} × {config.seeds} seeds in "
+            f"{result['seconds']:.1f} s")
+
+    if tasks:
+        executor.map(network_task, tasks, on_result=finished, names=labels)
     return computed, skipped
 
 
+def network_task(task: dict) -> dict:
+    """One (problem, loss, N) of the networks as an executor task (module-level, picklable): {"rows":
+    per Δt, the rows of its seeds, "seconds"}."""
+    config, pname, name, n, dts = task["config"], task["problem"], task["method"], task["n"], task["dts"]
+    ref = reference_of(config, pname)
+    t0 = time.perf_counter()
+    seeds = list(range(config.seeds))
+    results = fit_grid(ref.problem, method(name).detail, [Cell(dt=d) for d in dts], seeds=seeds,
+                       config=config.fit_config(n))
+    seconds = time.perf_counter() - t0
+    rows = [[_row(pname, name, dt, n, r.seed, config, value_metrics(r, ref), seconds / (len(dts) * len(seeds)),
+                  final_loss=float(r.history["loss"][-1]), diverged=bool(r.diverged)) for r in res]
+            for dt, res in zip(dts, results)]
+    return {"rows": rows, "seconds": seconds}
+
+
 __all__ = ["CLOSED_FORM", "METHODS", "Method", "NETWORKS", "PRIMARY", "SampleEfficiencyConfig", "STUDY", "applies",
-           "best_dt", "cell_path", "collect", "dt_slopes", "headline", "loglog_slope", "make_tables", "method",
+           "best_dt", "cell_key", "closed_form_task", "collect", "grid_keys", "network_task", "dt_slopes", "headline", "loglog_slope", "make_tables", "method",
            "n_slopes", "run", "simulate_cell", "summarise", "winners"]

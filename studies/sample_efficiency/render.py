@@ -12,6 +12,7 @@ by :func:`read_tables`) and writes
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -164,6 +165,15 @@ def _ci(m, lo, hi) -> str:
     return f"{_g(m)} [{_g(lo)}, {_g(hi)}]"
 
 
+def run_settings(config, **run) -> dict:
+    """What the setup lines of summary.md read: the config's fields and the run's facts that are given
+    (empty without a config)."""
+    if config is None:
+        return {}
+    fields = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else dict(config)
+    return {**fields, **{k: v for k, v in run.items() if v is not None}}
+
+
 def markdown(tables: Mapping[str, Sequence[Mapping]], settings: Mapping | None = None,
              headline: Mapping[str, str] | None = None) -> str:
     """summary.md from the tables (``settings``: the run's config and timing, for the setup lines)."""
@@ -312,9 +322,14 @@ def _tradeoff_sentence(rows) -> str:
     return "Best Δt as N grows: " + "; ".join(parts) + "."
 
 
-def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, *, settings: Mapping | None = None) -> list[Path]:
-    """Write the figures and summary.md into ``out`` from the tables; returns the figure paths (PNG and PDF)."""
+def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config=None, *, seconds: float | None = None,
+           computed: int | None = None, skipped: int | None = None) -> list[Path]:
+    """Write the figures and summary.md into ``out`` from the tables; returns the figure paths (PNG and
+    PDF). The contract's render signature (`studies.runtime.contract.Render`): the config (a
+    `SampleEfficiencyConfig` or its dict; None: no setup lines) and this run's wall time and cells
+    computed / finished earlier go into the setup lines of summary.md."""
     out = Path(out)
+    settings = run_settings(config, seconds=seconds, computed=computed, skipped=skipped)
     summary = tables.get("summary", [])
     figures: list[Path] = []
     for prob in dict.fromkeys(r["problem"] for r in summary):
@@ -325,4 +340,4 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, *, settings
     return figures
 
 
-__all__ = ["TABLES", "figure_error_vs_dt", "figure_error_vs_n", "markdown", "read_tables", "render"]
+__all__ = ["figure_error_vs_dt", "figure_error_vs_n", "markdown", "read_tables", "render", "run_settings", "TABLES"]

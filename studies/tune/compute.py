@@ -56,7 +56,9 @@ References:
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -69,11 +71,11 @@ from hjb_toolkit.io import write_csv, write_json
 from rl.ppo import PPOConfig
 from rl.train_loop import run_training
 from studies.runtime import outdir
-from studies.runtime.contract import Progress, StudyResult, resolve_progress
-from studies.runtime.executor import LocalExecutor
-from studies.runtime.rungrid import curve_statistics
+from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
+from studies.runtime.executor import resolve_executor
+from studies.runtime.rungrid import curve_statistics, read_table
 from studies.tune.config import FAILED_FITNESS, OBJECTIVES, STUDY, TUNABLE, TuneConfig, parse_overrides, searched
-from studies.tune.search import DEHB_PRIVATE, Search, python_value, require, search_space
+from studies.tune.search import Search, python_value, require, search_space
 from studies.tune.tables import TuneResult, incumbent_preset, rank, study_result
 
 
@@ -135,6 +137,18 @@ class _Trials:
                           "out_dir": str(self.out / "trials" / f"{trial_id:04d}")})
         return items
 
+    def resume(self, rows: list[dict]) -> None:
+        """Take the rows of an interrupted run's trials.csv as finished trials; the folders of the
+        trials it had started but not finished are removed (they run again, from the start)."""
+        for row in rows:
+            self.rows.append(row)
+            if self.best is None or rank(row) > rank(self.best):
+                self.best = row
+        started = self.out / "trials"
+        for folder in sorted(started.iterdir()) if started.is_dir() else ():
+            if folder.is_dir() and folder.name.isdigit() and int(folder.name) >= len(rows):
+                shutil.rmtree(folder)
+
     def record(self, item: dict, res: dict) -> None:
         """Add the trial's row, rewrite trials.csv, update the incumbent and say so."""
         row = {"trial": item["trial"], "bracket": item["bracket"], "fidelity": item["fidelity"],
@@ -163,8 +177,10 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
 
     Args:
         config: the tuning settings.
-        out: output folder; must be new, empty, or hold nothing but an unfinished claim of this
-            study (a tuning run does not resume: DEHB's state depends on every earlier answer).
+        out: output folder: new, empty, or an earlier run of the same settings, which resumes: its
+            recorded trials (trials.csv) are asked and told to a new DEHB again, in order (DEHB is
+            seeded: the same jobs come back when the trials ran one at a time), the trials that had
+            not finished run again, and the search goes on within the same budget.
         executor: a `studies.runtime.executor.Executor` (default: a local one); trials run
             ``executor.parallelism`` at a time, DEHB answering each batch before the next.
         trial_fn: the task function ``item -> {"fitness", ...}`` (default `run_trial`; tests pass a
@@ -173,26 +189,26 @@ def tune(config: TuneConfig, out: str | Path, *, executor=None, trial_fn: Callab
             callable (`studies.runtime.contract.Progress`) receives it.
 
     Raises:
-        ValueError: ``out`` holds another study or an earlier tuning run's trials.
+        ValueError: ``out`` holds another study or a tuning run of other settings, or trials that
+            do not replay (a run with several trials at a time).
     """
     t_start = time.perf_counter()
     out = Path(out)
     cs = search_space(config.critic, config.overrides, seed=config.seed)
     require("dehb")  # before anything is written
-    if (out / "trials.csv").exists() or (out / "trials").exists():
-        raise ValueError(f"--out {str(out)!r} already holds a tuning run's trials; use another folder "
-                         f"(nothing was overwritten)")
-    executor = executor if executor is not None else LocalExecutor()
+    executor = resolve_executor(executor)
     log = _stderr if progress is True else resolve_progress(progress)
-    settings = {**config.to_dict(), "searched": list(searched(config.critic, config.overrides)),
-                "executor": executor.describe()}
+    names = searched(config.critic, config.overrides)
+    settings = {**config.to_dict(), "searched": list(names), "executor": executor.describe()}
     with outdir.claim(out, STUDY, settings) as out:
         search = Search(cs, config, out / "dehb")
         trials = _Trials(config, out, log, search.fevals)
-        while not search.exhausted():
-            jobs = search.ask(len(trials.rows), executor.parallelism)
-            if not jobs:  # DEHB has nothing more to hand out within the budget
-                break
+        earlier = read_table(out / "trials.csv") if (out / "trials.csv").is_file() else []
+        if earlier:
+            search.replay(earlier, names)
+            trials.resume(earlier)
+            log(f"[tune {config.env}/{config.critic}] {len(earlier)} trials finished earlier in {out}, replayed")
+        while jobs := search.ask(len(trials.rows), executor.parallelism):
             items = trials.items(jobs)
 
             def finished(i: int, res: dict, jobs=jobs, items=items) -> None:
@@ -218,15 +234,20 @@ def _write_incumbent(config: TuneConfig, out: Path, trials: _Trials, wall: float
 
 
 def run(config: TuneConfig, out: str | Path, *, progress: Progress | bool | None = None,
-        executor=None) -> StudyResult:
+        executor=None, render: Render | None = None) -> StudyResult:
     """The study contract (`studies.runtime.contract`): :func:`tune` with real trials, as a `StudyResult`.
 
     ``tables["trials"]`` holds the rows of trials.csv; the headline names the incumbent (its trial,
-    fitness, fidelity and searched hyperparameters), the number of trials and the wall time. No
-    figures and no summary.md: the preset ``incumbent.json`` is the product. ``progress`` as in
-    :func:`tune` (``True`` prints on stderr, as ``hjbtk tune`` always has)."""
-    return study_result(config, tune(config, out, executor=executor, progress=progress))
+    fitness, fidelity and searched hyperparameters), the number of trials and the wall time; the
+    preset ``incumbent.json`` is the product. ``progress`` as the contract takes it (``True``
+    prints on stdout; ``hjbtk tune`` prints on stderr). ``render(tables, out, config, seconds=)``
+    (`studies.tune.render.render`, passed in by `studies.tune.run`) writes summary.md; None: none."""
+    result = study_result(config, tune(config, out, executor=executor, progress=resolve_progress(progress)))
+    if render is None:
+        return result
+    figures = render(result.tables, result.out, config, seconds=result.headline["wall seconds"])
+    return dataclasses.replace(result, figures=figures, summary=result.out / "summary.md")
 
 
-__all__ = ["DEHB_PRIVATE", "TuneConfig", "TuneResult", "run", "study_result", "tune", "run_trial", "search_space",
+__all__ = ["TuneConfig", "TuneResult", "run", "study_result", "tune", "run_trial", "search_space",
            "searched", "incumbent_preset", "parse_overrides", "TUNABLE", "OBJECTIVES", "FAILED_FITNESS"]

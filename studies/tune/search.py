@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import warnings
 from pathlib import Path
@@ -55,38 +56,33 @@ def python_value(name: str, value: Any) -> Any:
 
 
 def _make_dehb(cs, config: TuneConfig, state_dir: Path):
+    """DEHB on ``cs`` between the config's fidelities, its state (and its own log file, silent) in
+    ``state_dir``. Only DEHB's public interface is used: the constructor, ask, tell and save."""
     DEHB = require("dehb").DEHB
     logger = require("loguru").logger
-
-    # dehb logs every ask/tell at INFO to stdout and adds a log file per instance; our progress
-    # lines say what matters.
+    # dehb logs every ask/tell at INFO to stdout: our progress lines say what matters.
     logger.disable("dehb")
-
-    class QuietDEHB(DEHB):
-        def _setup_logger(self, kwargs):
-            self.output_path = Path(kwargs["output_path"])
-            self.output_path.mkdir(parents=True, exist_ok=True)
-            self.logger = logger
-            self.log_filename = None
-
-    return QuietDEHB(cs=cs, f=None, min_fidelity=config.budget_min, max_fidelity=config.budget_max,
-                     eta=config.eta, n_workers=1, output_path=str(state_dir), seed=config.seed,
-                     save_freq="end")
-
-
-DEHB_PRIVATE = ("_is_run_budget_exhausted", "_get_next_bracket")
-"""The private DEHB methods :class:`Search` calls (tests/studies/test_tune.py checks they exist)."""
+    # Each DEHB instance adds a file sink to loguru's global logger and never removes it; loguru
+    # numbers sinks in order, so the one the constructor adds is the next id after a probe's.
+    probe = logger.add(lambda _: None)
+    logger.remove(probe)
+    dehb = DEHB(cs=cs, f=None, min_fidelity=config.budget_min, max_fidelity=config.budget_max, eta=config.eta,
+                n_workers=1, output_path=str(state_dir), seed=config.seed, save_freq="end")
+    with contextlib.suppress(ValueError):  # no sink of that id: nothing was left open
+        logger.remove(probe + 1)
+    return dehb
 
 
 class Search:
-    """DEHB's ask/tell under the run budget of ``DEHB.run`` (``fevals`` or ``brackets``).
+    """DEHB's ask/tell under a budget of ``fevals`` trials or ``brackets`` Hyperband brackets, through
+    DEHB's public interface only (``ask``, ``tell``, ``save``; no private attribute).
 
-    DEHB's public interface is ``ask``/``tell`` and ``run(fevals=..., brackets=...)``; ``run``
-    evaluates with DEHB's own workers (its objective ``f``, Dask), not a `studies.runtime.executor` backend,
-    and nothing public says whether the budget is spent or to which bracket the next job would belong.
-    So this class, and only it, calls the two private methods ``run`` uses (:data:`DEHB_PRIVATE`),
-    exactly as ``run`` does. dehb is pinned (``dehb==0.1.1`` in pyproject.toml's ``tune`` extra and
-    requirements/lock-all.txt); tests/studies/test_tune.py fails loudly if those methods go.
+    The budget is read from what ``ask`` returns: every job carries its ``bracket_id`` (brackets are
+    numbered 0, 1, …, and DEHB opens bracket k only when the earlier ones have nothing left to hand
+    out); the first job of bracket ``brackets`` is the end of a bracket budget. That job was asked
+    but is never run or told: it is the last thing asked before :meth:`save`. With one trial at a time
+    (a local executor) the trials are those of ``DEHB.run(fevals=..., brackets=...)``; with several
+    at a time a batch stops at the first job beyond the budget.
     """
 
     def __init__(self, cs, config: TuneConfig, state_dir: Path):
@@ -96,23 +92,26 @@ class Search:
         kind, budget = config.budget_kind
         self.fevals = budget if kind == "fevals" else None
         self.brackets = budget if kind == "brackets" else None
+        self.beyond: dict | None = None
+        """The first job asked beyond the bracket budget (never run), once there is one."""
 
-    def exhausted(self) -> bool:
+    def _ask(self) -> dict:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            return self.dehb._is_run_budget_exhausted(self.fevals, self.brackets, None)
+            return self.dehb.ask()
 
     def ask(self, done: int, parallelism: int) -> list[dict]:
-        """Up to ``parallelism`` jobs within the budget (``done`` trials finished so far)."""
-        jobs = []
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            while len(jobs) < parallelism:
-                if self.fevals is not None and done + len(jobs) >= self.fevals:
-                    break
-                if self.brackets is not None and self.dehb._get_next_bracket(only_id=True) >= self.brackets:
-                    break
-                jobs.append(self.dehb.ask())
+        """Up to ``parallelism`` jobs within the budget (``done`` trials finished so far); none when
+        the budget is spent."""
+        jobs: list[dict] = []
+        while len(jobs) < parallelism and self.beyond is None:
+            if self.fevals is not None and done + len(jobs) >= self.fevals:
+                break
+            job = self._ask()
+            if self.brackets is not None and int(job["bracket_id"]) >= self.brackets:
+                self.beyond = job
+                break
+            jobs.append(job)
         return jobs
 
     def tell(self, job: dict, result: dict) -> None:
@@ -120,10 +119,26 @@ class Search:
             warnings.simplefilter("ignore", DeprecationWarning)
             self.dehb.tell(job, {"fitness": float(result["fitness"]), "cost": float(result.get("seconds", 0.0))})
 
+    def replay(self, rows: list[dict], names: tuple[str, ...]) -> None:
+        """Bring a new search to where an interrupted one stood: ask and tell the recorded trials
+        (``rows`` of trials.csv, in order) again. DEHB is seeded, so asking again gives the same jobs
+        when the trials ran one at a time; a job that differs from its row (a run with several trials
+        at a time) cannot be resumed: ValueError."""
+        for row in rows:
+            job = self._ask()
+            same = (int(job["bracket_id"]) == int(row["bracket"])
+                    and int(round(float(job["fidelity"]))) == int(row["fidelity"])
+                    and all(python_value(n, job["config"][n]) == row[n] for n in names))
+            if not same:
+                raise ValueError(f"cannot resume this tuning run: DEHB asks again for another trial {row['trial']} "
+                                 f"than the one recorded (trials that ran several at a time do not replay); "
+                                 f"use another folder")
+            self.tell(job, {"fitness": row["fitness"], "seconds": row.get("seconds") or 0.0})
+
     def save(self) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             self.dehb.save()
 
 
-__all__ = ["DEHB_PRIVATE", "python_value", "require", "Search", "search_space"]
+__all__ = ["python_value", "require", "Search", "search_space"]

@@ -49,4 +49,4 @@ def incumbent_preset(config: TuneConfig, row: dict) -> dict:
     return fields
 
 
-__all__ = ["incumbent_preset", "study_result", "TuneResult"]
+__all__ = ["incumbent_preset", "rank", "study_result", "TuneResult"]

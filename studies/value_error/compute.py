@@ -58,6 +58,7 @@ predicted lines) and a "Measured against predicted" section of summary.md.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -69,6 +70,7 @@ from pde_solvers.reference import ExactReference
 from rl.evaluation import Cell, FitConfig, fit_grid
 from studies.runtime import outdir
 from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
+from studies.runtime.executor import Executor, resolve_executor
 from studies.runtime.figures import value_points
 from studies.runtime.values import COLUMNS, Reference, reference, value_metrics, with_noise
 from studies.value_error.config import (AGREEMENT_VERDICTS, STUDY, SWEEPS, TABLES, TIMING_COLUMNS, ValueErrorConfig,
@@ -108,10 +110,17 @@ def _groups(cells: list[dict]) -> dict[tuple, list[tuple]]:
     return groups
 
 
+@functools.lru_cache(maxsize=8)
+def _reference(problem: str, noise: float, cells: int, grid_points: int) -> ExactReference:
+    """:func:`studies.runtime.values.reference` of a registered problem, once per process (the study
+    and, on a local executor, its groups share it; a Ray worker builds its own)."""
+    return reference(problems.spec(problem), noise, cells, grid_points)
+
+
 def _references(config: ValueErrorConfig, cells: list[dict]) -> dict[tuple, ExactReference]:
     """(problem, noise) → its exact reference, for every problem and noise level of ``cells``."""
     pairs = dict.fromkeys((c["problem"], c["noise"]) for c in cells)
-    return {(p, c): reference(problems.spec(p), c, config.fem_cells, config.grid_points) for p, c in pairs}
+    return {(p, c): _reference(p, c, config.fem_cells, config.grid_points) for p, c in pairs}
 
 
 # ----------------------------------------------------------------------------- the study
@@ -124,37 +133,41 @@ def run(config: ValueErrorConfig, out: str | Path, *, progress: Progress | bool 
     group's rows (and the seed-0 learned value that the value figure draws, tabulated on the
     figure's points) are recorded in ``out/cells`` as it finishes (:class:`studies.runtime.outdir.Cells`).
     A rerun with the same settings skips finished groups and writes the same tables; a folder of
-    another grid is refused (studies.runtime.outdir). ``executor`` is accepted for the study contract:
-    the groups run here one after another (each already vmaps its seeds and JAX uses every core).
-    ``render(tables, config, out, seconds=)`` (`studies.value_error.render.render`, passed in by
+    another grid is refused (studies.runtime.outdir). The groups run
+    through ``executor`` (a `studies.runtime.executor.Executor`; None: local, one after another, each
+    group already vmapping its seeds); local and Ray give the same tables.
+    ``render(tables, out, config, seconds=)`` (`studies.value_error.render.render`, passed in by
     `studies.value_error.run`: compute never imports render) draws the figures and summary.md; None:
     tables only.
     """
     log = resolve_progress(progress)
+    ex = resolve_executor(executor)
     with outdir.claim(out, STUDY, asdict(config)) as folder:
-        return _run(config, folder, log, render)
+        return _run(config, folder, log, ex, render)
 
 
-def _run(config: ValueErrorConfig, out: Path, log: Progress, render: Render | None = None) -> StudyResult:
+def _run(config: ValueErrorConfig, out: Path, log: Progress, executor: Executor, render: Render | None = None
+         ) -> StudyResult:
     t_start = time.perf_counter()
     cells = _cells(config)
     refs = _references(config, cells)
-    rows, curves = _fit_all(config, out, cells, refs, log)
+    rows, curves = _fit_all(config, out, cells, log, executor)
     tables = {"results": rows, "summary": summarise(cells, rows), "values": value_table(config, refs, curves)}
     if config.predict:
         tables["predicted"] = predict_cells(config, cells, refs, log)
         tables["comparison"] = compare(tables["summary"], tables["predicted"])
     for name, table in tables.items():
         io.write_csv(out / f"{name}.csv", table)
-    figures = render(tables, config, out, seconds=time.perf_counter() - t_start) if render else []
+    figures = render(tables, out, config, seconds=time.perf_counter() - t_start) if render else []
     return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
                        summary=out / "summary.md" if render else None)
 
 
-def _fit_all(config: ValueErrorConfig, out: Path, cells: list[dict], refs: dict, log: Progress
+def _fit_all(config: ValueErrorConfig, out: Path, cells: list[dict], log: Progress, executor: Executor
              ) -> tuple[list[dict], dict[tuple, tuple]]:
-    """Fit (or read back) every group: the per-seed rows, and {reference key: (points, seed-0
-    values)} of the reference cells for the value figure."""
+    """Fit (or read back) every group, the unfinished ones through ``executor`` (one task each,
+    recorded in ``out/cells`` as it finishes): the per-seed rows in group order, and {reference key:
+    (points, seed-0 values)} of the reference cells for the value figure."""
     groups = _groups(cells)
     done = outdir.Cells(out)
     finished = sum(g in done for g in groups)
@@ -163,19 +176,35 @@ def _fit_all(config: ValueErrorConfig, out: Path, cells: list[dict], refs: dict,
     seeds = list(range(config.seeds))
     max_paths = max((config.fit.n_paths, *config.n_paths_sweep))
     fc = replace(config.fit, n_paths=max_paths, log_every=min(config.fit.log_every, config.fit.n_updates))
+    order = list(groups)
+    records = {group: done.read(group) for group in order if group in done}
+    todo = [group for group in order if group not in records]
+    tasks = [{"config": config, "group": group, "keys": groups[group], "seeds": seeds, "fit": fc} for group in todo]
+
+    def finished_group(i: int, record: dict) -> None:
+        group = todo[i]
+        done.write_object(group, record)
+        records[group] = record
+        prob, loss, beta = group
+        log(f"[{order.index(group) + 1}/{len(groups)}] {prob} {loss}{'' if beta is None else f' β={beta:g}'}: "
+            f"{len(groups[group])} settings × {len(seeds)} seeds in {record['seconds']:.1f} s")
+
+    if tasks:
+        executor.map(fit_group_task, tasks, on_result=finished_group,
+                     names=[f"{g[0]} {g[1]}{'' if g[2] is None else f' β={g[2]:g}'}" for g in todo])
     rows, curves = [], {}
-    for g, (group, keys) in enumerate(groups.items()):
-        if group in done:
-            record = done.read(group)
-        else:
-            record = _fit_group(config, *group, keys, refs, seeds, fc)
-            done.write_object(group, record)
-            prob, loss, beta = group
-            log(f"[{g + 1}/{len(groups)}] {prob} {loss}{'' if beta is None else f' β={beta:g}'}: "
-                f"{len(keys)} settings × {len(seeds)} seeds in {record['seconds']:.1f} s")
-        rows += record["rows"]
-        curves.update(record["values"])
+    for group in order:
+        rows += records[group]["rows"]
+        curves.update(records[group]["values"])
     return rows, curves
+
+
+def fit_group_task(task: dict) -> dict:
+    """One (problem, loss, β) group as an executor task (module-level, picklable): :func:`_fit_group`
+    with the exact references of its settings."""
+    config, (prob, loss, beta), keys = task["config"], task["group"], task["keys"]
+    refs = {(prob, k[4]): _reference(prob, k[4], config.fem_cells, config.grid_points) for k in keys}
+    return _fit_group(config, prob, loss, beta, keys, refs, task["seeds"], task["fit"])
 
 
 def _fit_group(config: ValueErrorConfig, prob: str, loss: str, beta, keys: list[tuple], refs: dict, seeds: list[int],

@@ -55,9 +55,12 @@ def _interval(m, lo, hi) -> str:
     return f"{_num(m)} [{_num(lo)}, {_num(hi)}]"
 
 
-def render(tables: Mapping[str, Sequence[Mapping]], config, out: Path, *, seconds: float = float("nan")
-           ) -> list[Path]:
-    """Write every figure and summary.md into ``out`` from ``tables``; returns the figure paths."""
+def render(tables: Mapping[str, Sequence[Mapping]], out: Path, config, *, seconds: float | None = None,
+           computed: int | None = None, skipped: int | None = None) -> list[Path]:
+    """Write every figure and summary.md into ``out`` from ``tables``; returns the figure paths. The
+    contract's render signature (`studies.runtime.contract.Render`); ``computed`` and ``skipped``
+    (cells) are not shown here."""
+    seconds = float("nan") if seconds is None else seconds
     out = Path(out)
     summary, comparison = tables["summary"], tables.get("comparison", [])
     figures = []

@@ -12,6 +12,7 @@ from rl import train_loop
 from studies import locomotion
 from studies.locomotion import render as locomotion_render
 from studies.runtime import outdir
+from studies.runtime.executor import make_executor
 from studies.cli.main import main
 from golden_tables import assert_same_table
 
@@ -110,7 +111,8 @@ def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
 def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
     import ray  # noqa: F401  (the distributed extra is part of the test install: fail, don't skip)
     config = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td",))
-    locomotion.run(config, tmp_path, executor="ray")
+    with make_executor("ray", num_cpus=2) as executor:
+        locomotion.run(config, tmp_path, executor=executor)
     key = config.runs()[0].key
     ours = np.genfromtxt(tmp_path / "runs" / key / "returns.csv", delimiter=",", names=True)
     local = np.genfromtxt(quick_grid[0] / "runs" / key / "returns.csv", delimiter=",", names=True)

@@ -7,6 +7,7 @@ hopper trial checks the path through rl.train_loop (its compile dominates: ~1 mi
 from __future__ import annotations
 
 import csv
+import inspect
 import json
 import math
 import re
@@ -80,9 +81,10 @@ def test_dehb_with_a_synthetic_objective_writes_a_loadable_preset(tmp_path, caps
     assert cfg.learning_rate == preset["learning_rate"] and cfg.num_epochs == int(best["num_epochs"])
     assert json.loads((out / "config.json").read_text())["study"] == "tune"
     assert "] 14/14 done: trial " in capsys.readouterr().err
-    # A second run into the same folder is refused rather than mixed with the first.
-    with pytest.raises(ValueError, match="already holds a tuning run"):
-        tune.tune(config, out, trial_fn=_synthetic_trial)
+    # A second run into the same folder resumes: the finished search has nothing left to run.
+    before = (out / "trials.csv").read_bytes()
+    assert len(tune.tune(config, out, trial_fn=_synthetic_trial, progress=False).trials) == 14
+    assert (out / "trials.csv").read_bytes() == before
 
 
 def test_dehb_trials_run_through_a_ray_executor(tmp_path):
@@ -195,22 +197,22 @@ def _assert_same_table(rows: list[dict], golden: list[dict]) -> None:
                 assert float(row[key]) == pytest.approx(expected, rel=1e-9, abs=0.0), (key, row[key], text)
 
 
-def test_the_private_dehb_methods_used_exist_in_the_pinned_version():
-    """studies.tune._Search calls DEHB's private _is_run_budget_exhausted and _get_next_bracket (no
-    public equivalent in ask/tell use); a dehb upgrade that drops them must fail here, not mid-run."""
+def test_dehb_is_used_through_its_public_interface_only():
+    """No private DEHB attribute (``._`` on the dehb object or class, no override of a private
+    method): counting trials and brackets needs only what ``ask`` returns."""
     from importlib.metadata import version
 
-    from dehb import DEHB
+    from studies.tune import search
 
-    missing = [name for name in tune.DEHB_PRIVATE if not callable(getattr(DEHB, name, None))]
-    assert not missing, f"dehb {version('dehb')} lacks {missing}: studies.tune._Search needs a rewrite"
+    source = inspect.getsource(search)
+    assert not re.search(r"(dehb|DEHB)\._", source) and "def _setup_logger" not in source
     assert version("dehb") == "0.1.1", "pinned in pyproject.toml's tune extra and requirements/lock-all.txt"
 
 
 @pytest.mark.parametrize("budget", [{"fevals": 14}, {"brackets": 2}])
 def test_a_tiny_dehb_run_gives_the_golden_trials(tmp_path, budget):
-    """Both budgets (the brackets one goes through _get_next_bracket) against the golden trials and
-    preset (tests/studies/golden/tune, written by the code before the split)."""
+    """Both budgets (the brackets one ends at the first job of the bracket past the budget) against
+    the golden trials and preset (tests/studies/golden/tune, written by the code before the split)."""
     (kind,) = budget
     config = tune.TuneConfig(env="hopper", critic="beta-dtd", budget_min=100, budget_max=900, **budget)
     result = tune.tune(config, tmp_path / "t", trial_fn=_synthetic_trial, progress=False)

@@ -11,6 +11,7 @@ import dataclasses
 
 from studies import control
 from studies.cli.configargs import add_config_arguments, config_overrides, split_words
+from studies.runtime.executor import make_executor
 
 DEFAULTS = control.ControlConfig()
 #: The fields without a generated flag (their flags are written below).
@@ -67,8 +68,9 @@ def config_of(args) -> control.ControlConfig:
 
 
 def run(args) -> int:
-    result = control.run(config_of(args), args.out, progress=True, executor=args.executor,
-                         ray_address=args.ray_address)
+    config = config_of(args)
+    with make_executor(args.executor, address=args.ray_address) as executor:
+        result = control.run(config, args.out, progress=True, executor=executor)
     for line in result.headline_lines():
         print(line)
     print(f"wrote {result.summary}")

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 
-from studies.cli.configargs import add_config_arguments, config_overrides
+from studies.cli.configargs import add_config_arguments, add_executor_arguments, config_overrides
 from studies.convergence import run as run_study
 from studies.convergence import ConvergenceStudyConfig
+from studies.runtime.executor import make_executor
 
 _SKIP = ("dynamics",)  # a nested config: the flags below set its parts
 
@@ -35,6 +36,7 @@ def register(subparsers) -> None:
                    help="critic losses of the dynamics sweep (default: every registered loss)")
     p.add_argument("--dts", nargs="+", type=float, default=None, help="dt sweep of the dynamics (default 0.1 0.01 0.001)")
     p.add_argument("--no-dynamics", action="store_true", help="skip the per-loss expected dynamics")
+    add_executor_arguments(p)
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=run)
 
@@ -58,7 +60,8 @@ def _with_dynamics(config: ConvergenceStudyConfig, args) -> ConvergenceStudyConf
 def run(args) -> int:
     overrides = config_overrides(args, ConvergenceStudyConfig, skip=_SKIP)
     config = ConvergenceStudyConfig.quick(**overrides) if args.quick else ConvergenceStudyConfig(**overrides)
-    result = run_study(_with_dynamics(config, args), args.out, progress=True)
+    with make_executor(args.executor, address=args.ray_address) as executor:
+        result = run_study(_with_dynamics(config, args), args.out, progress=True, executor=executor)
     for line in result.headline_lines():
         print(line)
     print(f"written {result.summary}")

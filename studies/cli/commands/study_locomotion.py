@@ -13,6 +13,7 @@ from studies import locomotion
 from studies.cli.configargs import add_config_arguments, config_overrides, split_words
 from studies.cli.errors import CLIError
 from studies.locomotion import plan as locomotion_plan
+from studies.runtime.executor import make_executor
 
 DEFAULTS = locomotion.LocomotionConfig()
 #: The fields without a generated flag (--noise is written below).
@@ -59,7 +60,8 @@ def run(args) -> int:
         return 0
     if args.out is None:
         raise CLIError("--out is required (unless --plan)")
-    result = locomotion.run(config, args.out, progress=True, executor=args.executor, ray_address=args.ray_address)
+    with make_executor(args.executor, address=args.ray_address) as executor:
+        result = locomotion.run(config, args.out, progress=True, executor=executor)
     for line in result.headline_lines():
         print(line)
     print(f"wrote {result.summary}")

@@ -6,7 +6,8 @@ See :mod:`studies.sample_efficiency` for what is measured and written; every fie
 
 from __future__ import annotations
 
-from studies.cli.configargs import add_config_arguments, config_overrides
+from studies.cli.configargs import add_config_arguments, add_executor_arguments, config_overrides
+from studies.runtime.executor import make_executor
 from studies.sample_efficiency import run as run_study
 from studies.sample_efficiency import SampleEfficiencyConfig
 
@@ -21,6 +22,7 @@ def register(subparsers) -> None:
                     "--out (a rerun resumes per cell).")
     p.add_argument("--quick", action="store_true", help="the demo preset (ou1d, under a minute on 2 cores)")
     add_config_arguments(p, SampleEfficiencyConfig)
+    add_executor_arguments(p)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -28,7 +30,8 @@ def register(subparsers) -> None:
 def run(args) -> int:
     overrides = config_overrides(args, SampleEfficiencyConfig)
     config = SampleEfficiencyConfig.quick(**overrides) if args.quick else SampleEfficiencyConfig(**overrides)
-    result = run_study(config, args.out, progress=True)
+    with make_executor(args.executor, address=args.ray_address) as executor:
+        result = run_study(config, args.out, progress=True, executor=executor)
     for line in result.headline_lines():
         print(line)
     print(f"wrote {result.summary} and {len(result.figures)} figure files")

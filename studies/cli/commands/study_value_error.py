@@ -9,7 +9,8 @@ is a flag; the older spellings ``--updates`` (``--n-updates``) and ``--no-predic
 from __future__ import annotations
 
 from rl.evaluation import FitConfig
-from studies.cli.configargs import add_config_arguments, config_overrides
+from studies.cli.configargs import add_config_arguments, add_executor_arguments, config_overrides
+from studies.runtime.executor import make_executor
 from studies.value_error import SWEEPS, ValueErrorConfig, run
 
 #: Fields whose flags are written here: ``fit`` is a nested dataclass (its fields are flags of their
@@ -29,6 +30,7 @@ def register(subparsers) -> None:
     p.add_argument("--sweeps", nargs="+", default=None, choices=SWEEPS,
                    help="which sweeps to run (default: all four; quick: dt samples)")
     add_config_arguments(p, FitConfig, aliases={"n_updates": ("--updates",)})
+    add_executor_arguments(p)
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=_run)
 
@@ -38,7 +40,8 @@ def _run(args) -> int:
     if args.sweeps is not None:
         overrides["sweeps"] = tuple(args.sweeps)
     config = ValueErrorConfig.quick(**overrides) if args.quick else ValueErrorConfig.create(**overrides)
-    result = run(config, args.out, progress=True)
+    with make_executor(args.executor, address=args.ray_address) as executor:
+        result = run(config, args.out, progress=True, executor=executor)
     for line in result.headline_lines():
         print(line)
     print(f"wrote {len(result.tables['results'])} fits, summary.md and {len(result.figures)} figure files to "

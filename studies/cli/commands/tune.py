@@ -10,6 +10,9 @@ DIR/incumbent.json``, and DIR/trials.csv, DIR/config.json, DIR/result.json.
 
 from __future__ import annotations
 
+import dataclasses
+import sys
+
 from rl import envs as rl_envs
 from rl import losses as rl_losses
 from studies import tune
@@ -18,8 +21,15 @@ from studies.runtime.executor import make_executor
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("tune", help="tune PPO hyperparameters with DEHB (paper Table 2 search space)")
-    p.add_argument("--env", required=True, help=f"environment: {', '.join(rl_envs.names())}")
-    p.add_argument("--critic", required=True, help=f"critic loss: {', '.join(rl_losses.critic_names())}")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_arguments(p, *, required: bool = True) -> None:
+    """The flags of ``hjbtk tune`` (and of ``hjbtk study tune``, where ``--quick`` makes --env and
+    --critic optional: ``required=False``)."""
+    p.add_argument("--env", required=required, help=f"environment: {', '.join(rl_envs.names())}")
+    p.add_argument("--critic", required=required, help=f"critic loss: {', '.join(rl_losses.critic_names())}")
     p.add_argument("--budget-min", type=int, help="smallest fidelity, environment steps per seed "
                                                   "(default: budget-max / 27)")
     p.add_argument("--budget-max", type=int,
@@ -45,22 +55,42 @@ def register(subparsers) -> None:
     p.add_argument("--gpus-per-trial", type=float,
                    help="GPUs each trial requests on a Ray GPU cluster, e.g. 1 (default 0: no GPU reserved)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--out", required=True, help="output folder (new or empty)")
-    p.set_defaults(func=run)
+    p.add_argument("--out", required=True, help="output folder (new, empty, or an interrupted run of the same "
+                                                "settings, which resumes)")
 
 
-def run(args) -> int:
-    given = {name: getattr(args, name) for name in ("budget_max", "eta", "seed", "num_seeds", "objective")
+def config_of(args, base: tune.TuneConfig | None = None) -> tune.TuneConfig:
+    """The TuneConfig of the flags: ``base`` (default: TuneConfig's defaults) with the flags given applied."""
+    given = {name: getattr(args, name) for name in ("env", "critic", "budget_min", "budget_max", "fevals", "brackets",
+                                                    "eta", "seed", "num_seeds", "objective")
              if getattr(args, name) is not None}  # the rest: TuneConfig's defaults, defined once there
-    config = tune.TuneConfig(env=args.env, critic=args.critic, budget_min=args.budget_min, fevals=args.fevals,
-                             brackets=args.brackets, overrides=tune.parse_overrides(args.overrides), **given)
+    if args.overrides:
+        given["overrides"] = {**(base.overrides if base is not None else {}), **tune.parse_overrides(args.overrides)}
+    if base is not None:
+        if "fevals" in given or "brackets" in given:  # one budget kind: the flag replaces the preset's
+            given = {"fevals": None, "brackets": None, **given}
+        return dataclasses.replace(base, **given)
+    return tune.TuneConfig(**given)
+
+
+def executor_of(args):
+    """The executor of --executor, --ray-address, --num-cpus and --gpus-per-trial (to be closed)."""
     options = {}
     if args.gpus_per_trial is not None:
         if args.executor != "ray":
             raise ValueError("--gpus-per-trial needs --executor ray")
         options["gpus_per_task"] = args.gpus_per_trial
-    with make_executor(args.executor, address=args.ray_address, num_cpus=args.num_cpus, **options) as ex:
-        result = tune.run(config, args.out, executor=ex, progress=not args.quiet)
+    return make_executor(args.executor, address=args.ray_address, num_cpus=args.num_cpus, **options)
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def run(args) -> int:
+    config = config_of(args)
+    with executor_of(args) as ex:
+        result = tune.run(config, args.out, executor=ex, progress=None if args.quiet else _stderr)
     h = result.headline
     print(f"incumbent: trial {h['best trial']} (of {h['trials']} trials), fitness {h['best fitness']:.4g} "
           f"({config.objective}) at {h['best fidelity']} steps -> {result.out / 'incumbent.json'} "
