@@ -231,7 +231,7 @@ def test_run_folder_json_is_read_back_with_nan_restored(tmp_path):
     io.write_json(tmp_path / "run.json", {"final": float("nan"), "returns": [1.0, float("inf")]})
     back = io.read_json(tmp_path / "run.json")
     assert math.isnan(back["final"]) and back["returns"] == [1.0, math.inf]
-    for module in ("control", "locomotion", "demo", "outdir"):
+    for module in ("control/compute", "locomotion/compute", "cli/demo", "runtime/outdir"):
         source = (ROOT / "studies" / f"{module}.py").read_text()
         assert "json.loads" not in source.replace("json.loads(json.dumps", ""), module  # all through hjb_toolkit.io
 
@@ -239,7 +239,7 @@ def test_run_folder_json_is_read_back_with_nan_restored(tmp_path):
 # --- noise on stderr -------------------------------------------------------------------------------
 
 def test_the_stderr_filter_drops_the_pjrt_and_mujoco_totalmass_lines_only():
-    code = ("import os, sys; from studies.cli import drop_stderr_lines; drop_stderr_lines(); "
+    code = ("import os, sys; from studies.cli.main import drop_stderr_lines; drop_stderr_lines(); "
             "os.write(2, b'W1218 05:56:03.892884 5542 pjrt_executable.cc:642] Assume version compatibility. '"
             "b'PjRt-IFRT does not track XLA executable versions.\\n'); "
             "os.write(2, b'W1218 other warning\\n'); "
