@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 
 from rl import train_loop
-from studies import locomotion, locomotion_render, outdir
-from studies.cli import main
+from studies import locomotion
+from studies.locomotion import render as locomotion_render
+from studies.runtime import outdir
+from studies.runtime.executor import make_executor
+from studies.cli.main import main
 from golden_tables import assert_same_table
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -43,7 +46,7 @@ def test_quick_grid_gives_the_golden_tables(quick_grid):
 
 def test_render_reads_the_tables_back(quick_grid, tmp_path):
     """locomotion_render draws the same summary from the CSVs read back as from the tables in memory."""
-    from studies import locomotion_render
+    from studies.locomotion import render as locomotion_render
 
     out, result = quick_grid
     tables = locomotion_render.read_tables(out)
@@ -108,7 +111,8 @@ def test_killed_cell_resumes_from_its_checkpoint(quick_grid, tmp_path):
 def test_ray_backend_gives_the_local_csvs(quick_grid, tmp_path):
     import ray  # noqa: F401  (the distributed extra is part of the test install: fail, don't skip)
     config = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td",))
-    locomotion.run(config, tmp_path, executor="ray")
+    with make_executor("ray", num_cpus=2) as executor:
+        locomotion.run(config, tmp_path, executor=executor)
     key = config.runs()[0].key
     ours = np.genfromtxt(tmp_path / "runs" / key / "returns.csv", delimiter=",", names=True)
     local = np.genfromtxt(quick_grid[0] / "runs" / key / "returns.csv", delimiter=",", names=True)
