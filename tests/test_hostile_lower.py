@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from hjb_toolkit import io
-from studies.cli import main
+from studies.cli.main import main
 
 _FDOPEN = os.fdopen  # the real one (the tests below replace os.fdopen, which io.os shares)
 
