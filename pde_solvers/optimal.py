@@ -86,14 +86,20 @@ class PolicyIterationResult:
 
 def interpolator(axes: tuple[np.ndarray, ...], values: np.ndarray) -> Callable[[jax.Array], jax.Array]:
     """Multilinear interpolation of ``values`` (*nodes, k) on a uniform tensor grid, as a jax
-    function of one point (n,) → (k,), constant beyond the walls."""
-    lower = jnp.asarray([a[0] for a in axes])
-    step = jnp.asarray([a[1] - a[0] for a in axes])
-    table = jnp.asarray(np.moveaxis(values, -1, 0))  # (k, *nodes)
+    function of one point (n,) → (k,), constant beyond the walls.
+
+    The grid and table are kept in NumPy and cast when ``f`` is called: to float64 where JAX's x64
+    mode is on then, else to float32 (what JAX would truncate them to anyway, but without its
+    "float64 requested" warning for a table built under ``jax.enable_x64`` and read outside it)."""
+    lower = np.asarray([a[0] for a in axes], dtype=np.float64)
+    step = np.asarray([a[1] - a[0] for a in axes], dtype=np.float64)
+    table = np.moveaxis(np.asarray(values, dtype=np.float64), -1, 0)  # (k, *nodes)
 
     def f(s):
-        coords = (s - lower) / step
-        return jnp.stack([map_coordinates(t, list(coords), order=1, mode="nearest") for t in table])
+        dtype = jnp.promote_types(jnp.result_type(s), jax.dtypes.canonicalize_dtype(np.float64))
+        coords = (s - lower.astype(dtype)) / step.astype(dtype)
+        return jnp.stack([map_coordinates(jnp.asarray(t, dtype), list(coords), order=1, mode="nearest")
+                          for t in table.astype(dtype)])
 
     return f
 

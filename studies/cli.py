@@ -14,8 +14,9 @@ line points to ``hjbtk doctor``). ``--out`` is checked (:func:`studies.paths.che
 command starts its work. ``HJBTK_DEBUG=1`` shows the traceback instead.
 
 On the real command line (``main()`` without ``argv``) the two "PjRt-IFRT does not track XLA
-executable versions" warnings that XLA's C++ logging prints whenever a program comes from the
-persistent compilation cache, and MuJoCo's deprecation warning for Brax's own asset files
+executable versions" warnings and the "Target machine feature +prefer-no-gather is not supported"
+errors that XLA's C++ logging prints whenever a program comes from the persistent compilation
+cache (:data:`CPU_AOT_FEATURE_WARNING`), and MuJoCo's deprecation warning for Brax's own asset files
 (``settotalmass``), are dropped from stderr (:func:`drop_stderr_lines`); every other line passes
 through.
 """
@@ -136,7 +137,15 @@ MUJOCO_TOTALMASS_WARNING = b"compiler attribute 'settotalmass' is deprecated"
 """MuJoCo's compiler warning (C, on fd 2) for the ``settotalmass`` attribute of Brax's own asset
 file for halfcheetah, printed at every build of that environment; nothing a user can act on."""
 
-DROPPED_LINES = (PJRT_VERSION_WARNING, MUJOCO_TOTALMASS_WARNING)
+CPU_AOT_FEATURE_WARNING = b"Loading XLA:CPU AOT result. Target machine feature"
+"""The start of the error that XLA's ``cpu_aot_loader.cc`` logs (absl LOG(ERROR),
+C++, ~1.7 kB a line, "... could lead to SIGILL") for every program loaded from the persistent cache on
+a CPU whose compile features include LLVM's tuning flags ``+prefer-no-gather``/``+prefer-no-scatter``
+(this AMD EPYC): the host feature list never holds tuning flags, so the check fails even for a cache
+written on this same host. Keying the cache by CPU (tests' conftest) cannot prevent it; the program is
+the one this host compiled."""
+
+DROPPED_LINES = (PJRT_VERSION_WARNING, MUJOCO_TOTALMASS_WARNING, CPU_AOT_FEATURE_WARNING)
 """The stderr lines :func:`main` drops (unless HJBTK_DEBUG is set)."""
 
 
@@ -145,8 +154,8 @@ def drop_stderr_lines(needles: bytes | tuple[bytes, ...] = DROPPED_LINES) -> Non
 
     fd 2 becomes a pipe read by a thread that writes to the original stderr; C++ and Python writes
     both go through it. Everything but a partial line that could still become a matching absl
-    warning (it starts with ``W``) is forwarded at once, so progress lines ending in a carriage return are
-    not held back. At exit the original fd 2 is restored and the pipe drained.
+    warning or error (it starts with ``W`` or ``E``, up to 16 kB) is forwarded at once, so progress lines
+    ending in a carriage return are not held back. At exit the original fd 2 is restored and the pipe drained.
     """
     try:
         original = os.dup(2)
@@ -175,7 +184,7 @@ def drop_stderr_lines(needles: bytes | tuple[bytes, ...] = DROPPED_LINES) -> Non
             pending += chunk
             *lines, pending = pending.split(b"\n")
             forward(b"".join(line + b"\n" for line in lines if not dropped(line)))
-            if pending and not (pending.startswith(b"W") and len(pending) < 4096):
+            if pending and not (pending[:1] in (b"W", b"E") and len(pending) < 16384):
                 forward(pending)  # not an absl warning in the making (or a runaway one): pass it on
                 pending = b""
         if pending and not dropped(pending):

@@ -1,5 +1,9 @@
 """rl.evaluation.fit_value (Algorithm 1) on ou1d against the LQ closed form, with a small budget."""
 
+import dataclasses
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -113,11 +117,33 @@ def test_every_registered_loss_fits(ou1d):
         assert np.all(np.isfinite(res.history["loss"])), name
 
 
-def test_oracle_dtd_gets_the_model_keys(ou1d):
-    # needs="model": μ̄Δt and DΔt come from the problem (a KeyError-free fit is the check).
+def test_oracle_dtd_gets_the_model_keys(ou1d, monkeypatch):
+    # needs="model": the loss's batch holds μ̄(s)Δt and D(s)Δt of the problem at the batch's states
+    # (noise 1: D unscaled). A spy in the registry records what fit_value feeds the real loss.
+    problem = ou1d[0]
+    seen = []
+    real = losses.oracle_dtd
+
+    @functools.wraps(real)  # the same signature: fit_value passes the options it takes
+    def spy(value_fn, params, batch, **kw):
+        jax.debug.callback(lambda *a: seen.append([np.asarray(x) for x in a]),
+                           batch["obs"], batch["drift"], batch["diffusion"])
+        return real(value_fn, params, batch, **kw)
+
+    monkeypatch.setitem(losses.LOSSES, "oracle-dtd",
+                        dataclasses.replace(losses.LOSSES["oracle-dtd"], build=lambda beta: spy))
     cfg = FitConfig(n_paths=20, n_steps=5, n_updates=4, batch_size=16, hidden=(4,), log_every=2)
-    res = fit_value(ou1d[0], "oracle-dtd", DT, config=cfg)
+    res = fit_value(problem, "oracle-dtd", DT, config=cfg)
     assert np.all(np.isfinite(res.history["loss"]))
+    assert len(seen) >= cfg.n_updates  # once per update (more if a guard re-evaluates)
+    for obs, drift, diffusion in seen:
+        assert obs.shape == (16, 1) and drift.shape == (16, 1) and diffusion.shape == (16, 1, 1)
+        # float32 on both sides (the fit's data are float32): a few ulps
+        np.testing.assert_allclose(drift, np.asarray(jax.vmap(problem.drift)(jnp.asarray(obs))) * DT,
+                                   rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(diffusion, np.asarray(jax.vmap(problem.diffusion)(jnp.asarray(obs))) * DT,
+                                   rtol=1e-5, atol=1e-7)
+    assert np.ptp(np.concatenate([d[1] for d in seen])) > 0  # the drift varies with s: not a constant stand-in
 
 
 def test_a_loss_the_data_cannot_feed_is_refused():

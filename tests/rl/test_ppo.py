@@ -2,8 +2,10 @@
 
 Compilation dominates (tens of seconds per trainer on this CPU), so the trainers are built once
 per critic in module-scoped fixtures and every test reuses them (rl.train_loop caches trainers
-and compiled chunks per configuration). The positional backend compiles and steps faster than
-the paper's generalized one; the physics does not matter for what is tested here.
+and compiled chunks per configuration). Learning is tested on hopper (positional backend, which
+compiles and steps faster than the paper's generalized one: tests/tiny.py's TINY_HOPPER); the
+mechanics (outputs on disk, resume, refused resumes) on tests/tiny.py's TINY_SDE, whose program
+tests/studies/test_interrupts.py compiles too: they do not depend on the physics.
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ from rl.ppo import PPOConfig, critic_loss_fn, gae
 from rl.presets import from_preset, load_preset, paper_preset
 from rl.train_loop import LRUCache, get_trainer, run_training
 
-# Small but real: 16 envs x 16 steps per update, 12 chunks of 3 updates = 9216 steps per seed.
+# Small but real: 16 envs x 16 steps per update, 12 chunks of 3 updates = 9216 steps per seed
+# (tests/tiny.py's TINY_HOPPER; the tests below that only need a valid config use it too).
 SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128, num_epochs=4,
              hidden_sizes=(64, 64), total_timesteps=9216, updates_per_chunk=3, num_seeds=2,
              learning_rate=1e-3)
@@ -34,6 +37,12 @@ SMALL = dict(backend="positional", num_envs=16, num_steps=16, minibatch_size=128
 
 def small_config(critic: str, **kw) -> PPOConfig:
     return from_preset("paper", env="hopper", critic=critic, **{**SMALL, **kw})
+
+
+def test_small_is_the_shared_tiny_hopper(tiny_hopper):
+    """SMALL must stay tests/tiny.py's TINY_HOPPER, or this module compiles a program of its own."""
+    for critic in ("td", "beta-dtd"):
+        assert small_config(critic, beta=None if critic == "td" else 0.5) == tiny_hopper(critic)
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +88,13 @@ def trained(tmp_path_factory) -> dict:
     return _Trained(tmp_path_factory)
 
 
+@pytest.fixture(scope="module")
+def trained_sde(tmp_path_factory, tiny_sde):
+    """One finished TD run of the tiny SDE configuration (2 seeds, 8 chunks): the mechanics' run."""
+    cfg = tiny_sde("td")
+    return cfg, run_training(cfg, tmp_path_factory.mktemp("sde-td"), progress=False)
+
+
 # td and beta-dtd (the paper's pair) in the default run; the other two β-mixtures share every code
 # path but the critic loss, whose gradients tests/rl/test_losses.py checks: slow (a compile each).
 @pytest.mark.parametrize("critic", ["td", pytest.param("beta-naive-dtd", marks=pytest.mark.slow), "beta-dtd",
@@ -93,8 +109,10 @@ def test_each_critic_beats_random_policy(trained, random_return, critic):
     assert result.final_return > 1.5 * random_return, (result.final_return, random_return)
 
 
-def test_outputs_on_disk(trained):
-    cfg, result = trained["td"]
+def test_outputs_on_disk(trained_sde):
+    cfg, result = trained_sde
+    assert result.completed and result.diverged is None
+    assert np.isfinite(result.final_return)  # 256 steps per env: every env ends a 200-step episode
     d = result.out_dir
     for name in ("returns.csv", "returns_seed0.csv", "returns_seed1.csv", "train.json", "returns.png"):
         assert (d / name).is_file(), name
@@ -106,12 +124,16 @@ def test_outputs_on_disk(trained):
     assert np.isclose(float(mean), result.final_return)
     record = json.loads((d / "train.json").read_text())
     assert record["config"]["critic"] == "td" and record["completed"]
+    assert PPOConfig.from_dict(record["config"]) == cfg
     assert record["versions"]["brax"] == "0.14.2"
-    assert np.isclose(record["discount_rate"], -np.log(0.99) / 0.008, rtol=1e-5)
+    # γ = −log(discount)/Δt: the env's Δt (lq2d's, the SDE's own), and hopper's 0.008 s
+    trainer = get_trainer(cfg)
+    assert record["dt"] == pytest.approx(trainer.dt, rel=1e-12) and np.isclose(record["discount_rate"], -np.log(cfg.discount) / trainer.dt, rtol=1e-5)
+    assert np.isclose(get_trainer(small_config("td")).discount_rate, -np.log(0.99) / 0.008, rtol=1e-5)
 
 
-def test_resume_matches_uninterrupted_run(trained, tmp_path):
-    cfg, full = trained["td"]
+def test_resume_matches_uninterrupted_run(trained_sde, tmp_path):
+    cfg, full = trained_sde
     part = run_training(cfg, tmp_path, progress=False, max_chunks=2)
     assert not part.completed and part.returns.shape[1] == 2
     resumed = run_training(cfg, tmp_path, resume=True, progress=False)
@@ -120,8 +142,8 @@ def test_resume_matches_uninterrupted_run(trained, tmp_path):
     assert (tmp_path / "returns_seed1.csv").read_text() == (full.out_dir / "returns_seed1.csv").read_text()
 
 
-def test_resume_errors_leave_disk_untouched(trained, tmp_path):
-    cfg, full = trained["td"]
+def test_resume_errors_leave_disk_untouched(trained_sde, tmp_path):
+    cfg, full = trained_sde
     with pytest.raises(ValueError, match="no checkpoint"):
         run_training(cfg, tmp_path / "empty", resume=True, progress=False)
     assert not (tmp_path / "empty").exists()
