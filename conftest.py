@@ -73,8 +73,9 @@ def jax_cache_dir() -> Path:
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(jax_cache_dir()))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-# jax evicts least recently used entries beyond this size (bytes); a full default run writes ~1 GB.
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))
+# No JAX_COMPILATION_CACHE_MAX_SIZE: with it jax keeps an "-atime" file per entry and fails ("Error
+# writing persistent compilation cache entry", a UserWarning) on any entry written without one, as by
+# a process that had no size limit (hjbtk itself). The folder is per jax/jaxlib version: delete it freely.
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 

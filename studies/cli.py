@@ -98,13 +98,54 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _writable(folder: str) -> bool:
+    """Whether ``folder`` exists or can be made, and a file can be created in it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        import tempfile
+
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def _writable_caches() -> None:
+    """Point JAX's compilation cache and Matplotlib's cache at folders that can be written.
+
+    Defaults: ``$XDG_CACHE_HOME/hjb-toolkit/jax`` (``~/.cache/...``) and Matplotlib's own
+    (``$MPLCONFIGDIR``, else ``$XDG_CONFIG_HOME/matplotlib``, else ``~/.config/matplotlib``). Where a
+    default cannot be written (a read-only or missing HOME), ``<tmp>/hjb-toolkit-<uid>/`` is used
+    instead and one line on stderr says so: otherwise JAX warns on every cache access and
+    Matplotlib at import."""
+    import tempfile
+
+    fallback = os.path.join(tempfile.gettempdir(), f"hjb-toolkit-{os.getuid()}")
+    moved = []
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        folder = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "hjb-toolkit", "jax")
+        if not _writable(folder):
+            moved.append((folder, os.path.join(fallback, "jax")))
+            folder = moved[-1][1] if _writable(moved[-1][1]) else ""  # "": no cache at all
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    if "MPLCONFIGDIR" not in os.environ:
+        config_home = os.environ.get("XDG_CONFIG_HOME") or os.path.expanduser("~/.config")
+        if not _writable(os.path.join(config_home, "matplotlib")):
+            moved.append((os.path.join(config_home, "matplotlib"), os.path.join(fallback, "matplotlib")))
+            if _writable(moved[-1][1]):
+                os.environ["MPLCONFIGDIR"] = moved[-1][1]
+    if moved:
+        print("hjbtk: note: " + "; ".join(f"{a} is not writable, cache in {b if _writable(b) else 'none'}"
+                                          for a, b in moved), file=sys.stderr)
+
+
 def _enable_compilation_cache() -> None:
     """Keep compiled XLA programs on disk between runs (Brax/PPO programs take a minute to compile).
 
-    ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable.
+    ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable. A default
+    folder that cannot be written is replaced by a temporary one (:func:`_writable_caches`).
     """
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
-        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "hjb-toolkit", "jax"))
+    _writable_caches()
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     jax = sys.modules.get("jax")
     if jax is not None:  # imported already (a caller in the same process): its config read the env too early

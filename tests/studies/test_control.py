@@ -120,9 +120,15 @@ TINY = ControlConfig(problems=("lq2d",), critics=("td", "beta-dtd"), dts=(None,)
                                                  reference_cells=24))
 
 
-def test_study_writes_its_outputs_resumes_and_refuses_a_foreign_folder(tmp_path):
-    out = tmp_path / "control"
-    result = control.run(TINY, out)
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    """One run of the TINY study (two tests read it: its outputs and resume, and render)."""
+    out = tmp_path_factory.mktemp("tiny") / "control"
+    return out, control.run(TINY, out)
+
+
+def test_study_writes_its_outputs_resumes_and_refuses_a_foreign_folder(tiny_study, tmp_path):
+    out, result = tiny_study
     assert result.summary.is_file() and result.study == "control"
     for name in ("curves.csv", "final.csv", "steps_to_threshold.csv", "run_info.csv", "references.csv",
                  "figure_lq2d.png", "figure_lq2d.pdf", "config.json"):
@@ -156,6 +162,7 @@ def test_study_writes_its_outputs_resumes_and_refuses_a_foreign_folder(tmp_path)
 GOLDEN = Path(__file__).parent / "golden" / "control"
 
 
+@pytest.mark.golden
 def test_quick_preset_gives_the_golden_tables(tmp_path):
     """The quick preset's tables equal those of the code before the study contract (golden/control,
     written by the original code; PPO on CPU with fixed seeds is deterministic run to run)."""
@@ -165,13 +172,13 @@ def test_quick_preset_gives_the_golden_tables(tmp_path):
     assert set(result.headline) == {f"{q} {c}" for q in control.HEADLINE_QUANTITIES for c in ("td", "beta-dtd")}
 
 
-def test_render_reads_the_tables_back(tmp_path):
+def test_render_reads_the_tables_back(tiny_study):
     """control_render draws the same summary from the CSVs read back as from the tables in memory."""
     from studies import control_render
 
-    out = tmp_path / "c"
-    result = control.run(TINY, out)
+    out, result = tiny_study
     text = result.summary.read_text()
+    (out / "summary.md").unlink()  # render must write it again (the other figures and CSVs stay)
     control_render.render(control_render.read_tables(out), out, TINY)
     assert (out / "summary.md").read_text() == text
 

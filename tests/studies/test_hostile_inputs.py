@@ -252,6 +252,62 @@ def test_the_stderr_filter_drops_the_pjrt_and_mujoco_totalmass_lines_only():
     assert r.stderr == b"W1218 other warning\npython line\nprogress\r"
 
 
+def test_the_stderr_filter_drops_the_cpu_feature_lines_even_in_pieces():
+    """XLA's ~1.7 kB "Target machine feature +prefer-no-gather is not supported" error (one per program
+    loaded from the cache) is dropped even when it reaches the pipe in several writes."""
+    line = (b"E1221 14:07:49.560808 8190 cpu_aot_loader.cc:220] Loading XLA:CPU AOT result. Target machine "
+            b"feature +prefer-no-gather is not  supported on the host machine. " + b"[+64bit,+adx]" * 150
+            + b" ... could lead to SIGILL\n")
+    code = ("import os, sys, time; from studies.cli import drop_stderr_lines; drop_stderr_lines(); "
+            f"line = {line!r}; "
+            "[(os.write(2, line[i:i + 500]), time.sleep(0.01)) for i in range(0, len(line), 500)]; "
+            "os.write(2, b'E1221 another error\\n')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, cwd=ROOT, timeout=60,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == b"E1221 another error\n"
+
+
+def _hjbtk(env: dict, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "studies", *args], capture_output=True, text=True, cwd=cwd,
+                          env=env, timeout=900)
+
+
+def test_train_resume_and_evaluate_print_nothing_on_stderr(tmp_path, tiny_preset):
+    """Issue 30 item 8 / issue 31 item 6, as a user runs them (subprocesses, the real stderr): train
+    (no float64 UserWarnings), train --resume (its programs come from the compilation cache that
+    train and the test session wrote: no cpu_aot_loader feature lines, no PjRt lines) and evaluate
+    print nothing on stderr. With an unwritable HOME (a file) the caches go to a temporary folder,
+    and one line says where."""
+    env = {k: v for k, v in os.environ.items() if k not in ("HJBTK_DEBUG", "PYTHONWARNINGS")}
+    env["PYTHONPATH"] = str(ROOT)
+    run = tmp_path / "run"
+    r = _hjbtk(env, "train", "--env", "sde:lq2d", "--critic", "td", "--preset", tiny_preset("sde"), "--seeds", "2",
+               "--timesteps", "1024", "--quiet", "--out", str(run), cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.startswith("done"), r.stderr
+    assert r.stderr == ""
+    r = _hjbtk(env, "train", "--resume", "--quiet", "--out", str(run), cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.startswith("done"), r.stderr
+    assert r.stderr == ""
+    r = _hjbtk(env, "evaluate", "ou1d", "--loss", "td", "--dt", "0.1", "--updates", "200", "--out",
+               str(tmp_path / "ev"), cwd=tmp_path)
+    assert r.returncode == 0 and "wrote" in r.stdout, r.stderr
+    assert r.stderr == ""
+
+    # HOME is a file: ~/.cache and ~/.config cannot be made (even by root)
+    (tmp_path / "home").write_text("not a folder")
+    for k in ("JAX_COMPILATION_CACHE_DIR", "MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME"):
+        env.pop(k, None)
+    env.update(HOME=str(tmp_path / "home"), TMPDIR=str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    r = _hjbtk(env, "train", "--resume", "--quiet", "--out", str(run), cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.startswith("done"), r.stderr
+    fallback = tmp_path / "tmp" / f"hjb-toolkit-{os.getuid()}"
+    assert r.stderr == (f"hjbtk: note: {tmp_path}/home/.cache/hjb-toolkit/jax is not writable, cache in {fallback}/jax; "
+                        f"{tmp_path}/home/.config/matplotlib is not writable, cache in {fallback}/matplotlib\n")
+    assert any((fallback / "jax").iterdir())  # the exact evaluation's programs were cached there
+
+
 @pytest.mark.slow
 def test_a_cached_run_prints_no_pjrt_warning(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}

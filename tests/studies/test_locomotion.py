@@ -19,17 +19,32 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 GOLDEN = Path(__file__).parent / "golden" / "locomotion"
 
 
+GRID = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td", "beta-dtd"))
+"""The default run's grid: the quick preset less beta-naive-dtd (a compile of its own; its loss's
+gradients are tests/rl/test_losses.py's). The full quick preset is the golden test's (-m golden)."""
+
+
 @pytest.fixture(scope="module")
 def quick_grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("loco")
-    result = locomotion.run(locomotion.LocomotionConfig.quick(), out)
+    result = locomotion.run(GRID, out)
     return out, result
 
 
-def test_quick_grid_gives_the_golden_tables(quick_grid):
+def test_grid_runs_give_the_golden_returns(quick_grid):
+    """Each run of the grid is the quick preset's run of the same critic (cells are independent, the
+    seeds fixed): its returns.csv equals the golden one."""
+    out, _ = quick_grid
+    for run in GRID.runs():
+        assert_same_table(out / "runs" / run.key / "returns.csv", GOLDEN / "runs" / f"{run.key}.returns.csv")
+
+
+@pytest.mark.golden
+def test_quick_grid_gives_the_golden_tables(tmp_path):
     """The quick preset's tables equal those of the code before the study contract (golden/locomotion,
     written by the original code: runs.csv, aggregates.csv, power.csv and each run's returns.csv)."""
-    out, result = quick_grid
+    out = tmp_path / "loco"
+    result = locomotion.run(locomotion.LocomotionConfig.quick(), out)
     for name in ("runs", "aggregates", "power"):
         assert_same_table(out / f"{name}.csv", GOLDEN / f"{name}.csv")
     for run in locomotion.LocomotionConfig.quick().runs():
@@ -48,29 +63,29 @@ def test_render_reads_the_tables_back(quick_grid, tmp_path):
     out, result = quick_grid
     tables = locomotion_render.read_tables(out)
     assert set(tables) == {"runs", "aggregates", "power", "curves", "run_info"}
-    locomotion_render.render(tables, tmp_path, locomotion.LocomotionConfig.quick())
+    locomotion_render.render(tables, tmp_path, GRID)
     assert (tmp_path / "summary.md").read_text() == result.summary.read_text()
 
 
 def test_quick_grid_writes_every_output(quick_grid):
     out, result = quick_grid
-    runs = locomotion.LocomotionConfig.quick().runs()
-    assert len(runs) == 3  # hopper × noise 0 × three critics
+    runs = GRID.runs()
+    assert len(runs) == 2  # hopper × noise 0 × two critics
     for run in runs:
         header = (out / "runs" / run.key / "returns.csv").read_text().splitlines()[0]
         assert header == "x,mean,std,n_seeds"
         info = json.loads((out / "runs" / run.key / "run.json").read_text())
-        assert len(info["final_return"]) == locomotion.LocomotionConfig.quick().seeds
+        assert len(info["final_return"]) == GRID.seeds
         assert all(np.isfinite(info["final_return"]))
     for fig in ("figure1.png", "figure1.pdf"):
         assert (out / fig).stat().st_size > 1000
     assert (out / "figure1.png").read_bytes()[:8] == PNG_MAGIC
     rows = (out / "runs.csv").read_text().splitlines()
-    assert len(rows) == 1 + 3 * locomotion.LocomotionConfig.quick().seeds
+    assert len(rows) == 1 + 2 * GRID.seeds
     for name, table in result.tables.items():  # the tables are the CSVs' rows (those written)
         if table:
             assert len((out / f"{name}.csv").read_text().splitlines()) == 1 + len(table), name
-    assert {r["critic"] for r in result.tables["aggregates"]} == set(locomotion.FIGURE1_CRITICS)
+    assert {r["critic"] for r in result.tables["aggregates"]} == set(GRID.critics)
     assert len(result.tables["curves"]) == sum(len((out / "runs" / r.key / "returns.csv").read_text().splitlines()) - 1
                                                for r in runs)
     assert result.summary.is_file() and result.tables["critic_accuracy"] == []
@@ -84,7 +99,7 @@ def test_rerun_skips_finished_cells(quick_grid, monkeypatch):
     monkeypatch.setattr(train_loop, "run_training", boom)
     markers = sorted((out / "runs").glob("*/run.json"))
     before = [m.stat().st_mtime_ns for m in markers]
-    summary = locomotion.run(locomotion.LocomotionConfig.quick(), out).summary
+    summary = locomotion.run(GRID, out).summary
     assert [m.stat().st_mtime_ns for m in markers] == before  # no run was touched
     assert summary.is_file()
 
