@@ -69,8 +69,9 @@ def test_render_reads_the_tables_back(quick_grid, tmp_path):
 
 def test_quick_grid_writes_every_output(quick_grid):
     out, result = quick_grid
+    assert len(locomotion.LocomotionConfig.quick().runs()) == 3  # the preset: hopper × noise 0 × three critics
     runs = GRID.runs()
-    assert len(runs) == 2  # hopper × noise 0 × two critics
+    assert len(runs) == 2  # this grid: two of them
     for run in runs:
         header = (out / "runs" / run.key / "returns.csv").read_text().splitlines()[0]
         assert header == "x,mean,std,n_seeds"
