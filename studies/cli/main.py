@@ -14,8 +14,9 @@ line points to ``hjbtk doctor``). ``--out`` is checked (:func:`studies.runtime.p
 command starts its work. ``HJBTK_DEBUG=1`` shows the traceback instead.
 
 On the real command line (``main()`` without ``argv``) the two "PjRt-IFRT does not track XLA
-executable versions" warnings that XLA's C++ logging prints whenever a program comes from the
-persistent compilation cache, and MuJoCo's deprecation warning for Brax's own asset files
+executable versions" warnings and the "Target machine feature +prefer-no-gather is not supported"
+errors that XLA's C++ logging prints whenever a program comes from the persistent compilation
+cache (:data:`CPU_AOT_FEATURE_WARNING`), and MuJoCo's deprecation warning for Brax's own asset files
 (``settotalmass``), are dropped from stderr (:func:`drop_stderr_lines`); every other line passes
 through.
 """
@@ -95,13 +96,54 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _writable(folder: str) -> bool:
+    """Whether ``folder`` exists or can be made, and a file can be created in it."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        import tempfile
+
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def _writable_caches() -> None:
+    """Point JAX's compilation cache and Matplotlib's cache at folders that can be written.
+
+    Defaults: ``$XDG_CACHE_HOME/hjb-toolkit/jax`` (``~/.cache/...``) and Matplotlib's own
+    (``$MPLCONFIGDIR``, else ``$XDG_CONFIG_HOME/matplotlib``, else ``~/.config/matplotlib``). Where a
+    default cannot be written (a read-only or missing HOME), ``<tmp>/hjb-toolkit-<uid>/`` is used
+    instead and one line on stderr says so: otherwise JAX warns on every cache access and
+    Matplotlib at import."""
+    import tempfile
+
+    fallback = os.path.join(tempfile.gettempdir(), f"hjb-toolkit-{os.getuid()}")
+    moved = []
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        folder = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "hjb-toolkit", "jax")
+        if not _writable(folder):
+            moved.append((folder, os.path.join(fallback, "jax")))
+            folder = moved[-1][1] if _writable(moved[-1][1]) else ""  # "": no cache at all
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    if "MPLCONFIGDIR" not in os.environ:
+        config_home = os.environ.get("XDG_CONFIG_HOME") or os.path.expanduser("~/.config")
+        if not _writable(os.path.join(config_home, "matplotlib")):
+            moved.append((os.path.join(config_home, "matplotlib"), os.path.join(fallback, "matplotlib")))
+            if _writable(moved[-1][1]):
+                os.environ["MPLCONFIGDIR"] = moved[-1][1]
+    if moved:
+        print("hjbtk: note: " + "; ".join(f"{a} is not writable, cache in {b if _writable(b) else 'none'}"
+                                          for a, b in moved), file=sys.stderr)
+
+
 def _enable_compilation_cache() -> None:
     """Keep compiled XLA programs on disk between runs (Brax/PPO programs take a minute to compile).
 
-    ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable.
+    ``JAX_COMPILATION_CACHE_DIR`` overrides the folder; set it to an empty string to disable. A default
+    folder that cannot be written is replaced by a temporary one (:func:`_writable_caches`).
     """
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
-        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "hjb-toolkit", "jax"))
+    _writable_caches()
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     jax = sys.modules.get("jax")
     if jax is not None:  # imported already (a caller in the same process): its config read the env too early
@@ -134,7 +176,15 @@ MUJOCO_TOTALMASS_WARNING = b"compiler attribute 'settotalmass' is deprecated"
 """MuJoCo's compiler warning (C, on fd 2) for the ``settotalmass`` attribute of Brax's own asset
 file for halfcheetah, printed at every build of that environment; nothing a user can act on."""
 
-DROPPED_LINES = (PJRT_VERSION_WARNING, MUJOCO_TOTALMASS_WARNING)
+CPU_AOT_FEATURE_WARNING = b"Loading XLA:CPU AOT result. Target machine feature"
+"""The start of the error that XLA's ``cpu_aot_loader.cc`` logs (absl LOG(ERROR),
+C++, ~1.7 kB a line, "... could lead to SIGILL") for every program loaded from the persistent cache on
+a CPU whose compile features include LLVM's tuning flags ``+prefer-no-gather``/``+prefer-no-scatter``
+(this AMD EPYC): the host feature list never holds tuning flags, so the check fails even for a cache
+written on this same host. Keying the cache by CPU (tests' conftest) cannot prevent it; the program is
+the one this host compiled."""
+
+DROPPED_LINES = (PJRT_VERSION_WARNING, MUJOCO_TOTALMASS_WARNING, CPU_AOT_FEATURE_WARNING)
 """The stderr lines :func:`main` drops (unless HJBTK_DEBUG is set)."""
 
 
@@ -143,8 +193,8 @@ def drop_stderr_lines(needles: bytes | tuple[bytes, ...] = DROPPED_LINES) -> Non
 
     fd 2 becomes a pipe read by a thread that writes to the original stderr; C++ and Python writes
     both go through it. Everything but a partial line that could still become a matching absl
-    warning (it starts with ``W``) is forwarded at once, so progress lines ending in a carriage return are
-    not held back. At exit the original fd 2 is restored and the pipe drained.
+    warning or error (it starts with ``W`` or ``E``, up to 16 kB) is forwarded at once, so progress lines
+    ending in a carriage return are not held back. At exit the original fd 2 is restored and the pipe drained.
     """
     try:
         original = os.dup(2)
@@ -173,7 +223,7 @@ def drop_stderr_lines(needles: bytes | tuple[bytes, ...] = DROPPED_LINES) -> Non
             pending += chunk
             *lines, pending = pending.split(b"\n")
             forward(b"".join(line + b"\n" for line in lines if not dropped(line)))
-            if pending and not (pending.startswith(b"W") and len(pending) < 4096):
+            if pending and not (pending[:1] in (b"W", b"E") and len(pending) < 16384):
                 forward(pending)  # not an absl warning in the making (or a runaway one): pass it on
                 pending = b""
         if pending and not dropped(pending):
