@@ -311,7 +311,7 @@ def _make_train(problem: FixedPolicyProblem, loss_name: str, beta, config: FitCo
         # V ≈ ρ/γ in size: the RMS reward rate of the data over γ (floored: ρ ≡ 0 is allowed).
         rms = jnp.sqrt(jnp.sum(used * (data["reward"] / dt) ** 2) / jnp.sum(used))
         scale = jnp.maximum(rms / gamma, 1e-3)
-        value_fn = lambda p, s: scale * net.apply(p, s)
+        value_fn = net.value_fn(scale)  # scale·V_θ, with the fused second-order pass (rl.losses.MODES)
         params = net.init(k_net)
         opt_state = optimizer.init(params)
 

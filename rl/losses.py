@@ -146,14 +146,46 @@ def _regression(prediction, target, mask, extra: dict | None = None) -> tuple[ja
 
 # ----------------------------------------------------------------------------- dTD prediction
 
-_MODES = ("forward-over-forward", "forward-over-reverse")
+#: How the dTD terms ∇V·Δs and ΔsᵀHΔs are computed (the ``mode`` option of every dTD-family loss):
+#:
+#: - ``"auto"`` (the default): ``"fused"`` when the value function offers it, else
+#:   ``"forward-over-forward"``;
+#: - ``"fused"``: the value function's own one-pass Taylor forward, ``value_fn.taylor(params, s, ds,
+#:   second_order) -> (V, ∇V·Δs, ΔsᵀHΔs)`` (rl.networks.MLPValueFn: the MLP critics of rl.ppo and
+#:   rl.evaluation.fit_value), three streams through each layer, differentiated by reverse mode
+#:   (issue 32); a value function without it is an error;
+#: - ``"forward-over-forward"``: nested ``jax.jvp`` along Δs per row (the reference, any value_fn);
+#: - ``"forward-over-reverse"``: ``jax.jvp`` of ``jax.value_and_grad`` (one HVP) per row.
+#:
+#: All agree to round-off (tests/rl/test_networks.py, tests/rl/test_losses.py).
+MODES = ("auto", "fused", "forward-over-forward", "forward-over-reverse")
+_MODES = MODES
+DEFAULT_MODE = "auto"
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {list(MODES)}, got {mode!r}")
+
+
+def _taylor_of(value_fn: ValueFn, mode: str):
+    """The value function's fused pass when ``mode`` asks for it (``auto``, ``fused``), else None."""
+    _check_mode(mode)
+    if mode not in ("auto", "fused"):
+        return None
+    taylor = getattr(value_fn, "taylor", None)
+    if taylor is None and mode == "fused":
+        raise ValueError("mode='fused' needs a value function with a fused Taylor pass (a `taylor` method, e.g. "
+                         "rl.networks.MLPValueFn); this one has none: use mode 'auto' or 'forward-over-forward'")
+    return taylor
 
 
 def _dtd_row(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool,
              mode: str = "forward-over-forward"):
     """(V(s), ∇V(s)·Δs + ½ΔsᵀH(s)Δs) for one state, sharing one forward pass.
 
-    ``forward-over-forward`` (default): the inner ``jax.jvp`` along Δs gives (V, ∇V·Δs); the
+    ``forward-over-forward`` (the reference, and ``"auto"``'s choice for a value function without a
+    fused pass, :data:`MODES`): the inner ``jax.jvp`` along Δs gives (V, ∇V·Δs); the
     outer ``jax.jvp`` of that, again along Δs, gives (∇V·Δs, ΔsᵀHΔs) — the second directional
     derivative, i.e. ΔsᵀHΔs without ever forming HΔs. Everything is forward mode along one
     direction, O(n) like the HVP of the paper's §5.3 but cheaper under the parameter gradient that
@@ -178,15 +210,20 @@ def _dtd_row(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_orde
 
 
 def _dtd_terms(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool,
-               mode: str = "forward-over-forward"):
-    """Batched :func:`_dtd_row`: (B, n), (B, n) → ((B,) values, (B,) predictions)."""
-    if mode not in _MODES:
-        raise ValueError(f"mode must be one of {list(_MODES)}, got {mode!r}")
-    return jax.vmap(_dtd_row, in_axes=(None, None, 0, 0, None, None))(value_fn, params, s, ds, second_order, mode)
+               mode: str = DEFAULT_MODE):
+    """(B, n), (B, n) → ((B,) values V(s), (B,) predictions ∇V·Δs + ½ΔsᵀHΔs): the value function's
+    fused pass for the whole batch (:data:`MODES`), else :func:`_dtd_row` vmapped over the rows.
+    Δs is a constant of the computation either way."""
+    taylor = _taylor_of(value_fn, mode)
+    if taylor is not None:
+        v, first, second = taylor(params, s, jax.lax.stop_gradient(ds), second_order)
+        return v, (first + 0.5 * second if second_order else first)
+    row_mode = "forward-over-forward" if mode == "auto" else mode
+    return jax.vmap(_dtd_row, in_axes=(None, None, 0, 0, None, None))(value_fn, params, s, ds, second_order, row_mode)
 
 
 def dtd_prediction(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, second_order: bool = True,
-                   mode: str = "forward-over-forward") -> jax.Array:
+                   mode: str = DEFAULT_MODE) -> jax.Array:
     """The dTD prediction ∇V(s)·Δs + ½ ΔsᵀH(s)Δs for a batch, H = ∇²V.
 
     Args:
@@ -200,10 +237,12 @@ def dtd_prediction(value_fn: ValueFn, params, s: jax.Array, ds: jax.Array, secon
     Returns:
       (B,) predictions: the paper's Table 1 dTD prediction multiplied by Δt (§6.1 scaling).
 
-      mode: "forward-over-forward" (default: nested ``jax.jvp`` along Δs, the second directional
-        derivative ΔsᵀHΔs directly) or "forward-over-reverse" (``jax.jvp`` of
-        ``jax.value_and_grad``: one Hessian-vector product HΔs, then Δsᵀ(HΔs)). Both are O(n) per
-        row (paper §5.3) and agree to round-off; the first is cheaper (see :func:`_dtd_row`).
+      mode: one of :data:`MODES`: "auto" (default: the value function's fused one-pass Taylor
+        forward where it has one, rl.networks.MLPValueFn, else the nested jvp), "fused" (that pass,
+        required), "forward-over-forward" (nested ``jax.jvp`` along Δs, the second directional
+        derivative ΔsᵀHΔs directly: the reference) or "forward-over-reverse" (``jax.jvp`` of
+        ``jax.value_and_grad``: one Hessian-vector product HΔs, then Δsᵀ(HΔs)). All are O(n) per
+        row (paper §5.3) and agree to round-off; the fused pass is the cheapest (issue 32).
     """
     s = jnp.asarray(s)
     ds = jnp.asarray(ds)
@@ -237,7 +276,7 @@ def td(value_fn: ValueFn, params, batch: Batch, *, discount) -> tuple[jax.Array,
 
 
 def naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
-              mode: str = "forward-over-forward", mask_reflected: bool = False) -> tuple[jax.Array, dict]:
+              mode: str = DEFAULT_MODE, mask_reflected: bool = False) -> tuple[jax.Array, dict]:
     """naive-dTD: prediction −log(γ_d)·V(s), target r + ∇V̄(s)·Δs + ½ΔsᵀH̄(s)Δs.
 
     Table 1, second row (γV(s_t) against ρ + Δs/Δt·∇V + ½ΔsΔsᵀ/Δt:∇²V), times Δt by §6.1:
@@ -255,7 +294,7 @@ def naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order
 
 
 def dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
-        target_state: str = "next", mode: str = "forward-over-forward", mask_reflected: bool = False
+        target_state: str = "next", mode: str = DEFAULT_MODE, mask_reflected: bool = False
         ) -> tuple[jax.Array, dict]:
     """dTD: prediction ∇V(s)·Δs + ½ΔsᵀH(s)Δs, target −r − log(γ_d)·V̄(s′).
 
@@ -303,7 +342,7 @@ def _residual(value_fn: ValueFn, params, s, ds, reward, discount, second_order: 
 
 
 def iv_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
-           mode: str = "forward-over-forward", mask_reflected: bool = False) -> tuple[jax.Array, dict]:
+           mode: str = DEFAULT_MODE, mask_reflected: bool = False) -> tuple[jax.Array, dict]:
     """Lagged-instrument dTD: the surrogate masked mean of sg(δ_t)·z_t (one trajectory, model-free).
 
     - δ_t = r_t + ∇V(s_t)·Δs_t + ½Δs_tᵀH(s_t)Δs_t + log(γ_d)·V(s_t), held fixed (stop-gradient);
@@ -344,7 +383,7 @@ def iv_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: b
 
 
 def ds_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, second_order: bool = True,
-           mode: str = "forward-over-forward", mask_reflected: bool = False) -> tuple[jax.Array, dict]:
+           mode: str = DEFAULT_MODE, mask_reflected: bool = False) -> tuple[jax.Array, dict]:
     """Double-sampled dTD: masked mean of δ(s, s′₁)·δ(s, s′₂), gradients through both factors.
 
     δ(s, s′) = r + ∇V(s)·Δs + ½ΔsᵀH(s)Δs + log(γ_d)·V(s) with Δs = s′ − s (:func:`iv_dtd`). The two
@@ -536,7 +575,7 @@ def fused_td(value_fn: ValueFn, params, batch: Batch, *, discount) -> tuple[jax.
 
 def fused_beta_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, beta, one_minus_beta=None,
                    second_order: bool = True, target_state: str = "next",
-                   mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
+                   mode: str = DEFAULT_MODE) -> tuple[jax.Array, dict]:
     """mix(td, dtd, β) with one forward pass: the TD half regresses the dTD jvp's primal V(s).
 
     V̄(s′) (dTD target, and TD's when the batch has no target) is one forward pass shared by both
@@ -559,7 +598,7 @@ def fused_beta_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, beta, o
 
 
 def fused_beta_naive_dtd(value_fn: ValueFn, params, batch: Batch, *, discount, beta, one_minus_beta=None,
-                         second_order: bool = True, mode: str = "forward-over-forward") -> tuple[jax.Array, dict]:
+                         second_order: bool = True, mode: str = DEFAULT_MODE) -> tuple[jax.Array, dict]:
     """mix(td, naive_dtd, β) with one forward pass (both halves use the jvp's primal V(s))."""
     _check_discount(discount)
     v, prediction, next_v = _fused_parts(value_fn, params, batch, second_order, mode, "target" not in batch)
@@ -690,7 +729,7 @@ def get(name: str, beta: float | None = None) -> Loss:
     return spec(name).build(check_beta_for(name, beta))
 
 
-__all__ = ["LOSSES", "LossSpec", "NEEDS", "REFLECTION_KEYS", "TARGET_STATES", "beta_names", "check_beta_for", "critic_names", "ds_dtd",
+__all__ = ["DEFAULT_MODE", "LOSSES", "LossSpec", "MODES", "NEEDS", "REFLECTION_KEYS", "TARGET_STATES", "beta_names", "check_beta_for", "critic_names", "ds_dtd",
            "dt_order", "dtd", "dtd_prediction", "fused_beta_dtd", "fused_beta_naive_dtd", "fused_names", "fused_td", "get",
            "iv_dtd", "loss_names", "mix", "naive_dtd", "oracle_dtd", "register", "scaled", "spec", "td"]
 

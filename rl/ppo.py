@@ -355,13 +355,16 @@ def critic_loss_fn(config: PPOConfig) -> Callable:
     return bound
 
 
-def value_function(critic: nets.Critic, normalizer: nets.NormalizerState | None) -> Callable:
-    """V(params, s) = critic(normalise(s)) of the RAW observation s (the losses' value_fn)."""
+def value_function(critic: nets.Critic, normalizer: nets.NormalizerState | None) -> nets.MLPValueFn:
+    """V(params, s) = critic(normalise(s)) of the RAW observation s (the losses' value_fn).
 
-    def value_fn(critic_params, s):
-        return critic.apply(critic_params, nets.normalize(normalizer, s))
-
-    return value_fn
+    An ``rl.networks.MLPValueFn``: called, the plain forward pass; its ``taylor`` method is the
+    fused second-order pass the dTD critics use by default (``rl.losses.MODES``), through the
+    normaliser's constant affine map."""
+    if normalizer is None:
+        return nets.MLPValueFn(critic)
+    shift, scale = nets.normalizer_map(normalizer)
+    return nets.MLPValueFn(critic, shift, scale)
 
 
 # ----------------------------------------------------------------------------- collect
