@@ -137,7 +137,8 @@ def dense_layers(variables) -> list[dict]:
     return [layers[k] for k in names]
 
 
-def taylor_mlp(variables, activation: str, x: jax.Array, dx: jax.Array, second_order: bool = True):
+def taylor_mlp(variables, activation: str, x: jax.Array, dx: jax.Array, second_order: bool = True, *,
+               stacked: bool = False):
     """One forward pass of an MLP with a scalar head (:class:`MLP`, :class:`Critic`) carrying the
     value and its first two directional derivatives along ``dx``.
 
@@ -147,12 +148,16 @@ def taylor_mlp(variables, activation: str, x: jax.Array, dx: jax.Array, second_o
         z_l = W_lᵀh_{l−1} + b_l,   z_l′ = W_lᵀh_{l−1}′,   z_l″ = W_lᵀh_{l−1}″   (the bias only on the value)
         h_l = σ(z_l),              h_l′ = σ′(z_l)·z_l′,    h_l″ = σ″(z_l)·z_l′² + σ′(z_l)·z_l″
 
-    with h_0′ = Δ and h_0″ = 0 (the input is the line itself), and σ′, σ″ in closed form
-    (:data:`ACTIVATION_DERIVATIVES`). The streams of a layer are stacked on a leading axis, so each
-    Dense layer is one matmul of 3× (2× for the first, where h_0″ = 0) the rows. It returns
+    with h_0′ = Δ and h_0″ = 0 (the input is the line itself, so z_1″ = 0 and the first layer has
+    two streams), and σ′, σ″ in closed form (:data:`ACTIVATION_DERIVATIVES`). It returns
     (f, f′, f″) = (f(x), ∇f(x)·Δ, ΔᵀH_f(x)Δ): the values of the nested ``jax.jvp`` along Δ, in one
-    pass whose reverse mode (``jax.grad`` with respect to ``variables``) costs ≈ 3× a plain
-    forward-and-backward instead of the nested jvp's ≈ 6× (benchmarks/bench_critic.py).
+    pass whose reverse mode (``jax.grad`` with respect to ``variables``) costs ≈ 3 plain
+    forward-and-backward passes (three streams through each matmul, forward and back).
+
+    ``stacked``: the streams of a layer stacked on a leading axis, one matmul of 3× the rows per
+    layer, instead of one matmul per stream (the default). Same flops and values; on the 2-core
+    CPUs here the stacking and slicing cost more than the larger matmul saves
+    (benchmarks/bench_critic.py measures both).
 
     Args:
       variables: the MLP's flax variables ({"params": {"Dense_0": …, …}}).
@@ -167,6 +172,24 @@ def taylor_mlp(variables, activation: str, x: jax.Array, dx: jax.Array, second_o
     sigma = ACTIVATION_DERIVATIVES[activation]
     layers = dense_layers(variables)
     dx = jax.lax.stop_gradient(dx)
+    if stacked:
+        return _taylor_stacked(layers, sigma, x, dx, second_order)
+    h, h1, h2 = x, dx, None  # h_0, h_0′, h_0″ = 0 (None: a known zero)
+    for i, layer in enumerate(layers):
+        w = layer["kernel"]
+        z, z1 = h @ w + layer["bias"], h1 @ w
+        z2 = None if h2 is None else h2 @ w
+        if i == len(layers) - 1:
+            break
+        h, s1, s2 = sigma(z)
+        h1 = s1 * z1
+        if second_order:
+            h2 = s2 * z1 * z1 if z2 is None else s2 * z1 * z1 + s1 * z2
+    return z[..., 0], z1[..., 0], (z2[..., 0] if second_order else None)
+
+
+def _taylor_stacked(layers, sigma, x, dx, second_order: bool):
+    """:func:`taylor_mlp` with the streams stacked: (k, ..., width) arrays, one matmul per layer."""
     h = jnp.stack([x, dx])  # (2, ..., n): h_0, h_0′ (h_0″ = 0)
     for i, layer in enumerate(layers):
         z = h @ layer["kernel"]
@@ -212,12 +235,12 @@ class MLPValueFn:
         v = self.module.apply(params, self.inputs(s))
         return v if self.out_scale is None else self.out_scale * v
 
-    def taylor(self, params, s: jax.Array, ds: jax.Array, second_order: bool = True):
+    def taylor(self, params, s: jax.Array, ds: jax.Array, second_order: bool = True, *, stacked: bool = False):
         """(V(s), ∇V(s)·Δs, ΔsᵀH_V(s)Δs or None) for a batch s, ds (B, n) → (B,) each, in one
         forward pass (:func:`taylor_mlp`); Δs is a constant of the computation."""
         ds = jax.lax.stop_gradient(ds)
         dz = ds if self.scale is None else ds / self.scale
-        out = taylor_mlp(params, self.module.activation, self.inputs(s), dz, second_order)
+        out = taylor_mlp(params, self.module.activation, self.inputs(s), dz, second_order, stacked=stacked)
         if self.out_scale is None:
             return out
         return tuple(None if o is None else self.out_scale * o for o in out)
