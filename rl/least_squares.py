@@ -116,9 +116,29 @@ class LeastSquaresFit:
         if p.ndim != 2 or p.shape[1] != self.features.dim:
             raise ValueError(f"points must have shape (m, {self.features.dim}), got {p.shape}")
         with jax.enable_x64(True):
-            th = jnp.asarray(self.theta)
-            grad = jax.vmap(jax.grad(lambda s: jnp.dot(th, self.features.fn(s))))(jnp.asarray(p))
+            grad = _value_grad_fn(self.features)(jnp.asarray(self.theta), jnp.asarray(p))
             return np.asarray(grad, np.float64)
+
+
+_VALUE_GRAD_TRACES = [0]
+
+
+def value_grad_trace_count() -> int:
+    """How many times this process has traced the program of :meth:`LeastSquaresFit.value_grad`
+    (once per feature map and points shape: θ is an argument, so fits of one feature map share it)."""
+    return _VALUE_GRAD_TRACES[0]
+
+
+@functools.lru_cache(maxsize=32)
+def _value_grad_fn(features):
+    """The jitted ``(θ (p,), points (m, n)) -> ∇(θ·φ) (m, n)`` of one feature map (float64 under the
+    caller's ``jax.enable_x64``), cached per feature map."""
+
+    def gradients(theta, points):
+        _VALUE_GRAD_TRACES[0] += 1  # runs only while tracing
+        return jax.vmap(jax.grad(lambda s: jnp.dot(theta, features.fn(s))))(points)
+
+    return jax.jit(gradients)
 
 
 def check_method(method: str) -> str:
@@ -311,4 +331,4 @@ def solve(method: str, transitions: Transitions, features, *, discount_rate: flo
 
 
 __all__ = ["LeastSquaresFit", "METHODS", "ROW_KEYS", "check_method", "solve", "solve_system", "transition_rows",
-           "weighted_system"]
+           "value_grad_trace_count", "weighted_system"]

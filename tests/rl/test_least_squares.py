@@ -172,3 +172,31 @@ def test_bad_input_names_the_parameter():
         LS.solve("lstd", tr, features, discount_rate=1.0, dt=0.1, ridge=-1.0)
     fit = LS.solve("phibe1", tr, features, discount_rate=1.0, dt=0.1, ridge=1e-3)
     assert fit.value(np.zeros((3, 1))).shape == (3,) and fit.value_grad(np.zeros((3, 1))).shape == (3, 1)
+
+
+# --- value gradients trace once (issue 32) -----------------------------------------------------
+
+def test_value_grad_traces_once_per_shape_and_is_the_gradient():
+    """A second value_grad call with the same shapes (and another fit of the same features) does
+    not re-trace, a new points shape traces once; the result is ∇(θ·φ), checked against a central
+    difference of fit.value (float64, step 1e-6: truncation O(1e-12) for this quadratic's O(1)
+    coefficients, round-off ≈ 1e-16/1e-6 = 1e-10)."""
+    problem = problems.get("ou1d")
+    features = E.polynomial_features(problem.domain, 2)
+    from hjb_toolkit.simulate import make_kernel
+
+    tr = make_kernel(problem, 3)(jax.random.PRNGKey(0), jnp.zeros((4, 1)), 0.1)
+    fit = LS.solve("phibe1", tr, features, discount_rate=1.0, dt=0.1, ridge=1e-3)
+    other = LS.solve("lstd", tr, features, discount_rate=1.0, dt=0.1, ridge=1e-3)
+    pts = np.linspace(-0.9, 0.9, 5)[:, None] * float(problem.domain.upper[0])
+    g1 = fit.value_grad(pts)
+    before = LS.value_grad_trace_count()
+    g2 = fit.value_grad(pts + 0.1)
+    other.value_grad(pts)
+    assert LS.value_grad_trace_count() == before  # same shapes: no new trace
+    eps = 1e-6
+    numeric = (fit.value(pts + eps) - fit.value(pts - eps)) / (2 * eps)
+    np.testing.assert_allclose(g1[:, 0], numeric, rtol=1e-6, atol=1e-8)  # central difference: O(eps²) + round-off/eps
+    assert g2.shape == (5, 1)
+    fit.value_grad(np.zeros((7, 1)))
+    assert LS.value_grad_trace_count() == before + 1  # a new points shape traces once
