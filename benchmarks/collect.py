@@ -10,6 +10,7 @@ SECTIONS = (("fem", "FEM ground truth: assemble + solve time against DOFs"),
             ("losses", "Critic losses: one dTD gradient step against one TD step"),
             ("update", "One PPO update on CPU: rollout, advantages, SGD"),
             ("ppo", "PPO on Brax hopper: training throughput"),
+            ("critic", "The critic's gradient: TD, beta-dTD nested and fused, and PPO at TD's settings"),
             ("tune", "Tuning: per-trial overhead"),
             ("meshfree", "Mesh-free HJB solver: features and residual networks against d"),
             ("main_job", "The main job (hjbtk demo) and the test suite"))
