@@ -47,7 +47,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from studies.cli import build_parser, main  # noqa: E402
+from studies.cli.main import build_parser, main  # noqa: E402  (studies/cli/ after the issue-31 move)
 
 ROOT = Path(__file__).resolve().parents[2]
 
