@@ -330,6 +330,12 @@ def resolve(reference: str) -> Callable:
     from ``sys.path`` (the current directory included when run as ``python -m``). Either is
     imported under ``jax.enable_x64(True)``, so module-level ``jnp`` constants are float64.
 
+    User code may fail, but never silently and never as a bare traceback: anything it raises while
+    being imported or while the returned factory runs — ``SystemExit`` (``sys.exit(0)`` at import
+    included) and ``KeyboardInterrupt`` too — becomes a ValueError of one line naming the
+    reference, the exception and the user's file and line (the innermost frame of the traceback in
+    that file). The original exception is its ``__cause__`` (``HJBTK_DEBUG=1`` shows it).
+
     Raises:
       ValueError: a malformed reference, a missing file or module, an error while importing it,
         a missing attribute or one that is not callable — each naming the reference.
@@ -346,18 +352,53 @@ def resolve(reference: str) -> Callable:
                          f"its callables: {', '.join(public) or 'none'}")
     if not callable(fn):
         raise ValueError(f"problem reference {reference!r}: {attr!r} is a {type(fn).__name__}, not a factory function")
-    return fn
+    source = getattr(module, "__file__", None)
+
+    @functools.wraps(fn)
+    def factory(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except BaseException as e:  # noqa: BLE001  (user code: SystemExit and KeyboardInterrupt too)
+            raise ValueError(f"problem reference {reference!r}: {attr}() raised {_user_failure(e, source)}") from e
+
+    factory.__hjbtk_source__ = source  # the file that defines it (studies' problem fingerprints)
+    return factory
+
+
+def _user_failure(e: BaseException, source: str | None) -> str:
+    """``"Kind: message (at file:line)"`` of an exception raised by user code, the line being the
+    innermost frame of its traceback in the user's file ``source`` (else the innermost frame)."""
+    import traceback
+
+    text = " ".join(str(e).split())
+    kind = type(e).__name__ + (f": {text}" if text else "")
+    if isinstance(e, SystemExit):
+        kind = f"SystemExit (sys.exit({e.code!r}))"
+    frames = traceback.extract_tb(e.__traceback__)
+    here = None
+    if isinstance(e, SyntaxError) and e.filename:
+        here = (e.filename, e.lineno)
+    else:
+        mine = [f for f in frames if source and Path(f.filename).resolve() == Path(source).resolve()]
+        frame = (mine or frames or [None])[-1]
+        if frame is not None:
+            here = (frame.filename, frame.lineno)
+    return kind if here is None else f"{kind} (at {here[0]}:{here[1]})"
 
 
 def _import(where: str, reference: str):
     is_file = where.endswith(".py") or "/" in where or "\\" in where
+    source = None
     try:
         with jax.enable_x64(True):
             if not is_file:
+                found = importlib.util.find_spec(where)
+                source = getattr(found, "origin", None)
                 return importlib.import_module(where)
             path = Path(where).expanduser().resolve()
             if not path.is_file():
                 raise ValueError(f"problem reference {reference!r}: no file {where!r}")
+            source = str(path)
             key = f"_hjbtk_user_problem_{abs(hash(str(path)))}"
             if key in sys.modules:
                 return sys.modules[key]
@@ -370,13 +411,21 @@ def _import(where: str, reference: str):
                 del sys.modules[key]
                 raise
             return module
-    except ValueError:
-        raise
+    except ValueError as e:
+        if source is None:  # ours (no file), or a malformed module name
+            if str(e).startswith("problem reference"):
+                raise
+            raise ValueError(f"problem reference {reference!r}: cannot import {where!r} ({e})") from None
+        raise ValueError(f"problem reference {reference!r}: importing {where!r} raised "
+                         f"{_user_failure(e, source)}") from e
     except ModuleNotFoundError as e:
-        raise ValueError(f"problem reference {reference!r}: cannot import {where!r} ({e})") from None
-    except Exception as e:
-        raise ValueError(f"problem reference {reference!r}: importing {where!r} failed: "
-                         f"{type(e).__name__}: {e}") from e
+        if source is None:  # the module itself is missing (a module it imports is the user's failure)
+            raise ValueError(f"problem reference {reference!r}: cannot import {where!r} ({e})") from None
+        raise ValueError(f"problem reference {reference!r}: importing {where!r} raised "
+                         f"{_user_failure(e, source)}") from e
+    except BaseException as e:  # noqa: BLE001  (user code: SystemExit and KeyboardInterrupt too)
+        raise ValueError(f"problem reference {reference!r}: importing {where!r} raised "
+                         f"{_user_failure(e, source)}") from e
 
 
 def _in_x64(fn: Callable) -> Callable:
