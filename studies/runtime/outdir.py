@@ -17,8 +17,11 @@ one-shot command's ``run(args)`` with :func:`hold`, after validating its argumen
 What a claim guarantees:
 
 - **One writer.** The claim holds an exclusive ``fcntl.flock`` on ``out/.hjbtk.lock`` (which
-  records the holder's PID) until the ``with`` block ends; the lock dies with the process, so a
-  killed run never leaves a stale lock. A second writer is refused at once with
+  records the holder's PID) until the ``with`` block ends, then removes the file (still holding
+  the lock; a waiter checks after its flock that it holds the file now at the path); the lock dies
+  with the process, so a killed run never holds the folder, and a run that ends — finished or
+  failed (a full disk) — leaves no lock file. Folders a failed claim created and left empty are
+  removed. A second writer is refused at once with
   :class:`FolderInUse` naming the holder's PID (the CLI prints it as one line, exit status 2).
 - **One kind.** ``config.json`` records the kind (``"study"``: the study or command name) and
   the settings. A folder of another kind is refused; so is a non-empty folder without
@@ -59,6 +62,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from hjb_toolkit.io import read_json, to_jsonable, write_bytes, write_json
+from studies.runtime import fingerprint as _fp
 from studies.runtime.paths import check_out, read_config
 
 LOCK_NAME = ".hjbtk.lock"
@@ -81,11 +85,15 @@ def _json_form(obj: Any) -> Any:
     return json.loads(json.dumps(to_jsonable(obj)))
 
 
-def check(out: str | os.PathLike, kind: str, settings: dict) -> Path:
+def check(out: str | os.PathLike, kind: str, settings: dict, *, free: tuple[str, ...] = (),
+          fingerprints: dict | None = None) -> Path:
     """Raise ValueError if ``out`` cannot be claimed for ``kind`` with ``settings``; create nothing.
 
     Use it to refuse a wrong folder before costly work (e.g. building an executor) that precedes
-    :func:`claim`. :func:`claim` checks again under the lock.
+    :func:`claim`. :func:`claim` checks again under the lock. ``free``: settings recorded but not
+    compared (nothing kept per cell depends on them). ``fingerprints``: the problems'
+    (:mod:`studies.runtime.fingerprint`), compared with those of the folder's config.json when it
+    has them; None: computed from ``settings``.
     """
     out = check_out(out)  # empty, a file, below a file, not writable (studies.runtime.paths)
     cfg_path = out / "config.json"
@@ -95,13 +103,20 @@ def check(out: str | os.PathLike, kind: str, settings: dict) -> Path:
         if old_kind != kind:
             raise ValueError(f"--out {_name(out)} holds results of study {old_kind!r}, not {kind!r}; "
                              f"use another folder (nothing was overwritten)")
-        old = {k: v for k, v in old.items() if k not in ("study", INFO_KEY)}
-        new = _json_form(settings)
+        old_prints = old.get(_fp.KEY)
+        old = {k: v for k, v in old.items() if k not in ("study", INFO_KEY, _fp.KEY, *free)}
+        new = {k: v for k, v in _json_form(settings).items() if k not in free}
         for key in dict.fromkeys([*new, *old]):
             if _json_form(old.get(key)) != new.get(key):
                 raise ValueError(f"--out {_name(out)} holds a {kind} run with {key}={old.get(key)!r}, this run has "
                                  f"{key}={new.get(key)!r}; a folder holds one grid: rerun with its settings to "
                                  f"resume, or use another folder (nothing was overwritten)")
+        if isinstance(old_prints, dict):
+            changed = _fp.changes(old_prints, _fp.fingerprints(settings) if fingerprints is None else fingerprints)
+            if changed:
+                raise ValueError(f"--out {_name(out)} holds a {kind} run of another problem: {'; '.join(changed)} "
+                                 f"since that run; its cells would mix two problems: use another folder, or "
+                                 f"restore the problem to resume (nothing was overwritten)")
     elif out.is_dir():
         try:
             foreign = [p.name for p in out.iterdir() if p.name != LOCK_NAME]
@@ -122,25 +137,72 @@ def lock(out: str | os.PathLike) -> Iterator[Path]:
       ValueError: the folder cannot be created or its lock file written.
     """
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
-    except OSError as e:
-        raise ValueError(f"--out {_name(out)} cannot be created or written ({e.strerror})") from None
-    try:
+    created = _missing_parents(out)
+    for _attempt in range(10):
+        fd = _open_lock(out, created)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
+            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
             if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise ValueError(f"--out {_name(out)} cannot be locked ({e.strerror})") from None
-            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
             raise FolderInUse(f"--out {_name(out)} is in use by another hjbtk run (PID {pid}); wait for it to "
                               f"finish or use another folder") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        if _same_file(fd, out / LOCK_NAME):
+            break
+        os.close(fd)  # the holder removed the file between our open and flock: lock the new one
+    else:
+        raise ValueError(f"--out {_name(out)} cannot be locked (its lock file keeps changing)")
+    try:
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except OSError as e:
+            raise ValueError(f"--out {_name(out)} cannot be written ({e.strerror})") from None
         yield out
     finally:
+        # Remove the lock file while still holding the lock (a waiter that opened it sees, after its
+        # flock, that the path is no longer its file, and retries): no stale .hjbtk.lock, ever.
+        with contextlib.suppress(OSError):
+            os.unlink(out / LOCK_NAME)
         os.close(fd)  # releases the lock
+        _remove_if_empty(created)
+
+
+def _missing_parents(out: Path) -> list[Path]:
+    """``out`` and its parents that do not exist yet, deepest first (what creating it makes)."""
+    missing, p = [], out
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    return missing
+
+
+def _open_lock(out: Path, created: list[Path]) -> int:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as e:
+        _remove_if_empty(created)
+        raise ValueError(f"--out {_name(out)} cannot be created or written ({e.strerror})") from None
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        a, b = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _remove_if_empty(created: list[Path]) -> None:
+    """Remove the folders a claim created that are still empty (a run that failed before writing)."""
+    for folder in created:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 def holder(out: str | os.PathLike) -> int | None:
@@ -163,7 +225,8 @@ def holder(out: str | os.PathLike) -> int | None:
 
 
 @contextlib.contextmanager
-def claim(out: str | os.PathLike, kind: str, settings: dict, *, info: dict | None = None) -> Iterator[Path]:
+def claim(out: str | os.PathLike, kind: str, settings: dict, *, info: dict | None = None,
+          free: tuple[str, ...] = ()) -> Iterator[Path]:
     """Claim the folder ``out`` for a run of ``kind`` with ``settings`` for the ``with`` block.
 
     Checks (:func:`check`) before creating anything, takes the lock (:func:`lock`), checks again
@@ -175,6 +238,11 @@ def claim(out: str | os.PathLike, kind: str, settings: dict, *, info: dict | Non
       settings: JSON-able settings that define the results (the grid included); a rerun must give
         the same ones (module docstring: the "refuse" rule).
       info: JSON-able facts about this run that are recorded, not compared.
+      free: settings recorded that a rerun may change (nothing kept per cell depends on them).
+
+    config.json also records the fingerprint of every problem the settings name
+    (:mod:`studies.runtime.fingerprint`: the factory's source and its coefficients at probe points);
+    a rerun whose problems changed is refused, naming what changed.
 
     Yields:
       ``out`` as a Path.
@@ -182,16 +250,19 @@ def claim(out: str | os.PathLike, kind: str, settings: dict, *, info: dict | Non
     Raises:
       ValueError: refused (module docstring); FolderInUse if another process holds it.
     """
-    out = check(out, kind, settings)
+    prints = _fp.fingerprints(settings)
+    out = check(out, kind, settings, free=free, fingerprints=prints)
     with lock(out):
-        check(out, kind, settings)  # the other writer may have finished its claim meanwhile
+        check(out, kind, settings, free=free, fingerprints=prints)  # another writer may have claimed it meanwhile
         record = {"study": kind, **_json_form(settings)}
+        if prints:
+            record[_fp.KEY] = prints
         if info is not None:
             record[INFO_KEY] = info
         try:
             write_json(out / "config.json", record)
         except OSError as e:
-            raise ValueError(f"--out {_name(out)} cannot be written ({e.strerror})") from None
+            raise ValueError(f"--out {_name(out)} cannot be written ({e.strerror or e})") from None
         yield out
 
 

@@ -34,6 +34,20 @@ nodes = 64 000 rows, lq3d): degree 2, 4, 6, 8, 10 (P = 10, 35, 84, 165, 286) too
 8, 7·10⁸ at 10; peak RSS rose 180 MB from degree 2 to 10, against an estimate of 424 MB for
 degree 10. (Under a load of 10–13 on 2 cores: the rates are lower bounds.) So ``expected lq3d
 --degree 40`` (P = 12 341) is estimated at 30 GB and 7 days.
+
+* the analyser's quadrature rows (``study value-error --predicted-points``, ``expected``):
+  rl.expected.build_rows holds R = m·(q^n)^k rows (m states, q Gauss–Hermite nodes per axis, k = 2
+  increments for iv-dTD/ds-dTD) at once, in float64, copied once more when padded into chunks
+  (:func:`analyser_row_doubles`), times :data:`ANALYSER_OVERHEAD`. Calibration (December 2026, the
+  same machine, peak RSS above a warm-up analysis of 10 states, degree 2,
+  /tmp-style script as in tests/studies/test_hostile_studies.py): ou1d iv-dTD 20 000 states (2.0·10⁶
+  rows) rose 357 MB (row doubles 352 MB: ×1.01); lq2d TD 20 000 (7.2·10⁵ rows) 172 MB (132: ×1.30);
+  lq2d iv-dTD 1000 (1.3·10⁶ rows) 410 MB (321: ×1.28). With the factor 1.5 and the chunk term of
+  ``expected`` the estimates are 1.7–2.5× the measured rises. The issue's command (a 2-D problem,
+  iv-dTD, 100 000 states: 1.3·10⁸ rows) is estimated at 48 GB; it was killed at 23.3 GB.
+* fits (``study value-error``, rl.evaluation.fit_grid): seeds × settings × transitions in float32
+  (:func:`transitions_bytes`), and evaluation grids of points^n (:func:`grid_bytes`): bounds from the
+  sizes (not calibrated), for requests off by orders of magnitude.
 """
 
 from __future__ import annotations
@@ -138,7 +152,7 @@ def _solver_for(dofs: int, dim: int, solver: str) -> str:
         return solver
     from pde_solvers.fem import DIRECT_MAX_DOFS
 
-    return "direct" if dofs <= DIRECT_MAX_DOFS[dim] else "amg"
+    return "direct" if dofs <= DIRECT_MAX_DOFS[min(int(dim), 3)] else "amg"  # any d: 3-D's rule above
 
 
 def solve_bytes(dofs: int, dim: int, solver: str = "auto") -> float:
@@ -219,6 +233,105 @@ def check_features(features: int, rows: int, dim: int, *, flag: str, value: int,
     return memory, seconds
 
 
+# --- the analyser's quadrature rows (rl.expected.build_rows) ------------------------------------
+
+
+ANALYSER_NODES = {1: 10, 2: 6, 3: 4}
+"""Gauss–Hermite nodes per axis of rl.expected by dimension (its default; 3 above 3-D)."""
+
+ANALYSER_OVERHEAD = 1.5
+"""Peak bytes of building the analyser's rows over the doubles they hold (:func:`analyser_bytes`);
+calibrated in the module docstring (measured 1.0–1.3 of the row doubles)."""
+
+
+def analyser_nodes(dim: int) -> int:
+    """Gauss–Hermite nodes per axis of the analyser in ``dim`` dimensions."""
+    return ANALYSER_NODES.get(int(dim), 3)
+
+
+def analyser_increments(needs: str) -> int:
+    """Independent increments of one row (rl.expected.increments_per_row): 2 for "previous" and
+    "two-successors", else 1."""
+    return 2 if needs in ("previous", "two-successors") else 1
+
+
+def analyser_rows(states: int, dim: int, needs: str) -> int:
+    """R = m·(q^n)^k quadrature rows of m states (rl.expected.build_rows)."""
+    return int(states) * analyser_nodes(dim) ** (int(dim) * analyser_increments(needs))
+
+
+def analyser_row_doubles(dim: int, needs: str) -> int:
+    """Doubles held per quadrature row at the peak of rl.expected.expected_system: the inputs (the
+    repeated state n, its increments k·n, the weight), the batch row (obs, next_obs, reward and four
+    marks: 2n + 5; "previous": prev_obs and a mark, n + 1 more; "two-successors": a second
+    successor, n + 3 more; "model": the drift and D·Δt, n + n² more) twice — the float64 copy and
+    the padded copy of every chunk's rows."""
+    n = int(dim)
+    k = analyser_increments(needs)
+    extra = {"previous": n + 1, "two-successors": n + 3, "model": n + n * n}.get(needs, 0)
+    return (n + k * n + 1) + 2 * (2 * n + 5 + extra)
+
+
+def analyser_bytes(states: int, dim: int, needs: str, features: int) -> float:
+    """Peak bytes of one rl.expected analysis on ``states`` states: the rows (:func:`analyser_rows`
+    × :func:`analyser_row_doubles` doubles × :data:`ANALYSER_OVERHEAD`) plus the dense matrices and
+    one chunk's gradients (:func:`expected_cost`)."""
+    rows = analyser_rows(states, dim, needs)
+    return ANALYSER_OVERHEAD * 8.0 * rows * analyser_row_doubles(dim, needs) + \
+        expected_cost(features, rows, dim)[0]
+
+
+def check_analyser(states: int, dim: int, needs: str, features: int, *, flag: str = "--predicted-points",
+                   what: str = "") -> float:
+    """Refuse an analysis on ``states`` states that would not fit in memory, naming ``flag`` and the
+    largest number of states that fits; returns the estimate (bytes)."""
+    limit = budget()
+    need = analyser_bytes(states, dim, needs, features)
+    if need <= limit:
+        return need
+    best = largest(lambda m: analyser_bytes(m, dim, needs, features) <= limit, 1, max(1, int(states)))
+    run = f" ({what})" if what else ""
+    q, k = analyser_nodes(dim), analyser_increments(needs)
+    raise ResourceError(f"{flag} {states} is too large{run}: {states} states x {q}^{dim * k} quadrature nodes = "
+                        f"{analyser_rows(states, dim, needs):.3g} rows need about {fmt_bytes(need)} of memory, over "
+                        f"the limit {fmt_bytes(limit)} ({HEADROOM:.0%} of the {fmt_bytes(available_bytes())} "
+                        f"available); the largest {flag} that fits is {best}" +
+                        ("" if best >= 1 else " (none: turn the prediction off, --no-predict)"))
+
+
+# --- simulated transitions and evaluation grids -----------------------------------------------------
+
+
+TRANSITION_OVERHEAD = 6.0
+"""Peak bytes of a vmapped fit (rl.evaluation.fit_grid) over its stored transitions in float32: the
+simulation's temporaries, the minibatch gather and the reference copies."""
+
+
+def transitions_bytes(transitions: int, dim: int) -> float:
+    """Peak bytes of holding ``transitions`` simulated transitions (obs, next_obs, a few scalars:
+    2n + 6 float32 each) at :data:`TRANSITION_OVERHEAD`."""
+    return TRANSITION_OVERHEAD * 4.0 * float(transitions) * (2 * int(dim) + 6)
+
+
+def check_count(value: int, cost: Callable[[int], float], *, flag: str, what: str) -> float:
+    """Refuse ``flag value`` whose ``cost(value)`` (bytes, monotone in the value) would not fit in
+    memory, naming the largest value that fits; ``what`` says what the bytes hold."""
+    limit = budget()
+    need = cost(int(value))
+    if need <= limit:
+        return need
+    best = largest(lambda v: cost(v) <= limit, 1, max(1, int(value)))
+    raise ResourceError(f"{flag} {value} is too large: {what} need about {fmt_bytes(need)} of memory, over the "
+                        f"limit {fmt_bytes(limit)} ({HEADROOM:.0%} of the {fmt_bytes(available_bytes())} available); "
+                        f"the largest {flag} that fits is {best}")
+
+
+def grid_bytes(points_per_axis: int, dim: int, copies: int = 1) -> float:
+    """Bytes of ``copies`` float64 values (and an n-vector of coordinates) on a tensor grid of
+    ``points_per_axis``^dim points, with the gradient: (1 + 2n) doubles per point per copy."""
+    return 8.0 * float(points_per_axis) ** int(dim) * (1 + 2 * int(dim)) * max(1, int(copies))
+
+
 # --- PPO training ---------------------------------------------------------------------------------
 
 
@@ -282,7 +395,8 @@ def check_ppo(config, *, envs_flag: bool = True, what: str = "") -> float:
                        kind, envs_flag=envs_flag, what=what)
 
 
-__all__ = ["BRAX_OBS_ACTIONS", "ResourceError", "available_bytes", "budget", "check_features", "check_mesh",
+__all__ = ["BRAX_OBS_ACTIONS", "ResourceError", "analyser_bytes", "analyser_rows", "available_bytes", "budget",
+           "check_analyser", "check_count", "check_features", "check_mesh", "grid_bytes", "transitions_bytes",
            "check_ppo", "check_train",
            "expected_cost", "largest", "mesh_dofs", "polynomial_count", "rates_bytes", "solve_bytes",
            "train_bytes"]

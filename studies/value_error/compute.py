@@ -71,8 +71,8 @@ from studies.runtime import outdir
 from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
 from studies.runtime.figures import value_points
 from studies.runtime.values import COLUMNS, Reference, reference, value_metrics, with_noise
-from studies.value_error.config import (AGREEMENT_VERDICTS, STUDY, SWEEPS, TABLES, TIMING_COLUMNS, ValueErrorConfig,
-                                        beta_of, cell_key)
+from studies.value_error.config import (AGREEMENT_VERDICTS, PREDICTION_SETTINGS, STUDY, SWEEPS, TABLES, TIMING_COLUMNS, ValueErrorConfig,
+                                        beta_of, cell_key, preflight)
 from studies.value_error.predicted import predict, predict_cells, predicted_degree
 from studies.value_error.tables import compare, disagreement, headline, label, summarise, value_table
 
@@ -131,7 +131,8 @@ def run(config: ValueErrorConfig, out: str | Path, *, progress: Progress | bool 
     tables only.
     """
     log = resolve_progress(progress)
-    with outdir.claim(out, STUDY, asdict(config)) as folder:
+    preflight(config)  # memory, before the folder is claimed: a refused run changes nothing in it
+    with outdir.claim(out, STUDY, asdict(config), free=PREDICTION_SETTINGS) as folder:
         return _run(config, folder, log, render)
 
 

@@ -131,6 +131,47 @@ class ValueErrorConfig:
         return cls.create(**kw)
 
 
+#: Settings that only the prediction reads (the analyser runs again on every run; nothing of it is kept
+#: per cell): a rerun may change them and keep the finished fits (studies.runtime.outdir.claim's ``free``).
+PREDICTION_SETTINGS = ("predict", "predicted_degree", "predicted_points")
+
+
+def preflight(config: ValueErrorConfig) -> None:
+    """Refuse, before any folder is claimed or array allocated, a study that would not fit in memory
+    (studies.runtime.resources, one line naming the flag and the largest value that fits): per
+    problem, the P2 FEM reference (``--fem-cells``; none above 3-D: the mesh-free method), the
+    evaluation grid (``--grid-points``), the vmapped fits' transitions (``--seeds``) and the
+    analyser's quadrature rows (``--predicted-points``)."""
+    from studies.runtime import resources
+    from studies.runtime.values import FEATURE_DEGREES
+
+    settings = max(1, len(config.dts), len(config.noise_levels), len(config.n_paths_sweep), len(config.betas))
+    max_paths = max((config.fit.n_paths, *config.n_paths_sweep))
+    steps = config.fit.n_steps
+    for name in config.problems:
+        spec = problems.spec(name)
+        n = spec.dim
+        if spec.lq is None:
+            if n > 3:
+                raise ValueError(f"problem {name!r} is {n}-D and has no closed form: the P2 FEM reference meshes "
+                                 f"1- to 3-D boxes; use the mesh-free method (pde_solvers.meshfree)")
+            resources.check_mesh(config.fem_cells, n, 2, flag="--fem-cells")
+        resources.check_count(config.grid_points, lambda g: resources.grid_bytes(g, n, copies=4),
+                              flag="--grid-points", what=f"{name}'s {config.grid_points}^{n}-point evaluation grid")
+        resources.check_count(config.seeds, lambda k: resources.transitions_bytes(k * settings * max_paths * steps, n),
+                              flag="--seeds", what=f"{name}'s fits ({config.seeds} seeds x {settings} settings x "
+                                               f"{max_paths} paths x {steps} steps of transitions)")
+        if config.predict:
+            degree = config.predicted_degree if config.predicted_degree is not None else FEATURE_DEGREES.get(n, 2)
+            p = resources.polynomial_count(n, degree)
+            states = min(config.predicted_points, config.fit.n_paths * steps)
+            for loss in config.losses if "beta" not in config.sweeps else (*config.losses, "beta-dtd"):
+                needs = L.spec(loss).needs
+                resources.check_analyser(states, n, needs, p, flag="--predicted-points",
+                                         what=f"{name}, {loss}, {states} of {config.fit.n_paths * steps} "
+                                              f"training states")
+
+
 def beta_of(config: ValueErrorConfig, loss: str):
     return config.beta if L.spec(loss).takes_beta else None
 
@@ -139,5 +180,5 @@ def cell_key(cell: dict) -> tuple:
     return (cell["problem"], cell["loss"], cell["beta"], cell["dt"], cell["noise"], cell["n_paths"])
 
 
-__all__ = ["AGREEMENT_VERDICTS", "beta_of", "cell_key", "STUDY", "SWEEPS", "TABLES", "TIMING_COLUMNS",
+__all__ = ["AGREEMENT_VERDICTS", "PREDICTION_SETTINGS", "beta_of", "preflight", "cell_key", "STUDY", "SWEEPS", "TABLES", "TIMING_COLUMNS",
            "ValueErrorConfig"]

@@ -19,7 +19,7 @@ from studies.value_error.config import ValueErrorConfig, cell_key
 
 def predicted_degree(config: ValueErrorConfig, dim: int) -> int:
     """The analyser's feature degree for a problem of dimension ``dim``."""
-    return config.predicted_degree if config.predicted_degree is not None else FEATURE_DEGREES[dim]
+    return config.predicted_degree if config.predicted_degree is not None else FEATURE_DEGREES.get(dim, 2)
 
 
 def predict(problem, loss: str, dt: float, ref: ExactReference, features: E.FeatureMap, states: E.StateDistribution, *,

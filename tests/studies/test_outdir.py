@@ -150,5 +150,6 @@ def test_train_and_evaluate_refuse_a_study_folder(tmp_path, capsys):
         assert main([*argv, "--out", str(study)]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "holds results of study 'convergence'" in err[0], err
+    # the claim removes its lock file when it ends (issue 30: no stale .hjbtk.lock)
     assert (study / "config.json").read_bytes() == before and sorted(p.name for p in study.iterdir()) == [
-        ".hjbtk.lock", "config.json"]
+        "config.json"]

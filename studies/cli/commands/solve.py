@@ -61,6 +61,10 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+MESH_MAX_DIM = 3
+"""Tensor meshes (FEM, FD, policy iteration) stop at 3-D: (c + 1)^d unknowns; above, the mesh-free method."""
+
+
 def _solve(args, spec, problem):
     order = args.order if args.method == "fem" else 2
     cells = args.cells if args.cells is not None else DEFAULT_CELLS[args.method, order][problem.dim]
@@ -111,6 +115,10 @@ def _check_memory(args, spec) -> None:
 
 def _check_args(args, spec) -> None:
     """Refuse a method the problem cannot take or a mesh that does not fit, before writing anything."""
+    if args.method != "lqr" and spec.dim > MESH_MAX_DIM:
+        lq = " or --method lqr (its closed form)" if spec.lq is not None else ""
+        raise CLIError(f"--method {args.method} meshes 1-, 2- and 3-D boxes; problem {args.problem!r} is "
+                       f"{spec.dim}-D: use the mesh-free method (pde_solvers.meshfree){lq}")
     if args.method == "optimal" and _controlled(spec) is None:
         ok = [n for n in problems.names() if _controlled(problems.spec(n)) is not None]
         raise CLIError(f"problem {args.problem!r} is given in policy-averaged form only (no controlled SDE to "
