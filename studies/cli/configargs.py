@@ -9,7 +9,8 @@
   convention), plus ``[paper preset: note(field)]`` where ``note`` returns text, or else the
   field's default, ``(default: ...)``;
 - ``bool`` fields get ``--flag/--no-flag``; ``tuple[T, ...]`` fields take one or more values
-  (``--hidden-sizes 64 64``); ``T | None`` fields take a T; int, float and str fields their type;
+  (``--hidden-sizes 64 64``), or none when the field's help says what an empty list means
+  (``empty: ...``, e.g. ``--network-problems`` alone: no networks); ``T | None`` fields take a T; int, float and str fields their type;
 - every flag defaults to None, "not given": the caller's defaults (a preset file, the
   dataclass's own defaults) apply unless a flag overrides them.
 
@@ -88,8 +89,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, *, skip: Se
             text = f"{text} [paper preset: {extra}]" if text else f"[paper preset: {extra}]"
         elif note is None and "default" not in text:
             text = f"{text} (default: {_default_text(f)})".lstrip()
+        kwargs = _argument(hints[f.name])
+        if kwargs.get("nargs") == "+" and "empty:" in text:
+            kwargs["nargs"] = "*"  # the help says what an empty list means: the flag takes one
         parser.add_argument(_flag(f.name), *aliases.get(f.name, ()), dest=f.name, default=None,
-                            help=text.replace("%", "%%"), **_argument(hints[f.name]))
+                            help=text.replace("%", "%%"), **kwargs)
         added.append(f.name)
     return added
 

@@ -122,5 +122,21 @@ def check_names(param: str, values: Sequence[str], valid: Sequence[str]) -> None
             raise ValueError(f"unknown name {v!r} in {param}; valid: {', '.join(valid)}")
 
 
-__all__ = ["check_names", "format_value", "parse_cell", "printer", "Progress", "Render", "resolve_progress",
+def check_problems(param: str, values: Sequence[str], *, allow_empty: bool = False) -> None:
+    """A study's list of problems: not empty (unless ``allow_empty``), each a registered name or a
+    ``package.module:function`` / ``file.py:function`` reference (:func:`hjb_toolkit.problems.spec`,
+    whose ValueError lists the valid names; a reference is imported and built once)."""
+    from hjb_toolkit import problems
+
+    if not values and not allow_empty:
+        raise ValueError(f"{param} must not be empty (the grid would be empty); valid: {', '.join(problems.names())}, "
+                         f"or a reference 'path/to/file.py:function'")
+    for v in values:
+        try:
+            problems.spec(v)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{param}: {e}") from e
+
+
+__all__ = ["check_names", "check_problems", "format_value", "parse_cell", "printer", "Progress", "Render", "resolve_progress",
            "silent", "StudyResult"]

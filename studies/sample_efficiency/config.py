@@ -12,7 +12,7 @@ from hjb_toolkit import problems
 from hjb_toolkit.simulate import check_dt
 from rl import losses as L
 from rl.evaluation import SIMULATOR_PROVIDES, FitConfig
-from studies.runtime.contract import check_names
+from studies.runtime.contract import check_names, check_problems
 
 
 STUDY = "sample-efficiency"
@@ -116,9 +116,11 @@ class SampleEfficiencyConfig:
     """
 
     problems: tuple[str, ...] = ("ou1d", "doublewell1d", "statediff1d", "lq2d", "pendulum")
-    """Registered problems (hjb_toolkit.problems)."""
+    """Registered problem names (hjb_toolkit.problems) or file.py:function / module:function references to your own
+    factories (1-D or 2-D)."""
     methods: tuple[str, ...] = CLOSED_FORM
-    """Least-squares and model-based methods, run on the whole grid (model-lg*: LQ problems only)."""
+    """Least-squares and model-based methods, run on the whole grid (model-lg*: LQ problems only; empty: the
+    networks only)."""
     dts: tuple[float, ...] = (0.1, 0.01, 0.001)
     """The Δt sweep."""
     sizes: tuple[int, ...] = (1_000, 10_000, 100_000, 1_000_000)
@@ -133,7 +135,7 @@ class SampleEfficiencyConfig:
     first-order estimators of μ̄ (PhiBE-1, the first-order model) are exact and the second-order ones
     carry an O(Δt) bias −½Δt(∇μ̄)μ̄ — a property of the simulator, not of the methods (module docstring)."""
     network_methods: tuple[str, ...] = NETWORKS
-    """Critic losses trained as networks (rl.evaluation.fit_grid) on the network subset."""
+    """Critic losses trained as networks (rl.evaluation.fit_grid) on the network subset (empty: no networks)."""
     network_problems: tuple[str, ...] = ("ou1d",)
     """Problems of the network subset (empty: no networks)."""
     network_dts: tuple[float, ...] = (0.01,)
@@ -172,13 +174,13 @@ class SampleEfficiencyConfig:
     """Training states kept per fit for the training-weighted errors (as fit_value keeps)."""
 
     def __post_init__(self):
-        check_names("problems", self.problems, problems.names())
+        check_problems("problems", self.problems)  # registered names or file.py:function references
         if self.methods:
             check_names("methods", self.methods, CLOSED_FORM)
         if self.network_methods:
             check_names("network_methods", self.network_methods, L.loss_names(needs=SIMULATOR_PROVIDES))
         if self.network_problems:
-            check_names("network_problems", self.network_problems, problems.names())
+            check_problems("network_problems", self.network_problems)
         if not self.methods and not (self.network_methods and self.network_problems):
             raise ValueError("methods and network_methods/network_problems are all empty: nothing to run")
         for p in (*self.problems, *self.network_problems):

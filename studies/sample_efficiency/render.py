@@ -18,7 +18,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from hjb_toolkit import io
+from hjb_toolkit import io, problems
 from studies.runtime.figures import pyplot
 from studies.sample_efficiency.tables import headline as make_headline
 
@@ -111,7 +111,7 @@ def figure_error_vs_n(summary: Sequence[Mapping], problem: str, out: Path) -> li
     _legend(fig, axes)
     fig.suptitle(f"{problem}: error against N (geometric mean over seeds, 95 % log-scale interval; "
                  "solid: least squares, dashed: model-based, dotted: networks)", fontsize=10)
-    return [Path(p) for p in io.save_figure(fig, out / f"error_vs_n_{problem}")]
+    return [Path(p) for p in io.save_figure(fig, out / f"error_vs_n_{problems.file_label(problem)}")]
 
 
 def figure_error_vs_dt(summary: Sequence[Mapping], problem: str, out: Path) -> list[Path]:
@@ -142,7 +142,7 @@ def figure_error_vs_dt(summary: Sequence[Mapping], problem: str, out: Path) -> l
     _legend(fig, axes)
     fig.suptitle(f"{problem}: error against Δt at fixed N (PhiBE's trade-off: the best Δt should not grow with N)",
                  fontsize=10)
-    return [Path(p) for p in io.save_figure(fig, out / f"error_vs_dt_{problem}")]
+    return [Path(p) for p in io.save_figure(fig, out / f"error_vs_dt_{problems.file_label(problem)}")]
 
 
 def _legend(fig, axes) -> None:
@@ -236,7 +236,7 @@ _PREDICTIONS = [
 def _problem_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
     """The section of one problem: its figure, winners, N-slopes, Δt-slopes and best Δt."""
     ws = sorted(_rows(tables, "winners", prob), key=lambda w: (-w["dt"], w["n_transitions"]))
-    return [f"## {prob}", "", f"![error vs N](error_vs_n_{prob}.png)", "",
+    return [f"## {prob}", "", f"![error vs N](error_vs_n_{problems.file_label(prob)}.png)", "",
             *_table("Winner per Δt and N (ratio = runner-up/winner, 95 % interval; best of each family):",
                     "| Δt | N | winner | error | runner-up | ratio | resolved | best per family |",
                     "|---:|---:|---|---:|---|---:|---|---|", ws, _winner_row),
@@ -249,7 +249,7 @@ def _problem_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[s
 def _dt_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
     """One problem's Δt-slopes (with the error-vs-Δt figure) and best Δt per method and N."""
     ds, to = _rows(tables, "dt_slopes", prob), _rows(tables, "tradeoff", prob)
-    lines = [f"![error vs Δt](error_vs_dt_{prob}.png)", ""] if ds else []
+    lines = [f"![error vs Δt](error_vs_dt_{problems.file_label(prob)}.png)", ""] if ds else []
     lines += _table("Slope of log error on log Δt at fixed N (−½: sample-dominated; +order: the discretisation "
                     "floor):", "| method | order | N | slope [95 %] | verdict |", "|---|---:|---:|---:|---|",
                     ds, _dt_slope_row)
