@@ -133,6 +133,11 @@ class ControlConfig:
         return cls(**kw)
 
     def __post_init__(self):
+        refs = [name for name in self.problems if isinstance(name, str) and ":" in name]
+        if refs:  # a user factory is policy-averaged: it has no controlled SDE for PPO to act on
+            raise ValueError(f"problems: control trains PPO on a controlled SDE (rl.sde_env) and {refs[0]!r} is a "
+                             f"factory of a policy-averaged problem; valid: {', '.join(sde_env.problem_names())} "
+                             f"(the other studies take file.py:function references)")
         check_names("problems", self.problems, sde_env.problem_names())
         check_names("critics", self.critics, rl_losses.critic_names())
         if not self.dts:
