@@ -145,7 +145,9 @@ def preflight(config: ValueErrorConfig) -> None:
     from studies.runtime import resources
     from studies.runtime.values import FEATURE_DEGREES
 
-    settings = max(1, len(config.dts), len(config.noise_levels), len(config.n_paths_sweep), len(config.betas))
+    per_sweep = {"dt": len(config.dts), "noise": len(config.noise_levels), "beta": len(config.betas),
+                 "samples": len(config.n_paths_sweep)}
+    settings = max(1, sum(per_sweep[s] for s in config.sweeps))  # a group's distinct settings, at most
     max_paths = max((config.fit.n_paths, *config.n_paths_sweep))
     steps = config.fit.n_steps
     for name in config.problems:

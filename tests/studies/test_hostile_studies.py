@@ -114,21 +114,22 @@ def test_a_rerun_with_a_smaller_predicted_points_keeps_the_finished_fits(tmp_pat
     of it; a rerun with a smaller value resumes (the fits are skipped) and predicts."""
     out = tmp_path / "ve"
     tiny = ["study", "value-error", "--problems", "ou1d", "--losses", "td", "--dts", "0.1", "--sweeps", "dt",
-            "--seeds", "2", "--updates", "5", "--n-paths", "20", "--n-steps", "10", "--batch-size", "16",
+            "--seeds", "2", "--updates", "5", "--n-paths", "1000", "--n-steps", "10", "--batch-size", "16",
             "--grid-points", "21", "--fem-cells", "20", "--out", str(out)]
     assert main([*tiny, "--no-predict"]) == 0
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert any(str(p).startswith("cells") for p in before) and Path(".hjbtk.lock") not in before
 
-    monkeypatch.setenv("HJBTK_MEMORY_LIMIT", "2e8")  # 160 MB: 200 states x 10^2 rows fit, 10^6 states do not
+    # 104 MB (80 % of 130): the analyser's fixed 96 MB and 150 of the 10 000 training states fit, all of them not
+    monkeypatch.setenv("HJBTK_MEMORY_LIMIT", "1.3e8")
     capsys.readouterr()
     assert main([*tiny, "--predict", "--predicted-points", "1000000"]) == 2
     assert "--predicted-points" in _one_error_line(capsys)
     assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
 
     assert main([*tiny, "--predict", "--predicted-points", "150"]) == 0
-    err = capsys.readouterr().err
-    assert "1 of 1 groups already finished" in err, err
+    said = capsys.readouterr()
+    assert "1 of 1 groups already finished" in said.out + said.err, said
     cells = sorted(p for p in before if str(p).startswith("cells"))
     assert all((out / p).read_bytes() == before[p] for p in cells)
     assert (out / "predicted.csv").exists()
@@ -136,7 +137,7 @@ def test_a_rerun_with_a_smaller_predicted_points_keeps_the_finished_fits(tmp_pat
 
 
 MEASURE = textwrap.dedent('''
-    import resource, sys
+    import sys, threading, time
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
@@ -150,17 +151,27 @@ MEASURE = textwrap.dedent('''
     def states(k):
         lo, hi = np.asarray(prob.domain.lower), np.asarray(prob.domain.upper)
         return E.StateDistribution(lo + (hi - lo) * np.random.default_rng(0).random((k, prob.dim)), np.ones(k))
-    peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0
+    def rss():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * 4096.0
     E.analyse(prob, loss, 0.01, feats, states=states(10))  # compiled, warmed up
-    base = peak()
+    base, top, done = rss(), [0.0], threading.Event()
+    def sample():  # the peak RSS during the analysis (ru_maxrss may hold an earlier, higher peak)
+        while not done.is_set():
+            top[0] = max(top[0], rss())
+            time.sleep(0.002)
+    t = threading.Thread(target=sample)
+    t.start()
     E.analyse(prob, loss, 0.01, feats, states=states(m))
-    print(peak() - base, R.analyser_bytes(m, prob.dim, L.spec(loss).needs, feats.size))
+    done.set()
+    t.join()
+    print(max(top[0], rss()) - base, R.analyser_bytes(m, prob.dim, L.spec(loss).needs, feats.size))
 ''')
 
 
 @pytest.mark.parametrize("problem,loss,states", [("ou1d", "iv-dtd", 20_000), ("lq2d", "iv-dtd", 1000)])
 def test_the_analyser_memory_estimate_is_within_a_factor_of_the_measured_peak(problem, loss, states):
-    """rl.expected's peak RSS rise (above a warmed-up run of 10 states) for 2·10⁶ and 1.3·10⁶ rows
+    """rl.expected's peak RSS rise (sampled every 2 ms, above the RSS after a warmed-up run of 10 states) for 2·10⁶ and 1.3·10⁶ rows
     (≈ 350 and 410 MB, large next to the allocator's noise of a few MB) against
     resources.analyser_bytes. The estimate must not be below the peak (it guards against an OOM
     kill) nor more than 3× above it (it would refuse what fits): measured 1.7× for both in the
