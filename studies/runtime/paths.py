@@ -29,6 +29,14 @@ def check_out(out: str | os.PathLike | None, flag: str = "--out") -> Path:
         raise ValueError(f"{flag} must not be empty (an empty path would write into the current folder); "
                          f"give a folder name")
     path = Path(out).expanduser()
+    try:
+        return _check_out(out, path, flag)
+    except OSError as e:  # a name longer than NAME_MAX, a path longer than PATH_MAX, a loop of links, ...
+        raise ValueError(f"{flag} {str(out)[:80]!r}{'...' if len(str(out)) > 80 else ''}: "
+                         f"{e.strerror or type(e).__name__}; give a shorter or other folder") from None
+
+
+def _check_out(out, path: Path, flag: str) -> Path:
     if path.exists() and not path.is_dir():
         raise ValueError(f"{flag} {str(out)!r} is a file, not a folder; give a new or existing folder")
     existing = path

@@ -47,7 +47,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from studies.cli import build_parser, main  # noqa: E402
+from studies.cli.main import build_parser, main  # noqa: E402  (studies/cli/ after the issue-31 move)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -209,7 +209,7 @@ def run_case(argv: list[str], limit: float) -> tuple[int | None, str, str]:
                 break
             except _Overtime:
                 rc = None
-        held = sys.modules.get("studies.outdir")
+        held = sys.modules.get("studies.runtime.outdir")
         if held is not None:
             held.release()  # a case stopped at the limit may still hold its --out
     return rc, out.getvalue(), err.getvalue()
@@ -319,11 +319,8 @@ def test_hostile_command_lines_as_processes_exit_2_with_one_line(tmp_path, argv)
 LONG_NAME = "n" * 300  # a folder name longer than NAME_MAX (255 bytes on Linux file systems)
 
 STUDIES_FINDINGS = [
-    pytest.param(["solve", "ou1d", "--out", "{tmp}/" + LONG_NAME], id="out-name-too-long",
-                 marks=pytest.mark.xfail(strict=True, raises=OSError, reason=(
-                     "studies/paths.py check_out: Path.exists() raises OSError ENAMETOOLONG for an --out whose "
-                     "name is longer than NAME_MAX (found by the slow fuzz run: `hjbtk solve oracle-dtd --out "
-                     "<300 characters>`); it should be one line naming --out and exit 2"))),
+    # fixed in studies/runtime/paths.py check_out (was an OSError ENAMETOOLONG traceback; found by the slow run)
+    pytest.param(["solve", "ou1d", "--out", "{tmp}/" + LONG_NAME], id="out-name-too-long"),
 ]
 
 
