@@ -302,9 +302,10 @@ def check_analyser(states: int, dim: int, needs: str, features: int, *, flag: st
 # --- simulated transitions and evaluation grids -----------------------------------------------------
 
 
-TRANSITION_OVERHEAD = 6.0
-"""Peak bytes of a vmapped fit (rl.evaluation.fit_grid) over its stored transitions in float32: the
-simulation's temporaries, the minibatch gather and the reference copies."""
+TRANSITION_OVERHEAD = 2.0
+"""Peak bytes of a vmapped fit (rl.evaluation.fit_grid) over its stored transitions in float32 (the
+simulation's output and one copy); not calibrated: a bound that catches requests off by orders of
+magnitude (the value-error default, 5 seeds × ≤ 18 settings × 3000 × 100 transitions, is 1.7 GB)."""
 
 
 def transitions_bytes(transitions: int, dim: int) -> float:

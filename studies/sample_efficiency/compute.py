@@ -74,7 +74,7 @@ from studies.runtime import outdir
 from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
 from studies.runtime.values import COLUMNS, Reference, reference, value_metrics
 from studies.sample_efficiency.config import (CLOSED_FORM, METHODS, NETWORKS, PRIMARY, STUDY, Method,
-                                              SampleEfficiencyConfig, method)
+                                              SampleEfficiencyConfig, method, preflight)
 from studies.sample_efficiency.tables import (best_dt, dt_slopes, headline, loglog_slope, make_tables, n_slopes,
                                               summarise, winners)
 
@@ -222,6 +222,7 @@ def run(config: SampleEfficiencyConfig, out: str | Path, *, progress: Progress |
     never imports render) draws the figures and summary.md; None: tables only."""
     log = resolve_progress(progress)
     # One grid per folder (studies.runtime.outdir): a rerun with the same config resumes, another grid is refused.
+    preflight(config)  # memory, before the folder is claimed
     with outdir.claim(out, STUDY, asdict(config)) as out:
         return _run(config, out, log, render)
 

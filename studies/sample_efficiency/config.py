@@ -246,5 +246,30 @@ class SampleEfficiencyConfig:
                          substeps=self.substeps)
 
 
+def preflight(config: SampleEfficiencyConfig) -> None:
+    """Refuse, before the folder is claimed, a study that would not fit in memory
+    (studies.runtime.resources: one line naming the flag and the largest value that fits): per problem
+    the P2 FEM reference and the model-based solve (``--fem-cells-{1,2}d``), the evaluation grid
+    (``--grid-points-{1,2}d``), the largest N of the closed-form methods (``--sizes``: the transitions
+    and three rows of polynomial features per transition, φ(s), φ(s′) and φ(s″), in float64) and of
+    the networks, whose seeds are vmapped (``--network-sizes``)."""
+    from studies.runtime import resources
+
+    for name in dict.fromkeys((*config.problems, *config.network_problems)):
+        n = problems.spec(name).dim
+        d = f"{n}d"
+        resources.check_mesh(config.cells_for(n), n, 2, flag=f"--fem-cells-{d}")
+        resources.check_count(config.grid_points_for(n), lambda g: resources.grid_bytes(g, n, copies=4),
+                              flag=f"--grid-points-{d}", what=f"{name}'s evaluation grid")
+        p = resources.polynomial_count(n, config.degree_for(n))
+        if name in config.problems and config.methods:
+            resources.check_count(max(config.sizes), lambda N: resources.transitions_bytes(N, n) + 3 * 8.0 * N * p,
+                                  flag="--sizes", what=f"{name}'s transitions and features")
+        if name in config.network_problems and config.network_methods:
+            resources.check_count(max(config.network_sizes),
+                                  lambda N: resources.transitions_bytes(N * config.seeds, n), flag="--network-sizes",
+                                  what=f"{name}'s transitions of {config.seeds} vmapped seeds")
+
+
 __all__ = ["CLOSED_FORM", "Method", "method", "METHODS", "NETWORKS", "PREDICTED_DT_SAMPLE_SLOPE",
-           "PREDICTED_N_SLOPE", "PRIMARY", "SampleEfficiencyConfig", "STUDY"]
+           "PREDICTED_N_SLOPE", "PRIMARY", "preflight", "SampleEfficiencyConfig", "STUDY"]

@@ -69,6 +69,8 @@ def _check_cost(args, problem, spec, defaults) -> None:
         count = lambda d: resources.polynomial_count(n, d)  # noqa: E731
     memory, seconds = resources.check_features(count(value), rows, n, flag=flag, value=value, count=count,
                                                max_seconds=60.0 * args.max_minutes)
+    # the quadrature rows themselves (rl.expected.build_rows holds them all): --max-points
+    memory = max(memory, resources.check_analyser(args.max_points, n, spec.needs, count(value), flag="--max-points"))
     if seconds > 60:
         print(f"hjbtk: estimated cost: {count(value)} features, {rows} rows, about {resources.fmt_bytes(memory)} "
               f"and {resources.fmt_seconds(seconds)}", file=sys.stderr)
