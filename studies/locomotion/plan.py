@@ -30,11 +30,11 @@ Nothing is trained, compiled or written.
 from __future__ import annotations
 
 import csv
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from hjb_toolkit.io import read_json
 from rl.presets import from_preset
 from rl.results import cpu_name
 
@@ -73,8 +73,8 @@ def measured_rates(root: Path = RESULTS) -> dict[tuple, Rate]:
     out: dict[tuple, Rate] = {}
     for path in sorted(root.glob("**/runs/*/run.json")):
         try:
-            run = json.loads(path.read_text())
-            train = json.loads((path.parent / "train.json").read_text())
+            run = read_json(path)  # hjb_toolkit.io: NaN restored
+            train = read_json(path.parent / "train.json")
             r = run["run"]
             key = _rate_key(r["env"], r["critic"], float(r["noise"]), r.get("ppo_settings", "own"))
             rate = float(run["steps_per_second"])
@@ -90,7 +90,7 @@ def peak_rss_mb(root: Path = RESULTS) -> dict[str, float]:
     out: dict[str, float] = {}
     for path in sorted(root.glob("**/runs/*/train.json")):
         try:
-            train = json.loads(path.read_text())
+            train = read_json(path)
             env, rss = train["config"]["env"], float(train["peak_rss_mb"])
         except (OSError, KeyError, ValueError, TypeError):
             continue

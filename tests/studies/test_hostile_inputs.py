@@ -231,9 +231,11 @@ def test_run_folder_json_is_read_back_with_nan_restored(tmp_path):
     io.write_json(tmp_path / "run.json", {"final": float("nan"), "returns": [1.0, float("inf")]})
     back = io.read_json(tmp_path / "run.json")
     assert math.isnan(back["final"]) and back["returns"] == [1.0, math.inf]
-    for module in ("control", "locomotion", "demo", "outdir"):
-        source = (ROOT / "studies" / f"{module}.py").read_text()
-        assert "json.loads" not in source.replace("json.loads(json.dumps", ""), module  # all through hjb_toolkit.io
+    # every studies module reads and writes JSON files through hjb_toolkit.io (after the issue-31 move:
+    # studies/<study>/, runtime/, cli/); tune's --set parses a command-line value, not a file
+    for path in sorted((ROOT / "studies").rglob("*.py")):
+        source = path.read_text().replace("json.loads(json.dumps", "").replace("json.loads(text)", "")
+        assert "json.loads" not in source and "json.load(" not in source and "json.dump(" not in source, path
 
 
 # --- noise on stderr -------------------------------------------------------------------------------
