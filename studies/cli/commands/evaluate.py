@@ -27,7 +27,7 @@ from hjb_toolkit.identify import MODEL_CLASSES, ORDERS
 from rl import losses as L
 from rl.evaluation import FitConfig, check_fit_dt, fit_value
 from studies.cli.configargs import add_problem_command
-from studies.runtime import outdir
+from studies.runtime import outdir, resources
 from studies.runtime.figures import plot_value
 from studies.runtime.values import reference, value_metrics
 from studies.sample_efficiency.model_based import evaluate_model_based
@@ -61,6 +61,29 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+REFERENCE_CELLS = 400
+"""P2 FEM cells per axis of the exact value of a problem without a closed form."""
+
+
+def _check_memory(args, spec, config: FitConfig) -> None:
+    """Refuse, before the folder is claimed, what would not fit in memory (studies.runtime.resources):
+    the exact value's P2 FEM mesh of a problem without a closed form (none above 3-D: the mesh-free
+    method) and the simulated transitions (``--paths`` × the fit's steps)."""
+    if spec.lq is None:
+        if spec.dim > 3:
+            raise ValueError(f"problem {args.problem!r} is {spec.dim}-D and has no closed form: its exact value "
+                             f"(P2 FEM) meshes 1- to 3-D boxes; use the mesh-free method (pde_solvers.meshfree)")
+        need = resources.solve_bytes(resources.mesh_dofs(REFERENCE_CELLS, spec.dim, 2), spec.dim)
+        if need > resources.budget():
+            raise resources.ResourceError(
+                f"problem {args.problem!r} ({spec.dim}-D, no closed form): its exact value on {REFERENCE_CELLS} P2 "
+                f"cells per axis needs about {resources.fmt_bytes(need)} of memory, over the limit "
+                f"{resources.fmt_bytes(resources.budget())}; `hjbtk study value-error --fem-cells N` takes a coarser "
+                f"mesh")
+    resources.check_count(config.n_paths, lambda k: resources.transitions_bytes(k * config.n_steps, spec.dim),
+                          flag="--paths", what=f"{config.n_paths} paths x {config.n_steps} steps of transitions")
+
+
 def run(args) -> int:
     if args.method == "model-based":
         return run_model_based(args)
@@ -78,9 +101,10 @@ def run(args) -> int:
     config = FitConfig(**overrides)
     spec = problems.spec(args.problem)
     check_fit_dt(args.dt, spec.discount_rate)  # before the exact value is computed
+    _check_memory(args, spec, config)
     outdir.hold(args.out, "evaluate", outdir.command_settings(args))
     t0 = time.perf_counter()
-    ref = reference(spec, 1.0, 400, 401 if spec.dim == 1 else max(2, int(round(40000 ** (1 / spec.dim)))))
+    ref = reference(spec, 1.0, REFERENCE_CELLS, 401 if spec.dim == 1 else max(2, int(round(40000 ** (1 / spec.dim)))))
     result = fit_value(ref.problem, args.loss, args.dt, beta=args.beta, seed=args.seed, config=config)
     if result.diverged:  # the guard stopped it and kept the best iterate (rl.evaluation.FitResult)
         print(f"warning: {result.message}", file=sys.stderr)
@@ -115,9 +139,10 @@ def run_model_based(args) -> int:
     config = FitConfig(**({} if args.paths is None else {"n_paths": args.paths}))
     spec = problems.spec(args.problem)
     check_fit_dt(args.dt, spec.discount_rate)
+    _check_memory(args, spec, config)
     outdir.hold(args.out, "evaluate", outdir.command_settings(args))
     t0 = time.perf_counter()
-    ref = reference(spec, 1.0, 400, 401 if spec.dim == 1 else max(2, int(round(40000 ** (1 / spec.dim)))))
+    ref = reference(spec, 1.0, REFERENCE_CELLS, 401 if spec.dim == 1 else max(2, int(round(40000 ** (1 / spec.dim)))))
     rec = evaluate_model_based(ref, args.dt, n_paths=config.n_paths, n_steps=config.n_steps, seed=args.seed,
                                model_class=args.model_class, degree=args.degree, order=args.order)
     errors = {k: v for k, v in rec["metrics"].items() if k != "coefficients"}
