@@ -241,7 +241,7 @@ def test_run_folder_json_is_read_back_with_nan_restored(tmp_path):
 # --- noise on stderr -------------------------------------------------------------------------------
 
 def test_the_stderr_filter_drops_the_pjrt_and_mujoco_totalmass_lines_only():
-    code = ("import os, sys; from studies.cli import drop_stderr_lines; drop_stderr_lines(); "
+    code = ("import os, sys; from studies.cli.main import drop_stderr_lines; drop_stderr_lines(); "
             "os.write(2, b'W1218 05:56:03.892884 5542 pjrt_executable.cc:642] Assume version compatibility. '"
             "b'PjRt-IFRT does not track XLA executable versions.\\n'); "
             "os.write(2, b'W1218 other warning\\n'); "
