@@ -174,6 +174,10 @@ class ConvergenceStudyConfig:
         """Refuse, before any work, a mesh of the problems' dimensions that would not fit in memory, and a
         small mesh too large for the dense worst-case curve."""
         for dim in sorted({problems.spec(name).dim for name in (self.problems or problems.names())}):
+            if dim > 3:
+                bad = next(n for n in (self.problems or problems.names()) if problems.spec(n).dim == dim)
+                raise ValueError(f"problems: {bad!r} is {dim}-D; the convergence study meshes 1- to 3-D boxes (FEM): "
+                                 f"use the mesh-free method (pde_solvers.meshfree)")
             resources.check_mesh(self.cells_for(dim), dim, self.order, what="rates", flag=f"--cells-{dim}d")
             w_dofs = resources.mesh_dofs(self.worst_cells_for(dim), dim, self.order)
             if w_dofs > _WORST_CASE_MAX_DOFS:

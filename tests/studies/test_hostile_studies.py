@@ -198,6 +198,24 @@ def test_a_5d_problem_gets_a_memory_estimate_and_solve_names_the_mesh_free_metho
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.parametrize("argv", [["rates", "{ref}"], ["expected", "{ref}", "--loss", "td", "--dt", "0.01"],
+                                  ["study", "convergence", "--quick", "--problems", "{ref}"],
+                                  ["evaluate", "{ref}", "--loss", "td", "--dt", "0.1"]],
+                         ids=["rates", "expected", "convergence", "evaluate"])
+def test_every_command_says_which_dimensions_it_does_not_take(tmp_path, capsys, argv):
+    """A 5-D problem: each command either runs or refuses in one line naming the dimension; those
+    that mesh the box name the mesh-free method. (evaluate takes it: this problem has a closed form;
+    it still refuses --paths that do not fit.)"""
+    ref = _write(tmp_path, "lq5.py", LQ5D_FILE) + ":make"
+    argv = [a.replace("{ref}", ref) for a in argv]
+    if argv[0] == "evaluate":
+        argv += ["--paths", "100000000"]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    line = _one_error_line(capsys)
+    assert ("5-D" in line and "pde_solvers.meshfree" in line) if argv[0] != "evaluate" else "--paths" in line, line
+    assert not (tmp_path / "o").exists()
+
+
 # --- "Why" 2 and 4: user code that fails -----------------------------------------------------------
 
 FAILING = {

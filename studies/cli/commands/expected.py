@@ -87,6 +87,9 @@ def _run(args) -> int:
     spec = L.spec(args.loss)
     beta = (0.5 if args.beta is None else args.beta) if spec.takes_beta else args.beta
     L.check_beta_for(args.loss, beta)
+    if problem.dim > 3:  # the exact value and FEM features mesh the box
+        raise ValueError(f"hjbtk expected meshes 1- to 3-D boxes (its exact value is a FEM solution); problem "
+                         f"{args.problem!r} is {problem.dim}-D: use the mesh-free method (pde_solvers.meshfree)")
     _check_cost(args, problem, spec, defaults)
     if args.fem_cells is not None:
         features = dynamics.fem_features(problem.domain, args.fem_cells, args.order)

@@ -50,6 +50,9 @@ def register(subparsers) -> None:
 def run(args) -> int:
     overrides = {} if args.discount_rate is None else {"discount_rate": args.discount_rate}
     problem = problems.get(args.problem, **overrides)
+    if problem.dim > 3:  # tensor FEM meshes: (order·c + 1)^d unknowns
+        raise ValueError(f"hjbtk rates meshes 1- to 3-D boxes (FEM); problem {args.problem!r} is {problem.dim}-D: "
+                         f"use the mesh-free method (pde_solvers.meshfree)")
     cells = args.cells if args.cells is not None else _DEFAULT_CELLS[problem.dim]
     if cells < 1:
         raise ValueError(f"--cells must be >= 1, got {cells}")
