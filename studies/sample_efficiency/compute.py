@@ -75,7 +75,7 @@ from studies.runtime.contract import Progress, Render, StudyResult, resolve_prog
 from studies.runtime.executor import Executor, resolve_executor
 from studies.runtime.values import COLUMNS, Reference, reference, value_metrics
 from studies.sample_efficiency.config import (CLOSED_FORM, METHODS, NETWORKS, PRIMARY, STUDY, Method,
-                                              SampleEfficiencyConfig, method)
+                                              SampleEfficiencyConfig, method, preflight)
 from studies.sample_efficiency.tables import (best_dt, dt_slopes, headline, loglog_slope, make_tables, n_slopes,
                                               summarise, winners)
 
@@ -231,6 +231,7 @@ def run(config: SampleEfficiencyConfig, out: str | Path, *, progress: Progress |
     log = resolve_progress(progress)
     ex = resolve_executor(executor)
     # One grid per folder (studies.runtime.outdir): a rerun with the same config resumes, another grid is refused.
+    preflight(config)  # memory, before the folder is claimed
     with outdir.claim(out, STUDY, asdict(config)) as out:
         return _run(config, out, log, ex, render)
 

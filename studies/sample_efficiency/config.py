@@ -12,7 +12,7 @@ from hjb_toolkit import problems
 from hjb_toolkit.simulate import check_dt
 from rl import losses as L
 from rl.evaluation import SIMULATOR_PROVIDES, FitConfig
-from studies.runtime.contract import check_names
+from studies.runtime.contract import check_names, check_problems
 
 
 STUDY = "sample-efficiency"
@@ -116,9 +116,11 @@ class SampleEfficiencyConfig:
     """
 
     problems: tuple[str, ...] = ("ou1d", "doublewell1d", "statediff1d", "lq2d", "pendulum")
-    """Registered problems (hjb_toolkit.problems)."""
+    """Registered problem names (hjb_toolkit.problems) or file.py:function / module:function references to your own
+    factories (1-D or 2-D)."""
     methods: tuple[str, ...] = CLOSED_FORM
-    """Least-squares and model-based methods, run on the whole grid (model-lg*: LQ problems only)."""
+    """Least-squares and model-based methods, run on the whole grid (model-lg*: LQ problems only; empty: the
+    networks only)."""
     dts: tuple[float, ...] = (0.1, 0.01, 0.001)
     """The Δt sweep."""
     sizes: tuple[int, ...] = (1_000, 10_000, 100_000, 1_000_000)
@@ -133,7 +135,7 @@ class SampleEfficiencyConfig:
     first-order estimators of μ̄ (PhiBE-1, the first-order model) are exact and the second-order ones
     carry an O(Δt) bias −½Δt(∇μ̄)μ̄ — a property of the simulator, not of the methods (module docstring)."""
     network_methods: tuple[str, ...] = NETWORKS
-    """Critic losses trained as networks (rl.evaluation.fit_grid) on the network subset."""
+    """Critic losses trained as networks (rl.evaluation.fit_grid) on the network subset (empty: no networks)."""
     network_problems: tuple[str, ...] = ("ou1d",)
     """Problems of the network subset (empty: no networks)."""
     network_dts: tuple[float, ...] = (0.01,)
@@ -172,13 +174,13 @@ class SampleEfficiencyConfig:
     """Training states kept per fit for the training-weighted errors (as fit_value keeps)."""
 
     def __post_init__(self):
-        check_names("problems", self.problems, problems.names())
+        check_problems("problems", self.problems)  # registered names or file.py:function references
         if self.methods:
             check_names("methods", self.methods, CLOSED_FORM)
         if self.network_methods:
             check_names("network_methods", self.network_methods, L.loss_names(needs=SIMULATOR_PROVIDES))
         if self.network_problems:
-            check_names("network_problems", self.network_problems, problems.names())
+            check_problems("network_problems", self.network_problems)
         if not self.methods and not (self.network_methods and self.network_problems):
             raise ValueError("methods and network_methods/network_problems are all empty: nothing to run")
         for p in (*self.problems, *self.network_problems):
@@ -244,5 +246,30 @@ class SampleEfficiencyConfig:
                          substeps=self.substeps)
 
 
+def preflight(config: SampleEfficiencyConfig) -> None:
+    """Refuse, before the folder is claimed, a study that would not fit in memory
+    (studies.runtime.resources: one line naming the flag and the largest value that fits): per problem
+    the P2 FEM reference and the model-based solve (``--fem-cells-{1,2}d``), the evaluation grid
+    (``--grid-points-{1,2}d``), the largest N of the closed-form methods (``--sizes``: the transitions
+    and three rows of polynomial features per transition, φ(s), φ(s′) and φ(s″), in float64) and of
+    the networks, whose seeds are vmapped (``--network-sizes``)."""
+    from studies.runtime import resources
+
+    for name in dict.fromkeys((*config.problems, *config.network_problems)):
+        n = problems.spec(name).dim
+        d = f"{n}d"
+        resources.check_mesh(config.cells_for(n), n, 2, flag=f"--fem-cells-{d}")
+        resources.check_count(config.grid_points_for(n), lambda g: resources.grid_bytes(g, n, copies=4),
+                              flag=f"--grid-points-{d}", what=f"{name}'s evaluation grid")
+        p = resources.polynomial_count(n, config.degree_for(n))
+        if name in config.problems and config.methods:
+            resources.check_count(max(config.sizes), lambda N: resources.transitions_bytes(N, n) + 3 * 8.0 * N * p,
+                                  flag="--sizes", what=f"{name}'s transitions and features")
+        if name in config.network_problems and config.network_methods:
+            resources.check_count(max(config.network_sizes),
+                                  lambda N: resources.transitions_bytes(N * config.seeds, n), flag="--network-sizes",
+                                  what=f"{name}'s transitions of {config.seeds} vmapped seeds")
+
+
 __all__ = ["CLOSED_FORM", "Method", "method", "METHODS", "NETWORKS", "PREDICTED_DT_SAMPLE_SLOPE",
-           "PREDICTED_N_SLOPE", "PRIMARY", "SampleEfficiencyConfig", "STUDY"]
+           "PREDICTED_N_SLOPE", "PRIMARY", "preflight", "SampleEfficiencyConfig", "STUDY"]

@@ -69,6 +69,8 @@ def _check_cost(args, problem, spec, defaults) -> None:
         count = lambda d: resources.polynomial_count(n, d)  # noqa: E731
     memory, seconds = resources.check_features(count(value), rows, n, flag=flag, value=value, count=count,
                                                max_seconds=60.0 * args.max_minutes)
+    # the quadrature rows themselves (rl.expected.build_rows holds them all): --max-points
+    memory = max(memory, resources.check_analyser(args.max_points, n, spec.needs, count(value), flag="--max-points"))
     if seconds > 60:
         print(f"hjbtk: estimated cost: {count(value)} features, {rows} rows, about {resources.fmt_bytes(memory)} "
               f"and {resources.fmt_seconds(seconds)}", file=sys.stderr)
@@ -85,6 +87,9 @@ def _run(args) -> int:
     spec = L.spec(args.loss)
     beta = (0.5 if args.beta is None else args.beta) if spec.takes_beta else args.beta
     L.check_beta_for(args.loss, beta)
+    if problem.dim > 3:  # the exact value and FEM features mesh the box
+        raise ValueError(f"hjbtk expected meshes 1- to 3-D boxes (its exact value is a FEM solution); problem "
+                         f"{args.problem!r} is {problem.dim}-D: use the mesh-free method (pde_solvers.meshfree)")
     _check_cost(args, problem, spec, defaults)
     if args.fem_cells is not None:
         features = dynamics.fem_features(problem.domain, args.fem_cells, args.order)
