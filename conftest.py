@@ -90,3 +90,15 @@ def _large_trainer_cache():
     train_loop._CACHE.maxsize = max(before, TRAINER_CACHE_SIZE)
     yield
     train_loop._CACHE.maxsize = before
+
+
+@pytest.fixture(scope="module")
+def float64():
+    """float64 JAX for one test module's tests, restored after them: a module that needs it says
+    ``pytestmark = pytest.mark.usefixtures("float64")``. A module-level
+    ``jax.config.update("jax_enable_x64", True)`` runs at collection and so switches every test of the
+    session to float64, which broke the float32 simulator and environment tests that ran after it."""
+    import jax
+
+    with jax.enable_x64(True):
+        yield

@@ -9,7 +9,7 @@ import pytest
 from hjb_toolkit import RealSpace, highdim, problems
 from hjb_toolkit.simulate import monte_carlo_values
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py)
 
 
 @pytest.mark.parametrize("d", [1, 2, 5, 20, 50])

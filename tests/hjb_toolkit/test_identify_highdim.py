@@ -14,7 +14,7 @@ from hjb_toolkit.identify import (fit_drift_diffusion, fit_linear_gaussian, fit_
                                   n_monomials, polynomial_fit_bytes)
 from hjb_toolkit.simulate import Transitions, learned_simulator_value, simulate
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py)
 
 
 @pytest.fixture(scope="module")

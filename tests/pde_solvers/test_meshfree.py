@@ -16,7 +16,7 @@ from pde_solvers.meshfree import (check_feature_design, exact_half_trace, featur
                                   hutchinson_half_trace, monomial_features, solve_features, solve_network,
                                   wall_points)
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py)
 
 
 def random_lq(d: int, seed: int) -> LinearQuadraticProblem:

@@ -11,7 +11,7 @@ from hjb_toolkit.simulate import monte_carlo_values
 from pde_solvers.reference import (LQ_SPACE_METHOD, SEPARABLE_METHOD, family_reference, separable_reference,
                                    wall_effect)
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py)
 
 
 @pytest.fixture(scope="module")
