@@ -57,6 +57,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("locomotion", "locomotion", "LocomotionConfig"),
     Study("sample-efficiency", "sample_efficiency", "SampleEfficiencyConfig"),
     Study("tune", "tune", "TuneConfig"),
+    Study("dimension", "dimension", "DimensionConfig"),
 )}
 """Every study, in the order of the demo and the README."""
 

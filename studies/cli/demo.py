@@ -1,6 +1,6 @@
 """``hjbtk demo``: the toolkit's main job on a small embedded default, gathered into one report.
 
-Five parts, each a study run on its quick preset into a sub-folder of ``OUT``:
+Six parts, each a study run on its quick preset into a sub-folder of ``OUT``:
 
 1. ``convergence/`` — the paper's convergence rate c/γ against the discretised operator's
    numerical and spectral abscissae and the measured decay of ∂V/∂t = TV − V (model-based);
@@ -10,7 +10,10 @@ Five parts, each a study run on its quick preset into a sub-folder of ``OUT``:
    β-dTD: J(π)/J(π*) and the critic's error against the exact V^π of the current policy;
 4. ``locomotion/`` — a short PPO run on Brax Hopper per critic (TD, β-naive-dTD, β-dTD);
 5. ``sample_efficiency/`` — on the same transitions of ou1d: TD/naive-dTD networks, LSTD and
-   PhiBE-1/2 with features, and the model-based FEM (fit μ̂, D̂, solve the HJB), against N and Δt.
+   PhiBE-1/2 with features, and the model-based FEM (fit μ̂, D̂, solve the HJB), against N and Δt;
+6. ``dimension/`` — on the lq and sepwell families at d = 2 and 10: LSTD/PhiBE with quadratic
+   features against the fitted linear-Gaussian model's closed form (the closed-form part of
+   ``hjbtk study dimension``; its networks are left out of the demo's budget).
 
 ``OUT/report.md`` opens with what was run and how long it took and each study's headline (its
 ``StudyResult.headline``, quoted as the study names it: the demo parses no file), then each summary
@@ -67,7 +70,7 @@ def _quick_run(name: str, **changes) -> Callable[[Path, Progress], StudyResult]:
 
 
 def parts() -> tuple[Part, ...]:
-    """The five parts; each is one registered study's ``run`` on its ``quick()`` config (locomotion
+    """The six parts; each is one registered study's ``run`` on its ``quick()`` config (locomotion
     shortened)."""
     return (
         Part("convergence", "Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
@@ -80,6 +83,8 @@ def parts() -> tuple[Part, ...]:
              _quick_run("locomotion", timesteps=LOCOMOTION_STEPS), "figure1.png"),
         Part("sample_efficiency", "Same samples: learn V, fit features, or learn the SDE and solve its HJB?",
              "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png"),
+        Part("dimension", "Where dimension decides: model-free against model-based in d = 2 and 10", "dimension",
+             _quick_run("dimension", network_methods=(), network_problems=()), "error_vs_d_lq.png"),
     )
 
 
