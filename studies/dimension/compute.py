@@ -285,8 +285,8 @@ def unit_rows(config: DimensionConfig, family: str, d: int, dt: float, n: int, s
 # ----------------------------------------------------------------------------- the grid
 
 def units(config: DimensionConfig) -> list[tuple]:
-    """(family, d, Δt, N, seed, methods) of every unit: the closed-form grid, then the network subset
-    (a unit of both grids is one unit, so the data are simulated once)."""
+    """(family, d, Δt, N, seed, methods) of every unit of the closed-form grid and the network subset
+    (a unit of both grids is one unit, so the data are simulated once), smallest N first."""
     plan: dict[tuple, list[str]] = {}
     for fam in config.problems:
         for d in config.dims:
@@ -301,7 +301,9 @@ def units(config: DimensionConfig) -> list[tuple]:
                     for n in config.network_sizes:
                         for seed in range(config.network_seeds):
                             plan.setdefault((fam, d, dt, n, seed), []).extend(config.network_methods)
-    return [(*k, tuple(dict.fromkeys(v))) for k, v in plan.items()]
+    # smallest N first, then d: a run stopped early has every d at the smaller N
+    order = sorted(plan, key=lambda k: (k[3], k[1], k[2], k[0], k[4]))
+    return [(*k, tuple(dict.fromkeys(plan[k]))) for k in order]
 
 
 def cell_key(family, d, dt, n, method, seed) -> list:
@@ -343,7 +345,7 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
             skipped += len(methods) - len(todo)
             if todo:
                 items.append(dict(config=_jsonable_config(config), out=str(out), unit=(fam, d, dt, n, seed),
-                                  todo=todo))
+                                  todo=todo, verbose=progress not in (None, False)))
         log(f"{len(plan)} units, {sum(len(i['todo']) for i in items)} cells to compute, {skipped} finished earlier")
         ex = executor if executor is not None else LocalExecutor()
         done = [0]
