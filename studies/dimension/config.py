@@ -133,7 +133,7 @@ class DimensionConfig:
     """Held-out test states, drawn once per (family, d) from the policy's stationary law; every method is scored on them."""
     steps_per_path: int = 10
     """Steps per path: N transitions are N/steps_per_path paths started from the stationary law."""
-    feature_work_budget: float = 2e10
+    feature_work_budget: float = 1e10
     """Largest N·p² (p = (d+1)(d+2)/2 quadratic features) a least-squares cell may cost; beyond it the cell is refused with its reason recorded."""
     mc_rollouts: int = 128
     """Rollouts per held-out state of the learned simulator."""

@@ -29,6 +29,11 @@ def _plt():
     return pyplot()
 
 
+def _legend(ax) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6)
+
+
 def _by(rows, *keys):
     out = defaultdict(list)
     for r in rows:
@@ -54,12 +59,13 @@ def _error_vs_d(summary, out: Path) -> list[Path]:
                 ax.errorbar(d, e, yerr=[lo, hi], marker="o", ms=3, capsize=2, label=m,
                             linestyle=_STYLE.get(METHODS[m].family, "-"))
             ax.axhline(TARGET_ERROR, color="grey", lw=0.6)
-            ax.set_xscale("log")
+            if len({r["d"] for r in rs}) > 1:
+                ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_title(f"{prob}: Δt={dt:g}, N={n:.0e}", fontsize=9)
             ax.set_xlabel("d")
         axes[0][0].set_ylabel("relative L² error (held-out)")
-        axes[0][-1].legend(fontsize=6)
+        _legend(axes[0][-1])
         figs += save_figure(fig, out / f"error_vs_d_{prob}")
     return figs
 
@@ -80,7 +86,7 @@ def _n_to_target(table, out: Path) -> list[Path]:
             ax.set_title(f"{prob}: N to {TARGET_ERROR:.0%} error, Δt={dt:g}", fontsize=9)
             ax.set_xlabel("d")
         axes[0][0].set_ylabel("N*")
-        axes[0][-1].legend(fontsize=6)
+        _legend(axes[0][-1])
         figs += save_figure(fig, out / f"n_to_target_{prob}")
     return figs
 
@@ -100,7 +106,7 @@ def _seconds_vs_d(cost, out: Path) -> list[Path]:
         ax.set_xlabel("d")
         ax.set_ylabel("median wall seconds per fit")
         ax.set_title(f"{prob}: cost against d", fontsize=9)
-        ax.legend(fontsize=6)
+        _legend(ax)
         figs += save_figure(fig, out / f"seconds_vs_d_{prob}")
     return figs
 
