@@ -40,7 +40,22 @@ columns σ_l), ½ D:∇²V = ½ Σ_l σ_lᵀ∇²V σ_l = ½ Σ_l (σ_l·∇)²V
     and its gradient is unbiased for ∇(r²) (double sampling). 2·``probes`` HVPs per state.
   - ``"auto"``: exact up to d = :data:`EXACT_TRACE_MAX_DIM`, Hutchinson beyond.
 
-Measured costs (d = 1 … 200) and the d = 50 errors and wall times are in BENCHMARKS.md
+**Walls: measured limits.** On a box the Neumann penalty is enough where the solution's wall
+layers are wide: ou1d (relative L² error 7.4e-3 against FEM, defaults). Where the drift is strong at
+a wall the Neumann solution bends within a layer of width ≈ D/|μ̄·n| that these budgets do not
+resolve: doublewell1d 6.6e-3 (2000 Adam + 250 L-BFGS steps), statediff2d 2.0e-2 to 2.4e-2,
+lq2d 7.0e-2 (2000 to 3000 Adam steps; wall weight 10 did not help: 2.7e-2 on statediff2d). For a
+confining drift, solve on :class:`hjb_toolkit.RealSpace` instead and score where the walls do not
+matter: doublewell2d on the plane, against FEM on a wider box in the inner 60 % of its registered
+box (walls' effect there 3.4e-4), has error 1.5e-3 (tests/pde_solvers/test_meshfree.py).
+
+**Uniqueness.** Without walls, the residual on ν's support does not by itself pin V down
+(solutions of (γ − L)h = 0 that grow away from ν exist); a network with few states per parameter
+can drive the training residual to 0 away from V^π. Measured on the d = 10 LQ test problem: 300
+L-BFGS steps on 1024 fixed states after 1000 Adam steps lowered the loss 200-fold, to 1.4e-4, and
+ended at an error of 2.7e-2, against 1.7e-2 for 3000 Adam steps alone (no quadratic head in either). Hence fresh minibatches (Adam) by default, and L-BFGS only with many states.
+
+Measured costs (d = 1 … 100) and the d = 50 errors and wall times are in BENCHMARKS.md
 (``python benchmarks/bench_meshfree.py``).
 
 Layering: this module imports hjb_toolkit only (the problem, the monomial exponents); the
@@ -459,18 +474,26 @@ def _pointwise_residual(problem: FixedPolicyProblem, value: Callable, mode: str,
 # ----------------------------------------------------------------------------- network
 
 class ValueMLP(nn.Module):
-    """z (d,) → (): Dense layers of ``hidden`` widths with a smooth ``activation``, then Dense(1)."""
+    """z (d,) → (): Dense layers of ``hidden`` widths with a smooth ``activation``, then Dense(1);
+    with ``quadratic``, plus a trainable quadratic form zᵀWz (W (d, d), initialised to 0): the
+    growth of a value under a confining drift, which a tanh MLP only approximates on ν's support."""
 
     hidden: Sequence[int] = (64, 64)
     activation: str = "tanh"
     dtype: Any = jnp.float64
+    quadratic: bool = False
 
     @nn.compact
     def __call__(self, z):
         act = ACTIVATIONS[self.activation]
+        x = z
         for width in self.hidden:
-            z = act(nn.Dense(width, dtype=self.dtype, param_dtype=self.dtype)(z))
-        return nn.Dense(1, dtype=self.dtype, param_dtype=self.dtype)(z)[..., 0]
+            x = act(nn.Dense(width, dtype=self.dtype, param_dtype=self.dtype)(x))
+        out = nn.Dense(1, dtype=self.dtype, param_dtype=self.dtype)(x)[..., 0]
+        if self.quadratic:
+            w = self.param("quadratic", nn.initializers.zeros, (z.shape[-1], z.shape[-1]), self.dtype)
+            out = out + jnp.einsum("...i,ij,...j->...", z, w, z)
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -530,15 +553,18 @@ def _normalisation(problem: FixedPolicyProblem, s: np.ndarray) -> tuple[np.ndarr
     std of ρ̄/γ on the states, the value of "staying put"; its std floored at 1e-3·(|mean| + 1e-12))."""
     center = s.mean(axis=0)
     width = np.maximum(s.std(axis=0), 1e-6 * (np.abs(center) + 1.0))
-    rho = problem.coefficients(s[: min(len(s), 4096)], check=False).reward_rate / problem.discount_rate
+    with jax.enable_x64(True):  # ρ̄ alone (problem.coefficients would also build div D: d³ per state)
+        rho = np.asarray(jax.jit(jax.vmap(problem.reward_rate))(jnp.asarray(s[:4096], jnp.float64)))
+    rho = rho / problem.discount_rate
     offset = float(rho.mean())
     scale = float(max(rho.std(), 1e-3 * (abs(offset) + 1e-12), 1e-12))
     return center, width, offset, scale
 
 
 def solve_network(problem, states, *, key: jax.Array, hidden: Sequence[int] = (64, 64), activation: str = "tanh",
-                  steps: int = 3000, batch_size: int = 256, learning_rate: float = 3e-3,
-                  final_learning_rate: float = 3e-5, lbfgs_steps: int = 500, lbfgs_states: int = 2048,
+                  quadratic: bool = True,
+                  steps: int = 2000, batch_size: int = 256, learning_rate: float = 3e-3,
+                  final_learning_rate: float = 3e-5, lbfgs_steps: int = 0, lbfgs_states: int = 2048,
                   trace: str = "auto", probes: int = 4, wall_points_count: int | None = None,
                   wall_weight: float = 1.0, dtype: str = "float64", chunk: int = 250,
                   callback: Callable[[dict], None] | None = None) -> NetworkSolution:
@@ -551,9 +577,16 @@ def solve_network(problem, states, *, key: jax.Array, hidden: Sequence[int] = (6
         jax-traceable sampler ``key -> (b, d)`` (called afresh at every step: its b is the batch).
       key: jax PRNG key (initialisation, batches, probes, wall points): same key, same result.
       hidden, activation: the MLP (``tanh`` or ``softplus``: twice differentiable).
+      quadratic: add a trainable quadratic form zᵀWz of the normalised state to the MLP (default):
+        on the d = 10 LQ test problem 2000 Adam steps reach a relative error 1.3e-3 with it and
+        1.7e-2 (3000 steps) without.
       steps: Adam steps (≥ 0); learning_rate → final_learning_rate by cosine decay.
-      lbfgs_steps: L-BFGS iterations after Adam (0: none) on ``lbfgs_states`` states (the first ones
-        of the array, or one draw of the sampler) and fixed wall points and probes.
+      lbfgs_steps: L-BFGS iterations after Adam (0, the default: none) on ``lbfgs_states`` states
+        (the first ones of the array, or one draw of the sampler) and fixed wall points and probes.
+        Measured: on the d = 10 LQ problem 300 L-BFGS steps on 1024 fixed states drove the training
+        loss from 3e-2 to 1.4e-4 and ended at an error of 2.7e-2 against the closed form, worse than
+        3000 Adam steps alone (1.7e-2): the network fits the residual on the fixed states, not V
+        elsewhere; on statediff2d they did not lower the loss below Adam's plateau. Use it with many states (≫ the parameter count).
       trace: ``"exact"``, ``"hutchinson"`` or ``"auto"`` (exact up to d = :data:`EXACT_TRACE_MAX_DIM`).
       probes: Rademacher probes per Hutchinson estimate (two independent estimates per state).
       wall_points_count: Neumann penalty points per step on a Box (default max(64, batch/4)).
@@ -601,7 +634,7 @@ def solve_network(problem, states, *, key: jax.Array, hidden: Sequence[int] = (6
     if on_box:
         n_wall = _default_wall_points(problem.domain, batch) if wall_points_count is None else \
             _check_int("wall_points_count", wall_points_count, 0)
-    module = ValueMLP(hidden, activation, dt)
+    module = ValueMLP(hidden, activation, dt, bool(quadratic))
     g = problem.discount_rate
     inv_scale2 = 1.0 / scale ** 2
 
