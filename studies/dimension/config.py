@@ -93,9 +93,13 @@ class DimensionConfig:
 
     Default (the committed run, docs/results/dimension/README.md): the closed-form and least-squares
     methods on the whole grid 2 families × d ∈ {1, 2, 5, 10, 20, 50} × Δt ∈ {0.1, 0.01} ×
-    N ∈ {10⁴, 10⁵, 10⁶} × 5 seeds, least squares refused where N·p² exceeds ``feature_work_budget``;
-    the networks and the neural model-based methods on a subset (d ∈ {2, 10}, Δt = 0.01, N = 10⁵,
-    3 seeds)."""
+    N ∈ {10⁴, 10⁵, 10⁶} × 5 seeds, least squares refused where N·p² exceeds ``feature_work_budget``
+    (1e10: d = 50 everywhere, d = 20 at N = 10⁶); the networks and the neural model-based methods on a
+    subset (both families at d = 10, Δt = 0.01, N = 10⁵, 3 seeds, 500 updates per fit). Sized down from
+    the issue's 30 minutes for a machine shared by five sessions (about a quarter of a core each,
+    measured: 10–20 s per unit at d = 10). The larger network subset of the issue:
+    ``hjbtk study dimension --network-dims 2 10 20 --network-dts 0.1 0.01 --network-updates 2000 --out OUT2``.
+    """
 
     problems: tuple[str, ...] = highdim.FAMILIES
     """Families (hjb_toolkit.highdim): lq, sepwell."""
@@ -113,7 +117,7 @@ class DimensionConfig:
     """Methods with an Adam fit (TD/naive-dTD/ds-dTD critics, the neural model), run on the network subset."""
     network_problems: tuple[str, ...] = highdim.FAMILIES
     """Families of the network subset (empty: no networks)."""
-    network_dims: tuple[int, ...] = (2, 10)
+    network_dims: tuple[int, ...] = (10,)
     """d of the network subset."""
     network_dts: tuple[float, ...] = (0.01,)
     """Δt of the network subset."""
@@ -121,7 +125,7 @@ class DimensionConfig:
     """N of the network subset."""
     network_seeds: int = 3
     """Data seeds of the network subset (the first of the closed-form seeds: the same transitions)."""
-    network_updates: int = 1000
+    network_updates: int = 500
     """Adam updates of every network fit (critics, the neural drift, the mesh-free residual network)."""
     network_batch: int = 512
     """Minibatch of every network fit."""
@@ -135,7 +139,7 @@ class DimensionConfig:
     """Steps per path: N transitions are N/steps_per_path paths started from the stationary law."""
     feature_work_budget: float = 1e10
     """Largest N·p² (p = (d+1)(d+2)/2 quadratic features) a least-squares cell may cost; beyond it the cell is refused with its reason recorded."""
-    mc_rollouts: int = 128
+    mc_rollouts: int = 64
     """Rollouts per held-out state of the learned simulator."""
     mc_horizon: float = 6.0
     """Horizon T of the learned simulator (the tail beyond T weighs e^{-γT})."""
