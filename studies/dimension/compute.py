@@ -286,7 +286,7 @@ def unit_rows(config: DimensionConfig, family: str, d: int, dt: float, n: int, s
 
 def units(config: DimensionConfig) -> list[tuple]:
     """(family, d, Δt, N, seed, methods) of every unit of the closed-form grid and the network subset
-    (a unit of both grids is one unit, so the data are simulated once), smallest N first."""
+    (a unit of both grids is one unit, so the data are simulated once), in the order of ``rank`` below."""
     plan: dict[tuple, list[str]] = {}
     for fam in config.problems:
         for d in config.dims:
@@ -301,8 +301,18 @@ def units(config: DimensionConfig) -> list[tuple]:
                     for n in config.network_sizes:
                         for seed in range(config.network_seeds):
                             plan.setdefault((fam, d, dt, n, seed), []).extend(config.network_methods)
-    # smallest N first, then d: a run stopped early has every d at the smaller N
-    order = sorted(plan, key=lambda k: (k[3], k[1], k[2], k[0], k[4]))
+    # the smallest N of the closed-form grid first (every d), then the units with networks (the costly
+    # ones, family by family and seed by seed), then the rest by N and d: a run stopped early has
+    # every d at the smallest N and whole network seeds
+    smallest = min(config.sizes)
+    nets = set(config.network_methods)
+
+    def rank(k):
+        has_net = bool(nets & set(plan[k]))
+        tier = 0 if (k[3] == smallest and not has_net) else 1 if has_net else 2
+        return (tier, k[0], k[4], k[3], k[1], k[2]) if tier == 1 else (tier, k[3], k[1], k[2], k[0], k[4])
+
+    order = sorted(plan, key=rank)
     return [(*k, tuple(dict.fromkeys(plan[k]))) for k in order]
 
 

@@ -88,9 +88,14 @@ def test_least_squares_refused_where_the_features_do_not_fit():
     assert refusal("lstd", "lq", 50, 1_000_000, config).startswith("refused: N·p²")
     assert refusal("lstd", "lq", 2, 10_000, config) == ""
     assert refusal("model-lg", "sepwell", 2, 10_000, config).startswith("refused")
-    # the default grid is ordered smallest N first (a run stopped early has every d at the smaller N)
-    ns = [u[3] for u in units(DimensionConfig())]
-    assert ns == sorted(ns)
+    # the default grid: the smallest N first (every d), then the units with networks, then the rest by N
+    plan = units(DimensionConfig())
+    first = [u for u in plan if u[3] == 10_000]
+    assert plan[:len(first)] == first
+    nets = [i for i, u in enumerate(plan) if "td" in u[5]]
+    assert nets == list(range(len(first), len(first) + len(nets)))
+    rest = [u[3] for u in plan[len(first) + len(nets):]]
+    assert rest == sorted(rest)
 
 
 def test_holm():
