@@ -14,8 +14,9 @@ from studies.dimension.config import DimensionConfig
 from studies.runtime.contract import StudyResult
 
 
-def run(config: DimensionConfig, out, *, progress=None, executor=None) -> StudyResult:
-    """The study contract's ``run``: :func:`studies.dimension.compute.run` with the study's renderer."""
+def run(config: DimensionConfig, out, *, progress=None, executor=None, compute: bool = True) -> StudyResult:
+    """The study contract's ``run``: :func:`studies.dimension.compute.run` with the study's renderer
+    (``compute=False``: the tables of the cells finished so far, nothing computed)."""
     from studies.dimension import render  # pyplot only when a study is drawn
 
-    return _compute.run(config, out, progress=progress, executor=executor, render=render.render)
+    return _compute.run(config, out, progress=progress, executor=executor, render=render.render, compute=compute)

@@ -336,11 +336,13 @@ def _jsonable_config(config: DimensionConfig) -> dict:
 
 
 def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool | None = None, executor=None,
-        render: Render | None = None) -> StudyResult:
+        render: Render | None = None, compute: bool = True) -> StudyResult:
     """Run the study into ``out`` (resuming per cell) and return its tables and headline.
 
     ``executor`` (studies.runtime.executor; default: a local one) runs the units; ``render`` draws
-    the figures and summary.md from the tables (studies.dimension.render, passed in by the package)."""
+    the figures and summary.md from the tables (studies.dimension.render, passed in by the package).
+    ``compute=False`` computes nothing: the tables and figures of the cells finished so far (a run
+    stopped early; ``partial`` in the settings says how many cells are missing)."""
     from studies.dimension.tables import headline, make_tables
     from studies.runtime.executor import LocalExecutor
 
@@ -356,6 +358,9 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
             if todo:
                 items.append(dict(config=_jsonable_config(config), out=str(out), unit=(fam, d, dt, n, seed),
                                   todo=todo, verbose=progress not in (None, False)))
+        missing = sum(len(i['todo']) for i in items)
+        if not compute:
+            items = []
         log(f"{len(plan)} units, {sum(len(i['todo']) for i in items)} cells to compute, {skipped} finished earlier")
         ex = executor if executor is not None else LocalExecutor()
         done = [0]
@@ -374,7 +379,8 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
         for name, tab in tables.items():
             io.write_csv(out / f"{name}.csv", tab)
         seconds = time.perf_counter() - t_start
-        settings = dict(asdict(config), seconds=seconds, computed=sum(len(i["todo"]) for i in items), skipped=skipped)
+        settings = dict(asdict(config), seconds=seconds, computed=sum(len(i["todo"]) for i in items), skipped=skipped,
+                        partial=0 if compute else missing)
         figures = render(tables, out, settings=settings) if render else []
         log(f"{settings['computed']} cells computed, {skipped} finished earlier; {seconds:.0f} s; wrote {out}")
         return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),

@@ -117,6 +117,9 @@ def _f(v) -> str:
 
 def _summary_md(tables, out: Path, settings: dict) -> Path:
     lines = ["# Dimension study", ""]
+    if settings.get("partial"):
+        lines += [f"**Partial:** {settings['partial']} cells of the grid in config.json were not computed "
+                  f"(a run stopped early; tables from the finished cells only).", ""]
     lines += ["## Headline", ""] + [f"- {k}: {_f(v)}" for k, v in headline(tables).items()] + [""]
     lines += ["## Winners (geometric mean over seeds; ratio runner-up/winner, paired 95 % t-interval on the "
               "per-seed log-ratios; Holm over every row of this table)", "",

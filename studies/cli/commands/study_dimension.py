@@ -21,6 +21,9 @@ def register(subparsers) -> None:
                     "config.json, cells/, results.csv, summary.csv, n_to_target.csv, cost.csv, winners.csv, "
                     "crossover.csv, figures and summary.md to --out (a rerun resumes per cell).")
     p.add_argument("--quick", action="store_true", help="the demo preset (d = 2 and 10, about a minute on 2 cores)")
+    p.add_argument("--tables-only", action="store_true",
+                   help="compute nothing: tables, figures and summary.md of the cells finished so far in --out "
+                        "(a run stopped early; summary.md says how many cells are missing)")
     add_config_arguments(p, DimensionConfig)
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)
@@ -29,7 +32,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     overrides = config_overrides(args, DimensionConfig)
     config = DimensionConfig.quick(**overrides) if args.quick else DimensionConfig(**overrides)
-    result = run_study(config, args.out, progress=True)
+    result = run_study(config, args.out, progress=True, compute=not args.tables_only)
     for line in result.headline_lines():
         print(line)
     print(f"wrote {result.summary} and {len(result.figures)} figure files")
