@@ -14,9 +14,16 @@ from studies.dimension.config import DimensionConfig
 from studies.runtime.contract import StudyResult
 
 
-def run(config: DimensionConfig, out, *, progress=None, executor=None, compute: bool = True) -> StudyResult:
-    """The study contract's ``run``: :func:`studies.dimension.compute.run` with the study's renderer
-    (``compute=False``: the tables of the cells finished so far, nothing computed)."""
+def run(config: DimensionConfig, out, *, progress=None, executor=None) -> StudyResult:
+    """The study contract's ``run``: :func:`studies.dimension.compute.run` with the study's renderer."""
     from studies.dimension import render  # pyplot only when a study is drawn
 
-    return _compute.run(config, out, progress=progress, executor=executor, render=render.render, compute=compute)
+    return _compute.run(config, out, progress=progress, executor=executor, render=render.render)
+
+
+def tables_only(config: DimensionConfig, out, *, progress=None) -> StudyResult:
+    """The tables, figures and summary.md of the cells of ``config``'s grid finished so far in ``out``
+    (a run stopped early), computing nothing; summary.md says how many cells are missing."""
+    from studies.dimension import render
+
+    return _compute.run(config, out, progress=progress, render=render.render, compute=False)

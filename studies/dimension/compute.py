@@ -344,9 +344,10 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
     ``compute=False`` computes nothing: the tables and figures of the cells finished so far (a run
     stopped early; ``partial`` in the settings says how many cells are missing)."""
     from studies.dimension.tables import headline, make_tables
-    from studies.runtime.executor import LocalExecutor
+    from studies.runtime.executor import resolve_executor
 
     log = resolve_progress(progress)
+    ex = resolve_executor(executor)  # a name is refused before anything is written
     t_start = time.perf_counter()
     with outdir.claim(out, STUDY, asdict(config)) as out:
         cells = outdir.Cells(out)
@@ -362,7 +363,6 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
         if not compute:
             items = []
         log(f"{len(plan)} units, {sum(len(i['todo']) for i in items)} cells to compute, {skipped} finished earlier")
-        ex = executor if executor is not None else LocalExecutor()
         done = [0]
 
         def on_result(i, count):
@@ -379,10 +379,12 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
         for name, tab in tables.items():
             io.write_csv(out / f"{name}.csv", tab)
         seconds = time.perf_counter() - t_start
-        settings = dict(asdict(config), seconds=seconds, computed=sum(len(i["todo"]) for i in items), skipped=skipped,
-                        partial=0 if compute else missing)
-        figures = render(tables, out, settings=settings) if render else []
-        log(f"{settings['computed']} cells computed, {skipped} finished earlier; {seconds:.0f} s; wrote {out}")
+        computed = sum(len(i["todo"]) for i in items)
+        if not compute:
+            tables["missing"] = [dict(missing_cells=missing)]
+            io.write_csv(out / "missing.csv", tables["missing"])
+        figures = render(tables, out, config, seconds=seconds, computed=computed, skipped=skipped) if render else []
+        log(f"{computed} cells computed, {skipped} finished earlier; {seconds:.0f} s; wrote {out}")
         return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),
                            summary=out / "summary.md" if render else None)
 

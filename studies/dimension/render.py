@@ -165,9 +165,12 @@ def _summary_md(tables, out: Path, settings: dict) -> Path:
     return path
 
 
-def render(tables, out, settings: dict | None = None) -> list[Path]:
+def render(tables, out, config=None, *, seconds=None, computed=None, skipped=None) -> list[Path]:
+    """Figures (PNG and PDF) and summary.md into ``out`` from the tables (module docstring)."""
     out = Path(out)
-    settings = settings or {}
+    missing = tables.get("missing", [{}])[0].get("missing_cells", 0) if tables.get("missing") else 0
+    settings = dict(seconds=seconds if seconds is not None else math.nan, computed=computed, skipped=skipped,
+                    partial=missing)
     figs = []
     figs += _error_vs_d(tables.get("summary", []), out)
     figs += _n_to_target(tables.get("n_to_target", []), out)

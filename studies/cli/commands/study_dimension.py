@@ -9,6 +9,7 @@ from __future__ import annotations
 from studies.cli.configargs import add_config_arguments, config_overrides
 from studies.dimension import DimensionConfig
 from studies.dimension import run as run_study
+from studies.dimension import tables_only
 
 
 def register(subparsers) -> None:
@@ -32,7 +33,8 @@ def register(subparsers) -> None:
 def run(args) -> int:
     overrides = config_overrides(args, DimensionConfig)
     config = DimensionConfig.quick(**overrides) if args.quick else DimensionConfig(**overrides)
-    result = run_study(config, args.out, progress=True, compute=not args.tables_only)
+    result = (tables_only(config, args.out, progress=True) if args.tables_only
+              else run_study(config, args.out, progress=True))
     for line in result.headline_lines():
         print(line)
     print(f"wrote {result.summary} and {len(result.figures)} figure files")
