@@ -29,6 +29,11 @@ def _plt():
     return pyplot()
 
 
+def _color(m: str) -> str:
+    """One colour per method in every figure."""
+    return f"C{list(METHODS).index(m) % 10}"
+
+
 def _legend(ax) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=6)
@@ -56,7 +61,7 @@ def _error_vs_d(summary, out: Path) -> list[Path]:
                 e = [r["error"] for r in ms]
                 lo = [max(r["error"] - r["error_low"], 0) if math.isfinite(r["error_low"]) else 0 for r in ms]
                 hi = [max(r["error_high"] - r["error"], 0) if math.isfinite(r["error_high"]) else 0 for r in ms]
-                ax.errorbar(d, e, yerr=[lo, hi], marker="o", ms=3, capsize=2, label=m,
+                ax.errorbar(d, e, yerr=[lo, hi], marker="o", ms=3, capsize=2, label=m, color=_color(m),
                             linestyle=_STYLE.get(METHODS[m].family, "-"))
             ax.axhline(TARGET_ERROR, color="grey", lw=0.6)
             if len({r["d"] for r in rs}) > 1:
@@ -65,7 +70,7 @@ def _error_vs_d(summary, out: Path) -> list[Path]:
             ax.set_title(f"{prob}: Δt={dt:g}, N={n:.0e}", fontsize=9)
             ax.set_xlabel("d")
         axes[0][0].set_ylabel("relative L² error (held-out)")
-        _legend(axes[0][-1])
+        _legend(max(axes[0], key=lambda a: len(a.get_legend_handles_labels()[0])))
         figs += save_figure(fig, out / f"error_vs_d_{prob}")
     return figs
 
@@ -79,7 +84,7 @@ def _n_to_target(table, out: Path) -> list[Path]:
         for ax, dt in zip(axes[0], dts):
             for (m,), ms in _by([r for r in rs if r["dt"] == dt and r["reached"]], "method").items():
                 ms = sorted(ms, key=lambda r: r["d"])
-                ax.plot([r["d"] for r in ms], [r["n_star"] for r in ms], marker="o", ms=3, label=m,
+                ax.plot([r["d"] for r in ms], [r["n_star"] for r in ms], marker="o", ms=3, label=m, color=_color(m),
                         linestyle=_STYLE.get(METHODS[m].family, "-"))
             ax.set_xscale("log")
             ax.set_yscale("log")
@@ -99,7 +104,7 @@ def _seconds_vs_d(cost, out: Path) -> list[Path]:
         for (m,), ms in _by(rs, "method").items():
             ms = sorted((r for r in ms if math.isfinite(r["median_seconds"])), key=lambda r: r["d"])
             if ms:
-                ax.plot([r["d"] for r in ms], [r["median_seconds"] for r in ms], marker="o", ms=3, label=m,
+                ax.plot([r["d"] for r in ms], [r["median_seconds"] for r in ms], marker="o", ms=3, label=m, color=_color(m),
                         linestyle=_STYLE.get(METHODS[m].family, "-"))
         ax.set_xscale("log")
         ax.set_yscale("log")
