@@ -63,6 +63,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("locomotion", "locomotion", "LocomotionConfig", quick_seconds=900),
     Study("sample-efficiency", "sample_efficiency", "SampleEfficiencyConfig", quick_seconds=600),
     Study("tune", "tune", "TuneConfig", quick_seconds=300),
+    Study("dimension", "dimension", "DimensionConfig", quick_seconds=900),
 )}
 """Every study, in the order of the demo and the README."""
 
