@@ -14,7 +14,7 @@ from studies.dimension import DimensionConfig, run
 from studies.dimension.compute import refusal, units
 from studies.dimension.tables import holm
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py)
 
 
 def _tiny(**kw) -> DimensionConfig:
