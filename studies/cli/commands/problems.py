@@ -29,6 +29,10 @@ def run(args) -> int:
             co = theory.coercivity(sp.make())
             row += [f"{co.alpha:.3g}", f"{co.threshold:.3g}", "yes" if co.condition_holds else "no"]
         rows.append(row + [sp.description])
+    for family, description in problems.describe()[len(rows):]:
+        # the families of any dimension (lq:d=D, sepwell:d=D): on R^d, no theory constants here
+        rows.append([family, "any", "R^d (no walls)", "1"] + (["-", "-", "-"] if args.theory else [])
+                    + [description])
     header = ["name", "dim", "domain", "gamma"] + (["alpha", "b^2/alpha", "gamma>b^2/alpha"] if args.theory else [])
     header.append("description")
     widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header) - 1)]
