@@ -53,9 +53,10 @@ degree 10. (Under a load of 10–13 on 2 cores: the rates are lower bounds.) So 
 from __future__ import annotations
 
 import math
-import os
 from math import comb
 from typing import Callable
+
+from hjb_toolkit.checks import available_memory
 
 HEADROOM = 0.8
 """Fraction of MemAvailable a request may take (the rest: the OS, other processes, estimate error)."""
@@ -88,22 +89,10 @@ class ResourceError(ValueError):
 
 
 def available_bytes() -> int:
-    """MemAvailable of /proc/meminfo in bytes (the memory the kernel can give without swapping).
-
-    ``HJBTK_MEMORY_LIMIT`` (bytes, e.g. ``4e9``) overrides it (a container's limit, or a test);
-    without /proc/meminfo, the physical memory from ``os.sysconf``.
-    """
-    override = os.environ.get("HJBTK_MEMORY_LIMIT")
-    if override:
-        return int(float(override))
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    """MemAvailable of /proc/meminfo in bytes (the memory the kernel can give without swapping);
+    ``HJBTK_MEMORY_LIMIT`` (bytes, e.g. ``4e9``) overrides it (a container's limit, or a test). The one
+    reading of free memory is :func:`hjb_toolkit.checks.available_memory`."""
+    return available_memory()
 
 
 def budget() -> float:
