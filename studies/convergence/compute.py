@@ -134,10 +134,14 @@ def _compute_cells(config: ConvergenceStudyConfig, names: list[str], cells: outd
             tasks.append({"kind": "dynamics", "config": config})
 
     def finished(i: int, result: dict) -> None:
-        for key, value in result["cells"]:
+        # a problem task has one progress line per γ cell: record each cell just before its line, so a
+        # run stopped at a line (Ctrl-C in the progress callback) keeps exactly the cells it reported
+        pairs = result["cells"]
+        lines = result["lines"] if len(result["lines"]) == len(pairs) else [None] * (len(pairs) - 1) + [result["lines"]]
+        for (key, value), line in zip(pairs, lines):
             cells.write_object(key, value)
-        for line in result["lines"]:
-            log(line)
+            for text in ([line] if isinstance(line, str) else line or []):
+                log(text)
 
     if tasks:
         executor.map(convergence_task, tasks, on_result=finished,
