@@ -86,8 +86,12 @@ def coefficients(problem) -> dict:
 
 def fingerprint(name: str) -> dict:
     """``{"source": ..., "coefficients": ...}`` of the problem ``name`` (module docstring)."""
-    from hjb_toolkit import problems
+    from hjb_toolkit import highdim, problems
 
+    if name in highdim.FAMILIES or problems.is_family(name):
+        # a family of the package (lq:d=D, sepwell:d=D): its members are fixed by the code and by d and
+        # the seed, which the settings record; building one at every probe would cost O(d^3) per point
+        return {"source": "built-in family", "coefficients": "determined by the name"}
     path = source_file(name)
     if path is not None:
         try:
