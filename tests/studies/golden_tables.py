@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 
-def assert_same_table(path: Path, golden: Path) -> None:
+def assert_same_table(path: Path, golden: Path, rel: float = 1e-9) -> None:
     """The CSV at ``path`` against the golden one: same header and rows, strings and integers exactly,
-    floats to rtol 1e-9 (NaN equal to NaN)."""
+    floats to rtol ``rel`` (default 1e-9; NaN equal to NaN)."""
     ours, theirs = (list(csv.DictReader(open(p))) for p in (path, golden))
     assert len(ours) == len(theirs), path.name
     assert list(ours[0]) == list(theirs[0]), path.name
@@ -19,4 +19,4 @@ def assert_same_table(path: Path, golden: Path) -> None:
             if a[k] == b[k]:
                 continue
             x, y = float(a[k]), float(b[k])
-            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=1e-9, abs=0), (path.name, k, a, b)
+            assert (math.isnan(x) and math.isnan(y)) or x == pytest.approx(y, rel=rel, abs=0), (path.name, k, a, b)

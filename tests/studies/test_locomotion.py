@@ -27,6 +27,15 @@ GRID = dataclasses.replace(locomotion.LocomotionConfig.quick(), critics=("td", "
 gradients are tests/rl/test_losses.py's). The full quick preset is the golden test's (-m golden)."""
 
 
+FLOAT32_PPO_REL = 1e-3
+"""Tolerance of the float32 PPO returns against the golden ones (written before issue 32). Issue 32's
+fused Taylor pass (β-dTD's ΔsᵀHΔs) and the critic's normaliser applied as one affine map
+(rl.ppo.value_function) changed these float32 programs at round-off, TD included: measured on the
+grid's rows (AMD EPYC, 2026-12-21) 1.6e-6 (td) and 2.4e-6 (beta-dtd) relative in the mean return,
+2.6e-5 and 3e-5 in its std across seeds. Another seed, critic or preset moves them by far more than
+1e-3 (the two critics differ by 20 % at the first chunk)."""
+
+
 @pytest.fixture(scope="module")
 def quick_grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("loco")
@@ -39,7 +48,8 @@ def test_grid_runs_give_the_golden_returns(quick_grid):
     seeds fixed): its returns.csv equals the golden one."""
     out, _ = quick_grid
     for run in GRID.runs():
-        assert_same_table(out / "runs" / run.key / "returns.csv", GOLDEN / "runs" / f"{run.key}.returns.csv")
+        assert_same_table(out / "runs" / run.key / "returns.csv", GOLDEN / "runs" / f"{run.key}.returns.csv",
+                          rel=FLOAT32_PPO_REL)
 
 
 @pytest.mark.golden
