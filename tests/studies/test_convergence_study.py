@@ -23,6 +23,15 @@ from studies.cli.main import main
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 GOLDEN = Path(__file__).parent / "golden" / "convergence"
 TIMING = {"seconds"}  # wall time: not a result
+ROUND_OFF_ABS = 1e-12
+"""Values that are round-off by construction (the dynamics' fixed-point residual, the null space's
+departure from a constant: ~1e-16) compare as zero when both are below this: a relative comparison of
+round-off compares the CPU's summation order, not the code (the golden residual 6.31e-16 came out
+7.12e-16 on an AMD EPYC with AVX-512 at the pre-wave commit too). Every other float compares at rtol."""
+
+
+def _round_off(a, b) -> bool:
+    return all(isinstance(x, float) and abs(x) <= ROUND_OFF_ABS for x in (a, b))
 
 
 def _valid_png(path) -> None:
@@ -48,7 +57,7 @@ def assert_same_tables(got: dict, want: dict, rtol: float) -> None:
         for i, (g, w) in enumerate(zip(got[name], rows)):
             keys = set(w) - TIMING
             assert set(g) - TIMING == keys, (name, i, set(g) ^ set(w))
-            bad = {k: (g[k], w[k]) for k in keys if not _same(g[k], w[k], rtol)}
+            bad = {k: (g[k], w[k]) for k in keys if not (_round_off(g[k], w[k]) or _same(g[k], w[k], rtol))}
             assert not bad, (name, i, bad)
 
 
