@@ -148,7 +148,8 @@ def _enable_compilation_cache() -> None:
     jax = sys.modules.get("jax")
     if jax is not None:  # imported already (a caller in the same process): its config read the env too early
         jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"] or None)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 def environment_failure(exc: BaseException) -> BaseException | None:

@@ -258,7 +258,7 @@ def test_the_stderr_filter_drops_the_cpu_feature_lines_even_in_pieces():
     line = (b"E1221 14:07:49.560808 8190 cpu_aot_loader.cc:220] Loading XLA:CPU AOT result. Target machine "
             b"feature +prefer-no-gather is not  supported on the host machine. " + b"[+64bit,+adx]" * 150
             + b" ... could lead to SIGILL\n")
-    code = ("import os, sys, time; from studies.cli import drop_stderr_lines; drop_stderr_lines(); "
+    code = ("import os, sys, time; from studies.cli.main import drop_stderr_lines; drop_stderr_lines(); "
             f"line = {line!r}; "
             "[(os.write(2, line[i:i + 500]), time.sleep(0.01)) for i in range(0, len(line), 500)]; "
             "os.write(2, b'E1221 another error\\n')")
@@ -298,7 +298,8 @@ def test_train_resume_and_evaluate_print_nothing_on_stderr(tmp_path, tiny_preset
     (tmp_path / "home").write_text("not a folder")
     for k in ("JAX_COMPILATION_CACHE_DIR", "MPLCONFIGDIR", "XDG_CACHE_HOME", "XDG_CONFIG_HOME"):
         env.pop(k, None)
-    env.update(HOME=str(tmp_path / "home"), TMPDIR=str(tmp_path / "tmp"))
+    # every program is cached (a quiet machine compiles the evaluation's programs in under the default 1 s)
+    env.update(HOME=str(tmp_path / "home"), TMPDIR=str(tmp_path / "tmp"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     (tmp_path / "tmp").mkdir()
     r = _hjbtk(env, "train", "--resume", "--quiet", "--out", str(run), cwd=tmp_path)
     assert r.returncode == 0 and r.stdout.startswith("done"), r.stderr
