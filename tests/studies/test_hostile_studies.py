@@ -340,7 +340,8 @@ def test_an_empty_network_problems_list_means_no_networks_as_its_help_says(tmp_p
 
 def test_every_study_that_takes_problems_takes_a_user_reference(tmp_path):
     """Over STUDIES: each config with a ``problems`` field takes ``file.py:function``, except control,
-    whose PPO needs a controlled SDE, and which says so."""
+    whose PPO needs a controlled SDE, and dimension, whose problems are the families of any d (lq,
+    sepwell); both say so in one line."""
     import dataclasses
 
     ref = _write(tmp_path, "own.py", OU_FILE.format(gamma="1.0")) + ":make"
@@ -351,6 +352,10 @@ def test_every_study_that_takes_problems_takes_a_user_reference(tmp_path):
         taking.append(name)
         if name == "control":
             with pytest.raises(ValueError, match="controlled SDE"):
+                study.quick(problems=(ref,))
+            continue
+        if name == "dimension":  # its problems are the families with an exact V^π in any d, and it says so
+            with pytest.raises(ValueError, match="valid: lq, sepwell"):
                 study.quick(problems=(ref,))
             continue
         assert study.quick(problems=(ref,)).problems == (ref,), name
