@@ -38,6 +38,13 @@ def _same(a: str, b: str, rtol: float) -> bool:
     return math.isclose(x, y, rel_tol=rtol, abs_tol=0.0)
 
 
+FLOAT32_FIT_RTOL = 1e-4
+"""Tolerance of the float32 network fits against the goldens written before issue 32: fit_value's value
+function became rl.networks.MLPValueFn (the input scale as one affine map, the fused Taylor pass), which
+changed its float32 programs at round-off: measured up to 5e-7 relative on the tiny preset's errors
+(AMD EPYC, 2026-12-21). Another seed, loss or Δt moves them by far more than 1e-4."""
+
+
 def assert_same_tables(out: Path, case: str, tables, timing=TIMING_COLUMNS, rtol: float = 1e-9):
     """Every golden CSV of ``case`` against ``out``'s: same columns (less REMOVED and timing), same
     rows in the same order, strings and ints exact, floats to ``rtol``."""
@@ -67,7 +74,7 @@ def test_tiny_study_end_to_end(tmp_path):
     result = run(tiny_config(), tmp_path)
     assert isinstance(result, StudyResult) and result.study == "value-error" and result.summary == tmp_path / "summary.md"
     assert not (tmp_path / "predicted.csv").exists() and "comparison" not in result.tables
-    assert_same_tables(tmp_path, "tiny", result.tables)
+    assert_same_tables(tmp_path, "tiny", result.tables, rtol=FLOAT32_FIT_RTOL)
     rows, summary = result.tables["results"], result.tables["summary"]
     assert len(rows) == 2 * (2 * 2 + 2)  # (losses × dts + losses × one sample size) × seeds
     for name in ("config.json", "results.csv", "summary.csv", "values.csv", "summary.md", "error_vs_dt_ou1d.png",
@@ -102,7 +109,7 @@ def test_headline_counts_agreement_with_the_prediction():
 @pytest.mark.slow  # about 6 min on a loaded 2-core machine
 def test_quick_preset_writes_the_golden_tables(tmp_path):
     result = run(ValueErrorConfig.quick(), tmp_path)
-    assert_same_tables(tmp_path, "quick", result.tables)
+    assert_same_tables(tmp_path, "quick", result.tables, rtol=FLOAT32_FIT_RTOL)
 
 
 @pytest.mark.parametrize("kwargs,match", [

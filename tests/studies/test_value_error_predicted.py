@@ -17,7 +17,7 @@ from studies.cli.commands import study_value_error
 from pde_solvers import ExactReference
 from studies.value_error import (AGREEMENT_VERDICTS, COLUMNS, ValueErrorConfig, compare, disagreement, predict, run,
                                  with_noise)
-from test_value_error import assert_same_tables
+from test_value_error import FLOAT32_FIT_RTOL, assert_same_tables
 
 # --- the disagreement measure, on given numbers ---------------------------------------------------
 
@@ -124,7 +124,7 @@ def test_study_compares_every_cell_with_the_analyser(tmp_path):
                                     n_steps=20, n_updates=100, seeds=2, sweeps=("dt", "samples"),
                                     predicted_points=100)
     result = run(config, tmp_path)
-    assert_same_tables(tmp_path, "tiny_predicted", result.tables)
+    assert_same_tables(tmp_path, "tiny_predicted", result.tables, rtol=FLOAT32_FIT_RTOL)
     summary, predicted, comparison = (result.tables[k] for k in ("summary", "predicted", "comparison"))
     # 2 losses × 2 Δt; the samples cells (Δt = 0.01, another n_paths) reuse the Δt = 0.01 prediction
     assert len(summary) == 6 and len(predicted) == 4
