@@ -35,7 +35,15 @@ def _same(a: str, b: str, rtol: float) -> bool:
         return False
     if math.isnan(x) and math.isnan(y):
         return True
+    if abs(x) <= ROUND_OFF_ABS and abs(y) <= ROUND_OFF_ABS:  # both round-off (a solve's residual ~1e-16)
+        return True
     return math.isclose(x, y, rel_tol=rtol, abs_tol=0.0)
+
+
+ROUND_OFF_ABS = 1e-12
+"""Values that are round-off by construction (the analyser's linear-solve residual, ~1e-16) compare as
+zero when both are below this: their relative difference is the CPU's summation order (9.35e-16 in the
+golden, 9.89e-16 on an AMD EPYC with AVX-512)."""
 
 
 FLOAT32_FIT_RTOL = 1e-4
