@@ -82,9 +82,6 @@ def test_issue30_a_full_disk_during_solve_is_one_line_exit_2_and_nothing_half_wr
     assert not (out / "config.json").exists()  # the first file written failed: nothing is half there
 
 
-@pytest.mark.xfail(strict=True, reason="studies/outdir.py: the lock file .hjbtk.lock stays in a folder whose "
-                                       "claim failed (config.json could not be written); lock() should unlink it "
-                                       "when it made it and the folder holds nothing else (next engineer)")
 def test_issue30_a_failed_write_leaves_no_stale_lock_file(tmp_path, capsys, monkeypatch):
     out = tmp_path / "solve"
     _fail_writes(monkeypatch, errno.ENOSPC)
