@@ -145,11 +145,13 @@ def ray_executor():
 
 
 def _local_and_ray(name: str, config, tmp_path, ray_executor):
+    assert ray_executor.kind == "ray"  # the second run really goes through Ray, not a local fallback
     study = STUDIES[name]
     local = study.run(config, tmp_path / "local")
     ray = study.run(config, tmp_path / "ray", executor=ray_executor)
-    assert sorted(local.tables) == sorted(ray.tables)
+    assert local.tables and sorted(local.tables) == sorted(ray.tables)
     for table in local.tables:
+        assert len(local.tables[table]) > 0, (table, "an empty table compares equal to anything")
         bad = _same_rows(local.tables[table], ray.tables[table], rtol=FLOAT32_RTOL[name], skip=TIMING)
         assert not bad, (table, bad[:5])
     assert local.headline.keys() == ray.headline.keys()
