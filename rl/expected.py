@@ -85,6 +85,7 @@ import numpy as np
 
 from hjb_toolkit.domain import Box, RealSpace
 from hjb_toolkit.errors import value_errors
+from hjb_toolkit.identify import monomial_exponents
 from hjb_toolkit.problem import FixedPolicyProblem
 from hjb_toolkit.sde import gauss_hermite
 from hjb_toolkit.simulate import check_dt, make_kernel, reflect
@@ -144,8 +145,8 @@ def polynomial_features(domain, degree: int) -> FeatureMap:
     if not isinstance(domain, (Box, RealSpace)):
         raise TypeError(f"domain must be a Box or RealSpace, got {type(domain).__name__}")
     n = domain.dim
-    exps = [e for total in range(degree + 1) for e in _exponents(n, total)]
-    powers = np.asarray(exps, dtype=np.float64)  # (p, n)
+    exps = monomial_exponents(n, degree)  # the model side's one list of monomials (graded order)
+    powers = exps.astype(np.float64)  # (p, n)
     if isinstance(domain, Box):
         centre, half = np.asarray(domain.center), 0.5 * np.asarray(domain.widths)
     else:
@@ -157,11 +158,6 @@ def polynomial_features(domain, degree: int) -> FeatureMap:
         return jnp.prod(jnp.stack([_int_power(x[i], powers[:, i]) for i in range(n)]), axis=0)
 
     return FeatureMap(fn=fn, size=len(exps), dim=n, label=f"polynomials, degree {degree}")
-
-
-def _exponents(n: int, total: int) -> list[tuple[int, ...]]:
-    """Exponent tuples of n variables summing to ``total``, in descending lexicographic order."""
-    return sorted((e for e in itertools.product(range(total + 1), repeat=n) if sum(e) == total), reverse=True)
 
 
 def _int_power(x, exponents: np.ndarray):

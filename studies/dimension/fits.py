@@ -15,7 +15,7 @@ normalisations, rl.evaluation's module docstring) on a buffer that is passed in:
 
 :func:`quadratic_feature_map` is the feature map of LSTD/PhiBE in any d: the (d + 1)(d + 2)/2
 monomials of degree ≤ 2 (``pde_solvers.meshfree.monomial_features``, which builds the exponents
-without enumerating (k+1)ᵈ tuples as ``rl.expected.polynomial_features`` does).
+graded, as ``rl.expected.polynomial_features`` orders them).
 
 :class:`PeakMemory` measures a method's memory: the peak resident set size of the process sampled
 every 5 ms by a thread while the method runs, minus the resident size when it started (XLA's
