@@ -21,17 +21,32 @@ from scipy import stats as _st
 
 @dataclass(frozen=True)
 class Interval:
-    """A mean with a two-sided confidence interval [low, high] at ``level``."""
+    """A mean (or effect) with a two-sided confidence interval [low, high] at ``level``.
+
+    ``p``: the two-sided p-value of the test that goes with the interval (NaN where none was made);
+    ``family``: the number of comparisons the interval's level was Bonferroni-corrected for (1: none),
+    so ``level`` is the per-comparison level actually used, 1 − (1 − nominal)/family."""
 
     mean: float
     low: float
     high: float
     n: int
     level: float = 0.95
+    p: float = math.nan
+    family: int = 1
+
+    @property
+    def effect(self) -> float:
+        """The point estimate (``mean``; for a ratio interval, the ratio)."""
+        return self.mean
 
     @property
     def half_width(self) -> float:
         return 0.5 * (self.high - self.low)
+
+    def excludes(self, value: float) -> bool:
+        """Whether ``value`` lies outside [low, high] (False for a degenerate or NaN interval)."""
+        return self.n >= 2 and self.low < self.high and not (self.low <= value <= self.high)
 
     def format(self, digits: int = 3) -> str:
         if self.n < 2:
@@ -83,6 +98,99 @@ def difference_interval(a, b, level: float = 0.95) -> Interval:
     dof = (vx + vy) ** 2 / (vx**2 / (x.size - 1) + vy**2 / (y.size - 1))
     half = float(_st.t.ppf(0.5 + level / 2, dof) * se)
     return Interval(d, d - half, d + half, min(x.size, y.size), level)
+
+
+def corrected_level(level: float, family_size: int) -> float:
+    """Bonferroni's per-comparison level for a family of ``family_size`` comparisons at ``level``:
+    1 − (1 − level)/m, so that all m intervals hold together with probability ≥ ``level``."""
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level!r}")
+    m = int(family_size)
+    if m < 1 or m != family_size:
+        raise ValueError(f"family_size must be an integer >= 1, got {family_size!r}")
+    return 1.0 - (1.0 - level) / m
+
+
+def _paired(x, y) -> tuple[np.ndarray, np.ndarray]:
+    """x and y as 1-D float arrays of equal length with every pair holding a NaN or inf dropped."""
+    a = np.asarray(x, dtype=np.float64).ravel()
+    b = np.asarray(y, dtype=np.float64).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples need equal lengths, got {a.size} and {b.size}")
+    keep = np.isfinite(a) & np.isfinite(b)
+    return a[keep], b[keep]
+
+
+def _t_from_differences(d: np.ndarray, level: float) -> tuple[float, float, float, float]:
+    """(mean, low, high, p) of the one-sample t interval and two-sided t-test of mean(d) = 0.
+    Fewer than 2 differences: a degenerate interval and p = NaN. Zero spread: degenerate interval,
+    p = 0 if the mean differs from 0 and 1 if it is 0 (the t statistic is ±∞ or 0/0 → no evidence)."""
+    n = d.size
+    if n == 0:
+        return math.nan, math.nan, math.nan, math.nan
+    m = float(d.mean())
+    if n < 2:
+        return m, m, m, math.nan
+    se = float(d.std(ddof=1) / np.sqrt(n))
+    if se == 0.0:
+        return m, m, m, (0.0 if m != 0.0 else 1.0)
+    half = float(_st.t.ppf(0.5 + level / 2, n - 1) * se)
+    p = float(2 * _st.t.sf(abs(m) / se, n - 1))
+    return m, m - half, m + half, p
+
+
+def paired_difference_interval(x, y, level: float = 0.95, *, family_size: int = 1) -> Interval:
+    """Paired t interval for mean(x_k − y_k), where x_k and y_k share seed k's keys, with the two-sided
+    p-value of the paired t-test. Pairs holding a NaN are dropped pairwise (n = pairs used).
+    ``family_size`` = m: the interval is at Bonferroni's level 1 − (1 − level)/m (see :func:`holm`);
+    the p-value is the raw one (correct a family's p-values with :func:`holm`)."""
+    lv = corrected_level(level, family_size)
+    a, b = _paired(x, y)
+    m, lo, hi, p = _t_from_differences(a - b, lv)
+    return Interval(m, lo, hi, int(a.size), lv, p, int(family_size))
+
+
+def paired_log_ratio_interval(x, y, level: float = 0.95, *, family_size: int = 1) -> Interval:
+    """The ratio of geometric means of paired positive samples, exp(mean_k(log x_k − log y_k)), with
+    the paired t interval on the log-ratios mapped back by exp (so [low, high] is an interval for the
+    ratio, and excludes 1 exactly when the paired t-test of mean log-ratio = 0 rejects at ``level``),
+    and that test's two-sided p-value in ``p``.
+
+    Seed k of x and of y must share keys (same data, same initialisation): that is what makes the
+    differences paired. Pairs where either value is NaN or ±inf are dropped pairwise, n = pairs used.
+    A finite value ≤ 0 has no logarithm and raises ValueError. ``family_size`` = m gives Bonferroni's
+    level 1 − (1 − level)/m: the m intervals hold simultaneously with probability ≥ ``level``, and the
+    interval of the smallest p-value excludes 1 exactly when Holm's first step rejects it (Holm's later
+    steps are less strict than Bonferroni, so a Holm-significant comparison may still have a
+    Bonferroni interval that touches 1: the interval is the conservative statement). The p-value is
+    the raw one: correct a family's p-values with :func:`holm`."""
+    lv = corrected_level(level, family_size)
+    a, b = _paired(x, y)
+    if np.any(a <= 0) or np.any(b <= 0):
+        raise ValueError("paired_log_ratio_interval needs positive samples (a log-ratio of a value "
+                         "<= 0 is undefined)")
+    m, lo, hi, p = _t_from_differences(np.log(a) - np.log(b), lv)
+    return Interval(math.exp(m), math.exp(lo), math.exp(hi), int(a.size), lv, p, int(family_size))
+
+
+def holm(pvalues) -> np.ndarray:
+    """Holm–Bonferroni adjusted p-values (Holm 1979), in the input's order: with the m finite
+    p-values sorted, p_(1) ≤ … ≤ p_(m), the adjusted value of p_(i) is
+    max_{j ≤ i} min(1, (m − j + 1)·p_(j)) — monotone in p and capped at 1. Rejecting every adjusted
+    p-value ≤ α controls the family-wise error rate at α. NaN entries (comparisons not made) stay NaN
+    and do not count in m."""
+    p = np.asarray(pvalues, dtype=np.float64)
+    flat = p.ravel()
+    out = np.full(flat.shape, np.nan)
+    idx = np.flatnonzero(np.isfinite(flat))
+    if idx.size:
+        if np.any((flat[idx] < 0) | (flat[idx] > 1)):
+            raise ValueError("p-values must lie in [0, 1]")
+        order = idx[np.argsort(flat[idx], kind="stable")]
+        m = order.size
+        scaled = np.minimum(1.0, (m - np.arange(m)) * flat[order])
+        out[order] = np.maximum.accumulate(scaled)
+    return out.reshape(p.shape)
 
 
 # ----------------------------------------------------------------------------- rliable aggregates
