@@ -3,11 +3,21 @@ few-seed RL aggregates of rliable (Agarwal et al., NeurIPS 2021): the interquart
 stratified-bootstrap intervals, the probability of improvement, performance profiles; and the
 number of seeds a two-sample comparison needs for a given power.
 
-rliable itself is not a dependency (archived, and it pulls in ``arch``); its estimators are a few
-lines on ``scipy.stats``: the IQM is ``scipy.stats.trim_mean(x, 0.25)`` over all runs of all tasks,
-the stratified bootstrap resamples the runs of each task independently (``scipy.stats.bootstrap``
-with one sample per task does exactly that), and the probability of improvement is the
-Mann–Whitney statistic U/(n·m) averaged over tasks (ties count ½).
+rliable itself is not a dependency (archived, and its dependency ``arch`` fails at import under
+pandas 3.1); its estimators are a few lines on numpy/scipy: the IQM is
+``scipy.stats.trim_mean(x, 0.25)`` over all runs of all tasks, the stratified bootstrap resamples
+the runs of each task independently, and the probability of improvement is the Mann–Whitney
+statistic U/(n·m) averaged over tasks (ties count ½). Their inputs are (runs × tasks) score
+matrices, rliable's layout (see the section below); tests/studies/data/rliable_fixtures.json holds
+rliable 1.2's own numbers as regression fixtures.
+
+Comparisons (docs/DESIGN.md §4.4): seeds that share keys across methods are paired
+(:func:`paired_difference_interval`, :func:`paired_log_ratio_interval`); positive quantities are
+compared as log-ratios (ratios of geometric means, :func:`log_interval`); a family of comparisons is
+corrected by :func:`holm` (p-values) and ``family_size`` (Bonferroni intervals); correlations are
+averaged on Fisher's z scale (:func:`fisher_z_interval`). Small-n coverage: a t interval on the logs
+is exact for log-normal errors at any n, while a percentile bootstrap of 3 seeds covers about 75 %
+(both measured in tests/studies/test_stats.py).
 """
 
 from __future__ import annotations
@@ -193,18 +203,76 @@ def holm(pvalues) -> np.ndarray:
     return out.reshape(p.shape)
 
 
-# ----------------------------------------------------------------------------- rliable aggregates
+# ----------------------------------------------------------------------------- rank correlations
 
-def _tasks(scores) -> list[np.ndarray]:
-    """Scores as a list of 1-D float arrays, one per task (NaNs dropped); a flat sequence of numbers
-    is one task."""
-    if len(scores) and np.ndim(scores[0]) == 0:
-        scores = [scores]
-    tasks = [np.asarray(t, dtype=np.float64).ravel() for t in scores]
-    tasks = [t[np.isfinite(t)] for t in tasks]
+def fisher_z_interval(rhos, level: float = 0.95) -> Interval:
+    """The mean of per-seed correlations on Fisher's z scale, z = atanh(ρ), with its Student-t interval,
+    mapped back by tanh: the centre is tanh(mean z) and [low, high] stays inside (−1, 1), where a
+    t interval on ρ itself can pass ±1. |ρ| = 1 exactly (perfectly ordered states) has infinite z and
+    is clipped to |ρ| = 1 − 10⁻⁹ (tanh brings it back to 1 at the printed precision). NaNs dropped."""
+    r = np.asarray(rhos, dtype=np.float64).ravel()
+    r = r[np.isfinite(r)]
+    if np.any(np.abs(r) > 1):
+        raise ValueError("correlations must lie in [-1, 1]")
+    z = np.arctanh(np.clip(r, -1 + 1e-9, 1 - 1e-9))
+    i = mean_interval(z, level)
+    return Interval(math.tanh(i.mean), math.tanh(i.low), math.tanh(i.high), i.n, level) if i.n else i
+
+
+# ----------------------------------------------------------------------------- rliable aggregates
+#
+# The layout, one and only: a score matrix of shape (runs, tasks), rliable's ``score_dict`` entries
+# (``num_runs × num_tasks``); a 1-D array is the runs of one task; NaN marks a missing run (tasks may
+# have different numbers of runs, even one). A nested Python list is refused, not guessed: before
+# issue 28 this module read it as tasks × runs, so rliable's matrix written as a list gave another
+# answer (P(X > Y) = 0.667 where rliable's is 0.639, tests/studies/data/rliable_fixtures.json). Per-task
+# lists of runs (ragged) go through :func:`per_task`.
+
+class TaskRuns(tuple):
+    """Per-task 1-D arrays of finite runs (the estimators' internal form; build it with :func:`per_task`)."""
+
+
+def per_task(runs_of_each_task) -> TaskRuns:
+    """Scores given task by task: ``runs_of_each_task[j]`` holds the runs of task j (any lengths, NaNs
+    dropped). The explicit way to pass the tasks × runs reading the matrix layout refuses."""
+    tasks = [np.asarray(t, dtype=np.float64).ravel() for t in runs_of_each_task]
+    return _validated([t[np.isfinite(t)] for t in tasks])
+
+
+def score_matrix(runs_of_each_task) -> np.ndarray:
+    """The (runs × tasks) matrix of per-task runs, NaN-padded where a task has fewer runs."""
+    tasks = per_task(runs_of_each_task)
+    out = np.full((max(t.size for t in tasks), len(tasks)), np.nan)
+    for j, t in enumerate(tasks):
+        out[:t.size, j] = t
+    return out
+
+
+def _validated(tasks: list[np.ndarray]) -> TaskRuns:
     if not tasks or any(t.size == 0 for t in tasks):
         raise ValueError("every task needs at least one finite score")
-    return tasks
+    return TaskRuns(tasks)
+
+
+def _tasks(scores) -> TaskRuns:
+    """Scores (the layout above) as :class:`TaskRuns`; a nested list or an array of 3+ dimensions is
+    refused with ValueError."""
+    if isinstance(scores, TaskRuns):
+        return scores
+    if isinstance(scores, (list, tuple)) and any(np.ndim(t) > 0 for t in scores):
+        raise ValueError("scores must be a numpy array of shape (runs, tasks) (rliable's layout; 1-D: the runs "
+                         "of one task), or studies.runtime.stats.per_task(runs of each task); a nested list is "
+                         "refused because its orientation is ambiguous (this module used to read it as tasks × runs)")
+    x = np.asarray(scores, dtype=np.float64)
+    if x.ndim > 2:
+        raise ValueError(f"scores must be 1-D (runs) or 2-D (runs × tasks), got shape {x.shape}")
+    x = x.reshape(-1, 1) if x.ndim < 2 else x
+    return _validated([x[:, j][np.isfinite(x[:, j])] for j in range(x.shape[1])])
+
+
+def runs_count(scores) -> int:
+    """The finite runs of all tasks: what the estimators use (NaN runs do not count as seeds)."""
+    return int(sum(t.size for t in _tasks(scores)))
 
 
 def iqm(scores) -> float:
@@ -215,7 +283,11 @@ def iqm(scores) -> float:
 
 @dataclass(frozen=True)
 class BootstrapInterval:
-    """A point estimate with a percentile stratified-bootstrap interval (``n``: runs in all)."""
+    """A point estimate with a percentile stratified-bootstrap interval (``n``: finite runs in all).
+
+    Coverage warning: with 3–5 runs per task the percentile interval is close to [min, max] of the
+    few distinct resamples and covers well below its nominal level (measured in
+    tests/studies/test_stats.py: about 75 % at 3 runs for a nominal 95 %)."""
 
     estimate: float
     low: float
@@ -229,29 +301,20 @@ class BootstrapInterval:
 
 def stratified_bootstrap(statistic, *groups, resamples: int = 2000, level: float = 0.95, seed: int = 0
                          ) -> BootstrapInterval:
-    """Percentile interval of ``statistic(*groups)`` where each group is a list of tasks (each task a
-    1-D array of runs): every task's runs are resampled with replacement, independently (stratified
-    by task, as rliable does). ``statistic`` takes the groups in the same shape."""
+    """Percentile interval of ``statistic(*groups)``, each group scores in the layout above: every
+    task's runs are resampled with replacement, independently (stratified by task, as rliable does);
+    a task with a single run is resampled to itself. ``statistic`` receives each group as
+    :class:`TaskRuns`, which every estimator of this module accepts. ``n`` counts finite runs."""
     shaped = [_tasks(g) for g in groups]
-    flat = [t for g in shaped for t in g]
-    sizes = [len(g) for g in shaped]
     estimate = float(statistic(*shaped))
-
-    def regroup(samples):
-        out, i = [], 0
-        for k in sizes:
-            out.append(list(samples[i:i + k]))
-            i += k
-        return out
-
-    n = sum(t.size for t in flat)
-    if all(t.size < 2 for t in flat):
+    n = sum(t.size for g in shaped for t in g)
+    if all(t.size < 2 for g in shaped for t in g):
         return BootstrapInterval(estimate, estimate, estimate, n, level)
-    res = _st.bootstrap(tuple(flat), lambda *s: statistic(*regroup(s)), n_resamples=resamples,
-                        confidence_level=level, method="percentile", vectorized=False, paired=False,
-                        random_state=np.random.default_rng(seed))
-    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
-    return BootstrapInterval(estimate, low, high, n, level)
+    rng = np.random.default_rng(seed)
+    draws = [[t[rng.integers(0, t.size, size=(resamples, t.size))] for t in g] for g in shaped]
+    values = np.array([statistic(*[TaskRuns(d[b] for d in g) for g in draws]) for b in range(resamples)])
+    low, high = np.quantile(values, [0.5 - level / 2, 0.5 + level / 2])
+    return BootstrapInterval(estimate, float(low), float(high), n, level)
 
 
 def iqm_interval(scores, **kw) -> BootstrapInterval:
@@ -266,20 +329,21 @@ def mean_over_runs(scores) -> float:
 
 def probability_of_improvement(x, y) -> float:
     """P(X > Y) averaged over tasks: per task the Mann–Whitney U/(n·m) of the runs of x against those
-    of y (ties count ½). x and y: matching lists of tasks (or one flat task each)."""
+    of y (ties count ½). x and y: score matrices (runs × tasks) with the same tasks, the runs counts
+    may differ."""
     xt, yt = _tasks(x), _tasks(y)
     if len(xt) != len(yt):
         raise ValueError(f"x has {len(xt)} tasks, y has {len(yt)}")
-    per_task = []
+    per_task_p = []
     for a, b in zip(xt, yt):
         diff = a[:, None] - b[None, :]
-        per_task.append(float(np.mean((diff > 0) + 0.5 * (diff == 0))))
-    return float(np.mean(per_task))
+        per_task_p.append(float(np.mean((diff > 0) + 0.5 * (diff == 0))))
+    return float(np.mean(per_task_p))
 
 
 def probability_of_improvement_interval(x, y, **kw) -> BootstrapInterval:
     """:func:`probability_of_improvement` with a stratified-bootstrap interval (x's and y's runs
-    resampled independently within each task)."""
+    resampled independently within each task: unpaired, as rliable)."""
     return stratified_bootstrap(probability_of_improvement, x, y, **kw)
 
 

@@ -1,8 +1,11 @@
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy import stats
 
-from studies.runtime.stats import difference_interval, mean_interval
+from studies.runtime.stats import difference_interval, mean_interval, per_task
 
 
 def test_mean_interval_matches_hand_computation():
@@ -30,7 +33,7 @@ def test_single_sample_is_degenerate_and_nans_dropped():
 def test_iqm_by_hand():
     from studies.runtime.stats import iqm
     assert iqm([1, 2, 3, 4, 5, 6, 7, 8]) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
-    assert iqm([[1, 2, 3, 4], [5, 6, 7, 8]]) == pytest.approx(4.5)  # runs of all tasks pooled
+    assert iqm(np.array([[1, 5], [2, 6], [3, 7], [4, 8]])) == pytest.approx(4.5)  # runs × tasks, all pooled
     assert iqm([1.0, 2.0, 30.0]) == pytest.approx(11.0)  # 3 runs: nothing trimmed
 
 
@@ -40,25 +43,26 @@ def test_probability_of_improvement_by_hand():
     assert probability_of_improvement([1, 2, 3], [0, 2, 4]) == pytest.approx(0.5)
     assert probability_of_improvement([5, 6], [1, 2]) == 1.0
     # averaged over tasks, not pooled
-    assert probability_of_improvement([[5, 6], [0, 0]], [[1, 2], [1, 1]]) == pytest.approx(0.5)
+    assert probability_of_improvement(np.array([[5, 0], [6, 0]]), np.array([[1, 1], [2, 1]])) == pytest.approx(0.5)
+    assert probability_of_improvement(per_task([[5, 6], [0, 0]]), per_task([[1, 2], [1, 1]])) == pytest.approx(0.5)
 
 
 def test_stratified_bootstrap_interval_contains_estimate_and_resamples_within_tasks():
     from studies.runtime.stats import iqm_interval, probability_of_improvement_interval
     rng = np.random.default_rng(0)
-    tasks = [rng.normal(0, 1, 10), rng.normal(100, 1, 10)]
+    tasks = np.stack([rng.normal(0, 1, 10), rng.normal(100, 1, 10)], axis=1)  # 10 runs × 2 tasks
     iv = iqm_interval(tasks)
     assert iv.low <= iv.estimate <= iv.high
     # stratified: each resample keeps 10 runs per task, so the pooled IQM stays near the midpoint
     # (an unstratified bootstrap could draw mostly one task and swing by ±50)
     assert 40 < iv.low and iv.high < 60
-    p = probability_of_improvement_interval([rng.normal(1, 1, 8)], [rng.normal(0, 1, 8)])
+    p = probability_of_improvement_interval(rng.normal(1, 1, 8), rng.normal(0, 1, 8))
     assert 0 <= p.low <= p.estimate <= p.high <= 1
 
 
 def test_performance_profile():
     from studies.runtime.stats import performance_profile
-    np.testing.assert_allclose(performance_profile([[1, 2], [3, 4]], [0, 1, 2.5, 4]), [1, 0.75, 0.5, 0])
+    np.testing.assert_allclose(performance_profile(np.array([[1, 3], [2, 4]]), [0, 1, 2.5, 4]), [1, 0.75, 0.5, 0])
 
 
 def test_seeds_for_power_matches_the_textbook_value():
@@ -151,3 +155,113 @@ def test_family_size_gives_bonferroni_intervals_consistent_with_holms_first_step
     with pytest.raises(ValueError, match="family_size"):
         paired_log_ratio_interval([1.0, 2.0], [1.0, 2.0], family_size=0)
     assert wide.level == 0.95
+
+
+# ----------------------------------------------------------------------------- layout, rliable fixtures
+
+FIXTURES = json.loads((Path(__file__).parent / "data" / "rliable_fixtures.json").read_text())
+
+
+def test_issue_example_matches_rliable_in_its_layout():
+    """Issue 28's trap: the (runs × tasks) matrices give rliable's 0.639; the old tasks × runs reading
+    (what per_task of the rows means) gives 0.667, and a nested list is refused, not guessed."""
+    from studies.runtime.stats import probability_of_improvement
+    ex = FIXTURES["issue_example"]
+    x, y = np.array(ex["x"]), np.array(ex["y"])
+    assert probability_of_improvement(x, y) == pytest.approx(ex["rliable_probability_of_improvement"], abs=1e-12)
+    assert ex["rliable_probability_of_improvement"] == pytest.approx(0.639, abs=5e-4)
+    assert probability_of_improvement(per_task(x), per_task(y)) == pytest.approx(ex["tasks_x_runs_reading"])
+    assert ex["tasks_x_runs_reading"] == pytest.approx(0.667, abs=5e-4)
+    with pytest.raises(ValueError, match=r"shape \(runs, tasks\)"):
+        probability_of_improvement(ex["x"], ex["y"])  # the same numbers as nested lists
+
+
+def test_layout_refusals():
+    from studies.runtime.stats import iqm, iqm_interval, performance_profile
+    for bad in ([[1.0, 2.0], [3.0, 4.0]], [np.ones(3), np.ones(3)], ([1.0, 2.0], [3.0])):
+        with pytest.raises(ValueError, match="rliable's layout"):
+            iqm(bad)
+    with pytest.raises(ValueError, match="shape"):
+        iqm_interval(np.ones((2, 2, 2)))
+    with pytest.raises(ValueError, match="at least one finite"):
+        performance_profile(np.array([[1.0, np.nan], [2.0, np.nan]]), [0.0])
+
+
+def test_rliable_point_estimates():
+    from studies.runtime.stats import iqm, mean_over_runs, performance_profile, probability_of_improvement
+    r = FIXTURES["random"]
+    x, y = np.array(r["x"]), np.array(r["y"])
+    assert iqm(x) == pytest.approx(r["iqm_x"], rel=1e-12) and iqm(y) == pytest.approx(r["iqm_y"], rel=1e-12)
+    assert mean_over_runs(x) == pytest.approx(r["mean_x"], rel=1e-12)
+    assert mean_over_runs(y) == pytest.approx(r["mean_y"], rel=1e-12)
+    assert probability_of_improvement(x, y) == pytest.approx(r["probability_of_improvement"], rel=1e-12)
+    np.testing.assert_allclose(performance_profile(x, r["tau"]), r["profile_x"], rtol=1e-12)
+    np.testing.assert_allclose(performance_profile(y, r["tau"]), r["profile_y"], rtol=1e-12)
+
+
+def test_rliable_bootstrap_intervals():
+    """Both are Monte-Carlo estimates of the same stratified-bootstrap quantiles (rliable: 50 000
+    resamples, here 5 000, different generators). The 2.5 % quantile of B = 5 000 resamples has a
+    standard error of sqrt(0.025·0.975/B)/f(q), about 1 % of the IQM interval's width here (seeds 0–3
+    landed within 2 %), so the IQM endpoints must agree to 5 % of the width. P(X > Y) of 5 × 4 runs per
+    task moves in steps of 1/60, 4.2 % of its interval's width: one step plus the same 2 % is 7 %. A
+    wrong stratification or layout moves them by far more (the layout alone: 0.639 → 0.667)."""
+    from studies.runtime.stats import iqm_interval, probability_of_improvement_interval
+    r = FIXTURES["random"]
+    x, y = np.array(r["x"]), np.array(r["y"])
+    lo, hi = r["iqm_x_interval"]
+    iv = iqm_interval(x, resamples=5_000)
+    assert (iv.low, iv.high) == pytest.approx((lo, hi), abs=0.05 * (hi - lo))
+    lo, hi = r["probability_of_improvement_interval"]
+    p = probability_of_improvement_interval(x, y, resamples=5_000)
+    assert (p.low, p.high) == pytest.approx((lo, hi), abs=0.07 * (hi - lo))
+
+
+def test_single_run_task_beside_others_and_the_seed_count():
+    """A task with one run next to tasks with several (NaN-padded matrix) no longer crashes: the single
+    run is resampled to itself. NaN runs are not counted (n = finite runs)."""
+    from studies.runtime.stats import iqm_interval, runs_count, score_matrix
+    m = score_matrix([[1.0, 2.0, 3.0], [10.0]])
+    assert m.shape == (3, 2) and np.isnan(m[1:, 1]).all()
+    iv = iqm_interval(m)
+    assert iv.n == 4 == runs_count(m)
+    assert iv.estimate == pytest.approx(2.5)  # 4 runs pooled, 25 % trimmed each side: mean(2, 3)
+    assert iv.low <= iv.estimate <= iv.high
+    assert runs_count(np.array([1.0, np.nan, 3.0])) == 2
+
+
+# ----------------------------------------------------------------------------- small-n coverage
+
+def test_coverage_at_three_seeds_t_on_logs_reaches_95_percentile_bootstrap_does_not():
+    """Measured by simulation: 400 experiments of 3 log-normal seeds (σ = 1 on the log scale). The
+    t interval on the logs (log_interval) covers the true geometric mean in 95 % of them: a binomial
+    proportion over 400 has sd sqrt(.95·.05/400) ≈ 0.011, so [0.91, 0.99] is ±3.6 sd. The 95 %
+    percentile stratified bootstrap of the mean log (what aggregates.csv uses, 500 resamples) covers
+    about 75 % (normal theory: P(|t₂| ≤ 1.96·sqrt(2/3)) ≈ 0.75, less the discreteness of 10 distinct
+    resamples): below 0.86 (≈ 4 sd above 0.75, ≈ 8 sd below 0.95)."""
+    from studies.runtime.stats import log_interval, mean_over_runs, stratified_bootstrap
+    rng = np.random.default_rng(7)
+    t_hits = boot_hits = 0
+    trials = 400
+    for i in range(trials):
+        logs = rng.normal(0.0, 1.0, 3)
+        iv = log_interval(np.exp(logs))
+        t_hits += iv.low <= 1.0 <= iv.high  # true geometric mean exp(0) = 1
+        b = stratified_bootstrap(mean_over_runs, logs, resamples=500, seed=i)
+        boot_hits += b.low <= 0.0 <= b.high
+    assert 0.91 <= t_hits / trials <= 0.99
+    assert boot_hits / trials < 0.86
+
+
+def test_fisher_z_interval_stays_inside_minus_one_one():
+    from studies.runtime.stats import fisher_z_interval
+    rhos = [0.99, 0.6, 0.95]
+    student = mean_interval(rhos)
+    assert student.high > 1.0  # the old column's failure
+    iv = fisher_z_interval(rhos)
+    assert -1 < iv.low < iv.mean < iv.high < 1
+    z = np.arctanh(rhos)
+    assert iv.mean == pytest.approx(np.tanh(z.mean()), rel=1e-12)
+    t = stats.t.ppf(0.975, 2) * z.std(ddof=1) / np.sqrt(3)
+    assert (iv.low, iv.high) == pytest.approx((np.tanh(z.mean() - t), np.tanh(z.mean() + t)), rel=1e-12)
+    assert fisher_z_interval([1.0, 1.0, np.nan]).n == 2
