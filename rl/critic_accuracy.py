@@ -6,7 +6,7 @@ M of the seed's ``num_envs`` environments: states the current policy visits, i.i
 environments), and from each runs R = ``rollouts`` copies of the environment forward under the
 current stochastic policy π (a = mean + σξ, the environment gets clip(a, −1, 1), as in
 `rl.ppo.rollout`) with fresh process noise (a new ``info["rng"]`` per copy, drawn from keys apart
-from training's), for H = ``horizon`` steps:
+from training's: :func:`check_keys`), for H = ``horizon`` steps:
 
     G = Σ_{t<H} γ_d^t r_t · Π_{u<t} (1 − terminated_u),     V_MC(s) = mean of G over the R copies,
 
@@ -25,7 +25,23 @@ Recorded per seed (columns ``critic_mc_*`` of ``returns_seed<k>.csv``; NaN betwe
   (`scipy.stats.spearmanr`; NaN when either is constant);
 - ``critic_mc_value``, ``critic_mc_critic``: mean V_MC and mean V;
 - ``critic_mc_relative_se``: ‖s.e.‖₂ / ‖V_MC‖₂, the Monte-Carlo noise floor of the relative
-  error (a relative error well above it is the critic's, not the estimator's).
+  error (a relative error well above it is the critic's, not the estimator's);
+- ``critic_mc_rmse``, ``critic_mc_rmse_se``, ``critic_mc_value_rms``: ‖V − V_MC‖₂/√M, ‖s.e.‖₂/√M and
+  ‖V_MC‖₂/√M, the same in reward units (the relative error is ill-conditioned where V is near 0).
+
+The error beyond the Monte-Carlo noise (:func:`beyond_noise`): V_MC = V^π + ε with E ε = 0 and
+E ε² = s.e.², independent of the critic, so E‖V − V_MC‖² = ‖V − V^π‖² + ‖s.e.‖² and
+E‖V_MC‖² = ‖V^π‖² + ‖s.e.‖². Hence ‖V − V^π‖/‖V^π‖ ≈ sqrt((rel² − floor²)/(1 − floor²)) with rel and
+floor as recorded (both relative to ‖V_MC‖, which the noise inflates too), and
+‖V − V^π‖/√M ≈ sqrt(rmse² − rmse_se²) in reward units. A seed with rel ≤ floor is *inside its
+floor* (NaN: no error beyond noise can be estimated), and floor ≥ 1 leaves ‖V^π‖ unestimated (NaN).
+
+Keys (:func:`check_keys`): seed k's Monte-Carlo key at chunk c is
+fold_in(fold_in(fold_in(key_k, stream), offset), c) of that seed's own training key key_k
+(`rl.ppo.Trainer.seed_keys`), with a stream tag of 2³¹ or more. Training derives all its keys from
+key_k by splits and folds with small indices (jax's split(k, n)[i] equals fold_in(k, i)), so no check
+key equals a training key of any seed of any ``--seed``; the fixed base seeds used before issue 28
+(PRNGKey(1) for this check) collided with ``--seed 1``'s init subkeys.
 
 Cost: M·R·H environment steps per seed per evaluation (one jitted ``lax.scan``, vmapped over
 seeds, states and copies); :class:`CriticAccuracy` keeps the time it spent in ``seconds``, and
@@ -56,7 +72,41 @@ from rl import networks as nets
 
 #: The columns the hook records (module doc).
 NAMES = ("critic_mc_relative", "critic_mc_bias", "critic_mc_spearman", "critic_mc_value", "critic_mc_critic",
-         "critic_mc_relative_se")
+         "critic_mc_relative_se", "critic_mc_rmse", "critic_mc_rmse_se", "critic_mc_value_rms")
+
+#: Stream tags of the between-chunk checks (:func:`check_keys`): at 2³¹ and above, far beyond any index
+#: training splits or folds its keys with (4 init subkeys, num_envs reset keys, 3 per update, ...).
+MONTE_CARLO_STREAM = 0x8000_0C0A
+EVALUATION_STREAM = 0x8000_0E0A
+
+
+def check_keys(seed_keys: jax.Array, stream: int, chunk: int, offset: int = 0) -> jax.Array:
+    """The keys (seeds, 2) of a between-chunk check after ``chunk`` chunks: for seed k,
+    fold_in(fold_in(fold_in(seed_keys[k], stream), offset), chunk), derived from the seed's own
+    training key (module doc: no collision with training's keys, for any seed)."""
+    if not 0 <= int(stream) < 2**32 or not 0 <= int(offset) < 2**32 or not 0 <= int(chunk) < 2**32:
+        raise ValueError("check_keys: stream, offset and chunk must lie in [0, 2**32)")
+    fold = jax.random.fold_in
+    return jax.vmap(lambda k: fold(fold(fold(k, stream), offset), chunk))(seed_keys)
+
+
+def beyond_noise(relative, relative_se):
+    """‖V − V^π‖/‖V^π‖ estimated from the recorded relative error and noise floor (both relative to
+    ‖V_MC‖): sqrt((rel² − floor²)/(1 − floor²)) (module doc). NaN where rel ≤ floor (the seed is inside
+    its floor) or floor ≥ 1; works elementwise on arrays."""
+    rel, se = np.asarray(relative, np.float64), np.asarray(relative_se, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.sqrt((rel**2 - se**2) / (1.0 - se**2))
+        out = np.where((rel > se) & (se < 1.0), out, np.nan)
+    return out if out.ndim else float(out)
+
+
+def beyond_noise_rmse(rmse, rmse_se):
+    """‖V − V^π‖/√M in reward units, sqrt(rmse² − rmse_se²) (module doc); NaN where rmse ≤ rmse_se."""
+    e, se = np.asarray(rmse, np.float64), np.asarray(rmse_se, np.float64)
+    with np.errstate(invalid="ignore"):
+        out = np.where(e > se, np.sqrt(e**2 - se**2), np.nan)
+    return out if out.ndim else float(out)
 
 
 @dataclass(frozen=True)
@@ -69,7 +119,8 @@ class CriticAccuracyConfig:
       rollouts: R, Monte-Carlo copies per state.
       horizon: H, steps per copy; 0: the smallest H with γ_d^H ≤ ``tail``.
       tail: the neglected discounted weight γ_d^H that fixes the default horizon, in (0, 1).
-      seed: base seed of the Monte-Carlo noise (folded with the chunk number; apart from training's).
+      seed: offset of the Monte-Carlo noise stream, folded into each seed's own key with the stream
+        tag and the chunk number (:func:`check_keys`); changing it draws other Monte-Carlo noise.
     """
 
     every: int = 0
@@ -152,7 +203,10 @@ def accuracy_metrics(critic_values: np.ndarray, mc_values: np.ndarray, mc_se: np
             "critic_mc_spearman": rho,
             "critic_mc_value": float(ref.mean()),
             "critic_mc_critic": float(v.mean()),
-            "critic_mc_relative_se": float(np.linalg.norm(se)) / norm if norm > 0 else float("nan")}
+            "critic_mc_relative_se": float(np.linalg.norm(se)) / norm if norm > 0 else float("nan"),
+            "critic_mc_rmse": float(np.linalg.norm(v - ref)) / math.sqrt(v.size),
+            "critic_mc_rmse_se": float(np.linalg.norm(se)) / math.sqrt(v.size),
+            "critic_mc_value_rms": norm / math.sqrt(v.size)}
 
 
 class CriticAccuracy:
@@ -195,8 +249,7 @@ class CriticAccuracy:
         """obs (seeds, M, n), mc, se, critic (seeds, M) of the state after ``chunk`` chunks."""
         if self._trainer is not trainer:
             self._build(trainer)
-        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(self.config.seed), chunk),
-                                trainer.config.num_seeds)
+        keys = check_keys(trainer.seed_keys(), MONTE_CARLO_STREAM, chunk, self.config.seed)
         out = self._values(state.params, state.normalizer, state.env_state, keys)
         return {k: np.asarray(v, np.float64) for k, v in jax.device_get(out).items()}
 
@@ -212,5 +265,6 @@ class CriticAccuracy:
         return {name: np.asarray([r[name] for r in rows]) for name in NAMES}
 
 
-__all__ = ["NAMES", "CriticAccuracy", "CriticAccuracyConfig", "accuracy_metrics", "discounted_returns",
+__all__ = ["EVALUATION_STREAM", "MONTE_CARLO_STREAM", "NAMES", "CriticAccuracy", "CriticAccuracyConfig",
+           "accuracy_metrics", "beyond_noise", "beyond_noise_rmse", "check_keys", "discounted_returns",
            "monte_carlo_values"]

@@ -2,7 +2,8 @@
 
 Every ``every`` chunks (`rl.train_loop.run_training`'s ``on_chunk`` hook, :class:`EvalEpisodes`)
 each seed's current policy plays ``episodes`` whole episodes on fresh environments (reset from
-keys apart from training's: ``fold_in(PRNGKey(seed), chunk)``), with the same process noise as
+keys apart from training's, derived from each seed's own key: `rl.critic_accuracy.check_keys`),
+with the same process noise as
 training (the run's environment):
 
 - the deterministic policy a = mean(s) (``eval_return``, what Brax's trainer and MuJoCo
@@ -34,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rl import networks as nets
+from rl.critic_accuracy import EVALUATION_STREAM, check_keys
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,8 @@ class EvalConfig:
       every: chunks between two evaluations; 0 switches them off.
       episodes: episodes per seed and policy.
       stochastic: also evaluate the stochastic policy (``eval_return_stochastic``).
-      seed: base seed of the evaluation environments (folded with the chunk number).
+      seed: offset of the evaluation stream, folded into each seed's own key with the stream tag and
+        the chunk number (`rl.critic_accuracy.check_keys`).
     """
 
     every: int = 0
@@ -130,7 +133,8 @@ class EvalEpisodes:
         t0 = time.perf_counter()
         if self._trainer is not trainer:
             self._build(trainer)
-        keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(self.config.seed), chunk), s)
+        # each seed's own key, its evaluation stream (rl.critic_accuracy.check_keys: no collision with training)
+        keys = check_keys(trainer.seed_keys(), EVALUATION_STREAM, chunk, self.config.seed)
         out = {k: np.asarray(v, np.float64) for k, v in jax.device_get(self._run(state.params, state.normalizer,
                                                                                    keys)).items()}
         self.seconds += time.perf_counter() - t0

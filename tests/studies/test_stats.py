@@ -265,3 +265,34 @@ def test_fisher_z_interval_stays_inside_minus_one_one():
     t = stats.t.ppf(0.975, 2) * z.std(ddof=1) / np.sqrt(3)
     assert (iv.low, iv.high) == pytest.approx((np.tanh(z.mean() - t), np.tanh(z.mean() + t)), rel=1e-12)
     assert fisher_z_interval([1.0, 1.0, np.nan]).n == 2
+
+
+# ----------------------------------------------------------------------------- beyond noise
+
+def test_beyond_noise_recovers_a_known_error_where_the_old_denominator_did_not():
+    """Synthetic values with a known answer: V^π with rms q near 0 in places, a critic V = V^π + e with
+    ‖e‖/‖V^π‖ = 0.2 exactly, and V_MC = V^π + ε, ε ~ N(0, s²), s = 0.8·q (a floor near the issue's
+    0.6–0.9). The corrected estimate sqrt((rel² − floor²)/(1 − floor²)) must give 0.2; the old one,
+    sqrt(rel² − floor²), gives 0.2·‖V^π‖/‖V_MC‖ ≈ 0.2/sqrt(1.64) = 0.156. Noise of the estimate: with
+    M = 200 000 states ‖ε‖² has relative sd sqrt(2/M), i.e. sd ≈ 0.64·q²·sqrt(2M) against ‖e‖² =
+    0.04·q²·M, 5 % of it, so 2.5 % (0.005) on the estimate: ±0.015 is 3 sd, and 0.156 is 9 sd away."""
+    from rl.critic_accuracy import accuracy_metrics, beyond_noise, beyond_noise_rmse
+    rng = np.random.default_rng(0)
+    m = 200_000
+    v_pi = rng.normal(0.3, 0.5, m)
+    q = float(np.sqrt(np.mean(v_pi**2)))
+    e = rng.normal(0.0, 1.0, m)
+    e *= 0.2 * np.linalg.norm(v_pi) / np.linalg.norm(e)
+    s = 0.8 * q
+    v_mc = v_pi + rng.normal(0.0, s, m)
+    got = accuracy_metrics(v_pi + e, v_mc, np.full(m, s))
+    rel, floor = got["critic_mc_relative"], got["critic_mc_relative_se"]
+    assert 0.6 < floor < 0.7  # 0.8/sqrt(1.64) = 0.625
+    assert beyond_noise(rel, floor) == pytest.approx(0.2, abs=0.015)
+    assert abs(np.sqrt(rel**2 - floor**2) - 0.2) > 0.03  # the old formula misses by 0.044
+    # in reward units: ‖e‖/√M = 0.2·q
+    assert beyond_noise_rmse(got["critic_mc_rmse"], got["critic_mc_rmse_se"]) == pytest.approx(0.2 * q, rel=0.075)
+    assert got["critic_mc_value_rms"] == pytest.approx(np.linalg.norm(v_mc) / np.sqrt(m))
+    # inside the floor, or a floor ≥ 1: NaN, elementwise
+    out = beyond_noise(np.array([0.5, 0.3, 2.0]), np.array([0.3, 0.5, 1.2]))
+    assert out[0] == pytest.approx(np.sqrt((0.25 - 0.09) / 0.91)) and np.isnan(out[1:]).all()
