@@ -23,7 +23,9 @@ Summary statistics, per run and over seeds (95 % Student-t intervals, :mod:`stud
   (a single last point is too noisy to compare critics);
 - *AUC*: the area under the return curve divided by the steps it spans, i.e. the mean return over
   training — it rewards learning fast, which is what the paper claims for β-dTD;
-- *β-dTD − TD*: the Welch interval of the difference of the two critics' per-seed values.
+- *β-dTD − TD*: the paired t interval of the per-seed differences (seed k of every run of the grid
+  shares seed k's keys: the same ``--seed``), Bonferroni-corrected over each summary table's family
+  with Holm-adjusted p-values (`studies.locomotion.render`).
 
 Ablations the paper does not report (grid options): the process noise on the physical state (the
 paper) or on the observation only (the public code); the dTD target at s′ (the paper) or at s
@@ -148,12 +150,13 @@ def run(config: LocomotionConfig, out: str | Path, *, progress: Progress | bool 
 
 
 def with_curve_statistics(out: Path, summary: dict) -> dict:
-    """A run's summary with its final return and AUC computed again from its curves by today's
-    :func:`curve_statistics` (run.json keeps those of the code that trained it: before 2026-12-18
-    a curve that began with NaN, halfcheetah's, had a NaN AUC)."""
+    """A run's summary with its final return, AUC and critic-accuracy fields computed again from its
+    per-seed curves by today's :func:`curve_statistics` and :func:`seed_accuracy` (run.json keeps
+    those of the code that trained it: before 2026-12-18 a curve that began with NaN, halfcheetah's,
+    had a NaN AUC; before issue 28 there was no error beyond noise)."""
     d = rungrid.run_dir(out, Run(**summary["run"]))
     final, auc = curve_statistics(*read_seed_curves(d))
-    return {**summary, "final_return": final.tolist(), "auc": auc.tolist()}
+    return {**summary, "final_return": final.tolist(), "auc": auc.tolist(), **seed_accuracy(d)}
 
 
 def curve_rows(out: Path, run: Run) -> list[dict]:

@@ -25,8 +25,8 @@ from hjb_toolkit.io import save_figure, write_text
 from rl import losses as rl_losses
 from studies.locomotion.config import ABLATIONS, POWER_EFFECTS, Run, paper_elsewhere
 from studies.runtime.contract import format_value
-from studies.runtime.rungrid import FINAL_FRACTION, interval_text, mean_text, read_table
-from studies.runtime.stats import difference_interval, performance_profile
+from studies.runtime.rungrid import FINAL_FRACTION, mean_text, read_table
+from studies.runtime.stats import holm, paired_difference_interval, performance_profile
 
 TABLES = ("runs", "aggregates", "power", "critic_accuracy", "curves", "accuracy_curves", "run_info")
 _RUN_FIELDS = tuple(f.name for f in dataclasses.fields(Run))
@@ -132,7 +132,7 @@ def figure_profiles(runs: list[Run], done: Mapping, stem: Path) -> list[Path]:
         allv = np.concatenate([np.asarray(done[c.key]["auc"], float) for c in cell])
         tau = np.linspace(np.nanmin(allv) - 1e-9, np.nanmax(allv), 200)
         for c in cell:
-            ax.step(tau, performance_profile([done[c.key]["auc"]], tau), where="post",
+            ax.step(tau, performance_profile(np.asarray(done[c.key]["auc"], float), tau), where="post",
                     color=critic_color(c.critic), label=c.label)
         ax.set_title(f"{env}, noise {_noise(noise)}", fontsize=9)
         ax.set_xlabel("AUC threshold τ")
@@ -170,28 +170,53 @@ def figure_accuracy(rows: Sequence[Mapping], stem: Path) -> list[Path]:
 
 # ----------------------------------------------------------------------------- summary.md
 
-def _verdict(iv) -> str:
+ALPHA = 0.05
+"""Family-wise level of each summary table's comparisons."""
+
+
+def _verdict(iv, p_holm: float) -> str:
     if iv.n < 2:
         return "one seed: no interval"
-    if iv.low > 0:
-        return "better than TD"
-    if iv.high < 0:
-        return "worse than TD"
-    return "no significant difference"
+    if not p_holm < ALPHA:
+        return "no significant difference"
+    return "better than TD" if iv.mean > 0 else "worse than TD"
 
 
-def _difference_row(prefix: str, a: Mapping, b: Mapping, verdict: bool = False) -> str:
-    dfin = difference_interval(a["final_return"], b["final_return"])
-    dauc = difference_interval(a["auc"], b["auc"])
-    row = f"{prefix} | {interval_text(dfin)} | {interval_text(dauc)} |"
-    return row + f" {_verdict(dauc)} |" if verdict else row
+def _family_rows(pairs: list[tuple[str, Mapping, Mapping]], verdict: bool) -> list[str]:
+    """Table rows of paired differences a − b of final return and AUC, one per (prefix, a, b): seed k
+    of a and of b share seed k's keys (the grid's runs all use the same ``--seed``). The family is the
+    table's 2·len(pairs) comparisons: intervals at Bonferroni's 1 − α/m, p-values Holm-adjusted."""
+    m = 2 * len(pairs)
+    ivs = [[paired_difference_interval(a[q], b[q], 1 - ALPHA, family_size=m) for q in ("final_return", "auc")]
+           for _, a, b in pairs]
+    adjusted = holm([iv.p for pair in ivs for iv in pair]).reshape(len(pairs), 2) if pairs else []
+    rows = []
+    for (prefix, _, _), (dfin, dauc), (pfin, pauc) in zip(pairs, ivs, adjusted):
+        row = f"{prefix} | {_paired_text(dfin, pfin)} | {_paired_text(dauc, pauc)} |"
+        rows.append(row + f" {_verdict(dauc, pauc)} |" if verdict else row)
+    return rows
+
+
+def _paired_text(iv, p_holm: float) -> str:
+    """``effect [low, high], p_Holm`` of a paired interval (``effect (n=1)`` for one seed)."""
+    if iv.n < 2:
+        return f"{format_value(iv.mean, 3)} (n={iv.n})"
+    return (f"{format_value(iv.mean, 3)} [{format_value(iv.low, 3)}, {format_value(iv.high, 3)}], "
+            f"p_Holm {format_value(p_holm, 2)}")
+
+
+def _family_note(m: int) -> str:
+    return (f"Paired differences over seeds (seed k of both runs shares seed k's keys); the family is this "
+            f"table's {m} comparisons: intervals at the Bonferroni level 1 − 0.05/{m}, p-values Holm-adjusted, "
+            "verdict at family-wise α = 0.05.")
 
 
 def _runs_section(config, runs: list[Run], done: Mapping) -> list[str]:
     lines = [f"# Locomotion study: {len(runs)} runs, {config.seeds} seeds × {config.steps} environment steps", "",
              f"Preset: `{config.preset}`. Final return = mean return over the last "
              f"{format_value(round(100 * FINAL_FRACTION))}% of the steps; AUC = mean return over training (area "
-             "under the curve / steps). Intervals: 95 % Student t over seeds; differences: Welch.",
+             "under the curve / steps). Intervals: 95 % Student t over seeds; differences: paired over seeds, "
+             "corrected over each table's family (Holm).",
              "", "![Figure 1](figure1.png)", "",
              "| env | noise | noise target | critic | dTD target | PPO settings | final return | AUC | steps/s (all seeds) |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -207,39 +232,41 @@ def _runs_section(config, runs: list[Run], done: Mapping) -> list[str]:
     if diverged:
         lines += ["", "**Diverged** (the run stopped there; its numbers are those of its last good chunk):", ""]
         lines += [f"- {c.key}: {why}" for c, why in diverged]
-    lines += ["", "## β critics − TD (each at its own Table-3 settings)", "",
-              "| env | noise | noise target | critic | Δ final return | Δ AUC | verdict (AUC) |",
-              "|---|---|---|---|---|---|---|"]
+    pairs = []
     for c in runs:
         if c.critic == "td" or not paper_elsewhere(c, "noise_target"):
             continue
         td = Run(c.env, c.noise, "td", c.noise_target)
         if td.key in done:
-            lines.append(_difference_row(f"| {c.env} | {_noise(c.noise)} | {c.noise_target} | {c.critic}",
-                                         done[c.key], done[td.key], verdict=True))
-    return lines
+            pairs.append((f"| {c.env} | {_noise(c.noise)} | {c.noise_target} | {c.critic}", done[c.key], done[td.key]))
+    lines += ["", "## β critics − TD (each at its own Table-3 settings)", "", _family_note(2 * len(pairs)), "",
+              "| env | noise | noise target | critic | Δ final return | Δ AUC | verdict (AUC) |",
+              "|---|---|---|---|---|---|---|"]
+    return lines + _family_rows(pairs, verdict=True)
 
 
 def _ablation_section(runs: list[Run], done: Mapping, attr: str, text: str) -> list[str]:
     paper, other, _ = ABLATIONS[attr]
-    lines = ["", f"## Ablation: {text}", "", f"![ablation](ablation_{attr}.png)", "",
-             f"| env | noise | critic | Δ final return ({paper} − {other}) | Δ AUC |", "|---|---|---|---|---|"]
-    pairs = []
+    pairs, alts = [], []
     for c in runs:
         if getattr(c, attr) != paper or not paper_elsewhere(c, attr) or (c.critic == "td" and attr != "noise_target"):
             continue
         alt = dataclasses.replace(c, **{attr: other})
         if alt.key in done:
-            pairs.append(alt)
-            lines.append(_difference_row(f"| {c.env} | {_noise(c.noise)} | {c.critic}", done[c.key], done[alt.key]))
+            alts.append(alt)
+            pairs.append((f"| {c.env} | {_noise(c.noise)} | {c.critic}", done[c.key], done[alt.key]))
+    lines = ["", f"## Ablation: {text}", "", f"![ablation](ablation_{attr}.png)", "", _family_note(2 * len(pairs)), "",
+             f"| env | noise | critic | Δ final return ({paper} − {other}) | Δ AUC |", "|---|---|---|---|---|"]
+    lines += _family_rows(pairs, verdict=False)
     if attr == "ppo_settings":
-        lines += ["", "The loss alone, every critic at TD's PPO settings (β critic − TD):", "",
-                  "| env | noise | critic | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
-        for alt in pairs:
+        loss = []
+        for alt in alts:
             td = Run(alt.env, alt.noise, "td", alt.noise_target)
             if td.key in done:
-                lines.append(_difference_row(f"| {alt.env} | {_noise(alt.noise)} | {alt.critic}",
-                                             done[alt.key], done[td.key], verdict=True))
+                loss.append((f"| {alt.env} | {_noise(alt.noise)} | {alt.critic}", done[alt.key], done[td.key]))
+        lines += ["", "The loss alone, every critic at TD's PPO settings (β critic − TD). " + _family_note(2 * len(loss)),
+                  "", "| env | noise | critic | Δ final return | Δ AUC | verdict (AUC) |", "|---|---|---|---|---|---|"]
+        lines += _family_rows(loss, verdict=True)
     return lines
 
 
@@ -279,9 +306,10 @@ def aggregates_markdown(rows: Sequence[Mapping], power: Sequence[Mapping]) -> st
         return ""
     lines = ["", "## Aggregates over seeds (rliable estimators)", "",
              "IQM = interquartile mean (with fewer than 4 seeds nothing is trimmed: it equals the mean); intervals "
-             "are 95 % percentile stratified-bootstrap intervals over seeds (with 3 seeds a bootstrap has only "
-             "10 distinct resamples of the mean: read them as rough). P(β > TD) = probability that a run of the β "
-             "critic beats a run of TD (Mann–Whitney U/(n·m)).", "",
+             "are nominal-95 % percentile stratified-bootstrap intervals over seeds. With 3 seeds they cover about "
+             "75 % (measured by simulation, tests/studies/test_stats.py), so read them as rough ranges, not as "
+             "tests; no family correction is applied to them. P(β > TD) = probability that a run of the β critic "
+             "beats a run of TD (Mann–Whitney U/(n·m), unpaired as in rliable).", "",
              "![performance profiles](performance_profiles.png)", "",
              "| env | noise | critic | quantity | IQM | mean | P(β > TD) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -296,17 +324,39 @@ def accuracy_markdown(rows: Sequence[Mapping]) -> str:
     if not rows:
         return ""
     iv = lambda r, k: (f"{format_value(r[k], 3)} [{format_value(r[k + '_low'], 3)}, "  # noqa: E731
-                       f"{format_value(r[k + '_high'], 3)}]" if math.isfinite(r[k]) else "—")
+                       f"{format_value(r[k + '_high'], 3)}]" if math.isfinite(float(r.get(k, math.nan))) else "—")
+
+    def ratio(r, k):
+        if not math.isfinite(float(r[k])):
+            return "—"
+        if int(r[k + "_n"]) < 2:
+            return f"{format_value(r[k], 3)} (n={int(r[k + '_n'])})"
+        return f"{iv(r, k)}, p_Holm {format_value(r[k + '_p_holm'], 2)} (n={int(r[k + '_n'])})"
+
+    def floor(r):
+        inside = int(r.get("inside_floor", 0))
+        return f"{iv(r, 'mc_beyond_noise_final')}" + (f" ({inside} of {int(r['seeds'])} inside floor)" if inside else "")
+
+    family = int(rows[0].get("family", 0))
     lines = ["", "## Critic accuracy against Monte-Carlo values of the policy", "",
-             "Relative error ‖V − V_MC‖/‖V_MC‖ of each critic at the snapshot states (rl.critic_accuracy), at the "
-             "last check and averaged over all checks; errors and noise floor: geometric means with 95 % log-scale intervals over seeds, bias, Spearman and return: 95 % t intervals; Δ vs TD: Welch interval of the "
-             "difference of the last-check errors (negative: the β critic is closer to V^π). The noise floor is "
-             "the Monte-Carlo standard error relative to ‖V_MC‖.", "", "![critic accuracy](critic_accuracy.png)", "",
-             "| env | noise | critic | rel. error (last) | rel. error (mean) | Δ vs TD | bias (last) | "
-             "Spearman (last) | noise floor | eval return (last) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "Relative error ‖V − V_MC‖/‖V_MC‖ of each critic at the snapshot states (rl.critic_accuracy) at the last "
+             "check and averaged over all checks, and the error beyond the Monte-Carlo noise, "
+             "sqrt((rel² − floor²)/(1 − floor²)), an estimate of ‖V − V^π‖/‖V^π‖ (E‖V − V_MC‖² = ‖V − V^π‖² + "
+             "‖s.e.‖² and E‖V_MC‖² = ‖V^π‖² + ‖s.e.‖²; a seed whose error is inside its floor has no estimate and "
+             "is left out of that column and, pairwise, of its ratio). Errors, RMSE and noise floor: geometric means "
+             "with 95 % log-scale t intervals over seeds; Spearman: Fisher z; bias and return: 95 % t intervals. "
+             "RMSE = ‖V − V_MC‖/√M in reward units (— where the runs did not record it). β/TD: the ratio of "
+             "geometric means from paired log-ratios (seed k of every critic shares seed k's keys); < 1: the β "
+             f"critic is closer to V^π. Family: the table's {family} β/TD ratios (last-check error and error beyond "
+             f"noise), intervals at the Bonferroni level 1 − 0.05/{family}, p-values Holm-adjusted. The noise floor "
+             "is the Monte-Carlo standard error relative to ‖V_MC‖.", "", "![critic accuracy](critic_accuracy.png)", "",
+             "| env | noise | critic | rel. error (last) | rel. error (mean) | beyond noise (last) | β/TD error | "
+             "β/TD beyond noise | RMSE (last) | bias (last) | Spearman (last) | noise floor | eval return (last) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['env']} | {_noise(r['noise'])} | {r['critic']} | {iv(r, 'mc_relative_final')} | "
-                     f"{iv(r, 'mc_relative_mean')} | {iv(r, 'diff_td')} | {iv(r, 'mc_bias_final')} | "
+                     f"{iv(r, 'mc_relative_mean')} | {floor(r)} | {ratio(r, 'ratio_td')} | {ratio(r, 'ratio_td_bn')} | "
+                     f"{iv(r, 'mc_rmse_final')} | {iv(r, 'mc_bias_final')} | "
                      f"{iv(r, 'mc_spearman_final')} | {format_value(r['mc_relative_se_final'], 2)} | "
                      f"{iv(r, 'eval_return_final')} |")
     return "\n".join(lines) + "\n"

@@ -60,8 +60,10 @@ AGGREGATE_COLUMNS = ("env", "noise", "critic", "quantity", "seeds", "iqm", "iqm_
 def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
     """Few-seed aggregates per (env, noise) of the paper-variant runs (studies.runtime.stats, rliable's
     estimators): for every critic the IQM and the mean of the final return and of the AUC with 95 %
-    stratified-bootstrap intervals; for every β critic the probability that its AUC (and final return)
-    beats TD's, with its interval. One tidy row per (env, noise, critic, quantity)."""
+    percentile stratified-bootstrap intervals (with 3 seeds these cover about 75 %, not 95 %:
+    tests/studies/test_stats.py measures it); for every β critic the probability that its AUC (and
+    final return) beats TD's, with its interval (unpaired, rliable's definition). ``seeds``: the
+    finite seeds the estimators used. One tidy row per (env, noise, critic, quantity)."""
     rows = []
     main = [c for c in runs if c.is_paper and c.key in done]
     for env, noise in sorted({(c.env, c.noise) for c in main}):
@@ -74,16 +76,16 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
                     rows.append({**dict.fromkeys(AGGREGATE_COLUMNS, float("nan")), "env": env, "noise": noise,
                                  "critic": c.critic, "quantity": quantity, "seeds": 0})
                     continue
-                iq = iqm_interval([x])
-                mean = stratified_bootstrap(mean_over_runs, [x])
-                row = {"env": env, "noise": noise, "critic": c.critic, "quantity": quantity, "seeds": int(x.size),
+                iq = iqm_interval(x)  # one task: the runs (seeds) of this cell, NaN seeds dropped
+                mean = stratified_bootstrap(mean_over_runs, x)
+                row = {"env": env, "noise": noise, "critic": c.critic, "quantity": quantity, "seeds": iq.n,
                        "iqm": iq.estimate, "iqm_low": iq.low, "iqm_high": iq.high,
                        "mean": mean.estimate, "mean_low": mean.low, "mean_high": mean.high,
                        "p_improvement": float("nan"), "p_improvement_low": float("nan"),
                        "p_improvement_high": float("nan")}
                 x_td = np.asarray(done[td.key][quantity], float) if td is not None else None
                 if c.critic != "td" and x_td is not None and np.isfinite(x_td).any():
-                    p = probability_of_improvement_interval([x], [x_td])
+                    p = probability_of_improvement_interval(x, x_td)
                     row.update(p_improvement=p.estimate, p_improvement_low=p.low, p_improvement_high=p.high)
                 rows.append(row)
     return rows

@@ -53,11 +53,23 @@ def test_rows_give_intervals_and_the_difference_to_td_and_the_figure_renders(tmp
     # errors: the geometric mean and a log-scale interval (positive however few the seeds)
     assert by["td"]["mc_relative_final"] == pytest.approx((0.30 * 0.32 * 0.34) ** (1 / 3))
     assert 0 < by["td"]["mc_relative_final_low"] < 0.30 and 0.34 < by["td"]["mc_relative_final_high"]
-    assert by["beta-dtd"]["diff_td"] == pytest.approx(-0.10)
-    assert by["beta-dtd"]["diff_td_high"] < 0  # equal spreads, 3 seeds: the interval excludes 0
-    assert math.isnan(by["td"]["diff_td"])
+    # β/TD: paired log-ratios (seed k with seed k), the ratio of the geometric means
+    ratios = np.array([0.20, 0.22, 0.24]) / np.array([0.30, 0.32, 0.34])
+    assert by["beta-dtd"]["ratio_td"] == pytest.approx(np.exp(np.log(ratios).mean()))
+    assert by["beta-dtd"]["ratio_td"] == pytest.approx(by["beta-dtd"]["mc_relative_final"] / by["td"]["mc_relative_final"])
+    assert by["beta-dtd"]["family"] == 2 and by["beta-dtd"]["ratio_td_n"] == 3
+    # the paired log-ratios hardly vary (sd 0.029), so even at Bonferroni's 1 − 0.05/2 the interval excludes 1
+    assert by["beta-dtd"]["ratio_td_high"] < 1 and by["beta-dtd"]["ratio_td_p_holm"] < 0.05
+    # beyond noise at floor 0.01: sqrt((rel² − 0.01²)/(1 − 0.01²)) per seed
+    bn = np.sqrt((np.array([0.30, 0.32, 0.34]) ** 2 - 1e-4) / (1 - 1e-4))
+    assert by["td"]["mc_beyond_noise_final"] == pytest.approx(np.exp(np.log(bn).mean()))
+    assert by["td"]["inside_floor"] == 0 and math.isnan(by["td"]["ratio_td"])
+    assert math.isnan(by["td"]["mc_rmse_final"])  # not recorded by these CSVs
+    # Spearman 0.9 at every seed: Fisher z keeps the interval inside [−1, 1]
+    assert by["td"]["mc_spearman_final"] == pytest.approx(0.9) and by["td"]["mc_spearman_final_high"] <= 1
     text = accuracy_markdown(rows)
     assert "| hopper | 0.05 | beta-dtd | 0.219 [" in text
+    assert "Family: the table's 2 β/TD ratios" in text
     curves = accuracy_curve_rows(tmp_path, [td, beta])
     assert [(r["critic"], r["x"]) for r in curves] == [(c, x) for c in ("td", "beta-dtd") for x in (2000.0, 4000.0)]
     assert curves[1]["mean"] == pytest.approx(0.32) and curves[1]["std"] == pytest.approx(np.std([0.30, 0.32, 0.34]))
@@ -82,3 +94,18 @@ def test_quick_study_with_checks_writes_the_accuracy_column(tmp_path):
     run = json.loads((out / "runs" / "hopper-noise0-beta-dtd-state-next" / "run.json").read_text())
     assert len(run["mc_relative_final"]) == 2 and all(np.isfinite(run["mc_relative_final"]))
     assert all(np.isfinite(run["eval_return_final"]))
+
+
+def test_a_seed_inside_its_floor_is_left_out_of_every_beyond_noise_column(tmp_path):
+    """Seed 2's error (0.005) is below its floor (0.01 · 1): NaN beyond noise, so it leaves the geometric
+    mean and, pairwise, the ratio (n = 2 pairs), and the row counts it."""
+    td, beta = Run("hopper", 0.0, "td"), Run("hopper", 0.0, "beta-dtd")
+    done = {td.key: seed_accuracy(_write_run(tmp_path, td, [[0.3], [0.4], [0.5]])),
+            beta.key: seed_accuracy(_write_run(tmp_path, beta, [[0.2], [0.3], [0.005]]))}
+    by = {r["critic"]: r for r in accuracy_rows([td, beta], done)}
+    assert by["beta-dtd"]["inside_floor"] == 1 and by["beta-dtd"]["seeds"] == 3
+    assert by["beta-dtd"]["ratio_td_bn_n"] == 2 and by["beta-dtd"]["ratio_td_n"] == 3
+    bn = lambda e: np.sqrt((e**2 - 1e-4) / (1 - 1e-4))  # noqa: E731
+    assert by["beta-dtd"]["mc_beyond_noise_final"] == pytest.approx(np.sqrt(bn(0.2) * bn(0.3)))
+    assert by["beta-dtd"]["ratio_td_bn"] == pytest.approx(np.sqrt(bn(0.2) / bn(0.3) * bn(0.3) / bn(0.4)))
+    assert "(1 of 3 inside floor)" in accuracy_markdown(list(by.values()))
