@@ -12,10 +12,17 @@ per seed, R = 8 rollouts each, horizon 688 (gamma_d = 0.99, tail 1e-3).
 reads OUT/runs/*/ (the study folders), writes final_accuracy.csv (one row per run and seed) and
 prints the README's table (:func:`table`); ``final_accuracy.py --table`` prints it again from the
 CSV.
+
+The committed CSV was made before issue 28: its Monte-Carlo keys came from the fixed base seed 1
+(now each seed's own key, `rl.critic_accuracy.check_keys`), so a rerun draws other Monte-Carlo
+noise, and it has no RMSE columns (a rerun records them). The table was re-rendered after issue 28
+from the committed CSV: paired log-ratios with Holm over its 8 comparisons, and the corrected
+beyond-noise estimate.
 """
 
 import csv
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -24,8 +31,9 @@ import jax
 
 from rl import checkpoints, train_loop
 from rl.critic_accuracy import CriticAccuracy, CriticAccuracyConfig, accuracy_metrics
+from rl.critic_accuracy import beyond_noise as critic_beyond_noise
 from studies.locomotion import run_config
-from studies.runtime.stats import difference_interval, log_interval
+from studies.runtime.stats import holm, log_interval, paired_log_ratio_interval
 
 CHECK = CriticAccuracyConfig(every=1, states=16, rollouts=8)
 HERE = Path(__file__).parent
@@ -54,30 +62,50 @@ def final_accuracy(study: Path, run_dir: Path) -> list[dict]:
 
 
 def beyond_noise(row: dict) -> float:
-    """The relative error less the Monte-Carlo noise, sqrt(max(rel² − floor², 0)): V_MC = V^π plus
-    noise of s.e. se, so E‖V − V_MC‖² = ‖V − V^π‖² + ‖se‖², and this estimates ‖V − V^π‖/‖V_MC‖."""
-    return max(row["relative"] ** 2 - row["relative_se"] ** 2, 0.0) ** 0.5
+    """‖V − V^π‖/‖V^π‖ estimated from the row's relative error and floor (`rl.critic_accuracy.beyond_noise`:
+    sqrt((rel² − floor²)/(1 − floor²)), since E‖V − V_MC‖² = ‖V − V^π‖² + ‖se‖² and E‖V_MC‖² = ‖V^π‖² +
+    ‖se‖²); NaN for a seed inside its floor."""
+    return float(critic_beyond_noise(row["relative"], row["relative_se"]))
+
+
+CRITICS = ("td", "beta-dtd")
+ALPHA = 0.05
 
 
 def table(rows: list[dict]) -> str:
     """The markdown table of the README: per env and noise, each critic's geometric mean [95 %
     log-scale interval] of the relative error and of the error beyond noise, the noise floor, and the
-    Welch interval of beta-dTD − TD of both."""
+    beta-dTD/TD ratios of both: paired log-ratios (seed k of both critics shares seed k's keys), the
+    family being the table's 2 × cells comparisons (Bonferroni intervals at 1 − 0.05/m, Holm-adjusted
+    p-values). A seed inside its floor is NaN beyond noise: out of the geometric mean and, pairwise,
+    out of the ratio, in every column alike."""
+    cells = [(env, noise) for env in dict.fromkeys(r["env"] for r in rows)
+             for noise in dict.fromkeys(r["noise"] for r in rows if r["env"] == env)]
+    m = 2 * len(cells)
+    out, ratios = [], []
+    for env, noise in cells:
+        by = {c: sorted((r for r in rows if (r["env"], r["noise"], r["critic"]) == (env, noise, c)),
+                        key=lambda r: r["seed"]) for c in CRITICS}
+        rel = {c: [r["relative"] for r in rs] for c, rs in by.items()}
+        net = {c: [beyond_noise(r) for r in rs] for c, rs in by.items()}
+        floor = [r["relative_se"] for rs in by.values() for r in rs]
+        pair = [paired_log_ratio_interval(rel["beta-dtd"], rel["td"], 1 - ALPHA, family_size=m),
+                paired_log_ratio_interval(net["beta-dtd"], net["td"], 1 - ALPHA, family_size=m)]
+        ratios += pair
+        out.append((env, noise, rel, net, floor, pair))
+    adjusted = iter(holm([iv.p for iv in ratios]))
+    gm = lambda x: f"{(i := log_interval(x)).mean:.3g} [{i.low:.2g}, {i.high:.2g}]"  # noqa: E731
+    inside = lambda x: sum(not math.isfinite(v) for v in x)  # noqa: E731
     lines = ["| env | noise | TD: error | β-dTD: error | noise floor (range) | TD: beyond noise | "
-             "β-dTD: beyond noise | β-dTD − TD: error | β-dTD − TD: beyond noise |",
+             "β-dTD: beyond noise | β-dTD/TD: error | β-dTD/TD: beyond noise |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for env in dict.fromkeys(r["env"] for r in rows):
-        for noise in dict.fromkeys(r["noise"] for r in rows if r["env"] == env):
-            cell = [r for r in rows if (r["env"], r["noise"]) == (env, noise)]
-            by = {c: [r for r in cell if r["critic"] == c] for c in ("td", "beta-dtd")}
-            rel = {c: [r["relative"] for r in rs] for c, rs in by.items()}
-            net = {c: [beyond_noise(r) for r in rs] for c, rs in by.items()}
-            floor = [r["relative_se"] for r in cell]
-            gm = lambda x: f"{(i := log_interval(x)).mean:.3g} [{i.low:.2g}, {i.high:.2g}]"  # noqa: E731
-            dif = lambda a, b: f"{(d := difference_interval(a, b)).mean:+.3f} [{d.low:+.2f}, {d.high:+.2f}]"  # noqa: E731
-            lines.append(f"| {env} | {float(noise):g} | {gm(rel['td'])} | {gm(rel['beta-dtd'])} | "
-                         f"{min(floor):.2f}–{max(floor):.2f} | {gm(net['td'])} | {gm(net['beta-dtd'])} | "
-                         f"{dif(rel['beta-dtd'], rel['td'])} | {dif(net['beta-dtd'], net['td'])} |")
+    for env, noise, rel, net, floor, pair in out:
+        ratio = [f"{iv.effect:.2f} [{iv.low:.2f}, {iv.high:.2f}], p_Holm {next(adjusted):.2g}"
+                 + (f" (n={iv.n})" if iv.n != len(rel["td"]) else "") for iv in pair]
+        net_txt = {c: gm(net[c]) + (f" ({inside(net[c])} inside floor)" if inside(net[c]) else "") for c in CRITICS}
+        lines.append(f"| {env} | {float(noise):g} | {gm(rel['td'])} | {gm(rel['beta-dtd'])} | "
+                     f"{min(floor):.2f}–{max(floor):.2f} | {net_txt['td']} | {net_txt['beta-dtd']} | "
+                     f"{ratio[0]} | {ratio[1]} |")
     return "\n".join(lines)
 
 
