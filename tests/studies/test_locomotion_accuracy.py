@@ -109,3 +109,17 @@ def test_a_seed_inside_its_floor_is_left_out_of_every_beyond_noise_column(tmp_pa
     assert by["beta-dtd"]["mc_beyond_noise_final"] == pytest.approx(np.sqrt(bn(0.2) * bn(0.3)))
     assert by["beta-dtd"]["ratio_td_bn"] == pytest.approx(np.sqrt(bn(0.2) / bn(0.3) * bn(0.3) / bn(0.4)))
     assert "(1 of 3 inside floor)" in accuracy_markdown(list(by.values()))
+
+
+def test_aggregates_count_finite_seeds_and_take_one_task_of_runs():
+    """A NaN seed (diverged before it had a value) is not a seed: ``seeds`` counts the finite ones the
+    estimators used (issue 28: it was x.size)."""
+    from studies.locomotion import aggregate_rows
+    td, beta = Run("hopper", 0.0, "td"), Run("hopper", 0.0, "beta-dtd")
+    done = {td.key: {"final_return": [1.0, NAN, 3.0], "auc": [10.0, 12.0, 14.0]},
+            beta.key: {"final_return": [5.0, 6.0, 7.0], "auc": [NAN, NAN, 20.0]}}
+    by = {(r["critic"], r["quantity"]): r for r in aggregate_rows([td, beta], done)}
+    assert by[("td", "final_return")]["seeds"] == 2 and by[("td", "final_return")]["iqm"] == pytest.approx(2.0)
+    assert by[("beta-dtd", "auc")]["seeds"] == 1  # a single run: a degenerate interval, no crash
+    assert by[("beta-dtd", "auc")]["iqm_low"] == by[("beta-dtd", "auc")]["iqm_high"] == 20.0
+    assert by[("beta-dtd", "final_return")]["p_improvement"] == 1.0
