@@ -204,7 +204,7 @@ def test_ppo_settings_ablation_runs_and_summary():
     assert "| hopper | 0 | state | beta-dtd | next | td |" in text
     own_minus_td = text.split("(own − td)")[1].splitlines()[2]
     assert own_minus_td.startswith("| hopper | 0 | beta-dtd | ")
-    delta = float(own_minus_td.split("|")[4].split("±")[0])
+    delta = float(own_minus_td.split("|")[4].split("[")[0])  # "effect [low, high], p_Holm p"
     assert -110 < delta < -90  # own (≈100) − TD settings (≈200)
     loss_alone = text.split("The loss alone")[1]
     assert "| better than TD |" in loss_alone  # 200 vs 100 at TD's settings
