@@ -23,10 +23,20 @@ written it gave a relative L² error of 0.0072 with the linear-Gaussian class an
 quadratic polynomials (the drift's coefficient error there is 0.04, the diffusion's 0.0013–0.0016:
 the drift's information grows with the observed time N·Δt, the diffusion's with N). Fit + FEM
 took 3–7 s on 2 shared CPU cores.
+
+Compiled once per shape (issue 32): a fitted problem built by ``IdentifiedModel.fixed_policy_problem``
+bakes μ̂'s and D̂'s coefficients into the closures that FixedPolicyProblem jits, so every fit compiled
+its coefficient program twice (the constructor's validation points, then the FEM's quadrature
+points). :func:`fitted_problem` evaluates the same coefficients with one program per model
+structure (class, exponents, dimension, reward rate), the coefficients and the eigenvalue floor
+its arguments: the second fit of the same shapes compiles nothing
+(tests/studies/test_compile_counts.py counts the lowerings).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import time
 from types import SimpleNamespace
@@ -38,6 +48,7 @@ import numpy as np
 from hjb_toolkit.domain import Box
 from hjb_toolkit.errors import finite_difference_gradient
 from hjb_toolkit.identify import IdentifiedModel, coefficient_errors, fit_drift_diffusion
+from hjb_toolkit.problem import FixedPolicyProblem, _pointwise
 from hjb_toolkit.simulate import Transitions, simulate
 from pde_solvers import solve_fem
 from pde_solvers.solution import ValueSolution
@@ -47,14 +58,68 @@ _STATE_SAMPLE = 4096  # training states kept for the training-weighted errors (a
 _COEFF_POINTS = 4096  # check points of the coefficient errors (a tensor grid of the box)
 
 
-def solve_identified(problem, model: IdentifiedModel, cells, fem_order: int = 2) -> ValueSolution:
-    """solve_fem on the fitted problem: μ̂, D̂ (clipped) of ``model`` with ``problem``'s reward rate,
-    discount rate and box."""
+@functools.lru_cache(maxsize=32)
+def _coefficient_program(template: IdentifiedModel, reward_rate):
+    """The jitted ``(drift_coef, diffusion_coef, clip_floor, points (m, n)) -> (μ̂, D̂, div D̂, ρ̄)`` of
+    every model with ``template``'s structure (the key of :func:`_structure`): FixedPolicyProblem's
+    pointwise coefficients (div D̂ by forward-mode Jacobian) of μ̂ = φᵀ·drift_coef and D̂ = clip(D̂_raw)
+    with D̂_raw's upper triangle ψᵀ·diffusion_coef, the coefficients traced, not baked in."""
+
+    def coefficients(drift_coef, diffusion_coef, clip_floor, points):
+        model = dataclasses.replace(template, drift_coef=drift_coef, diffusion_coef=diffusion_coef,
+                                    clip_floor=clip_floor)
+        return jax.vmap(_pointwise(model.drift, model.diffusion, reward_rate))(points)
+
+    return jax.jit(coefficients)
+
+
+def _structure(model: IdentifiedModel) -> tuple:
+    """What fixes the compiled coefficient program of a fit: everything but its coefficient values."""
+    return (model.model_class, model.degree, model.state_dim, model.action_dim,
+            model.drift_exponents.tobytes(), model.drift_exponents.shape,
+            model.diffusion_exponents.tobytes(), model.diffusion_exponents.shape)
+
+
+_TEMPLATES: dict[tuple, IdentifiedModel] = {}
+
+
+class _FittedProblem(FixedPolicyProblem):
+    """The fitted FixedPolicyProblem whose ``coefficients`` run the shared program of its model's
+    structure on this fit's coefficients (what FixedPolicyProblem's constructor would compile anew
+    per fit). Everything else (checks, validation, ``drift``/``diffusion``/``reward_rate``) is the
+    base class's."""
+
+    def __init__(self, model: IdentifiedModel, reward_rate, discount_rate: float, domain, name: str):
+        template = _TEMPLATES.setdefault(_structure(model), model)
+        self._shared = functools.partial(_coefficient_program(template, reward_rate),
+                                         np.asarray(model.drift_coef, np.float64),
+                                         np.asarray(model.diffusion_coef, np.float64), float(model.clip_floor))
+        if model.action_dim:  # as IdentifiedModel.fixed_policy_problem
+            raise ValueError("model-based evaluation needs a model fitted on states only (use_actions=False)")
+        if domain.dim != model.state_dim:
+            raise ValueError(f"domain has dimension {domain.dim}, the model's state has {model.state_dim}")
+        super().__init__(domain, lambda s: model.drift(jnp.asarray(s)), lambda s: model.diffusion(jnp.asarray(s)),
+                         reward_rate, discount_rate, name=name,
+                         description=f"identified from {model.n_rows_used} transitions (Δt={model.dt:g}): "
+                                     f"{model.model_class} degree {model.degree}, order {model.order}")
+
+    # the base constructor assigns its own (never called) per-fit jit here; the shared one is used
+    _eval = property(lambda self: self._shared, lambda self, _unused: None)
+
+
+def fitted_problem(problem, model: IdentifiedModel) -> FixedPolicyProblem:
+    """μ̂, D̂ (clipped) of ``model`` with ``problem``'s reward rate, discount rate and box, as
+    ``model.fixed_policy_problem`` gives it, its coefficient program shared by fits of one structure."""
     if not isinstance(problem.domain, Box):
         raise ValueError("model-based evaluation solves on the problem's box; this problem is on RealSpace")
-    fitted = model.fixed_policy_problem(problem.reward_rate, problem.discount_rate, problem.domain,
-                                        name=f"{problem.name}-identified")
-    return solve_fem(fitted, cells, order=fem_order)
+    return _FittedProblem(model, problem.reward_rate, problem.discount_rate, problem.domain,
+                          name=f"{problem.name}-identified")
+
+
+def solve_identified(problem, model: IdentifiedModel, cells, fem_order: int = 2) -> ValueSolution:
+    """solve_fem on the fitted problem (:func:`fitted_problem`): μ̂, D̂ (clipped) of ``model`` with
+    ``problem``'s reward rate, discount rate and box."""
+    return solve_fem(fitted_problem(problem, model), cells, order=fem_order)
 
 
 def model_based_value(problem, transitions: Transitions, *, model_class: str = "polynomial", degree: int = 2,
@@ -138,5 +203,5 @@ def evaluate_model_based(ref: Reference, dt: float, *, n_paths: int, n_steps: in
                 solution=solution)
 
 
-__all__ = ["evaluate_model_based", "fit_like", "model_based_metrics", "model_based_value", "simulate_transitions",
+__all__ = ["evaluate_model_based", "fit_like", "fitted_problem", "model_based_metrics", "model_based_value", "simulate_transitions",
            "solve_identified", "training_states"]
