@@ -7,7 +7,8 @@ Six parts, each a study run on its quick preset into a sub-folder of ``OUT``:
 2. ``value_error/`` — TD, dTD and β-dTD policy evaluation on SDE samples against the exact
    value (model-free against model-based);
 3. ``control/`` — PPO on an SDE whose optimum and exact values are known (lq2d), TD against
-   β-dTD: J(π)/J(π*) and the critic's error against the exact V^π of the current policy;
+   β-dTD: the normalised regret (J* − J)/(J* − J_ref) and the critic's error against the exact V^π
+   of the current policy;
 4. ``locomotion/`` — a short PPO run on Brax Hopper per critic (TD, β-naive-dTD, β-dTD);
 5. ``sample_efficiency/`` — on the same transitions of ou1d: TD/naive-dTD networks, LSTD and
    PhiBE-1/2 with features, and the model-based FEM (fit μ̂, D̂, solve the HJB), against N and Δt;
@@ -15,8 +16,9 @@ Six parts, each a study run on its quick preset into a sub-folder of ``OUT``:
    features against the fitted linear-Gaussian model's closed form (the closed-form part of
    ``hjbtk study dimension``; its networks are left out of the demo's budget).
 
-``OUT/report.md`` opens with what was run and how long it took and each study's headline (its
-``StudyResult.headline``, quoted as the study names it: the demo parses no file), then each summary
+``OUT/report.md`` opens with what was run and how long it took (wall and CPU seconds per part) and
+each study's headline as a sentence with its numbers (the study's ``headline_sentence(tables)``, from
+its ``tables`` module, of the tables its ``run`` returned: the demo parses no file), then each summary
 (tables and figures, linked from their sub-folders). Every part is resumable: rerunning the demo
 into the same folder skips what is finished.
 """
@@ -26,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import platform
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Callable
@@ -52,14 +55,16 @@ def _demote(markdown: str, prefix: str) -> str:
 class Part:
     """One part of the demo: a study's ``run`` on its quick preset, written into ``OUT/<folder>``.
 
-    ``run(folder, progress) -> StudyResult``; the report quotes ``StudyResult.headline`` and
-    shows ``figure`` (a file name among ``StudyResult.figures``; the first PNG if absent)."""
+    ``run(folder, progress) -> StudyResult``; the report quotes ``sentence(result)`` (the study's
+    headline sentence; without one, ``StudyResult.headline``'s ``name: value`` pairs) and shows
+    ``figure`` (a file name among ``StudyResult.figures``; the first PNG if absent)."""
 
     key: str
     title: str
     folder: str
     run: Callable[[Path, Progress], StudyResult]
     figure: str
+    sentence: Callable[[StudyResult], str] | None = None
 
 
 def _quick_run(name: str, **changes) -> Callable[[Path, Progress], StudyResult]:
@@ -69,22 +74,28 @@ def _quick_run(name: str, **changes) -> Callable[[Path, Progress], StudyResult]:
     return lambda d, log: study.run(study.quick(**changes), d, progress=log)
 
 
+def _sentence(name: str) -> Callable[[StudyResult], str]:
+    """The registered study ``name``'s headline sentence of a result (``headline_sentence(tables)``)."""
+    return lambda result: STUDIES[name].module.headline_sentence(result.tables)
+
+
 def parts() -> tuple[Part, ...]:
     """The six parts; each is one registered study's ``run`` on its ``quick()`` config (locomotion
     shortened)."""
     return (
         Part("convergence", "Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
-             _quick_run("convergence"), "rates_vs_gamma.png"),
+             _quick_run("convergence"), "rates_vs_gamma.png", _sentence("convergence")),
         Part("value_error", "Model-free vs exact: what do TD and dTD learn?", "value_error",
-             _quick_run("value-error"), "value_ou1d.png"),
+             _quick_run("value-error"), "value_ou1d.png", _sentence("value-error")),
         Part("control", "Model-free against model-based control: PPO where the optimum is known", "control",
-             _quick_run("control"), "figure_lq2d.png"),
+             _quick_run("control"), "figure_lq2d.png", _sentence("control")),
         Part("locomotion", "Locomotion: PPO with TD, β-naive-dTD and β-dTD critics", "locomotion",
-             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS), "figure1.png"),
+             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS), "figure1.png", _sentence("locomotion")),
         Part("sample_efficiency", "Same samples: learn V, fit features, or learn the SDE and solve its HJB?",
-             "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png"),
+             "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png", _sentence("sample-efficiency")),
         Part("dimension", "Where dimension decides: model-free against model-based in d = 2 and 10", "dimension",
-             _quick_run("dimension", network_methods=(), network_problems=()), "error_vs_d_lq.png"),
+             _quick_run("dimension", network_methods=(), network_problems=()), "error_vs_d_lq.png",
+             _sentence("dimension")),
     )
 
 
@@ -114,12 +125,13 @@ def run_demo(out: str | Path = "demo", *, progress: bool = True) -> DemoResult:
 def _demo(out: Path, progress: bool) -> DemoResult:
     log: Progress = print if progress else (lambda *_: None)
     seconds: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     failures: dict[str, str] = {}
     results: dict[str, StudyResult] = {}
     all_parts = parts()
     for n, part in enumerate(all_parts, 1):
         log(f"== {n}/{len(all_parts)} {part.title} ==")
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
             results[part.key] = part.run(out / part.folder, log)
         except KeyboardInterrupt:
@@ -127,9 +139,10 @@ def _demo(out: Path, progress: bool) -> DemoResult:
         except Exception as e:  # the demo reports a failed part and runs the others
             failures[part.key] = _one_line(e)
             log(f"!! {part.key} failed: {failures[part.key]}")
-        seconds[part.key] = time.perf_counter() - t
+        seconds[part.key], cpu[part.key] = time.perf_counter() - t, time.process_time() - c
+        log(f"-- {part.key}: {seconds[part.key]:.0f} s wall, {cpu[part.key]:.0f} s CPU (user + sys, all threads)")
     total = sum(seconds.values())
-    lines = _report(out, all_parts, results, failures, seconds)
+    lines = _report(out, all_parts, results, failures, seconds, cpu)
     path = out / "report.md"
     write_text(path, "\n".join(lines))
     log(f"wrote {path} ({total:.0f} s)" + (f"; failed: {', '.join(failures)}" if failures else ""))
@@ -137,13 +150,16 @@ def _demo(out: Path, progress: bool) -> DemoResult:
 
 
 def _report(out: Path, all_parts, results: dict[str, StudyResult], failures: dict[str, str],
-            seconds: dict[str, float]) -> list[str]:
-    """report.md's lines: what ran and how long, the figures, each study's headline, then its summary."""
+            seconds: dict[str, float], cpu: dict[str, float] | None = None) -> list[str]:
+    """report.md's lines: what ran and how long (wall, and CPU where given), the figures, each study's
+    headline, then its summary."""
     ran = [p for p in all_parts if p.key in results]
+    cpu = cpu or {}
+    per_part = ", ".join(f"{k} {v:.0f} s" + (f" ({cpu[k]:.0f} s CPU)" if k in cpu else "") for k, v in seconds.items())
     lines = ["# hjb-toolkit demo report", "",
              "Model-based ground truth and model-free learning on the same problems, on a small default "
              f"(quick presets). Total {sum(seconds.values()):.0f} s on {platform.processor() or platform.machine()} "
-             f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}).", ""]
+             f"({per_part}).", ""]
     if failures:
         lines += ["**Some parts failed** (run `hjbtk doctor` to check the installation):", "",
                   *[f"- `{k}`: {why}" for k, why in failures.items()], ""]
@@ -172,6 +188,14 @@ def _figure(part: Part, result: StudyResult) -> str:
 
 
 def headline_line(part: Part, result: StudyResult) -> str:
-    """One bullet of the report: the study's own headline, ``name: value`` pairs as the study named them."""
-    body = "; ".join(result.headline_lines()) or "no headline"
-    return f"- **{part.key.replace('_', ' ')}** — {body}."
+    """One bullet of the report: the study's headline sentence (``part.sentence``), or without one its
+    ``name: value`` pairs as the study named them."""
+    try:
+        body = None if part.sentence is None else part.sentence(result)
+    except Exception as e:  # a sentence that cannot be made must not lose the report: the pairs instead
+        body = None
+        print(f"hjbtk: note: the {part.key} headline sentence failed ({_one_line(e)}); quoting its pairs",
+              file=sys.stderr)
+    if body is None:
+        body = ("; ".join(result.headline_lines()) or "no headline") + "."
+    return f"- **{part.key.replace('_', ' ')}** — {body}"

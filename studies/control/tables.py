@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from studies.control.config import LEARNER, Run
-from studies.runtime.contract import format_value
+from studies.runtime.contract import format_value, listing
 from studies.runtime.stats import mean_interval
 
 
@@ -147,6 +147,26 @@ def headline(tables) -> dict[str, float]:
     return out
 
 
-__all__ = ["CURVE_COLUMNS", "curve_rows", "FINAL_COLUMNS", "final_rows", "format_log", "headline",
+def headline_sentence(tables) -> str:
+    """The demo's headline: per problem, the final normalised regret (the study's measure; mean over
+    seeds) of each learner, and its critic's on-policy error where it has one, from ``final.csv``."""
+    final = list(tables["final"])
+    mean = lambda rows, q: sum(float(r[q]) for r in rows) / len(rows)  # noqa: E731
+    parts = []
+    for prob in dict.fromkeys(r["problem"] for r in final):
+        runs = {c: [r for r in final if r["problem"] == prob and r["critic"] == c]
+                for c in dict.fromkeys(r["critic"] for r in final if r["problem"] == prob)}
+        regret = listing([f"{format_value(mean(rs, 'regret'), 3)} with {c}" for c, rs in runs.items()])
+        critic = listing([f"{format_value(mean(rs, 'critic_relative_onpolicy'), 3)} ({c})" for c, rs in runs.items()
+                          if all(math.isfinite(float(r["critic_relative_onpolicy"])) for r in rs)])
+        parts.append(f"{regret} on {prob}" + (f", where the critics' relative errors against the exact V^π are {critic}"
+                                              if critic else ""))
+    seeds = max((len([r for r in final if (r["problem"], r["critic"]) == k])
+                 for k in {(r["problem"], r["critic"]) for r in final}), default=0)
+    return (f"The final normalised regret (J* − J)/(J* − J_ref) (0 at the optimum, 1 without control; mean of "
+            f"{seeds} seeds) is {'; '.join(parts)}.")
+
+
+__all__ = ["CURVE_COLUMNS", "curve_rows", "FINAL_COLUMNS", "final_rows", "format_log", "headline", "headline_sentence",
            "HEADLINE_QUANTITIES", "info_row", "LOG_FLOOR", "log_interval", "median_interval", "steps_text",
            "steps_to_threshold", "threshold_rows"]

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pde_solvers.rates import VERDICTS
+from studies.runtime.contract import format_value
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,6 +84,23 @@ def headline(tables) -> dict[str, object]:
     return out
 
 
+def headline_sentence(tables) -> str:
+    """The headline as the demo's report states it: one sentence with :func:`headline`'s numbers."""
+    h = headline(tables)
+    rows, holds = h["rows"], h["condition_holds"]
+    fails = rows - holds
+    text = (f"On {h['problems']} problems at {h['discount_rates']} discount rates, the paper's condition "
+            f"γ > b²/α holds in {holds} of {rows} cases")
+    if holds:
+        text += (f", and its rate c/γ stays below the numerical abscissa ω in {h['bound_holds']} of them "
+                 f"(ω/(c/γ) from {format_value(h['tightness_min'], 3)} to {format_value(h['tightness_max'], 3)})")
+    if fails:
+        text += (f"; where it fails ({fails} cases), ω < 0 (some error grows at first) in "
+                 f"{h['errors_grow_where_condition_fails']} of them")
+    lo, hi = (format_value(h[k], 4) for k in ("structural_rate_min", "structural_rate_max"))
+    return text + f"; the asymptotic rate is {lo if lo == hi else f'{lo} to {hi}'} everywhere (structural)."
+
+
 def _row(r, co, extra: dict | None = None) -> dict:
     extra = extra or {}
     wc = extra.get("worst")
@@ -142,4 +160,4 @@ def _trajectory_rows(r, max_points: int) -> list[dict]:
              "error_relative": float(r.error[i] / e0), "envelope": float(r.envelope[i])} for i in idx]
 
 
-__all__ = ["co_dim", "headline", "make_tables", "WorstCase"]
+__all__ = ["co_dim", "headline", "headline_sentence", "make_tables", "WorstCase"]

@@ -28,6 +28,7 @@ import numpy as np
 from scipy import stats as _st
 
 from studies.dimension.config import METHODS, TARGET_ERROR
+from studies.runtime.contract import listing
 from studies.runtime.stats import log_interval, mean_interval
 
 METRIC = "relative_error"
@@ -237,5 +238,30 @@ def headline(tables) -> dict:
     return h
 
 
-__all__ = ["cost", "crossover", "headline", "holm", "make_tables", "n_to_target", "paired_log_ratio", "summarise",
+def headline_sentence(tables) -> str:
+    """The demo's headline: how many (family, d, Δt, N) cells each method family wins (resolved after
+    Holm), the winner of the largest cell and its ratio to the runner-up, and the crossover."""
+    win, cross = list(tables.get("winners", ())), list(tables.get("crossover", ()))
+    if not win:
+        return "No cell finished."
+    fams = defaultdict(int)
+    for r in win:
+        fams[r["winner_family"]] += 1
+    text = (f"Of {len(win)} cells (family × d × Δt × N), {listing([f'{f} methods win {c}' for f, c in sorted(fams.items())])}"
+            f" ({sum(r['resolved'] for r in win)} of the wins are resolved after Holm)")
+    top = max(win, key=lambda r: (r["d"], r["n_transitions"]))
+    text += (f"; at d = {top['d']} (Δt = {top['dt']:g}, N = {top['n_transitions']:.0e}) on {top['problem']} "
+             f"{top['winner']} has relative error {top['error']:.3g}").replace("e+0", "e")
+    if top.get("runner_up"):
+        text += f", {top['ratio']:.3g}× [{top['ratio_low']:.3g}, {top['ratio_high']:.3g}] below {top['runner_up']}"
+    if cross:
+        found = sorted({(r["problem"], r["dt"], r["n_transitions"], r["crossover_d"]) for r in cross if r["crossover_d"] != ""})
+        text += (f"; model-based is resolved better in {sum(r['model_based_better'] for r in cross)} of {len(cross)} "
+                 f"comparisons with the best model-free method and worse in {sum(r['model_free_better'] for r in cross)}, "
+                 + (f"crossing over at {listing([f'd = {d} ({p}, Δt = {dt:g}, N = {n})' for p, dt, n, d in found])}"
+                    if found else "with no crossover in d on the grid"))
+    return text + "."
+
+
+__all__ = ["cost", "crossover", "headline", "headline_sentence", "holm", "make_tables", "n_to_target", "paired_log_ratio", "summarise",
            "winners"]

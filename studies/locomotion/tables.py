@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from studies.locomotion.config import POWER_EFFECTS, Run
-from studies.runtime.contract import format_value
+from studies.runtime.contract import format_value, listing
 from studies.runtime.stats import (iqm_interval, mean_over_runs, probability_of_improvement_interval,
                                    seeds_for_power, stratified_bootstrap)
 
@@ -27,6 +27,20 @@ def headline(tables) -> dict[str, float]:
         name = f"{r['env']} noise {format_value(float(r['noise']))} {r['critic']}" if several else r["critic"]
         groups.setdefault(f"final_return {name}", []).append(float(r["final_return"]))
     return {k: sum(v) / len(v) for k, v in groups.items()}
+
+
+def headline_sentence(tables) -> str:
+    """The demo's headline: the final episodic return of each critic (mean over its seeds) per
+    environment and process noise, from ``runs.csv``."""
+    rows = list(tables["runs"])
+    parts = []
+    for env, noise in dict.fromkeys((r["env"], r["noise"]) for r in rows):
+        cell = [r for r in rows if (r["env"], r["noise"]) == (env, noise)]
+        finals = {c: [float(r["final_return"]) for r in cell if r["critic"] == c] for c in dict.fromkeys(r["critic"] for r in cell)}
+        returns = listing([f"{format_value(sum(v) / len(v), 3)} with {c}" for c, v in finals.items()])
+        parts.append(f"{returns} on {env} (process noise {format_value(float(noise))})")
+    seeds = max((len({r["seed"] for r in rows if r["critic"] == c}) for c in {r["critic"] for r in rows}), default=0)
+    return f"PPO's final episodic return (mean of {seeds} seeds) is {'; '.join(parts)}."
 
 
 def power_rows(runs: list[Run], done: dict) -> list[dict]:
@@ -89,4 +103,4 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
     return rows
 
 
-__all__ = ["AGGREGATE_COLUMNS", "aggregate_rows", "headline", "power_rows", "run_fields"]
+__all__ = ["AGGREGATE_COLUMNS", "aggregate_rows", "headline", "headline_sentence", "power_rows", "run_fields"]

@@ -100,6 +100,14 @@ def format_value(value, digits: int = 4) -> str:
     return str(value)
 
 
+def listing(items: Sequence[str], last: str = "and") -> str:
+    """``a``, ``a and b``, ``a, b and c``: the items of a headline sentence joined for reading."""
+    items = [str(i) for i in items]
+    if len(items) <= 1:
+        return "".join(items)
+    return f"{', '.join(items[:-1])} {last} {items[-1]}"
+
+
 def parse_cell(value: str, empty=None):
     """A CSV cell as :func:`hjb_toolkit.io.write_csv` wrote it, back as its value: bools, ints, floats
     (nan/inf included), else the text; an empty cell is ``empty``."""
@@ -143,5 +151,5 @@ def check_problems(param: str, values: Sequence[str], *, allow_empty: bool = Fal
             raise ValueError(f"{param}: {e}") from e
 
 
-__all__ = ["check_names", "check_problems", "format_value", "parse_cell", "printer", "Progress", "Render", "RENDER_PARAMETERS",
+__all__ = ["check_names", "check_problems", "format_value", "listing", "parse_cell", "printer", "Progress", "Render", "RENDER_PARAMETERS",
            "resolve_progress", "silent", "StudyResult"]

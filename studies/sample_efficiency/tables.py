@@ -196,4 +196,20 @@ def headline(tables) -> dict[str, str]:
     return out
 
 
-__all__ = ["best_dt", "dt_slopes", "headline", "loglog_slope", "make_tables", "n_slopes", "summarise", "winners"]
+def headline_sentence(tables) -> str:
+    """The demo's headline: per problem and Δt, the winner at the largest N (its geometric-mean
+    relative L² error) and its ratio to the runner-up with the 95 % interval, from ``winners.csv``."""
+    parts = []
+    for (prob, dt), rs in _group(list(tables.get("winners", ())), ("problem", "dt")).items():
+        r = max(rs, key=lambda r: r["n_transitions"])
+        text = (f"on {prob} at Δt = {float(dt):g} with N = {r['n_transitions']:.0e} transitions {r['winner']} has "
+                f"the smallest relative error, {r['error']:.3g}").replace("e+0", "e")
+        if r["runner_up"]:
+            text += (f", {r['ratio']:.3g}× [{r['ratio_low']:.3g}, {r['ratio_high']:.3g}] below "
+                     f"{r['runner_up']}'s {r['runner_up_error']:.3g}" + ("" if r["resolved"] else " (not resolved)"))
+        parts.append(text)
+    text = "; ".join(parts) or "no method finished"
+    return text[0].upper() + text[1:] + "."
+
+
+__all__ = ["best_dt", "dt_slopes", "headline", "headline_sentence", "loglog_slope", "make_tables", "n_slopes", "summarise", "winners"]

@@ -34,6 +34,18 @@ def study_result(config: TuneConfig, result: TuneResult) -> StudyResult:
     return StudyResult(study=STUDY, out=result.out, tables={"trials": result.trials}, headline=headline)
 
 
+def headline_sentence(tables) -> str:
+    """The demo's headline: how many trials ran, and the incumbent's trial, fidelity and fitness
+    (lower is better), from the trials table."""
+    trials = list(tables.get("trials", ()))
+    if not trials:
+        return "No trial finished."
+    best = max(trials, key=rank)
+    return (f"The search ran {len(trials)} trials; the best, trial {best['trial']} at fidelity "
+            f"{format_value(best['fidelity'])}, reached a fitness of {format_value(float(best['fitness']))} "
+            f"(final return {format_value(float(best['final_return']))}).")
+
+
 def rank(row: dict) -> tuple:
     """Incumbent order: a trial that worked, at the largest fidelity, with the lowest fitness."""
     return (row["fitness"] < FAILED_FITNESS, row["fidelity"], -row["fitness"])
@@ -49,4 +61,4 @@ def incumbent_preset(config: TuneConfig, row: dict) -> dict:
     return fields
 
 
-__all__ = ["incumbent_preset", "rank", "study_result", "TuneResult"]
+__all__ = ["headline_sentence", "incumbent_preset", "rank", "study_result", "TuneResult"]

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from studies.runtime.contract import format_value, listing
 from studies.runtime.figures import value_points
 from studies.runtime.stats import log_interval
 from studies.runtime.values import COLUMNS
@@ -74,6 +75,27 @@ def headline(tables) -> dict[str, object]:
     return out
 
 
+def headline_sentence(tables) -> str:
+    """The headline as the demo's report states it: the Δt sweep's relative L² errors (geometric mean
+    over seeds) per problem and Δt, loss by loss, and how often the prediction agrees."""
+    rows = [r for r in tables.get("summary", ()) if r["sweep"] == "dt"]
+    parts = []
+    for prob in dict.fromkeys(r["problem"] for r in rows):
+        mine = [r for r in rows if r["problem"] == prob]
+        by_dt = []
+        for dt in dict.fromkeys(r["dt"] for r in mine):
+            errors = [f"{label(r)} {format_value(float(r['relative_grid_gmean']), 3)}" for r in mine if r["dt"] == dt]
+            by_dt.append(f"{listing(errors)} at Δt = {float(dt):g}")
+        parts.append(f"on {prob} {'it is' if parts else 'is'} {listing(by_dt)}")
+    text = ("The learned value's relative L² error against the exact value (geometric mean over seeds) "
+            + ("; ".join(parts) or "was not measured (no Δt sweep)"))
+    h = headline(tables)
+    if "prediction compared (Δt sweep)" in h:
+        text += (f"; the analyser's prediction lies inside the measured 95 % interval in "
+                 f"{h['prediction agrees (Δt sweep)']} of {h['prediction compared (Δt sweep)']} settings")
+    return text + "."
+
+
 def disagreement(predicted: float, measured: float, low: float, high: float) -> dict:
     """How a measured error (geometric mean, 95 % interval [low, high]) stands against a prediction.
 
@@ -108,4 +130,4 @@ def compare(summary: list[dict], predicted: list[dict]) -> list[dict]:
     return out
 
 
-__all__ = ["compare", "disagreement", "headline", "label", "summarise", "value_table"]
+__all__ = ["compare", "disagreement", "headline", "headline_sentence", "label", "summarise", "value_table"]

@@ -154,4 +154,7 @@ def test_demo_headline_quotes_the_study_headline(tiny):
     _, out, result, _, _ = tiny
     part = next(p for p in demo.parts() if p.key == "sample_efficiency")
     text = demo.headline_line(part, result)
-    assert text.startswith("- **sample efficiency**") and result.headline["ou1d Δt=0.01"] in text
+    # the demo's headline is the study's sentence (issue 32): the winner at the largest N and its error
+    win = max(result.tables["winners"], key=lambda r: r["n_transitions"])
+    assert text == "- **sample efficiency** — " + S.headline_sentence(result.tables)
+    assert win["winner"] in text and f"{win['error']:.3g}" in text
