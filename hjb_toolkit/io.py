@@ -211,12 +211,30 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return write_bytes(path, text.encode("utf-8"))
 
 
-def save_figure(fig, path_stem: str | os.PathLike, formats: Sequence[str] = ("png", "pdf"), *,
+_FIGURE_FORMATS: list[tuple[str, ...]] = [("png", "pdf")]
+"""The formats :func:`save_figure` writes when its caller names none (the last entry; see :func:`figure_formats`)."""
+
+
+@contextlib.contextmanager
+def figure_formats(formats: Sequence[str]):
+    """Within the block, :func:`save_figure` called without ``formats`` writes these instead of PNG
+    and PDF (``hjbtk demo``: PNG only, the report links no PDF and each PDF costs about as much CPU
+    as its PNG)."""
+    _FIGURE_FORMATS.append(tuple(formats))
+    try:
+        yield
+    finally:
+        _FIGURE_FORMATS.pop()
+
+
+def save_figure(fig, path_stem: str | os.PathLike, formats: Sequence[str] | None = None, *,
                 close: bool = True, dpi: int = 150) -> list[Path]:
-    """Save a matplotlib figure as ``path_stem.<fmt>`` for each format, atomically, then close it.
+    """Save a matplotlib figure as ``path_stem.<fmt>`` for each format (default PNG and PDF, or what
+    :func:`figure_formats` set), atomically, then close it.
 
     Returns the written paths, in the order of ``formats``.
     """
+    formats = _FIGURE_FORMATS[-1] if formats is None else formats
     stem = Path(path_stem)
     written = []
     try:
@@ -232,5 +250,5 @@ def save_figure(fig, path_stem: str | os.PathLike, formats: Sequence[str] = ("pn
     return written
 
 
-__all__ = ["FLOAT_TAG", "OutputError", "from_jsonable", "read_json", "save_figure", "to_jsonable", "write_bytes", "write_csv", "write_json",
+__all__ = ["FLOAT_TAG", "OutputError", "figure_formats", "from_jsonable", "read_json", "save_figure", "to_jsonable", "write_bytes", "write_csv", "write_json",
            "write_text"]

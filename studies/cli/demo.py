@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from hjb_toolkit.io import write_text
+from hjb_toolkit.io import figure_formats, write_text
 from studies.registry import STUDIES
 from studies.runtime import outdir
 from studies.runtime.contract import Progress, StudyResult
@@ -43,6 +43,11 @@ STUDY = "demo"
 # A tenth of a second of simulated hopper per update and a few updates: enough for every critic
 # to beat the random policy, small enough that compilation dominates (about a minute a critic).
 LOCOMOTION_STEPS = 16_384
+
+
+#: The demo's figures are PNG only (the report shows PNGs; `hjbtk study <name>` writes a PDF beside
+#: each): a PDF costs about as much CPU as its PNG, 19 of the convergence part's 36 s of rendering.
+FIGURE_FORMATS = ("png",)
 
 
 def _demote(markdown: str, prefix: str) -> str:
@@ -133,7 +138,8 @@ def _demo(out: Path, progress: bool) -> DemoResult:
         log(f"== {n}/{len(all_parts)} {part.title} ==")
         t, c = time.perf_counter(), time.process_time()
         try:
-            results[part.key] = part.run(out / part.folder, log)
+            with figure_formats(FIGURE_FORMATS):
+                results[part.key] = part.run(out / part.folder, log)
         except KeyboardInterrupt:
             raise
         except Exception as e:  # the demo reports a failed part and runs the others

@@ -61,7 +61,7 @@ def _color_range(values: list[np.ndarray]) -> tuple[float, float]:
 
 
 def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike, title: str = "",
-               points_per_axis: int | None = None, formats: Sequence[str] = ("png", "pdf"),
+               points_per_axis: int | None = None, formats: Sequence[str] | None = None,
                quantity: str = "$V(s)$") -> list[Path]:
     """Plot value functions (or any scalar field, named by ``quantity``) on a box and save them.
 
@@ -71,7 +71,7 @@ def plot_value(fns: Mapping[str, ValueFn], domain, path_stem: str | os.PathLike,
       path_stem: destination without extension.
       title: figure title.
       points_per_axis: evaluation resolution (default 401 in 1-D, 121 in 2-D, 81 in 3-D).
-      formats: file formats.
+      formats: file formats (default: hjb_toolkit.io.save_figure's, PNG and PDF).
       quantity: the axis / colour-bar label of the plotted field.
 
     Returns:
