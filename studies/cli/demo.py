@@ -40,9 +40,11 @@ from studies.runtime.contract import Progress, StudyResult
 
 STUDY = "demo"
 
-# A tenth of a second of simulated hopper per update and a few updates: enough for every critic
-# to beat the random policy, small enough that compilation dominates (about a minute a critic).
-LOCOMOTION_STEPS = 16_384
+# The locomotion quick preset's own budget (4096 steps per seed, the golden-tested config). Compilation
+# dominates a critic's run either way (issue 32, measured with an empty compilation cache, td alone:
+# 70.7 s CPU at 4096 steps, 78.8 s at the 16 384 the demo ran before; of the compiles, PPO's chunk and
+# its init program, the hopper's reset, take 125 and 93 s of the 221 s wall under load ≈ 15).
+LOCOMOTION_STEPS = 4096
 
 
 #: The demo's figures are PNG only (the report shows PNGs; `hjbtk study <name>` writes a PDF beside
