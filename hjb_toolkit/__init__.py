@@ -13,4 +13,15 @@ __all__ = ["Box", "RealSpace", "Coefficients", "FixedPolicyProblem", "check_disc
            "LinearQuadraticProblem", "generator", "hjb_operator", "residual",
            "ActionStructure", "ControlledSDE", "GaussianPolicy", "LinearGaussianPolicy",
            "highdim", "problems", "theory", "Coercivity", "coercivity", "require_coercive",
-           "Transitions", "make_simulator", "monte_carlo_value", "simulate"]
+           "Transitions", "make_simulator", "monte_carlo_value", "simulate",
+           "identify"]  # imported on first use (below)
+"""What users may rely on (docs/api/hjb_toolkit): the names above, and each listed module's own ``__all__``."""
+
+
+def __getattr__(name: str):
+    """``hjb_toolkit.identify`` (drift and diffusion from data), imported on first use (PEP 562)."""
+    import importlib
+
+    if name == "identify":
+        return importlib.import_module("hjb_toolkit.identify")
+    raise AttributeError(f"module 'hjb_toolkit' has no attribute {name!r}")

@@ -40,6 +40,7 @@ def save(ckpt_dir: Path, step: int, state, meta: dict) -> None:
 
 
 def has_checkpoint(out_dir: str | Path) -> bool:
+    """Whether ``out_dir/checkpoints`` holds a saved step (what ``hjbtk train --resume`` continues from)."""
     ckpt_dir = Path(out_dir) / "checkpoints"
     if not ckpt_dir.is_dir():
         return False

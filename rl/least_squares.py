@@ -142,6 +142,7 @@ def _value_grad_fn(features):
 
 
 def check_method(method: str) -> str:
+    """``method`` if it is one of :data:`METHODS`, else a ValueError naming the valid ones."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     return method

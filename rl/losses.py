@@ -642,6 +642,7 @@ LOSSES: dict[str, LossSpec] = {}
 
 
 def register(spec: LossSpec) -> LossSpec:
+    """Add ``spec`` to :data:`LOSSES` under ``spec.name`` (a name registered twice, or an unknown ``needs``, is a ValueError); returns it."""
     if spec.name in LOSSES:
         raise ValueError(f"loss {spec.name!r} is registered already")
     if spec.needs not in NEEDS:

@@ -273,6 +273,7 @@ imports); the others stop at once (KeyboardInterrupt, exit status 130)."""
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``hjbtk`` with ``argv`` (default ``sys.argv[1:]``) and return its exit status: 0, 1 (a command's own failure), 2 (a user error, one line on stderr) or 130 (interrupted)."""
     if argv is None and not os.environ.get("HJBTK_DEBUG"):
         drop_stderr_lines()
     argv = sys.argv[1:] if argv is None else list(argv)

@@ -1,0 +1,43 @@
+"""Read the toolkit's docstrings as what they are: plain text with Google-style sections.
+
+The docstrings write mathematics in Unicode (``|1 − ηλ|``, ``K*s``, ``‖x‖``), which reST would
+read as substitutions and emphasis. Before napoleon parses the sections, every ``|`` and ``*``
+outside an inline literal (````...````) or a role (``:func:`...```) is backslash-escaped, so the
+text renders as written. Nothing else is changed; the docstrings themselves stay as they are.
+"""
+
+from __future__ import annotations
+
+import re
+
+# inline literals and roles are kept; any other | or * is escaped
+_KEEP = re.compile(r"(``.+?``|:[a-z:]+:`[^`]+`|`[^`]+`_?)")
+_SPECIAL = re.compile(r"(?<!\\)([|*])")
+
+
+_BULLET = re.compile(r"^(\s*)\* ")
+_FIELDS = re.compile(r"^(\s*)Fields \((.*)\):\s*$")
+
+
+def escape_line(line: str) -> str:
+    """``line`` with each ``|`` and ``*`` outside literals and roles backslash-escaped (a bullet's ``* `` kept)."""
+    bullet = _BULLET.match(line)
+    head, rest = (bullet.group(0), line[bullet.end():]) if bullet else ("", line)
+    parts = _KEEP.split(rest)
+    return head + "".join(p if i % 2 else _SPECIAL.sub(r"\\\1", p) for i, p in enumerate(parts))
+
+
+def process(app, what, name, obj, options, lines) -> None:
+    out = []
+    for line in lines:
+        fields = _FIELDS.match(line)
+        if fields:  # "Fields (note):" -> the note as a sentence, then napoleon's "Fields:" section
+            out += [f"{fields.group(1)}({fields.group(2)})", "", f"{fields.group(1)}Fields:"]
+        else:
+            out.append(escape_line(line))
+    lines[:] = out
+
+
+def setup(app):
+    app.connect("autodoc-process-docstring", process, priority=100)  # before napoleon (500)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}
