@@ -66,7 +66,7 @@ sphinx_gallery_conf = {
     "examples_dirs": str(ROOT / "examples"),
     "gallery_dirs": str(HERE / "gallery"),
     "filename_pattern": r"/plot_",          # run every plot_*.py (each asserts its numbers)
-    "ignore_pattern": r"your_own_sde\.py",  # the CLI walk-through of docs/your-own-sde.md, not a gallery page
+    "ignore_pattern": r"[\\/]your_own_sde\.py$",  # the CLI walk-through of docs/your-own-sde.md, not a gallery page
     "abort_on_example_error": True,
     "download_all_examples": False,
     "remove_config_comments": True,
