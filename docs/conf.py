@@ -37,6 +37,9 @@ extensions = [
     "cli_reference",
 ]
 
+# No smart quotes: "--out" in a help text or a docstring must not become an en dash.
+smartquotes = False
+
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
 # docs/results/*/runs hold the raw per-run outputs (their own README-less folders); the site links the
@@ -56,7 +59,8 @@ napoleon_numpy_docstring = False
 napoleon_custom_sections = [("Fields", "params_style")]
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
-autodoc_default_options = {"show-inheritance": False}
+# no-value: a module constant's repr (e.g. rl.losses.LOSSES, a registry) is not documentation
+autodoc_default_options = {"show-inheritance": False, "no-value": True}
 
 bibtex_bibfiles = ["refs.bib"]
 bibtex_default_style = "plain"
@@ -66,7 +70,7 @@ sphinx_gallery_conf = {
     "examples_dirs": str(ROOT / "examples"),
     "gallery_dirs": str(HERE / "gallery"),
     "filename_pattern": r"/plot_",          # run every plot_*.py (each asserts its numbers)
-    "ignore_pattern": r"[\\/]your_own_sde\.py$",  # the CLI walk-through of docs/your-own-sde.md, not a gallery page
+    "ignore_pattern": r"(^|[\\/])your_own_sde\.py$",  # the CLI walk-through of docs/your-own-sde.md, not a gallery page
     "abort_on_example_error": True,
     "download_all_examples": False,
     "remove_config_comments": True,

@@ -6,7 +6,7 @@ One set of simulated transitions of the double well ``ds = (s − s³ + a)dt + 0
 Gaussian policy, two ways to get V^π from it:
 
 - **model-free**: least squares with polynomial features, LSTD (TD's fixed point) and PhiBE-2
-  {cite}`zhu2024phibe`, straight from (s, r, s′);
+  :cite:p:`zhu2024phibe`, straight from (s, r, s′);
 - **model-based**: fit the drift μ̂ and the diffusion D̂ by least squares
   (``hjb_toolkit.identify``), then solve the fitted HJB ``(γ − L̂)V = ρ̄`` by finite elements.
 
@@ -27,23 +27,27 @@ from pde_solvers import solve_fem
 from rl import least_squares
 from rl.expected import polynomial_features
 
-problem = problems.get("doublewell1d")                      # on the box [−2, 2], γ = problem.discount_rate
-with jax.enable_x64(True):                                  # ground truth and fits in float64
-    data = simulate(problem, 0.01, 2000, 50, seed=0, dtype=jnp.float64)   # 10⁵ transitions at Δt = 0.01
-    truth = solve_fem(problem, 400, order=2)                # the exact V^π (P2, 400 cells)
+problem = problems.get("doublewell1d")  # on the box [−2, 2]
+with jax.enable_x64(True):  # ground truth and fits in float64
+    # 2000 paths of 50 steps: 10⁵ transitions at Δt = 0.01
+    data = simulate(problem, 0.01, 2000, 50, seed=0, dtype=jnp.float64)
+    truth = solve_fem(problem, 400, order=2)  # the exact V^π (P2, 400 cells)
 
     features = polynomial_features(problem.domain, 6)
-    lstd = least_squares.solve("lstd", data, features, discount_rate=problem.discount_rate)
-    phibe2 = least_squares.solve("phibe2", data, features, discount_rate=problem.discount_rate)
+    gamma = problem.discount_rate
+    lstd = least_squares.solve("lstd", data, features, discount_rate=gamma)
+    phibe2 = least_squares.solve("phibe2", data, features, discount_rate=gamma)
 
     model = fit_drift_diffusion(data, degree=3, use_actions=False, domain=problem.domain)
-    fitted = model.fixed_policy_problem(problem.reward_rate, problem.discount_rate, problem.domain)
+    fitted = model.fixed_policy_problem(problem.reward_rate, gamma, problem.domain)
     model_based = solve_fem(fitted, 200, order=2)
 
 grid = problem.domain.grid(401)
 exact = np.asarray(truth(grid))
-estimates = {"LSTD": lstd.value(grid), "PhiBE-2": phibe2.value(grid), "model-based (FEM)": np.asarray(model_based(grid))}
-errors = {name: float(np.linalg.norm(v - exact) / np.linalg.norm(exact)) for name, v in estimates.items()}
+estimates = {"LSTD": lstd.value(grid), "PhiBE-2": phibe2.value(grid),
+             "model-based (FEM)": np.asarray(model_based(grid))}
+errors = {name: float(np.linalg.norm(v - exact) / np.linalg.norm(exact))
+          for name, v in estimates.items()}
 for name, e in errors.items():
     print(f"{name:>18}: relative L² error {e:.4f}")
 

@@ -45,8 +45,7 @@ def page(package: str) -> str:
     title = f"``{package}``"
     lines = [title, "=" * len(title), "", f"{PACKAGES[package][0].upper()}{PACKAGES[package][1:]}.", "",
              f"This page documents exactly ``{package}.__all__``: what users may rely on. Import the names "
-             f"from ``{package}`` itself.", "",
-             ".. contents:: On this page", "   :local:", "   :depth: 1", ""]
+             f"from ``{package}`` itself.", ""]
     for name in module.__all__:
         heading = f"``{name}``"
         lines += [heading, "-" * len(heading), "", *directive(package, name), ""]

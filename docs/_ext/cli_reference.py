@@ -14,11 +14,22 @@ import re
 from pathlib import Path
 
 _SPECIAL = re.compile(r"([\\*`_|])")
+_LITERAL = re.compile(r"(``.+?``)")
+_OPTION = re.compile(r"(?<![\w`-])(--?[A-Za-z][\w-]*)")
 
 
 def escape(text: str) -> str:
-    """``text`` as literal reST inline text: one line, the inline-markup characters backslash-escaped."""
-    return _SPECIAL.sub(r"\\\1", " ".join(text.split()))
+    """``text`` as reST inline text on one line: its ````literals```` kept, option names (``--out``)
+    made literals, and every other inline-markup character backslash-escaped."""
+    parts = _LITERAL.split(" ".join(text.split()))
+    out = []
+    for i, part in enumerate(parts):
+        if i % 2:
+            out.append(part)
+            continue
+        pieces = _OPTION.split(part)
+        out.append("".join(f"``{p}``" if j % 2 else _SPECIAL.sub(r"\\\1", p) for j, p in enumerate(pieces)))
+    return "".join(out)
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -69,9 +80,10 @@ def page(command: str, parser: argparse.ArgumentParser) -> str:
     lines = [title, "=" * len(title), ""]
     if parser.description:
         lines += [escape(parser.description), ""]
-    usage = parser.format_usage().strip()
-    usage = usage[len("usage: "):] if usage.startswith("usage: ") else usage
-    lines += ["Usage::", "", *("    " + u for u in usage.splitlines()), ""]
+    usage = parser.format_usage().rstrip().splitlines()
+    if usage and usage[0].startswith("usage: "):  # argparse indents the rest under "usage: <prog> "
+        usage = [usage[0][len("usage: "):], *(u[len("usage: "):] if u.startswith(" " * 7) else u for u in usage[1:])]
+    lines += ["Usage:", "", ".. code:: text", "", *("    " + u for u in usage), ""]
     subs = _subparsers(parser)
     if subs:
         lines += ["Sub-commands:", ""]
