@@ -38,7 +38,8 @@ print("\n".join(plan.splitlines()[-4:]))
 # The header says ``4 envs × 3 noise levels × 3 critics → N runs``; N must be the product, and the
 # number of run rows printed below it.
 cells = int(re.search(r"→ (\d+) runs", plan).group(1))
-run_rows = [line for line in plan.splitlines() if re.match(r"^(hopper|halfcheetah|ant|humanoid)-noise", line)]
+run_line = re.compile(r"^(hopper|halfcheetah|ant|humanoid)-noise")
+run_rows = [line for line in plan.splitlines() if run_line.match(line)]
 print("cells:", cells, "rows:", len(run_rows))
 assert cells == 4 * 3 * 3 == len(run_rows) == 36
 
@@ -57,7 +58,8 @@ for line in run_rows:
     hours[env] = hours.get(env, 0.0) + (float(cpu_h) if cpu_h != "?" else float("nan"))
 fig, ax = plt.subplots(figsize=(6, 3.5))
 ax.bar(list(hours), list(hours.values()))
-ax.set(ylabel="CPU hours (runs one after another)", title="Figure-1 grid on this project's 2-core CPU")
+ax.set(ylabel="CPU hours (runs one after another)",
+       title="Figure-1 grid on this project's 2-core CPU")
 fig.tight_layout()
 plt.show()
 
@@ -66,4 +68,5 @@ plt.show()
 # -----------------
 # The same grid, into a resumable folder (finished runs are skipped on a rerun); install with
 # ``pip install -c requirements/lock-cuda.txt -e ".[cuda,test]"`` and check with ``hjbtk doctor``:
-print("hjbtk study locomotion " + " ".join(GRID) + " --critic-accuracy-every 25 --eval-every 25 --out results/figure1")
+checks = ["--critic-accuracy-every", "25", "--eval-every", "25"]
+print(" ".join(["hjbtk", "study", "locomotion", *GRID, *checks, "--out", "results/figure1"]))

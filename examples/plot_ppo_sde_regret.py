@@ -36,7 +36,8 @@ assert status == 0
 # ``returns_seed0.csv`` has one row per evaluated chunk (``x`` = env steps).
 curve = pd.read_csv(out / "returns_seed0.csv")
 last = curve.iloc[-1]
-print(curve[["x", "J", "J_mean", "J_star", "J_ref", "regret", "regret_mean"]].to_string(index=False))
+columns = ["x", "J", "J_mean", "J_star", "J_ref", "regret", "regret_mean"]
+print(curve[columns].to_string(index=False))
 
 # %%
 # The checks
@@ -50,14 +51,17 @@ print(curve[["x", "J", "J_mean", "J_star", "J_ref", "regret", "regret_mean"]].to
 tolerance = 0.01 * abs(last.J_star)
 assert last.J_mean <= last.J_star + tolerance and last.J <= last.J_star + tolerance, last
 assert -0.01 <= last.regret_mean < 0.5, last.regret_mean
+# and the regret is the normalisation it says it is
 assert abs((last.J_star - last.J_mean) / (last.J_star - last.J_ref) - last.regret_mean) < 1e-12
 
 # %%
 # The figure
 # ----------
 fig, ax = plt.subplots(figsize=(6, 3.5))
-bars = {"zero action": 1.0, "PPO stochastic π": last.regret, "PPO mean action": last.regret_mean, "optimum": 0.0}
+bars = {"zero action": 1.0, "PPO stochastic π": last.regret,
+        "PPO mean action": last.regret_mean, "optimum": 0.0}
 ax.bar(list(bars), list(bars.values()), color=["grey", "C0", "C1", "k"])
-ax.set(ylabel="regret (J* − J)/(J* − J_ref)", title=f"sde:lq2d after {int(last.x)} env steps")
+ax.set(ylabel="regret (J* − J)/(J* − J_ref)",
+       title=f"sde:lq2d after {int(last.x)} env steps")
 fig.tight_layout()
 plt.show()

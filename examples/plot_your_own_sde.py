@@ -3,11 +3,9 @@ Your own SDE: from a factory to FEM, model-free critics and a model-based learne
 =================================================================================
 
 A 2-D problem on the box [−1, 1]² whose value function we choose first, so that every method can
-be scored against the exact answer:
+be scored against the exact answer::
 
-.. math::
-
-   V(x, y) = \\cos(\\pi x)\\,(1 + \\tfrac12\\cos(\\pi y)), \\qquad \\partial V/\\partial n = 0 \\text{ on the walls},
+    V(x, y) = cos(πx)·(1 + ½cos(πy)),          ∂V/∂n = 0 on every wall,
 
 with a rotating drift μ̄(s) = Ms and a state-dependent diagonal diffusion D = diag(0.3 + 0.1x², 0.2)
 (so div D ≠ 0). The reward rate that makes V the value of the fixed policy is
@@ -45,13 +43,15 @@ def make(discount_rate: float = 1.0) -> FixedPolicyProblem:
 
     def reward_rate(s):  # ρ̄ = γV − μ̄·∇V − ½D:∇²V makes V the value
         g, h = jax.grad(exact_value)(s), jax.hessian(exact_value)(s)
-        return discount_rate * exact_value(s) - drift(s) @ g - 0.5 * jnp.sum(diffusion(s) * h)
+        gamma_v = discount_rate * exact_value(s)
+        return gamma_v - drift(s) @ g - 0.5 * jnp.sum(diffusion(s) * h)
 
-    return FixedPolicyProblem(Box([-1.0, -1.0], [1.0, 1.0]), drift, diffusion, reward_rate, discount_rate,
-                              name="your-own-sde")
+    box = Box([-1.0, -1.0], [1.0, 1.0])
+    return FixedPolicyProblem(box, drift, diffusion, reward_rate, discount_rate, name="your-own-sde")
 
 
-with jax.enable_x64(True):  # ground truth in float64: the constants above become float64 too
+# Ground truth in float64: the constants of the factory become float64 too.
+with jax.enable_x64(True):
     problem = make()
     grid = problem.domain.grid(41)
     exact = np.asarray(jax.vmap(exact_value)(jnp.asarray(grid)))
@@ -86,7 +86,8 @@ with jax.enable_x64(True):
     data = simulate(problem, dt, 5000, 100, seed=0, dtype=jnp.float64)
     lstd = least_squares.solve("lstd", data, polynomial_features(problem.domain, 6),
                                discount_rate=problem.discount_rate)
-errors = {"TD (MLP)": relative_error(td.value(grid)), "LSTD (degree 6)": relative_error(lstd.value(grid))}
+errors = {"TD (MLP)": relative_error(td.value(grid)),
+          "LSTD (degree 6)": relative_error(lstd.value(grid))}
 
 # %%
 # 4. The model-based learner on the same transitions
@@ -95,11 +96,12 @@ errors = {"TD (MLP)": relative_error(td.value(grid)), "LSTD (degree 6)": relativ
 # HJB with the known reward rate by the same FEM.
 with jax.enable_x64(True):
     model = fit_drift_diffusion(data, degree=2, use_actions=False, domain=problem.domain)
-    fitted = model.fixed_policy_problem(problem.reward_rate, problem.discount_rate, problem.domain)
+    gamma = problem.discount_rate
+    fitted = model.fixed_policy_problem(problem.reward_rate, gamma, problem.domain)
     learned = solve_fem(fitted, 24, order=2)
-errors["model-based (FEM on μ̂, D̂)"] = relative_error(learned(grid))
+errors["model-based"] = relative_error(learned(grid))
 for name, e in errors.items():
-    print(f"{name:>28}: relative L² error {e:.3f}")
+    print(f"{name:>16}: relative L² error {e:.3f}")
 
 # %%
 # The checks. Measured when this example was written (deterministic given the seeds): TD 0.171
@@ -107,19 +109,21 @@ for name, e in errors.items():
 # at this N; the error falls to 0.037 at 2·10⁶ transitions). The bounds are 1.5 times those, and
 # the model-based learner, whose class holds the truth, must beat both model-free critics here.
 assert errors["TD (MLP)"] < 0.26 and errors["LSTD (degree 6)"] < 0.08, errors
-assert errors["model-based (FEM on μ̂, D̂)"] < min(errors["TD (MLP)"], errors["LSTD (degree 6)"], 0.07), errors
+best_model_free = min(errors["TD (MLP)"], errors["LSTD (degree 6)"])
+assert errors["model-based"] < min(best_model_free, 0.07), errors
 
 # %%
 # The figure: V along y = 0
 # -------------------------
 line = np.stack([np.linspace(-1, 1, 201), np.zeros(201)], axis=1)
 fig, ax = plt.subplots(figsize=(6, 4))
-ax.plot(line[:, 0], np.asarray(jax.vmap(exact_value)(jnp.asarray(line))), "k", lw=3, alpha=0.4, label="exact V")
+v_line = np.asarray(jax.vmap(exact_value)(jnp.asarray(line)))
+ax.plot(line[:, 0], v_line, "k", lw=3, alpha=0.4, label="exact V")
 ax.plot(line[:, 0], np.asarray(fem(line)), "--", label="P2 FEM")
 ax.plot(line[:, 0], td.value(line), label=f"TD (MLP): {errors['TD (MLP)']:.3f}")
 ax.plot(line[:, 0], lstd.value(line), label=f"LSTD: {errors['LSTD (degree 6)']:.3f}")
-ax.plot(line[:, 0], np.asarray(learned(line)), label=f"model-based: {errors['model-based (FEM on μ̂, D̂)']:.3f}")
-ax.set(xlabel="x (y = 0)", ylabel="V", title="your own SDE: every method against the chosen V")
+ax.plot(line[:, 0], np.asarray(learned(line)), label=f"model-based: {errors['model-based']:.3f}")
+ax.set(xlabel="x (y = 0)", ylabel="V", title="your own SDE: each method against the chosen V")
 ax.legend(fontsize=8)
 fig.tight_layout()
 plt.show()
