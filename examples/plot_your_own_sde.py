@@ -3,7 +3,9 @@ Your own SDE: from a factory to FEM, model-free critics and a model-based learne
 =================================================================================
 
 A 2-D problem on the box [−1, 1]² whose value function we choose first, so that every method can
-be scored against the exact answer::
+be scored against the exact answer:
+
+.. code-block:: text
 
     V(x, y) = cos(πx)·(1 + ½cos(πy)),          ∂V/∂n = 0 on every wall,
 
