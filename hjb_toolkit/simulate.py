@@ -58,6 +58,10 @@ class Transitions:
         (DESIGN.md §4.2), so identification and the increment-based losses can leave it out.
         Always False on RealSpace; ``None`` only for hand-built Transitions.
       dt: Δt (static, not a leaf).
+      hold: k, the number of recorded steps an action is held for (sample-and-hold, static): the
+        action is drawn at t ≡ 0 (mod k) and applied unchanged over steps t … t + k − 1
+        (:func:`make_kernel`); 1 (the default) resamples it every step. ``rl.least_squares`` reads
+        it to use hold-aligned, non-overlapping two-step triples for ``phibe2``.
     """
 
     obs: jax.Array
@@ -69,6 +73,7 @@ class Transitions:
     reflected: jax.Array | None = None
     reflected2: jax.Array | None = None
     dt: float = field(default=0.0, metadata=dict(static=True))
+    hold: int = field(default=1, metadata=dict(static=True))
 
     @property
     def n_paths(self) -> int:
@@ -214,8 +219,130 @@ def _resolve_domain(model, domain):
     return domain
 
 
+SCHEMES = ("euler", "exact")
+"""The simulator's schemes: ``"euler"`` (Euler–Maruyama, every model) and ``"exact"`` (the exact
+transition law of a linear SDE under sample-and-hold, :func:`exact_lq_step`)."""
+
+
+def exact_lq_step(A, B, sigma, dt):
+    """The exact one-step law of dS = (AS + Bu)dt + σdB over [0, Δt] with u held constant.
+
+    S_Δt | S_0 = s ~ N(Φs + Γu, W) with
+
+        Φ = e^{AΔt},   Γ = ∫₀^Δt e^{Aτ}dτ · B,   W = ∫₀^Δt e^{Aτ}σσᵀe^{Aᵀτ}dτ,
+
+    computed by Van Loan's block matrix exponentials (Van Loan 1978): for
+    M₁ = [[A, B], [0, 0]]·Δt, e^{M₁} = [[Φ, Γ], [0, I]]; for M₂ = [[−A, σσᵀ], [0, Aᵀ]]·Δt,
+    e^{M₂} = [[·, F₁₂], [0, F₂₂]] with F₂₂ = Φᵀ and W = F₂₂ᵀF₁₂. jnp (Δt may be traced).
+
+    Returns (Φ (n, n), Γ (n, k), W (n, n)) in the dtype of A (W symmetrised).
+    """
+    A = jnp.asarray(A)
+    B = jnp.asarray(B, A.dtype)
+    sig = jnp.asarray(sigma, A.dtype)
+    dt = jnp.asarray(dt, A.dtype)
+    n, k = B.shape
+    m1 = jnp.block([[A, B], [jnp.zeros((k, n), A.dtype), jnp.zeros((k, k), A.dtype)]]) * dt
+    e1 = jax.scipy.linalg.expm(m1)
+    phi, gam = e1[:n, :n], e1[:n, n:]
+    m2 = jnp.block([[-A, sig @ sig.T], [jnp.zeros((n, n), A.dtype), A.T]]) * dt
+    e2 = jax.scipy.linalg.expm(m2)
+    w = e2[n:, n:].T @ e2[:n, n:]
+    return phi, gam, 0.5 * (w + w.T)
+
+
+def _psd_factor(w):
+    """L with L Lᵀ = W for a symmetric positive semi-definite W (eigen-decomposition, so a
+    singular W, e.g. noise on some coordinates only, is fine)."""
+    lam, u = jnp.linalg.eigh(w)
+    return u * jnp.sqrt(jnp.clip(lam, 0.0, None))
+
+
+def _linear_parts(model):
+    """(A, B, σ) of a model the exact scheme can sample, or a one-line ValueError."""
+    from hjb_toolkit.lq import LinearQuadraticProblem  # lq imports casadi: only when asked for
+
+    if isinstance(model, LinearQuadraticProblem):
+        return np.asarray(model.A), np.asarray(model.B), np.asarray(model.sigma)
+    raise ValueError(f"scheme='exact' needs a linear SDE (an hjb_toolkit.lq.LinearQuadraticProblem, whose "
+                     f"transition law is Gaussian in closed form), got {type(model).__name__}; "
+                     f"use scheme='euler' for nonlinear models")
+
+
+def _held_kernel(model, n_steps, policy, domain, substeps, hold, exact):
+    """The kernel of :func:`make_kernel` for a ControlledSDE (or a LinearQuadraticProblem) with an
+    action hold k = ``hold`` and/or the exact linear scheme. Per recorded step t: a fresh action
+    a ~ π(·|s_t) is drawn when t ≡ 0 (mod k), otherwise the previous one is kept; the reward is
+    r = ρ(s_t, a_t)Δt; s_{t+1} is either ``substeps`` Euler–Maruyama substeps with a held (each
+    reflected at the walls) or, exactly, Φs_t + Γa_t + W^{1/2}ξ (:func:`exact_lq_step`)."""
+    if exact:
+        a_mat, b_mat, sig = _linear_parts(model)
+        sde = model.controlled_sde()
+        if policy is None:
+            policy = model.policy()
+    else:
+        sde = model
+    if policy is None or not hasattr(policy, "sample"):
+        raise ValueError("a ControlledSDE needs a policy with .sample(key, s) (e.g. LinearGaussianPolicy)")
+    held = held_step_fn(sde)
+    bounded = isinstance(domain, Box)
+    lower = np.asarray(domain.lower) if bounded else None
+    upper = np.asarray(domain.upper) if bounded else None
+
+    def run(key, initial_states, dt, noise=1.0, static_dt: float = 0.0) -> Transitions:
+        s0 = jnp.asarray(initial_states)
+        dtype = s0.dtype
+        dt = jnp.asarray(dt, dtype)
+        noise = jnp.asarray(noise, dtype)
+        n_paths = s0.shape[0]
+        if exact:
+            phi, gam, w = exact_lq_step(jnp.asarray(a_mat, dtype), b_mat, sig, dt)
+            chol = _psd_factor(w)
+        lo = jnp.asarray(lower, dtype) if bounded else None
+        hi = jnp.asarray(upper, dtype) if bounded else None
+        h = dt / substeps
+
+        def walls(x):
+            if not bounded:
+                return x, jnp.zeros(x.shape[0], bool)
+            return reflect(x, lo, hi), jnp.any((x < lo) | (x > hi), axis=-1)
+
+        def advance(k, s, a):
+            if exact:
+                xi = jax.random.normal(k, s.shape, dtype)
+                return s @ phi.T + a @ gam.T + noise * (xi @ chol.T), jnp.zeros(s.shape[0], bool)
+
+            def sub(carry, kk):
+                x, hit = carry
+                x, now = walls(jax.vmap(held, in_axes=(0, 0, 0, None, None))(
+                    jax.random.split(kk, n_paths), x, a, h, noise))
+                return (x, hit | now), None
+
+            (x, hit), _ = jax.lax.scan(sub, (s, jnp.zeros(n_paths, bool)), jax.random.split(k, substeps))
+            return x, hit
+
+        def body(carry, k):
+            s, a_prev, t = carry
+            ka, kb = jax.random.split(k)
+            a_new = jax.vmap(lambda kk, x: jnp.asarray(policy.sample(kk, x), dtype))(jax.random.split(ka, n_paths), s)
+            a = jnp.where(t % hold == 0, a_new, a_prev)
+            r = (jax.vmap(sde.reward_rate)(s, a) * dt).astype(dtype)
+            s_next, hit = advance(kb, s, a)
+            return (s_next, a, t + 1), (s, a, r, s_next, hit)
+
+        a0 = jax.vmap(lambda kk, x: jnp.asarray(policy.sample(kk, x), dtype))(
+            jax.random.split(jax.random.fold_in(key, 7), n_paths), s0)
+        init = (s0, jnp.zeros_like(a0), jnp.zeros((), jnp.int32))
+        _, (obs, act, rew, nxt, hit) = jax.lax.scan(body, init, jax.random.split(key, n_steps))
+        swap = lambda x: jnp.swapaxes(x, 0, 1)  # noqa: E731  (T, P, ...) -> (P, T, ...)
+        return Transitions(obs=swap(obs), action=swap(act), reward=swap(rew), next_obs=swap(nxt),
+                           reflected=swap(hit), dt=static_dt, hold=hold)
+
+    return run
+
+
 def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = None, branch: bool = False,
-                substeps: int = 1) -> Callable[..., Transitions]:
+                substeps: int = 1, hold: int = 1, scheme: str = "euler") -> Callable[..., Transitions]:
     """Like :func:`make_simulator`, with Δt and the noise level as (traceable) arguments:
     ``(key, initial_states (P, n), dt, noise=1.0) -> Transitions`` (``Transitions.dt`` is then 0:
     the caller knows Δt). One compilation serves every Δt, e.g. under ``vmap`` over Δt.
@@ -232,11 +359,41 @@ def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = Non
     they are O(Δt)-biased on data from the SDE). The reward stays r = ρ(s_t, a_t)Δt (the
     convention of DESIGN.md §4); ``reflected`` marks a step if any of its substeps was reflected; a
     second successor (``branch``) is k independent substeps from the same state. k = 1 is the
-    plain kernel, bit for bit."""
+    plain kernel, bit for bit.
+
+    With ``hold = k > 1`` (sample-and-hold, as a digital controller and the data of PhiBE's authors
+    do) an action is drawn every k recorded steps, at t ≡ 0 (mod k), and held over the k steps
+    (each with its own reward ρ(s_t, a)Δt); ``Transitions.hold`` records k. ControlledSDE only,
+    not with ``branch``.
+
+    With ``scheme="exact"`` (model a :class:`hjb_toolkit.lq.LinearQuadraticProblem`, on RealSpace:
+    the law is exact only without walls) every step is drawn from the exact Gaussian transition law
+    of the linear SDE with the action held (:func:`exact_lq_step`), so estimators can be tested
+    without Euler error; the policy defaults to the problem's. ``substeps`` must then be 1."""
     n_steps = _check_int("n_steps", n_steps)
     substeps = _check_int("substeps", substeps)
+    hold = _check_int("hold", hold)
     if not isinstance(branch, bool):
         raise TypeError(f"branch must be True or False, got {branch!r}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}, got {scheme!r}")
+    if scheme == "exact" or hold > 1:
+        if branch:
+            raise ValueError("branch=True is not available with hold > 1 or scheme='exact' (use hold=1, scheme='euler')")
+        if scheme == "exact":
+            _linear_parts(model)
+            if substeps != 1:
+                raise ValueError(f"substeps must be 1 with scheme='exact' (each step is exact), got {substeps}")
+            if domain is None:
+                domain = RealSpace(int(np.asarray(model.A).shape[0]))
+            if not isinstance(domain, RealSpace):
+                raise ValueError("scheme='exact' samples the law of the SDE without walls: domain must be RealSpace, "
+                                 f"got {type(domain).__name__}")
+        elif not isinstance(model, ControlledSDE):
+            raise ValueError(f"hold > 1 holds a sampled action: model must be a ControlledSDE, got {type(model).__name__}")
+        else:
+            domain = _resolve_domain(model, domain)
+        return _held_kernel(model, n_steps, policy, domain, substeps, hold, scheme == "exact")
     domain = _resolve_domain(model, domain)
     step = step_fn(model, policy)
     held = held_step_fn(model)
@@ -291,7 +448,7 @@ def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = Non
 
 
 def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domain | None = None,
-                   branch: bool = False) -> Callable[[jax.Array, jax.Array], Transitions]:
+                   branch: bool = False, hold: int = 1, scheme: str = "euler") -> Callable[[jax.Array, jax.Array], Transitions]:
     """A pure function ``(key, initial_states (P, n)) -> Transitions`` (jit/vmap-able).
 
     Args:
@@ -302,9 +459,11 @@ def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domai
       policy: for a ControlledSDE, a policy with ``.sample(key, s)``.
       domain: for a ControlledSDE, the Box or RealSpace (default: the problem's domain).
       branch: also draw a second, independent successor of every state (:func:`make_kernel`).
+      hold: hold each sampled action for this many steps (:func:`make_kernel`).
+      scheme: ``"euler"`` or ``"exact"`` (linear SDEs, :func:`make_kernel`).
     """
     dt = check_dt(dt)
-    kernel = make_kernel(model, n_steps, policy=policy, domain=domain, branch=branch)
+    kernel = make_kernel(model, n_steps, policy=policy, domain=domain, branch=branch, hold=hold, scheme=scheme)
 
     def run(key: jax.Array, initial_states: jax.Array) -> Transitions:
         return kernel(key, initial_states, dt, 1.0, static_dt=dt)
@@ -313,7 +472,8 @@ def make_simulator(model, dt: float, n_steps: int, *, policy=None, domain: Domai
 
 
 def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, policy=None,
-             domain: Domain | None = None, initial_states=None, dtype=jnp.float32, branch: bool = False) -> Transitions:
+             domain: Domain | None = None, initial_states=None, dtype=jnp.float32, branch: bool = False,
+             hold: int = 1, scheme: str = "euler") -> Transitions:
     """Simulate ``n_paths`` Euler–Maruyama paths of ``n_steps`` steps of size ``dt``.
 
     Args:
@@ -326,6 +486,9 @@ def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, pol
       initial_states: (n_paths, n) or (n,) (broadcast); default uniform in the box (required on Rⁿ).
       dtype: ``jnp.float32`` (RL) or ``jnp.float64`` (run under ``jax.enable_x64``).
       branch: also draw a second, independent successor of every state (``next_obs2``, ``reward2``).
+      hold: hold each sampled action for this many steps (sample-and-hold, :func:`make_kernel`).
+      scheme: ``"euler"`` (Euler–Maruyama) or ``"exact"`` (a LinearQuadraticProblem on RealSpace:
+        the exact Gaussian law of each held-action step, :func:`exact_lq_step`).
 
     Returns:
       :class:`Transitions` with leading shape (n_paths, n_steps).
@@ -337,6 +500,8 @@ def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, pol
         raise TypeError(f"seed must be an integer, got {seed!r}")
     if domain is None and isinstance(model, FixedPolicyProblem):
         domain = model.domain
+    if domain is None and scheme == "exact":
+        domain = RealSpace(int(_linear_parts(model)[0].shape[0]))
     if domain is None:
         raise ValueError("domain is required for a ControlledSDE (a Box or RealSpace)")
     if isinstance(model, FixedPolicyProblem) and domain.dim != model.dim:
@@ -361,7 +526,8 @@ def simulate(model, dt: float, n_paths: int, n_steps: int, seed: int = 0, *, pol
         # Problem coefficients hold float64 NumPy constants; in a float32 run JAX truncates them,
         # which is what is wanted here, and warns once per constant.
         warnings.filterwarnings("ignore", message="Explicitly requested dtype float64")
-        run = jax.jit(make_simulator(model, dt, n_steps, policy=policy, domain=domain, branch=branch))
+        run = jax.jit(make_simulator(model, dt, n_steps, policy=policy, domain=domain, branch=branch, hold=hold,
+                                     scheme=scheme))
         return run(jax.random.PRNGKey(seed), jnp.asarray(s0, dtype=dtype))
 
 
@@ -600,5 +766,5 @@ def learned_simulator_value(fitted: FixedPolicyProblem, states, *, n_rollouts: i
     return out
 
 
-__all__ = ["MC_BATCH_BYTES", "MonteCarloValues", "learned_simulator_value", "monte_carlo_values", "SEED_MAX", "check_seed", "discounted_return", "held_step_fn", "step_fn", "Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
+__all__ = ["MC_BATCH_BYTES", "SCHEMES", "exact_lq_step", "MonteCarloValues", "learned_simulator_value", "monte_carlo_values", "SEED_MAX", "check_seed", "discounted_return", "held_step_fn", "step_fn", "Transitions", "check_dt", "make_kernel", "make_simulator", "monte_carlo_value", "reflect",
            "simulate"]

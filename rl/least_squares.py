@@ -151,12 +151,33 @@ def check_method(method: str) -> str:
 # Rows from transitions
 
 
+def phibe2_starts(n_steps: int, hold: int = 1) -> np.ndarray:
+    """The start times t of phibe2's two-step triples (s_t, s_{t+1}, s_{t+2}) on paths of
+    ``n_steps`` transitions.
+
+    - ``hold = 1`` (the action resampled every step): every t = 0 … T − 2 (overlapping triples).
+    - ``hold = k ≥ 2`` (sample-and-hold, ``Transitions.hold``): t = 0, k, 2k, … with t + 2 ≤ T,
+      hold-aligned and non-overlapping (PhiBE's authors' convention): both increments of a triple
+      then carry the SAME action a_t, which is what the two-step combination 2Δ₁ − ½Δ₂ needs to
+      cancel the O(Δt) term of the law of the held-action SDE. Overlapping rows would mix triples
+      whose second step runs under a new action.
+    """
+    n_steps, hold = int(n_steps), int(hold)
+    if hold < 1:
+        raise ValueError(f"hold must be an integer >= 1, got {hold}")
+    if hold == 1:
+        return np.arange(max(n_steps - 1, 0))
+    return np.arange(0, max(n_steps - 1, 0), hold)
+
+
+
 def transition_rows(method: str, transitions: Transitions, *, mask_reflected: bool = False
                     ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The rows ``method`` uses, as float64 NumPy arrays with leading dimension R, and the clean
     mask (R,) (1.0 where no increment of the row was reflected, or everywhere when not masking).
 
-    Rows are path-major. ``phibe2`` and ``iv-dtd`` use t = 0 … T − 2 (resp. 1 … T − 1) and need
+    Rows are path-major. ``phibe2`` uses the triples of :func:`phibe2_starts` (t = 0 … T − 2, or
+    t = 0, k, 2k, … on data whose actions are held for k steps), ``iv-dtd`` t = 1 … T − 1; both need
     T ≥ 2; ``ds-dtd`` needs the branched successor.
     """
     check_method(method)
@@ -178,10 +199,12 @@ def transition_rows(method: str, transitions: Transitions, *, mask_reflected: bo
         if obs.shape[1] < 2:
             raise ValueError(f"method {method!r} needs paths of at least 2 steps, got n_steps={obs.shape[1]}")
         if method == "phibe2":
-            rows = {"obs": obs[:, :-1], "next_obs": nxt[:, :-1], "next_obs_2step": nxt[:, 1:], "reward": rew[:, :-1]}
+            t0 = phibe2_starts(obs.shape[1], int(getattr(transitions, "hold", 1) or 1))
+            rows = {"obs": obs[:, t0], "next_obs": nxt[:, t0], "next_obs_2step": nxt[:, t0 + 1], "reward": rew[:, t0]}
+            dirty = refl[:, t0] | refl[:, t0 + 1]
         else:
             rows = {"prev_obs": obs[:, :-1], "obs": obs[:, 1:], "next_obs": nxt[:, 1:], "reward": rew[:, 1:]}
-        dirty = refl[:, :-1] | refl[:, 1:]
+            dirty = refl[:, :-1] | refl[:, 1:]
     else:
         if transitions.next_obs2 is None:
             raise ValueError("method 'ds-dtd' needs a second, independent successor of every state: "
@@ -330,5 +353,5 @@ def solve(method: str, transitions: Transitions, features, *, discount_rate: flo
                            discount_rate=float(discount_rate), ridge=float(ridge))
 
 
-__all__ = ["LeastSquaresFit", "METHODS", "ROW_KEYS", "check_method", "solve", "solve_system", "transition_rows",
+__all__ = ["LeastSquaresFit", "METHODS", "ROW_KEYS", "check_method", "phibe2_starts", "solve", "solve_system", "transition_rows",
            "value_grad_trace_count", "weighted_system"]
