@@ -36,7 +36,9 @@ PPO trains on an ``sde:<problem>`` environment (`rl.sde_env`); after every chunk
 The critic estimates the discrete value Σ_k γ_d^k r_k with r = ρΔt, which approximates V^π in
 continuous units to O(Δt): the two are compared directly.
 
-Beside PPO, the model-based learner (`studies.control.learned`) fits the controlled SDE from N env
+Beside PPO, Optimal-PhiBE (`studies.control.phibe_learner`, model-free policy iteration with PhiBE
+evaluation and a quadratic Q-function, from the same budgets) and the model-based learner
+(`studies.control.learned`) learn from N env steps; the model-based one fits the controlled SDE from N env
 steps, solves the fitted HJB by policy iteration and is evaluated exactly on the true problem:
 regret against env steps on the same axes.
 
@@ -79,7 +81,7 @@ from rl import envs as rl_envs
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, STUDY, ControlConfig, EvaluationConfig,
+from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNERS, OPTIMAL_PHIBE, STUDY, ControlConfig, EvaluationConfig,
                                     LearnerConfig, Run)
 from studies.control.tables import (curve_rows, final_rows, format_log, headline, info_row, log_interval,
                                     median_interval, steps_text, steps_to_threshold, threshold_rows)
@@ -563,9 +565,9 @@ def run_config(task: dict):
 
 def run_one(task: dict) -> dict:
     """Train one run (its seeds vmapped) with the exact evaluation after every chunk, or run the
-    model-based learner (critic :data:`LEARNER`); a module-level function for Ray. Resumes from a
+    learner (critic in :data:`LEARNERS`); a module-level function for Ray. Resumes from a
     checkpoint in ``task["dir"]``; writes ``run.json`` last, which marks the run finished."""
-    if task["critic"] == LEARNER:
+    if task["critic"] in LEARNERS:
         return run_learner(task)
     d = Path(task["dir"])
     cfg = run_config(task)
@@ -594,9 +596,12 @@ def run_one(task: dict) -> dict:
 
 
 def run_learner(task: dict) -> dict:
-    """The model-based learner on one env, ``seeds`` seeds: ``learned.csv`` (a row per seed and
-    budget) and ``run.json`` (final = the largest budget's values per seed)."""
-    from studies.control import learned as control_learned  # fits through hjb_toolkit.identify
+    """A learner of :data:`LEARNERS` (the model-based one, or Optimal-PhiBE) on one env, ``seeds`` seeds:
+    ``learned.csv`` (a row per seed and budget) and ``run.json`` (final = the largest budget's values per seed)."""
+    if task["critic"] == OPTIMAL_PHIBE:
+        from studies.control import phibe_learner as control_learned
+    else:
+        from studies.control import learned as control_learned  # fits through hjb_toolkit.identify
 
     d = Path(task["dir"])
     d.mkdir(parents=True, exist_ok=True)
@@ -632,7 +637,7 @@ def read_curves(d: Path) -> dict[str, np.ndarray]:
 def run_curves(out: Path, run: Run) -> dict[str, np.ndarray]:
     """The per-seed curves of one run of the grid (PPO's or the learner's)."""
     d = rungrid.run_dir(out, run)
-    return read_learned(d) if run.critic == LEARNER else read_curves(d)
+    return read_learned(d) if run.critic in LEARNERS else read_curves(d)
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -660,7 +665,7 @@ def grid(config: ControlConfig) -> rungrid.Grid:
 def check_memory(config: ControlConfig, run: Run) -> None:
     """Refuse (`studies.runtime.resources.ResourceError`, naming --seeds) a PPO run whose seeds would not fit in
     memory, before the grid writes or starts anything (the learner's fits are small)."""
-    if run.critic != LEARNER:
+    if run.critic not in LEARNERS:
         cfg = run_config(_task(config, run, Path("."), False))
         resources.check_ppo(cfg, envs_flag=False, what=run.key)
 

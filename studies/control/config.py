@@ -16,6 +16,13 @@ from studies.runtime.contract import check_names
 LEARNER = "model-based"
 """The learner's name in the study's tables and figures."""
 
+OPTIMAL_PHIBE = "optimal-phibe"
+"""Optimal-PhiBE's name in the tables (`studies.control.phibe_learner`): model-free policy iteration
+from the same budgets of env steps as the model-based learner."""
+
+LEARNERS = (LEARNER, OPTIMAL_PHIBE)
+"""The learners fitted from budgets of env steps (not PPO runs): rows of ``learned.csv``."""
+
 
 @dataclass(frozen=True)
 class LearnerConfig:
@@ -117,8 +124,8 @@ class ControlConfig:
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
     """extra PPOConfig fields for every run, (name, value) pairs (hashable)"""
     learner: LearnerConfig | None = field(default_factory=LearnerConfig)
-    """the model-based learner (studies.control.learned.LearnerConfig) run beside PPO on every problem
-    and Δt, ``seeds`` seeds; None: PPO only"""
+    """the model-based learner (studies.control.learned.LearnerConfig) and Optimal-PhiBE (its budgets)
+    run beside PPO on every problem and Δt, ``seeds`` seeds; None: PPO only"""
     threshold: float = 0.05
     """the regret whose first crossing the summary reports (env steps to reach it)"""
 
@@ -158,7 +165,7 @@ class ControlConfig:
             raise ValueError(f"threshold must be a regret in (0, 1), got {self.threshold!r}")
 
     def runs(self) -> list["Run"]:
-        learners = (LEARNER,) if self.learner is not None else ()
+        learners = LEARNERS if self.learner is not None else ()
         return [Run(p, c, sde_env.env_name(p, dt)) for p in self.problems for dt in self.dts
                 for c in self.critics + learners]
 
@@ -187,5 +194,6 @@ BASELINE = "zero action"
 """J_ref of the normalised regret: the policy a ≡ 0 (no control), evaluated on the same box."""
 
 
-__all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "LEARNER", "LearnerConfig", "Run",
+__all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "LEARNER", "LEARNERS", "LearnerConfig",
+           "OPTIMAL_PHIBE", "Run",
            "STUDY"]

@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 
 from hjb_toolkit.io import save_figure, write_text
 from rl import sde_env
-from studies.control.config import BASELINE, LEARNER
+from studies.control.config import BASELINE, LEARNERS
 from studies.control.tables import format_log
 from studies.runtime.contract import format_value
 from studies.runtime.rungrid import FINAL_FRACTION, mean_text, read_table
@@ -50,7 +50,7 @@ def _panel(ax, rows: Sequence[Mapping], env: str, critics: Sequence[str], colour
         x, centre, lo, hi = _series(rows, (env, critic), quantity)
         if not x.size:
             continue
-        learned = critic == LEARNER
+        learned = critic in LEARNERS
         ax.plot(x, centre, color=colours[critic], label=critic, **(dict(marker="o", ms=4) if learned else {}))
         ax.fill_between(x, lo, hi, color=colours[critic], alpha=0.2)
         if quantity == "regret" and not learned:
@@ -92,8 +92,9 @@ def _log_text(values) -> str:
 
 
 def _intro(config) -> list[str]:
-    learner = (f"model-based: budgets {', '.join(str(b) for b in config.learner.budgets)} env steps of data per "
-               "fit. " if config.learner is not None else "")
+    learner = (f"model-based and optimal-phibe (Optimal-PhiBE, model-free policy iteration): budgets "
+               f"{', '.join(str(b) for b in config.learner.budgets)} env steps of data per fit. "
+               if config.learner is not None else "")
     return ["# Model-free against model-based control (hjbtk study control)", "",
             f"{config.seeds} seeds per run; PPO: {config.timesteps} environment steps per seed, exact evaluation "
             f"every {config.eval_every} PPO updates (FEM P1, {config.evaluation.cells} cells per axis); " + learner
@@ -111,7 +112,7 @@ def _threshold_section(config, hits: Sequence[Mapping]) -> list[str]:
              "| problem | env | learner | policy | steps (median) | 95 % interval | reached | per seed |",
              "|---|---|---|---|---|---|---|---|"]
     for h in hits:
-        policy = "learned feedback" if h["critic"] == LEARNER else ("π_k" if h["quantity"] == "regret" else "μ_k")
+        policy = "learned feedback" if h["critic"] in LEARNERS else ("π_k" if h["quantity"] == "regret" else "μ_k")
         lines.append(f"| {h['problem']} | {h['env']} | {h['critic']} | {policy} | {_steps(h['median'])} | "
                      f"[{_steps(h['low'])}, {_steps(h['high'])}] | {h['reached']}/{h['seeds']} | {h['per_seed']} |")
     return lines
@@ -142,7 +143,7 @@ def _delta(s: Mapping, td: Mapping | None, column: str) -> str:
 
 def _final_line(run: tuple, s: Mapping, td: Mapping | None, info: Mapping) -> str:
     problem, env, critic = run
-    if critic == LEARNER:
+    if critic in LEARNERS:
         return (f"| {problem} | {env} | {critic} | {mean_text(s['J_ratio'])} | {_log_text(s['regret'])} | "
                 "— | — | — | — | — | — | — | — | — | — |")
     overhead = float(info.get("evaluation_overhead", math.nan))

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from studies.control.config import LEARNER, Run
+from studies.control.config import LEARNERS, Run
 from studies.runtime.contract import format_value
 from studies.runtime.stats import mean_interval
 
@@ -109,7 +109,7 @@ def threshold_rows(r: Run, curves: dict[str, np.ndarray], threshold: float) -> l
     """``steps_to_threshold.csv`` rows of one run: π_k's (and PPO's μ_k's) env steps to the regret
     ``threshold``, median over seeds with its bootstrap interval."""
     rows = []
-    for which in (("regret",) if r.critic == LEARNER else ("regret", "regret_mean")):
+    for which in (("regret",) if r.critic in LEARNERS else ("regret", "regret_mean")):
         steps = steps_to_threshold(curves["x"], curves[which], threshold)
         med, lo, hi = median_interval(steps)
         rows.append({**_ids(r), "quantity": which, "threshold": threshold, "median": med, "low": lo, "high": hi,
