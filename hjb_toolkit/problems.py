@@ -23,6 +23,11 @@ defaults (``hjbtk problems --theory`` recomputes these; α and the threshold b²
 * ``statediff1d``: weak drift and D(s) = 0.5 + 0.25 sin 2s (div D ≠ 0); holds (0.25, 0.49).
 * ``statediff2d``: rotating contraction with a full, state-dependent D = ¼σ(s)σ(s)ᵀ; fails
   (0.086, 33).
+* ``merton``: Merton's portfolio problem (:mod:`hjb_toolkit.merton`): wealth x, fraction π in the
+  risky asset, CRRA reward x^{1−η}/(1−η) (η = 0.5), under the optimal constant π* = 3 on the wealth
+  box [0.25, 4] with reflecting walls, γ = 0.5 (``MERTON_DISCOUNT_RATE``). Its closed form
+  V* = C(π*)x^{1−η} is the value on (0, ∞); the box's walls change it (most near them): the
+  box is where the registry's solvers can take it, not where Merton's theory lives.
 
 Families with an exact V^π in any dimension (:mod:`hjb_toolkit.highdim`), named with their
 parameters after a colon, on the whole space Rᵈ (no box; the exact value is
@@ -162,6 +167,7 @@ _BOXES = {
     "pendulum": Box([-np.pi, -3.0], [np.pi, 3.0]),
     "statediff1d": Box([-1.0], [1.0]),
     "statediff2d": Box([-2.0, -2.0], [2.0, 2.0]),
+    "merton": Box([0.25], [4.0]),
 }
 
 
@@ -205,6 +211,36 @@ def _pendulum_sde() -> tuple[ControlledSDE, GaussianPolicy]:
     return sde, policy
 
 
+MERTON_DISCOUNT_RATE = 0.5
+"""β of the registered ``merton`` (the registry's moderate rates; Optimal-PhiBE's example has 0.2)."""
+
+
+def _merton_sde() -> tuple[ControlledSDE, GaussianPolicy]:
+    """Merton's portfolio SDE (:mod:`hjb_toolkit.merton`, the authors' market r = 0.02, μ = 0.08,
+    σ = 0.2, η = 0.5) and the optimal constant fraction π* = (μ − r)/(ησ²) = 3, held deterministically."""
+    from hjb_toolkit.merton import MertonProblem
+
+    m = MertonProblem(discount_rate=MERTON_DISCOUNT_RATE)
+    pi = m.optimal_fraction()
+    policy = GaussianPolicy(mean_fn=lambda s: jnp.full((1,), pi) + 0.0 * s[0],
+                            std_fn=lambda s: jnp.zeros((1,)) + 0.0 * s[0])
+    return m.controlled_sde(), policy
+
+
+def _make_merton(discount_rate: float = MERTON_DISCOUNT_RATE) -> FixedPolicyProblem:
+    """The fixed fraction π* (deterministic, so averaging is evaluation at a = π*): μ̄ = x(r + π*(μ−r)),
+    D = (π*σx)², ρ̄ = x^p/p, on the wealth box."""
+    from hjb_toolkit.merton import MertonProblem
+
+    m = MertonProblem(discount_rate=discount_rate)
+    sde, pi = m.controlled_sde(), jnp.asarray([m.optimal_fraction()])
+    return FixedPolicyProblem(
+        _BOXES["merton"], drift=lambda s: sde.drift(s, pi),
+        diffusion=lambda s: (lambda sg: sg @ sg.T)(sde.diffusion(s, pi)),
+        reward_rate=lambda s: sde.reward_rate(s, pi), discount_rate=discount_rate, name="merton",
+        description=_DESC["merton"])
+
+
 def _make_statediff1d(discount_rate: float = 1.0) -> FixedPolicyProblem:
     return FixedPolicyProblem(
         _BOXES["statediff1d"],
@@ -246,6 +282,8 @@ _DESC = {
     "statediff1d": "1-D state-dependent diffusion D = 0.5 + 0.25 sin 2s (div D != 0), weak drift, on [-1, 1]",
     "statediff2d": "2-D rotating contraction with full state-dependent D = sigma(s)sigma(s)'/4 (div D != 0), "
                    "on [-2, 2]^2",
+    "merton": "Merton portfolio: wealth dX = X(r + pi(mu-r))dt + pi sigma X dB, CRRA utility x^(1-eta)/(1-eta), "
+              "optimal fraction pi*, wealth box [0.25, 4] (closed form on (0, inf): hjb_toolkit.merton)",
 }
 
 _MAKERS: dict[str, Callable[..., FixedPolicyProblem]] = {
@@ -257,9 +295,10 @@ _MAKERS: dict[str, Callable[..., FixedPolicyProblem]] = {
     "pendulum": _averaged_maker("pendulum", _pendulum_sde, "auto"),
     "statediff1d": _make_statediff1d,
     "statediff2d": _make_statediff2d,
+    "merton": _make_merton,
 }
 _LQ_PARAMS = {"ou1d": _OU1D, "lq2d": _LQ2D, "lq3d": _LQ3D}
-_SDES = {"ou1d": _ou1d_sde, "doublewell1d": _doublewell1d_sde, "pendulum": _pendulum_sde}
+_SDES = {"ou1d": _ou1d_sde, "doublewell1d": _doublewell1d_sde, "pendulum": _pendulum_sde, "merton": _merton_sde}
 
 
 # --- the user's own problems --------------------------------------------------------------

@@ -6,7 +6,8 @@ import pytest
 from hjb_toolkit import FixedPolicyProblem, problems, theory
 from studies.cli.main import main
 
-EXPECTED = ["ou1d", "lq2d", "lq3d", "doublewell1d", "doublewell2d", "pendulum", "statediff1d", "statediff2d"]
+EXPECTED = ["ou1d", "lq2d", "lq3d", "doublewell1d", "doublewell2d", "pendulum", "statediff1d", "statediff2d",
+            "merton"]
 
 
 def test_names_and_descriptions():
