@@ -49,11 +49,24 @@ what turns the Galerkin system of the strong form into the weak (Neumann) one; a
 from within ≈ √Δt of a wall is biased just as much the other way (a truncated Gaussian), so
 dropping the reflected ones does not remove the wall's O(1) contribution and adds an O(√Δt) one.
 
+Order of PhiBE-2 and the action hold: its O(Δt²) bias needs the SAME action over both increments
+of a triple. On data whose actions are held for k ≥ 2 steps (``Transitions.hold``, sample-and-hold,
+the convention of PhiBE's authors) the rows are the hold-aligned, non-overlapping triples
+t = 0, k, 2k, … (:func:`phibe2_starts`). On the toolkit's default data (actions resampled every
+step, overlapping triples) phibe2 is only FIRST order: the action noise of the second step is
+independent of the first's, so 2Δ₁Δ₁ᵀ − ½Δ₂Δ₂ᵀ keeps BΣ_aBᵀΔt² of it, an O(Δt) bias of the
+diffusion (and of the drift where μ is nonlinear in a). Measured on the exact expected system of a
+1-D linear SDE sampled exactly (A = −0.5, B = 1, K = 0.5, σ = 0.5, Σ_a = 0.25, γ = 1; relative
+error of θ against V^π over Δt = 0.2 … 0.025, tests/rl/test_phibe_hold.py): fitted slope 0.96 on
+resampled actions (0.051 → 0.0069), 1.94 on hold-2 triples (0.012 → 0.00022); phibe1 1.01.
+
 Caveat on PhiBE-2 with this toolkit's data: its O(Δt²) bias holds for transitions of the SDE
 itself. The simulator's transitions are Euler–Maruyama steps of the same Δt, whose one-step
 moments are E[Δ₁] = μ̄Δt exactly and E[Δ₁Δ₁ᵀ] = DΔt + μ̄μ̄ᵀΔt²; then the two-step combination gives
 μ̂₂ = μ̄ − ½Δt(∇μ̄)μ̄ + …, an O(Δt) bias that PhiBE-1's μ̂₁ = μ̄ does not have (measured on
 doublewell1d at Δt = 0.1: PhiBE-2's fixed point is further from V^π than PhiBE-1's).
+The exact sampler of linear SDEs (``hjb_toolkit.simulate``, ``scheme="exact"``) has the true
+transition law instead, on which PhiBE-2's second order is observable (above).
 """
 
 from __future__ import annotations
