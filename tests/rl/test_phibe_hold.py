@@ -117,3 +117,33 @@ def test_phibe2_is_second_order_on_held_and_first_order_on_resampled_actions():
     assert abs(_slope(resampled) - 1.0) < 0.15, resampled
     assert abs(_slope(first) - 1.0) < 0.15, first
     assert resampled[-1] > 5 * held[-1]
+
+
+# -- side by side with the authors' code --------------------------------------------------------
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_phibe_systems_equal_the_authors_on_their_own_held_data(order):
+    """A tiny held-action data set (3 paths of 6 states, action a = −2s held two steps) drawn by the
+    authors' generator, and their PhiBE matrices on it (tests/data/phibe_authors_tiny.json, made by
+    tests/data/phibe_authors_tiny_ref.py with their code at commit 7597add; their 'stochastic'
+    PhiBE on the bases {1, s²}). The toolkit's phibe1/phibe2 on the same arrays (Transitions with
+    hold = 2, reward = ρΔt) give their matrices divided by the number of rows (theirs are sums):
+    15 rows at order 1, 6 hold-aligned rows at order 2. float64 round-off: 1e-12 relative."""
+    import json
+    from pathlib import Path
+
+    import jax.numpy as jnp
+    from rl.expected import FeatureMap
+
+    ref = json.loads((Path(__file__).parents[1] / "data" / "phibe_authors_tiny.json").read_text())
+    traj, act, rate, dt = (np.asarray(ref[k]) for k in ("traj", "act", "reward_rate", "dt"))
+    tr = Transitions(obs=traj[:, :-1, None], action=act[:, :-1, None], reward=rate[:, :-1] * dt,
+                     next_obs=traj[:, 1:, None], reflected=np.zeros(rate[:, :-1].shape, bool), dt=float(dt), hold=2)
+    feats = FeatureMap(fn=lambda s: jnp.stack([jnp.ones_like(s[0]), s[0] ** 2]), size=2, dim=1, label="1, s²")
+    fit = ls.solve(f"phibe{order}", tr, feats, discount_rate=ref["beta"])
+    key = "2nd" if order == 2 else "1st"
+    rows = {1: 15, 2: 6}[order]
+    assert fit.n_rows == rows
+    np.testing.assert_allclose(fit.A * rows, np.asarray(ref[f"mat_{key}"]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fit.b * rows, np.asarray(ref[f"b_{key}"]), rtol=1e-12)
