@@ -1,6 +1,5 @@
 """The exact sampler of linear SDEs under sample-and-hold (hjb_toolkit.simulate, scheme="exact")."""
 
-import math
 
 import jax
 import jax.numpy as jnp

@@ -39,3 +39,25 @@ def test_optimal_phibe_improves_with_data_on_lq2d():
     rows = learning_curve("sde:lq2d", ref, s0, 32, control.LearnerConfig(budgets=(1000, 4000), cells=12), seed=0)
     assert [r["x"] <= r["budget"] for r in rows] == [True, True]
     assert rows[1]["regret"] < rows[0]["regret"] and rows[1]["regret"] < 0.10, rows
+
+
+@pytest.mark.slow
+def test_the_grid_runs_optimal_phibe_and_reads_its_curve(tmp_path):
+    """The run task of the grid (compute.run_one) dispatches optimal-phibe to its learner and writes
+    learned.csv / run.json that the tables read back (2 seeds, budgets 400 and 800)."""
+    import dataclasses
+
+    from studies.control import compute
+    from studies.control.config import EvaluationConfig, LearnerConfig, Run
+
+    cfg = ControlConfig(problems=("lq2d",), critics=("td",), dts=(None,), seeds=2, timesteps=1024,
+                        evaluation=EvaluationConfig(cells=8, initial_states=16, mc_paths=16, reference_cells=12),
+                        learner=LearnerConfig(budgets=(400, 800), cells=8))
+    run = next(r for r in cfg.runs() if r.critic == OPTIMAL_PHIBE)
+    task = {**dataclasses.asdict(run), "dir": str(tmp_path / "run"), **cfg.shared(), "overrides": [], "progress": False}
+    summary = compute.run_one(task)
+    assert summary["run"]["critic"] == OPTIMAL_PHIBE and len(summary["final"]["regret"]) == 2
+    curves = compute.read_learned(tmp_path / "run")
+    assert curves["regret"].shape == (2, 2) and np.all(curves["x"] <= np.array([400, 800]))
+    assert np.all(np.isfinite(curves["J_ratio"])) and np.all(curves["J_ratio"] >= 1 - 1e-6)
+    assert isinstance(run, Run)
