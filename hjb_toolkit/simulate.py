@@ -8,7 +8,13 @@ Two kinds of model (DESIGN.md §2, §4):
 * a :class:`~hjb_toolkit.sde.ControlledSDE` under a policy — an action a ~ π(·|s) is sampled at each
   step and held for Δt: s′ = s + μ(s, a)Δt + σ(s, a)√Δt ξ, ξ ~ N(0, I_m), r = ρ(s, a)Δt. Its
   increments have E[Δs] = μ̄Δt + O(Δt²), E[ΔsΔsᵀ] = DΔt + O(Δt²), so its values converge to those
-  of the averaged problem as Δt → 0.
+  of the averaged problem as Δt → 0. With ``hold=k`` an action is drawn every k steps and held
+  over them (sample-and-hold, ``Transitions.hold``).
+
+Exact transitions (``scheme="exact"``, a :class:`~hjb_toolkit.lq.LinearQuadraticProblem` on RealSpace):
+each held-action step is drawn from the closed-form Gaussian law N(Φs + Γa, W) of the linear SDE
+(:func:`exact_lq_step`, Van Loan's matrix exponentials), so estimators can be tested without the
+Euler error; a nonlinear model is refused in one line.
 
 Walls: on a :class:`~hjb_toolkit.domain.Box` each step is followed by mirror reflection at the
 walls, repeated until the point is inside (closed form: fold the coordinate with period twice
