@@ -87,6 +87,7 @@ class PhiBEData:
 
 
 def check_order(order) -> int:
+    """PhiBE's order, 1 or 2, as an int (ValueError naming ``order`` otherwise)."""
     if isinstance(order, bool) or order not in ORDERS:
         raise ValueError(f"order must be 1 or 2 (PhiBE's order), got {order!r}")
     return int(order)
