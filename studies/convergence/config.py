@@ -96,6 +96,9 @@ FULL_DISCOUNT_RATES = (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 300
 
 
 QUICK_DISCOUNT_RATES = (0.3, 1.0, 10.0, 1000.0)
+QUICK_STUDY_PROBLEMS = ("ou1d", "lq2d", "lq3d", "doublewell1d", "doublewell2d", "pendulum", "statediff1d", "statediff2d")
+"""The quick preset's problems: the registry as its golden tables were written (before merton joined
+it); the full study (problems=()) takes every registered problem."""
 
 
 _POSITIVE_INTS = ("cells_1d", "cells_2d", "cells_3d", "n_random", "n_eigs", "trajectory_points", "worst_cells_1d",
@@ -189,7 +192,7 @@ class ConvergenceStudyConfig:
     @classmethod
     def quick(cls, **changes) -> "ConvergenceStudyConfig":
         """The demo/CI preset: small meshes, four γ per problem, the per-loss dynamics on ou1d only."""
-        kw = dict(discount_rates=QUICK_DISCOUNT_RATES, cells_1d=48, cells_2d=20, cells_3d=6, n_random=4,
+        kw = dict(problems=QUICK_STUDY_PROBLEMS, discount_rates=QUICK_DISCOUNT_RATES, cells_1d=48, cells_2d=20, cells_3d=6, n_random=4,
                   step_size=0.2, n_eigs=4, trajectory_points=120, worst_cells_1d=32, worst_cells_2d=8,
                   worst_cells_3d=3, worst_points=11, dynamics=DynamicsConfig.quick(problems=("ou1d",)))
         kw.update(changes)
