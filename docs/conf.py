@@ -59,8 +59,9 @@ napoleon_numpy_docstring = False
 napoleon_custom_sections = [("Fields", "params_style")]
 autodoc_member_order = "bysource"
 autodoc_typehints = "description"
+autodoc_typehints_description_target = "documented"  # types join the Args/Fields entries, no second list
 # no-value: a module constant's repr (e.g. rl.losses.LOSSES, a registry) is not documentation
-autodoc_default_options = {"show-inheritance": False, "no-value": True}
+autodoc_default_options = {"no-value": True}
 
 bibtex_bibfiles = ["refs.bib"]
 bibtex_default_style = "plain"
