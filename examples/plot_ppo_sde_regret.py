@@ -17,6 +17,7 @@ A tiny budget here: one chunk of 10 PPO updates (10 240 env steps, one seed).
 # %%
 # Train, with the exact evaluation switched on
 # --------------------------------------------
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -65,3 +66,7 @@ ax.set(ylabel="regret (J* − J)/(J* − J_ref)",
        title=f"sde:lq2d after {int(last.x)} env steps")
 fig.tight_layout()
 plt.show()
+
+# %%
+# The run's folder was temporary
+shutil.rmtree(out.parent)
