@@ -102,3 +102,22 @@ def float64():
 
     with jax.enable_x64(True):
         yield
+
+
+HEAVY_LIST = Path(__file__).parent / "tests" / "heavy.txt"
+"""Test functions that run in .ci/run's heavy stage (``-m heavy``), not in the default suite (issue 31:
+the default suite under 15 minutes on 2 cores, and nothing it caught lost: CI runs both). One
+``file::function`` a line; written by tests/make_heavy_list.py from measured durations."""
+
+
+def heavy_functions() -> set[str]:
+    lines = HEAVY_LIST.read_text().splitlines() if HEAVY_LIST.is_file() else []
+    return {ln.split("#", 1)[0].strip() for ln in lines if ln.split("#", 1)[0].strip()}
+
+
+@pytest.hookimpl(tryfirst=True)  # before the mark plugin applies -m
+def pytest_collection_modifyitems(config, items):
+    heavy = heavy_functions()
+    for item in items:
+        if item.nodeid.split("[", 1)[0] in heavy:
+            item.add_marker(pytest.mark.heavy)
