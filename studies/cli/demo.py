@@ -48,7 +48,8 @@ LOCOMOTION_STEPS = 4096
 
 
 #: The demo's figures are PNG only (the report shows PNGs; `hjbtk study <name>` writes a PDF beside
-#: each): a PDF costs about as much CPU as its PNG, 19 of the convergence part's 36 s of rendering.
+#: each): a PDF costs about as much CPU as its PNG (issue 32: the convergence part's 11 figures took
+#: 43.0 s CPU as PNG and PDF, 22.1 s as PNG only, fonts cached, load ≈ 15).
 FIGURE_FORMATS = ("png",)
 
 
