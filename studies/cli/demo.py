@@ -9,7 +9,8 @@ Six parts, each a study run on its quick preset into a sub-folder of ``OUT``:
 3. ``control/`` — PPO on an SDE whose optimum and exact values are known (lq2d), TD against
    β-dTD: the normalised regret (J* − J)/(J* − J_ref) and the critic's error against the exact V^π
    of the current policy;
-4. ``locomotion/`` — a short PPO run on Brax Hopper per critic (TD, β-naive-dTD, β-dTD);
+4. ``locomotion/`` — a short PPO run on Brax Hopper per critic (TD and β-dTD: the quick preset's
+   β-naive-dTD is left to ``hjbtk study locomotion``, a compile of its own, about 70 s of CPU);
 5. ``sample_efficiency/`` — on the same transitions of ou1d: TD/naive-dTD networks, LSTD and
    PhiBE-1/2 with features, and the model-based FEM (fit μ̂, D̂, solve the HJB), against N and Δt;
 6. ``dimension/`` — on the lq and sepwell families at d = 2 and 10: LSTD/PhiBE with quadratic
@@ -45,6 +46,10 @@ STUDY = "demo"
 # 70.7 s CPU at 4096 steps, 78.8 s at the 16 384 the demo ran before; of the compiles, PPO's chunk and
 # its init program, the hopper's reset, take 125 and 93 s of the 221 s wall under load ≈ 15).
 LOCOMOTION_STEPS = 4096
+LOCOMOTION_CRITICS = ("td", "beta-dtd")
+DIMENSION_SEEDS = 2
+"""The demo's cuts to fit 5 minutes (issue 32 item 4; measured CPU per part with an empty cache:
+locomotion 204 s for three critics, dimension 130 s for three seeds): two critics, two seeds."""
 
 
 #: The demo's figures are PNG only (the report shows PNGs; `hjbtk study <name>` writes a PDF beside
@@ -97,12 +102,12 @@ def parts() -> tuple[Part, ...]:
              _quick_run("value-error"), "value_ou1d.png", _sentence("value-error")),
         Part("control", "Model-free against model-based control: PPO where the optimum is known", "control",
              _quick_run("control"), "figure_lq2d.png", _sentence("control")),
-        Part("locomotion", "Locomotion: PPO with TD, β-naive-dTD and β-dTD critics", "locomotion",
-             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS), "figure1.png", _sentence("locomotion")),
+        Part("locomotion", "Locomotion: PPO with TD and β-dTD critics", "locomotion",
+             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS, critics=LOCOMOTION_CRITICS), "figure1.png", _sentence("locomotion")),
         Part("sample_efficiency", "Same samples: learn V, fit features, or learn the SDE and solve its HJB?",
              "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png", _sentence("sample-efficiency")),
         Part("dimension", "Where dimension decides: model-free against model-based in d = 2 and 10", "dimension",
-             _quick_run("dimension", network_methods=(), network_problems=()), "error_vs_d_lq.png",
+             _quick_run("dimension", network_methods=(), network_problems=(), seeds=DIMENSION_SEEDS), "error_vs_d_lq.png",
              _sentence("dimension")),
     )
 
@@ -126,7 +131,8 @@ def run_demo(out: str | Path = "demo", *, progress: bool = True) -> DemoResult:
     A part that raises is reported in ``report.md`` (which part, and why) and the demo goes on
     with the next; ``DemoResult.failures`` lists them, so that the caller can exit non-zero.
     """
-    with outdir.claim(out, STUDY, {"locomotion_steps": LOCOMOTION_STEPS}) as out:
+    with outdir.claim(out, STUDY, {"locomotion_steps": LOCOMOTION_STEPS, "locomotion_critics": list(LOCOMOTION_CRITICS),
+                                  "dimension_seeds": DIMENSION_SEEDS}) as out:
         return _demo(out, progress)
 
 
