@@ -1,6 +1,6 @@
 """System identification: fit the drift μ̂ and the diffusion D̂ of an SDE from its transitions.
 
-Model-based learning from samples (DESIGN.md §4.2): the same transitions a model-free critic
+Model-based learning from samples (docs/DESIGN.md §4.2): the same transitions a model-free critic
 learns from are used to estimate the SDE, whose fixed-policy HJB the ground-truth solvers then
 solve (the composition "fit, then solve" lives in ``studies.model_based``; this module imports no
 solver).
@@ -45,7 +45,7 @@ Model classes (least squares on stated features):
   (monomials, graded order, :func:`monomial_exponents`);
 * ``"linear-gaussian"``: μ̂(s, a) = A s + B a + c and a constant D̂ (the LQ problems' class).
 
-In d dimensions (DESIGN.md §4.3):
+In d dimensions (docs/DESIGN.md §4.2):
 
 * :func:`fit_linear_gaussian`: the LQ class itself, μ̂ = Âs + B̂a (d(d + k) drift coefficients,
   no intercept) and a constant D̂ (d(d + 1)/2), by normal equations and the residuals' second
@@ -57,21 +57,30 @@ In d dimensions (DESIGN.md §4.3):
 * :func:`fit_neural_drift`: an MLP μ̂(s, a) (flax + optax) fitted to Δs/Δt, with a constant D̂
   or an MLP Cholesky factor L̂(s, a), D̂ = L̂L̂ᵀ, fitted to the centred second moments.
 
-Walls: a reflected step's increment is not an SDE increment (DESIGN.md §4.2). By default the rows
-whose step was reflected (both steps for order 2) are dropped, and how many is reported. That
-alone does NOT remove the wall bias: it is selection on the response. A step from within
-≈ √(DΔt) of a wall that would have crossed it is dropped, one that stayed is kept, so the kept
-increments near a wall are biased away from it, by ≈ σ/√Δt per row over a layer of width
-≈ σ√Δt: an O(1) bias of the coefficients that does not vanish as Δt → 0 (measured on statediff1d,
-degree 3, Δt = 0.01, 10⁶ rows: the cubic drift coefficient comes out −3.5 for a true 0, 67
-standard errors off, with or without dropping the reflected rows). Selection on the REGRESSOR is
-harmless for a class that contains the truth, so with a ``domain`` the fit also drops every row
-whose state s_t lies within ``wall_margin`` of a wall; the default ("auto") is
-4·√(order·d̄·Δt), d̄ the largest diagonal entry of the mean of Δ₁Δ₁ᵀ/Δt over the rows, which
-leaves a crossing probability of about Φ(−4) ≈ 3·10⁻⁵ per kept row (the same statediff1d fit with
-a margin of 4√(0.75Δt) = 0.35: every coefficient within 1.1 standard errors of the truth). The
-margin costs rows: at the defaults, 2.6 % on ou1d, 12 % on lq2d and 26 % on statediff1d (Δt = 0.01,
-paths started uniformly in the box).
+Walls: a reflected step's increment is not an SDE increment (docs/DESIGN.md §4.2). The default
+treatment (``walls="unmirror"``) keeps every row: for a row whose step was reflected, each
+coordinate whose start lies within reach of a wall (4·√(d̄_iΔt), d̄_i the diagonal of the mean of
+Δ₁Δ₁ᵀ/Δt) has its observed end point mirrored back across the nearer wall, s′ ↦ 2w − s′, which
+for a single Euler–Maruyama step is exactly the free Euler end point the reflection folded (the
+fold is once unless a step is longer than the box). The un-mirrored increments are then free
+Euler increments, with no selection on the response and no rows lost. Limits: with substeps a
+flagged step's path may have touched the wall and come back, so its end point is then mirrored
+although the free path's end was inside (an O(substep) share of the flagged rows); in a corner a
+coordinate that did not cross can be mirrored too. Measured (sample-efficiency README, "walls"):
+on statediff1d at Δt = 0.1 the model's value error falls from 1.23 (dropping) to ≈ 0.05.
+
+The older treatment (``walls="drop"``) drops the rows whose step was reflected (both steps for
+order 2) and every row whose state lies within ``wall_margin`` of a wall, and warns once per fit
+with the fraction dropped. Dropping only the reflected rows does NOT remove the wall bias: it
+is selection on the response. A step from within ≈ √(DΔt) of a wall that would have crossed it
+is dropped, one that stayed is kept, so the kept increments near a wall are biased away from
+it, by ≈ σ/√Δt per row over a layer of width ≈ σ√Δt: an O(1) bias of the coefficients that does
+not vanish as Δt → 0 (measured on statediff1d, degree 3, Δt = 0.01, 10⁶ rows: the cubic drift
+coefficient comes out −3.5 for a true 0, 67 standard errors off, with or without dropping the
+reflected rows). Selection on the REGRESSOR is harmless for a class that contains the truth, so
+the margin ("auto": 4·√(order·d̄·Δt), d̄ the largest diagonal entry of the mean of Δ₁Δ₁ᵀ/Δt)
+removes the bias there, at a price: at Δt = 0.1 it drops up to 82–87 % of the rows and the fit
+is then an extrapolation over the box (statediff1d at Δt = 0.1 keeps |s| < 0.18).
 
 Uncertainty: standard errors from the cluster-robust sandwich, clustered by path,
 Cov(β̂) = (XᵀX)⁻¹ [Σ_paths (X_pᵀe_p)(X_pᵀe_p)ᵀ] (XᵀX)⁻¹. The residuals are heteroscedastic
@@ -195,6 +204,8 @@ class IdentifiedModel:
       wall_margin: the distance from the walls within which rows were dropped (0: none).
       clip_floor: the eigenvalue floor of :meth:`diffusion`.
       clipping: the :class:`ClippingReport` on the check box.
+      walls: the wall treatment ("unmirror", "drop"; module docstring).
+      n_unmirrored: rows whose end point(s) were mirrored back across a wall ("unmirror").
     """
 
     model_class: str
@@ -216,6 +227,8 @@ class IdentifiedModel:
     wall_margin: float
     clip_floor: float
     clipping: ClippingReport = field(repr=False)
+    walls: str = "drop"
+    n_unmirrored: int = 0
 
     # --- evaluation --------------------------------------------------------------------------
     def _inputs(self, s, a):
@@ -286,6 +299,7 @@ class IdentifiedModel:
                     state_dim=self.state_dim, action_dim=self.action_dim,
                     n_rows_total=self.n_rows_total, n_rows_used=self.n_rows_used, n_dropped=self.n_dropped,
                     n_reflected_dropped=self.n_reflected_dropped, wall_margin=self.wall_margin,
+                    walls=self.walls, n_unmirrored=self.n_unmirrored,
                     drift_exponents=self.drift_exponents.tolist(), drift_coef=self.drift_coef.tolist(),
                     drift_se=self.drift_se.tolist(), diffusion_exponents=self.diffusion_exponents.tolist(),
                     diffusion_coef=self.diffusion_coef.tolist(), diffusion_se=self.diffusion_se.tolist(),
@@ -330,9 +344,10 @@ def _check_choice(name, value, valid):
         raise ValueError(f"{name} must be one of {', '.join(map(str, valid))}, got {value!r}")
 
 
-def _rows(transitions: Transitions, order: int, drop_reflected: bool):
+def _rows(transitions: Transitions, order: int, drop_reflected: bool, free: np.ndarray | None = None):
     """Per-row arrays in the (P, T') layout of the paths: states, actions, Δ₁, Δ₂ (order 2), and
-    the reflected mark of the row (either step for order 2)."""
+    the reflected mark of the row (either step for order 2). ``free``: the (P, T, n) free increments
+    of :func:`_unmirrored` in place of the observed ones (then Δ₂ = Δ₁(t) + Δ₁(t+1), no marks)."""
     s = np.asarray(transitions.obs, np.float64)
     nxt = np.asarray(transitions.next_obs, np.float64)
     act = np.asarray(transitions.action, np.float64)
@@ -340,12 +355,14 @@ def _rows(transitions: Transitions, order: int, drop_reflected: bool):
         raise ValueError(f"transitions must have leading shape (n_paths, n_steps), got obs shape {s.shape}")
     refl = (np.zeros(s.shape[:2], bool) if transitions.reflected is None
             else np.asarray(transitions.reflected, bool))
-    d1 = nxt - s
+    d1 = nxt - s if free is None else free
+    if free is not None:
+        refl = np.zeros_like(refl)
     if order == 1:
         return s, act, d1, None, refl
     if s.shape[1] < 2:
         raise ValueError("order 2 needs paths of at least 2 steps (two consecutive steps per row)")
-    d2 = nxt[:, 1:] - s[:, :-1]
+    d2 = nxt[:, 1:] - s[:, :-1] if free is None else free[:, :-1] + free[:, 1:]
     return s[:, :-1], act[:, :-1], d1[:, :-1], d2, refl[:, :-1] | refl[:, 1:]
 
 
@@ -356,6 +373,34 @@ def _near_wall(s: np.ndarray, domain: Domain | None, margin: float | None) -> np
         raise ValueError("wall_margin needs the domain (a Box) whose walls it measures from")
     lo, hi = np.asarray(domain.lower), np.asarray(domain.upper)
     return np.any((s - lo < margin) | (hi - s < margin), axis=-1)
+
+
+WALLS = ("unmirror", "drop")
+"""The wall treatments of :func:`fit_drift_diffusion` (module docstring)."""
+
+
+def unmirror(start: np.ndarray, end: np.ndarray, reflected: np.ndarray, lower, upper, reach) -> tuple:
+    """End points of reflected steps mirrored back across the wall they were folded at.
+
+    For a row with ``reflected`` set, each coordinate i whose start lies within ``reach[i]`` of its
+    nearer wall w (the wall nearer to the observed end point) gets end_i ↦ 2w − end_i: the
+    inverse of one mirror fold, which for a single Euler step returns the free Euler end point.
+    start, end (..., n), reflected (...) → (the new end points, the (...) mask of rows changed)."""
+    lo, hi = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    reach = np.broadcast_to(np.asarray(reach, np.float64), lo.shape)
+    near_lo = (end - lo) <= (hi - end)
+    wall = np.where(near_lo, lo, hi)
+    within = np.abs(start - wall) < reach
+    flip = np.asarray(reflected, bool)[..., None] & within
+    return np.where(flip, 2.0 * wall - end, end), flip.any(axis=-1)
+
+
+def _warn_dropped(dropped: int, total: int, margin: float) -> None:
+    """One warning per fit: the share of rows the "drop" treatment discarded."""
+    if dropped:
+        warnings.warn(f"identification dropped {dropped} of {total} rows ({100.0 * dropped / total:.1f} %) at the "
+                      f"walls (reflected steps and a wall margin of {margin:.3g}); walls='unmirror' keeps them",
+                      stacklevel=3)
 
 
 def _least_squares(x: np.ndarray, y: np.ndarray, w: np.ndarray):
@@ -385,7 +430,7 @@ def _least_squares(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynomial", degree: int = 2,
                         order: int = 1, drop_reflected: bool = True, clip_floor: float | None = None,
                         use_actions: bool = True, dt: float | None = None, domain: Domain | None = None,
-                        wall_margin: float | str | None = "auto") -> IdentifiedModel:
+                        wall_margin: float | str | None = "auto", walls: str = "unmirror") -> IdentifiedModel:
     """Least-squares μ̂ and D̂ from transitions (module docstring for the estimators).
 
     Args:
@@ -403,9 +448,14 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
       dt: Δt, when ``transitions.dt`` is 0 (transitions from ``make_kernel``).
       domain: the Box of the problem: the check box of the clipping report and the walls of
         ``wall_margin`` (default: the bounding box of the states used, and no margin).
-      wall_margin: with a Box ``domain``, drop also every row whose state lies within this distance
-        of a wall (state units); "auto" (default): 4·√(order·d̄·Δt) (module docstring); None or 0:
-        no margin. A number needs ``domain``; "auto" without a Box domain is no margin.
+      wall_margin: ``walls="drop"`` only: with a Box ``domain``, drop also every row whose state lies
+        within this distance of a wall (state units); "auto" (default): 4·√(order·d̄·Δt) (module
+        docstring); None or 0: no margin. A number needs ``domain``; "auto" without a Box domain
+        is no margin.
+      walls: "unmirror" (default, with a Box ``domain`` and reflection marks: reflected end points
+        are mirrored back across the wall and every row is kept; ``drop_reflected`` and
+        ``wall_margin`` are then unused) or "drop" (drop reflected and near-wall rows; one warning
+        with the fraction dropped). Without a Box domain or marks, "unmirror" changes nothing.
 
     Returns:
       An :class:`IdentifiedModel`.
@@ -423,8 +473,15 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     if wall_margin is not None and wall_margin != "auto" and not (
             isinstance(wall_margin, (int, float, np.floating)) and math.isfinite(wall_margin) and wall_margin >= 0):
         raise ValueError(f"wall_margin must be 'auto', None or a finite number >= 0, got {wall_margin!r}")
-    s, act, d1, d2, refl = _rows(transitions, order, drop_reflected)
-    if wall_margin == "auto" and not isinstance(domain, Box) and refl.any():
+    _check_choice("walls", walls, WALLS)
+    n_unmirrored = 0
+    if walls == "unmirror" and isinstance(domain, Box) and transitions.reflected is not None:
+        free, n_unmirrored = _unmirrored(transitions, domain, step)
+        drop_reflected, wall_margin = False, None
+    else:
+        free = None
+    s, act, d1, d2, refl = _rows(transitions, order, drop_reflected, free)
+    if walls == "drop" and wall_margin == "auto" and not isinstance(domain, Box) and refl.any():
         warnings.warn(f"{int(refl.sum())} steps were reflected at a wall, but no domain was given: the rows near "
                       "the walls bias the fit even with the reflected ones dropped; pass domain= (the Box) for "
                       "the wall margin (hjb_toolkit.identify module docstring)", stacklevel=2)
@@ -441,6 +498,7 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     keep = ~(drop_refl | _near_wall(s, domain, wall_margin))
     if keep.sum() == 0:
         raise ValueError("no rows left after dropping the reflected and near-wall steps")
+    _warn_dropped(int(keep.size - keep.sum()), int(keep.size), float(wall_margin or 0.0))
     if model_class == "polynomial":
         check_polynomial_memory(keep.size, s.shape[0], n, k, int(degree))
     w = keep.astype(np.float64)
@@ -477,7 +535,22 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
                            diffusion_se=d_se, n_rows_total=n_total, n_rows_used=int(keep.sum()),
                            n_dropped=n_total - int(keep.sum()), n_reflected_dropped=int(drop_refl.sum()),
                            wall_margin=float(wall_margin or 0.0), clip_floor=floor,
-                           clipping=clipping_report(grid, lam[:, 0], floor, lo, hi))
+                           clipping=clipping_report(grid, lam[:, 0], floor, lo, hi), walls=walls,
+                           n_unmirrored=int(n_unmirrored))
+
+
+def _unmirrored(transitions: Transitions, domain: Box, step: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """The free increments of every step (reflected end points mirrored back, :func:`unmirror`,
+    reach per coordinate 4·√(d̄_iΔt), d̄_i the mean of Δ₁,i²/Δt over all rows), the rows'
+    reflection marks cleared, and how many rows changed."""
+    s = np.asarray(transitions.obs, np.float64)
+    nxt = np.asarray(transitions.next_obs, np.float64)
+    if s.ndim != 3:
+        raise ValueError(f"transitions must have leading shape (n_paths, n_steps), got obs shape {s.shape}")
+    refl = np.asarray(transitions.reflected, bool)
+    d_bar = np.mean((nxt - s).reshape(-1, s.shape[-1]) ** 2, axis=0) / step
+    new_end, changed = unmirror(s, nxt, refl, domain.lower, domain.upper, 4.0 * np.sqrt(d_bar * step))
+    return new_end - s, int(changed.sum())
 
 
 def _check_grid(box: Box) -> np.ndarray:

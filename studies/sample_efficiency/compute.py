@@ -23,12 +23,14 @@ The data (the same for every method of a cell): seed k gives ``N / steps_per_pat
 same transitions. The substeps make the data stand for samples of the continuous SDE at spacing Δt:
 on single Euler steps E[Δs | s] = μ̄(s)Δt exactly, which makes every first-order estimator of μ̄
 (PhiBE-1, the first-order model) exact on the simulator's own data and biases the second-order ones
-by −½Δt(∇μ̄)μ̄ — a property of the simulator, not of the methods; ds-dTD also gets a second, independent successor of every
+by −½Δt·Lμ̄ (= −½Δt(∇μ̄)μ̄ for a linear drift) — a property of the simulator, not of the methods; ds-dTD also gets a second, independent successor of every
 state (the simulator branches; the first successors are the same). Paths are short (10 steps by
 default) so that the states stay close to uniform in the box at every Δt (10 steps cover 1, 0.1 and
 0.01 time units at Δt = 0.1, 0.01, 0.001): the Δt sweep then changes the step, not the state
-distribution. Identification drops the rows reflected at a wall; the least-squares and network methods keep
-them unless ``mask_reflected``.
+distribution. Identification keeps the rows reflected at a wall, their end points mirrored back across
+it (``identify_walls``, hjb_toolkit.identify); the least-squares and network methods keep them unless
+``mask_reflected``. Every metric is scored on two regions, the whole box (the headline's, ``PRIMARY``) and
+its inner half, against the P2 FEM value on the box for every problem (:func:`score`).
 
 What PhiBE predicts (Y. Zhu, arXiv 2405.12535), and what is compared with it:
 
@@ -73,8 +75,9 @@ from rl.evaluation import Cell, fit_grid
 from studies.runtime import outdir
 from studies.runtime.contract import Progress, Render, StudyResult, resolve_progress
 from studies.runtime.executor import Executor, resolve_executor
-from studies.runtime.values import COLUMNS, Reference, reference, value_metrics
-from studies.sample_efficiency.config import (CLOSED_FORM, METHODS, NETWORKS, PRIMARY, STUDY, Method,
+from pde_solvers.reference import exact_reference
+from studies.runtime.values import Reference, value_metrics
+from studies.sample_efficiency.config import (CLOSED_FORM, METHODS, NETWORKS, PRIMARY, SCORE_COLUMNS, STUDY, Method,
                                               SampleEfficiencyConfig, method, preflight)
 from studies.sample_efficiency.tables import (best_dt, dt_slopes, headline, loglog_slope, make_tables, n_slopes,
                                               summarise, winners)
@@ -106,9 +109,32 @@ def simulate_cell(problem, dt: float, n_transitions: int, steps_per_path: int, s
     return replace(tr, dt=float(dt))
 
 
-def _state_sample(tr: Transitions, count: int) -> np.ndarray:
+def _state_sample(tr: Transitions, count: int, seed: int = 0) -> np.ndarray:
+    """A uniform random subset (without replacement) of ``count`` of all path states, every time
+    of every path alike (a stride over the flattened (path, step) array would alias with the path
+    length: a stride of 25 over 10-step paths sees only t ∈ {0, 5})."""
     obs = np.asarray(tr.obs, np.float64).reshape(-1, tr.obs.shape[-1])
-    return obs[:: max(1, -(-obs.shape[0] // count))]
+    if obs.shape[0] <= count:
+        return obs
+    return obs[np.random.default_rng(seed).choice(obs.shape[0], size=count, replace=False)]
+
+
+INNER_FRACTION = 0.5
+"""The inner region every table reports beside the whole box: the box shrunk about its centre to
+this fraction of its widths (the region where the whole-space LQ closed form agrees with the box's
+reflected value, pde_solvers.reference)."""
+
+
+def score(fit, ref: Reference) -> dict[str, float]:
+    """Every metric on both scoring regions: ``<metric>_grid`` and ``<metric>_train`` on the whole box
+    (the headline's region, :data:`studies.sample_efficiency.config.PRIMARY`), ``<metric>_inner`` and
+    ``<metric>_train_inner`` on the inner region (:data:`INNER_FRACTION`), for every problem alike."""
+    out = value_metrics(fit, ref)
+    inner = ref.region.shrink(INNER_FRACTION)
+    side = round(ref.points.shape[0] ** (1.0 / ref.region.dim))
+    for k, v in value_metrics(fit, replace(ref, points=inner.grid(side), region=inner)).items():
+        out[k.replace("_grid", "_inner") if k.endswith("_grid") else k.replace("_train", "_train_inner")] = v
+    return out
 
 
 # ----------------------------------------------------------------------------- one fit of each family
@@ -156,10 +182,11 @@ def fit_model_based(name: str, problem, tr: Transitions, config: SampleEfficienc
 
     m = METHODS[name]
     sol, model = model_based_value(problem, tr, model_class=m.detail, degree=config.identify_degree, order=m.order,
-                                   cells=config.cells_for(problem.dim))
+                                   cells=config.cells_for(problem.dim), walls=config.identify_walls)
     box = problem.domain
     coeffs = coefficient_errors(model, problem.drift, problem.diffusion, box.grid(64 if problem.dim == 1 else 16))
     notes = dict(rows_used=int(model.n_rows_used), rows_masked=int(model.n_dropped),
+                 rows_unmirrored=int(model.n_unmirrored),
                  drift_error=float(coeffs["drift"]), diffusion_error=float(coeffs["diffusion"]),
                  clipped_fraction=float(model.clipping.fraction))
     return fit_like(sol, states), notes
@@ -199,9 +226,12 @@ def collect(out: str | Path, config: SampleEfficiencyConfig) -> list[dict]:
 
 @functools.lru_cache(maxsize=8)
 def _reference(problem: str, cells: int, grid_points: int) -> Reference:
-    """:func:`studies.runtime.values.reference` of a registered problem (noise 1), once per process
-    (the study and, on a local executor, its cells share it; a Ray worker builds its own)."""
-    return reference(problems.spec(problem), 1.0, cells, grid_points)
+    """The exact value of a registered problem for this study: P2 FEM on its box for EVERY problem
+    (the LQ problems too: the data are reflected at the walls, so the box's Neumann value is the
+    truth on the whole box, and the whole-space closed form only on its inner half), once per
+    process (the study and, on a local executor, its cells share it; a Ray worker builds its own)."""
+    spec = problems.spec(problem)
+    return exact_reference(spec.make(), cells, grid_points)
 
 
 def reference_of(config: SampleEfficiencyConfig, problem: str) -> Reference:
@@ -300,7 +330,7 @@ def _closed_form_unit(config: SampleEfficiencyConfig, ref: Reference, pname: str
     rows: dict[str, list[dict]] = {m: [] for m in todo}
     for seed in range(config.seeds):
         tr = simulate_cell(problem, dt, n, config.steps_per_path, seed, config.substeps)
-        states = _state_sample(tr, config.state_sample)
+        states = _state_sample(tr, config.state_sample, seed)
         reflected = float(np.mean(np.asarray(tr.reflected)))
         for name in todo:
             t = time.perf_counter()
@@ -318,10 +348,10 @@ def _closed_form_fit(name: str, problem, tr, features, config: SampleEfficiencyC
             fit, notes = fit_least_squares(name, problem, tr, features, config, states)
         else:
             fit, notes = fit_model_based(name, problem, tr, config, states)
-        metrics = value_metrics(fit, ref)
+        metrics = score(fit, ref)
         notes["failure"] = ""
     except (ValueError, np.linalg.LinAlgError) as e:
-        metrics = {c: math.nan for c in COLUMNS}
+        metrics = {c: math.nan for c in SCORE_COLUMNS}
         notes = dict(failure=f"{type(e).__name__}: {str(e).strip().splitlines()[0] if str(e).strip() else ''}")
     return metrics, notes
 
@@ -367,7 +397,7 @@ def network_task(task: dict) -> dict:
     results = fit_grid(ref.problem, method(name).detail, [Cell(dt=d) for d in dts], seeds=seeds,
                        config=config.fit_config(n))
     seconds = time.perf_counter() - t0
-    rows = [[_row(pname, name, dt, n, r.seed, config, value_metrics(r, ref), seconds / (len(dts) * len(seeds)),
+    rows = [[_row(pname, name, dt, n, r.seed, config, score(r, ref), seconds / (len(dts) * len(seeds)),
                   final_loss=float(r.history["loss"][-1]), diverged=bool(r.diverged)) for r in res]
             for dt, res in zip(dts, results)]
     return {"rows": rows, "seconds": seconds}

@@ -9,17 +9,28 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from hjb_toolkit import problems
+from hjb_toolkit.identify import WALLS
 from hjb_toolkit.simulate import check_dt
 from rl import losses as L
 from rl.evaluation import SIMULATOR_PROVIDES, FitConfig
 from studies.runtime.contract import check_names, check_problems
+from studies.runtime.values import COLUMNS
 
 
 STUDY = "sample-efficiency"
 
 
-#: The metric the winners, slopes and trade-off are decided on (every metric is in the tables).
+#: The metric the winners, slopes, trade-off and headline are decided on: the relative L² error on the
+#: uniform grid of the WHOLE box, for every problem (every metric on both regions is in the tables).
 PRIMARY = "relative_grid"
+
+#: The region :data:`PRIMARY` is scored on, as the summary states it.
+PRIMARY_REGION = "the whole box"
+
+#: Every metric column of a row: studies.runtime.values.COLUMNS on the whole box (``_grid``, ``_train``)
+#: and the same on the inner half of the box (``_inner``, ``_train_inner``; compute.score).
+SCORE_COLUMNS = COLUMNS + tuple(c.replace("_grid", "_inner") for c in COLUMNS if c.endswith("_grid")) + tuple(
+    c.replace("_train", "_train_inner") for c in COLUMNS if c.endswith("_train"))
 
 
 @dataclass(frozen=True)
@@ -133,7 +144,7 @@ class SampleEfficiencyConfig:
     """Euler–Maruyama substeps per recorded step (hjb_toolkit.simulate.make_kernel): the data stand for
     samples of the continuous SDE at spacing Δt. With 1 the data are one Euler step each, on which
     first-order estimators of μ̄ (PhiBE-1, the first-order model) are exact and the second-order ones
-    carry an O(Δt) bias −½Δt(∇μ̄)μ̄ — a property of the simulator, not of the methods (module docstring)."""
+    carry an O(Δt) bias −½Δt·Lμ̄ (−½Δt(∇μ̄)μ̄ for a linear drift) — a property of the simulator, not of the methods (module docstring)."""
     network_methods: tuple[str, ...] = NETWORKS
     """Critic losses trained as networks (rl.evaluation.fit_grid) on the network subset (empty: no networks)."""
     network_problems: tuple[str, ...] = ("ou1d",)
@@ -158,10 +169,13 @@ class SampleEfficiencyConfig:
     """Degree of the polynomial class of the model-based methods (drift and diffusion)."""
     ridge: float = 0.0
     """Ridge of the least-squares solves (rl.least_squares)."""
+    identify_walls: str = "unmirror"
+    """The model-based methods' wall treatment (hjb_toolkit.identify: "unmirror" mirrors reflected end points
+    back and keeps every row; "drop" drops reflected and near-wall rows, the treatment before issue 29)."""
     mask_reflected: bool = False
     """Drop the transitions reflected at a wall from PhiBE-1/2 and the dTD losses' increment terms (off by
     default: rl.least_squares measured that masking worsens their fixed points; LSTD's and TD's bootstrap
-    are never masked). Identification always drops reflected rows (hjb_toolkit.identify's default)."""
+    are never masked). Identification keeps them (``identify_walls``)."""
     fem_cells_1d: int = 400
     """P2 FEM cells of the exact value and of the model-based solve in 1-D."""
     fem_cells_2d: int = 48
@@ -195,6 +209,8 @@ class SampleEfficiencyConfig:
             v = getattr(self, name)
             if not _is_count(v):
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.identify_walls not in WALLS:
+            raise ValueError(f"identify_walls must be one of {', '.join(WALLS)}, got {self.identify_walls!r}")
         if self.steps_per_path < 3:
             raise ValueError(f"steps_per_path must be >= 3 (PhiBE-2 and the second-order model need two steps, "
                              f"iv-dTD the previous one), got {self.steps_per_path}")
@@ -272,4 +288,4 @@ def preflight(config: SampleEfficiencyConfig) -> None:
 
 
 __all__ = ["CLOSED_FORM", "Method", "method", "METHODS", "NETWORKS", "PREDICTED_DT_SAMPLE_SLOPE",
-           "PREDICTED_N_SLOPE", "PRIMARY", "preflight", "SampleEfficiencyConfig", "STUDY"]
+           "PREDICTED_N_SLOPE", "PRIMARY", "PRIMARY_REGION", "preflight", "SCORE_COLUMNS", "SampleEfficiencyConfig", "STUDY"]

@@ -1,6 +1,6 @@
 """Model-based policy evaluation from samples: fit the SDE, then solve its HJB (issue 18, item 4).
 
-The method beside the model-free losses (DESIGN.md §4.2): from the transitions a critic would
+The method beside the model-free losses (docs/DESIGN.md §4.2): from the transitions a critic would
 learn from, :func:`hjb_toolkit.identify.fit_drift_diffusion` estimates μ̂ and D̂ on a stated class;
 the fitted :class:`~hjb_toolkit.FixedPolicyProblem` (μ̂, D̂, the TRUE reward rate ρ̄ and discount
 rate γ, the problem's box) is solved by :func:`pde_solvers.solve_fem`, the same solver that gives

@@ -8,8 +8,8 @@ import math
 import numpy as np
 
 from studies.runtime.stats import Interval, difference_interval, log_interval, mean_interval
-from studies.runtime.values import COLUMNS
-from studies.sample_efficiency.config import PREDICTED_DT_SAMPLE_SLOPE, PREDICTED_N_SLOPE, PRIMARY, method
+from studies.sample_efficiency.config import (PREDICTED_DT_SAMPLE_SLOPE, PREDICTED_N_SLOPE, PRIMARY,
+                                              SCORE_COLUMNS as COLUMNS, method)
 
 
 def _group(rows, keys) -> dict[tuple, list[dict]]:
@@ -26,7 +26,9 @@ def summarise(rows: list[dict]) -> list[dict]:
     for (prob, name, dt, n), rs in _group(rows, ("problem", "method", "dt", "n_transitions")).items():
         row = dict(problem=prob, method=name, family=rs[0]["family"], order=rs[0]["order"], dt=dt, n_transitions=n,
                    n_seeds=len(rs))
-        for col in COLUMNS:
+        for col in COLUMNS:  # both regions (whole box, inner half); a row from before has only the first
+            if col not in rs[0]:
+                continue
             i = log_interval([r[col] for r in rs])
             row.update({f"{col}_gmean": i.mean, f"{col}_low": i.low, f"{col}_high": i.high})
         row["seconds_per_fit"] = float(np.mean([r["seconds"] for r in rs]))

@@ -63,7 +63,8 @@ def _pseudo_truth(name, start, stop, model):
     s = tr.obs[start:stop].reshape(-1, problem.dim)
     lo, hi = problem.domain.lower, problem.domain.upper
     used = np.all((s - lo >= model.wall_margin) & (hi - s >= model.wall_margin), axis=1)
-    used &= ~tr.reflected[start:stop].reshape(-1)
+    if model.walls == "drop":  # "unmirror" keeps every row
+        used &= ~tr.reflected[start:stop].reshape(-1)
     drift, diffusion = (x[start * steps:stop * steps][used] for x in _truth(name))
     pts = s[used]
     iu = np.triu_indices(problem.dim)
@@ -75,17 +76,32 @@ def _pseudo_truth(name, start, stop, model):
     return project(drift, model.drift_exponents), project(diffusion[:, iu[0], iu[1]], model.diffusion_exponents)
 
 
+@pytest.mark.parametrize("walls", ["unmirror", "drop"])
 @pytest.mark.parametrize("name,model_class,degree", CASES)
-def test_coefficients_lie_within_three_standard_errors(name, model_class, degree):
+def test_coefficients_lie_within_three_standard_errors(name, model_class, degree, walls):
     # Euler–Maruyama data: the one-step estimator is unbiased for the simulator's μ̄ and D (module
-    # docstring), so there is no Δt bias to mind at order 1; the walls are handled by the default
-    # wall margin. 2·10⁵ rows; one fixed seed, so the test is deterministic.
+    # docstring), so there is no Δt bias to mind at order 1. The walls: "unmirror" (default) keeps
+    # every row, the reflected end points mirrored back (exactly the free Euler end point on one
+    # Euler step, up to corners in 2-D); "drop" drops the reflected rows and the wall margin.
+    # 2·10⁵ rows; one fixed seed, so the test is deterministic.
     problem = _problem(name)
     tr = _paths(_data(name), 0, 2000)
-    model = fit_drift_diffusion(tr, model_class=model_class, degree=degree, domain=problem.domain)
+    if walls == "drop":
+        with pytest.warns(UserWarning, match=r"dropped \d+ of 200000 rows \(\d+\.\d %\)"):
+            model = fit_drift_diffusion(tr, model_class=model_class, degree=degree, domain=problem.domain,
+                                        walls="drop")
+    else:
+        model = fit_drift_diffusion(tr, model_class=model_class, degree=degree, domain=problem.domain)
     mu, d = _pseudo_truth(name, 0, 2000, model)
     assert model.n_rows_used + model.n_dropped == model.n_rows_total == 200_000
-    assert 0 < model.n_dropped < 0.5 * model.n_rows_total and model.wall_margin > 0
+    if walls == "drop":
+        assert 0 < model.n_dropped < 0.5 * model.n_rows_total and model.wall_margin > 0
+    else:
+        assert model.n_dropped == 0 and model.wall_margin == 0 and model.walls == "unmirror"
+        # a flagged row is un-mirrored when it starts within reach 4σ√Δt of a wall: one that starts
+        # farther took a > 4σ step (measured: 1 of 4566 on statediff1d); allow 0.1 %
+        flagged = int(np.sum(tr.reflected))
+        assert 0.999 * flagged <= model.n_unmirrored <= flagged
     z_mu = (model.drift_coef - mu) / model.drift_se
     z_d = (model.diffusion_coef - d) / model.diffusion_se
     assert np.all(np.abs(z_mu) < 3.0), z_mu
@@ -99,10 +115,29 @@ def test_dropping_only_reflected_rows_leaves_the_wall_bias():
     problem = _problem("statediff1d")
     tr = _paths(_data("statediff1d"), 0, 2000)
     for drop in (True, False):
-        model = fit_drift_diffusion(tr, degree=5, domain=problem.domain, wall_margin=None, drop_reflected=drop)
+        model = fit_drift_diffusion(tr, degree=5, domain=problem.domain, wall_margin=None, drop_reflected=drop,
+                                    walls="drop")
         mu, _ = _pseudo_truth("statediff1d", 0, 2000, model)
         assert np.max(np.abs((model.drift_coef - mu) / model.drift_se)) > 10.0
         assert (model.n_reflected_dropped > 0) == drop
+
+
+def test_unmirror_returns_the_free_euler_end_point():
+    # One Euler step folded by the simulator's mirror (hjb_toolkit.simulate.reflect) is undone
+    # exactly: free end x outside [−1, 1] ↦ reflect(x) ↦ x. A step that stayed inside, a flagged
+    # step's coordinate far from every wall, and an unflagged step are left alone.
+    from hjb_toolkit.identify import unmirror
+    from hjb_toolkit.simulate import reflect
+
+    start = np.array([[0.95, 0.0], [-0.97, 0.5], [0.2, 0.1], [0.99, 0.99]])
+    free = np.array([[1.08, 0.03], [-1.05, 0.45], [0.25, 0.12], [1.02, 1.01]])
+    flagged = np.array([True, True, False, True])
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    with jax.enable_x64(True):
+        folded = np.asarray(reflect(jnp.asarray(free), jnp.asarray(lo), jnp.asarray(hi)))
+    back, changed = unmirror(start, folded, flagged, lo, hi, reach=0.3)
+    np.testing.assert_allclose(back, free, rtol=0, atol=1e-12)
+    assert changed.tolist() == [True, True, False, True]
 
 
 @pytest.mark.parametrize("name,model_class,degree", [CASES[0]] + [pytest.param(*c, marks=pytest.mark.slow)
