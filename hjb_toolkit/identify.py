@@ -60,14 +60,21 @@ In d dimensions (docs/DESIGN.md §4.2):
 Walls: a reflected step's increment is not an SDE increment (docs/DESIGN.md §4.2). The default
 treatment (``walls="unmirror"``) keeps every row: for a row whose step was reflected, each
 coordinate whose start lies within reach of a wall (4·√(d̄_iΔt), d̄_i the diagonal of the mean of
-Δ₁Δ₁ᵀ/Δt) has its observed end point mirrored back across the nearer wall, s′ ↦ 2w − s′, which
-for a single Euler–Maruyama step is exactly the free Euler end point the reflection folded (the
-fold is once unless a step is longer than the box). The un-mirrored increments are then free
-Euler increments, with no selection on the response and no rows lost. Limits: with substeps a
-flagged step's path may have touched the wall and come back, so its end point is then mirrored
-although the free path's end was inside (an O(substep) share of the flagged rows); in a corner a
-coordinate that did not cross can be mirrored too. Measured (sample-efficiency README, "walls"):
-on statediff1d at Δt = 0.1 the model's value error falls from 1.23 (dropping) to ≈ 0.05.
+Δ₁Δ₁ᵀ/Δt) has its observed end point mirrored back across the wall nearer that end point,
+s′ ↦ 2w − s′. For a single Euler–Maruyama step this is exactly the free Euler end point the
+reflection folded (one fold unless a step is longer than the box), so the increments are free
+Euler increments, with no selection on the response and no row lost. In a corner a coordinate
+that did not cross can be mirrored too.
+
+On data from the continuous process (a path monitored at many substeps, or measured), a flagged
+step's path may have touched the wall and come back: by the reflection principle (zero local
+drift), of the paths that touched and end at distance d from the wall, half have their free end
+across and half inside. ``walls="split"`` uses that posterior: each flagged row counts as two
+rows, observed and mirrored back, of weight ½ each (the least squares then fits the conditional
+mean of the first and second moments). Measured on the sample-efficiency data (10 substeps per
+step; docs/results/sample-efficiency/README.md, "walls"): "split" is as good as dropping where
+dropping works and far better where it does not (statediff1d at Δt = 0.1: value error ≈ 0.03
+against 1.05–1.45), while "unmirror" is 1.5–3× worse than dropping at Δt ≤ 0.01 on these data.
 
 The older treatment (``walls="drop"``) drops the rows whose step was reflected (both steps for
 order 2) and every row whose state lies within ``wall_margin`` of a wall, and warns once per fit
@@ -375,7 +382,12 @@ def _near_wall(s: np.ndarray, domain: Domain | None, margin: float | None) -> np
     return np.any((s - lo < margin) | (hi - s < margin), axis=-1)
 
 
-WALLS = ("unmirror", "drop")
+WALLS = ("unmirror", "split", "drop")
+
+#: The weight of the mirrored-back end point of a flagged step under walls="split": the reflection
+#: principle's posterior for a continuously monitored path with negligible local drift (of the paths
+#: that touched the wall and end at distance d from it, half have their free end across, half inside).
+SPLIT_WEIGHT = 0.5
 """The wall treatments of :func:`fit_drift_diffusion` (module docstring)."""
 
 
@@ -453,9 +465,11 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
         docstring); None or 0: no margin. A number needs ``domain``; "auto" without a Box domain
         is no margin.
       walls: "unmirror" (default, with a Box ``domain`` and reflection marks: reflected end points
-        are mirrored back across the wall and every row is kept; ``drop_reflected`` and
-        ``wall_margin`` are then unused) or "drop" (drop reflected and near-wall rows; one warning
-        with the fraction dropped). Without a Box domain or marks, "unmirror" changes nothing.
+        are mirrored back across the wall and every row is kept; exact on single Euler steps),
+        "split" (each reflected row half observed, half mirrored back: for data from the
+        continuous process, e.g. substeps), ``drop_reflected`` and ``wall_margin`` then unused; or
+        "drop" (drop reflected and near-wall rows; one warning with the fraction dropped). Without
+        a Box domain or marks, "unmirror" and "split" change nothing.
 
     Returns:
       An :class:`IdentifiedModel`.
@@ -474,13 +488,20 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
             isinstance(wall_margin, (int, float, np.floating)) and math.isfinite(wall_margin) and wall_margin >= 0):
         raise ValueError(f"wall_margin must be 'auto', None or a finite number >= 0, got {wall_margin!r}")
     _check_choice("walls", walls, WALLS)
-    n_unmirrored = 0
-    if walls == "unmirror" and isinstance(domain, Box) and transitions.reflected is not None:
-        free, n_unmirrored = _unmirrored(transitions, domain, step)
+    n_unmirrored, weight = 0, None
+    if walls != "drop" and isinstance(domain, Box) and transitions.reflected is not None:
+        free, changed = _unmirrored(transitions, domain, step)
+        n_unmirrored = int(changed.sum())
         drop_reflected, wall_margin = False, None
     else:
         free = None
     s, act, d1, d2, refl = _rows(transitions, order, drop_reflected, free)
+    if free is not None and walls == "split":
+        observed = np.asarray(transitions.next_obs, np.float64) - np.asarray(transitions.obs, np.float64)
+        s, act, d1, d2, weight = _split_rows(np.asarray(transitions.obs, np.float64),
+                                             np.asarray(transitions.action, np.float64), observed, free, changed,
+                                             order, SPLIT_WEIGHT)
+        refl = np.zeros(s.shape[:2], bool)
     if walls == "drop" and wall_margin == "auto" and not isinstance(domain, Box) and refl.any():
         warnings.warn(f"{int(refl.sum())} steps were reflected at a wall, but no domain was given: the rows near "
                       "the walls bias the fit even with the reflected ones dropped; pass domain= (the Box) for "
@@ -501,7 +522,7 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     _warn_dropped(int(keep.size - keep.sum()), int(keep.size), float(wall_margin or 0.0))
     if model_class == "polynomial":
         check_polynomial_memory(keep.size, s.shape[0], n, k, int(degree))
-    w = keep.astype(np.float64)
+    w = keep.astype(np.float64) if weight is None else weight
     if model_class == "polynomial":
         e_mu = e_d = monomial_exponents(n + k, int(degree))
     else:
@@ -524,7 +545,7 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     else:
         z = (4.0 * centred(d1, step) - centred(d2, 2.0 * step)) / (2.0 * step)
     d_coef, d_se, _ = _least_squares(_features(x_in, e_d), z, w)
-    n_total = int(keep.size)
+    n_total = int(keep.size) if weight is None else int(round(weight.sum()))
     lo, hi = _check_box(x_in[keep], domain, n)
     grid = _check_grid(Box(lo, hi))
     lam = np.linalg.eigvalsh(_symmetric(grid, e_d, d_coef, n))
@@ -532,8 +553,8 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     return IdentifiedModel(model_class=model_class, degree=int(degree) if model_class == "polynomial" else 1,
                            order=int(order), state_dim=n, action_dim=k, dt=step, drift_exponents=e_mu,
                            diffusion_exponents=e_d, drift_coef=mu_coef, drift_se=mu_se, diffusion_coef=d_coef,
-                           diffusion_se=d_se, n_rows_total=n_total, n_rows_used=int(keep.sum()),
-                           n_dropped=n_total - int(keep.sum()), n_reflected_dropped=int(drop_refl.sum()),
+                           diffusion_se=d_se, n_rows_total=n_total, n_rows_used=int(round(w.sum())),
+                           n_dropped=n_total - int(round(w.sum())), n_reflected_dropped=int(drop_refl.sum()),
                            wall_margin=float(wall_margin or 0.0), clip_floor=floor,
                            clipping=clipping_report(grid, lam[:, 0], floor, lo, hi), walls=walls,
                            n_unmirrored=int(n_unmirrored))
@@ -550,7 +571,30 @@ def _unmirrored(transitions: Transitions, domain: Box, step: float) -> tuple[np.
     refl = np.asarray(transitions.reflected, bool)
     d_bar = np.mean((nxt - s).reshape(-1, s.shape[-1]) ** 2, axis=0) / step
     new_end, changed = unmirror(s, nxt, refl, domain.lower, domain.upper, 4.0 * np.sqrt(d_bar * step))
-    return new_end - s, int(changed.sum())
+    return new_end - s, changed
+
+
+def _split_rows(s, act, observed, free, changed, order: int, q: float):
+    """walls="split": every flagged step stands for two weighted rows, its observed increment
+    (weight 1 − q) and its mirrored-back one (weight q); unflagged steps one row of weight 1 (the
+    second copy weight 0). Least squares with these weights uses the conditional mean of each row's
+    targets under the posterior q (first AND second moments, so μ̂ and D̂ alike). Order 2 combines
+    the two steps' choices (four copies, weights multiplied). The copies sit along the time axis, so
+    the standard errors still cluster by path. Returns s, actions, Δ₁, Δ₂ (or None), weights."""
+    wb = np.where(changed, q, 0.0)
+    wa = 1.0 - wb
+    if order == 1:
+        return (np.concatenate([s, s], axis=1), np.concatenate([act, act], axis=1),
+                np.concatenate([observed, free], axis=1), None, np.concatenate([wa, wb], axis=1))
+    inc, wts = (observed, free), (wa, wb)
+    d1s, d2s, ws = [], [], []
+    for i in (0, 1):
+        for j in (0, 1):
+            d1s.append(inc[i][:, :-1])
+            d2s.append(inc[i][:, :-1] + inc[j][:, 1:])
+            ws.append(wts[i][:, :-1] * wts[j][:, 1:])
+    return (np.concatenate([s[:, :-1]] * 4, axis=1), np.concatenate([act[:, :-1]] * 4, axis=1),
+            np.concatenate(d1s, axis=1), np.concatenate(d2s, axis=1), np.concatenate(ws, axis=1))
 
 
 def _check_grid(box: Box) -> np.ndarray:

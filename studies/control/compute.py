@@ -79,14 +79,13 @@ from rl import envs as rl_envs
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, STUDY, ControlConfig, EvaluationConfig,
-                                    LearnerConfig, Run)
-from studies.control.tables import (curve_rows, final_rows, format_log, headline, info_row, log_interval,
+from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, LEARNER_VARIANTS, LEARNERS, STUDY,
+                                    ControlConfig, EvaluationConfig, LearnerConfig, Run)
+from studies.control.tables import (curve_rows, final_rows, format_log, format_ratio, headline, info_row, log_interval,
                                     median_interval, steps_text, steps_to_threshold, threshold_rows)
 from studies.runtime import resources, rungrid
 from studies.runtime.contract import Progress, Render, StudyResult
 from studies.runtime.rungrid import FINAL_FRACTION
-from studies.runtime.stats import mean_interval
 
 
 # ----------------------------------------------------------------------------- the reference
@@ -565,7 +564,7 @@ def run_one(task: dict) -> dict:
     """Train one run (its seeds vmapped) with the exact evaluation after every chunk, or run the
     model-based learner (critic :data:`LEARNER`); a module-level function for Ray. Resumes from a
     checkpoint in ``task["dir"]``; writes ``run.json`` last, which marks the run finished."""
-    if task["critic"] == LEARNER:
+    if task["critic"] in LEARNERS:
         return run_learner(task)
     d = Path(task["dir"])
     cfg = run_config(task)
@@ -594,27 +593,37 @@ def run_one(task: dict) -> dict:
 
 
 def run_learner(task: dict) -> dict:
-    """The model-based learner on one env, ``seeds`` seeds: ``learned.csv`` (a row per seed and
-    budget) and ``run.json`` (final = the largest budget's values per seed)."""
+    """A model-based learner (``task["critic"]``, one of :data:`LEARNER_VARIANTS`) on one env,
+    ``seeds`` seeds: ``learned.csv`` (a row per seed and budget) and ``run.json`` (final = the
+    largest budget's values per seed)."""
     from studies.control import learned as control_learned  # fits through hjb_toolkit.identify
 
     d = Path(task["dir"])
     d.mkdir(parents=True, exist_ok=True)
     evaluation = EvaluationConfig(**task["evaluation"])
     learner = LearnerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in task["learner"].items()})
+    behaviour, reward = LEARNER_VARIANTS[task["critic"]]
     t0 = time.perf_counter()
     env = rl_envs.make_env(task["env"])
     ref = reference(env.problem, (evaluation.seed, evaluation.initial_states), evaluation.reference_cells)
     s0 = initial_states(env, evaluation.seed, evaluation.initial_states)
     log = print if task.get("progress", True) else None
+    streams = [None] * task["seeds"]
+    if behaviour == "ppo":
+        ppo = dict(task, critic=learner.ppo_critic, overrides=[tuple(kv) for kv in task["overrides"]])
+        data = control_learned.ppo_stream(task["env"], task["seeds"], int(max(learner.budgets)), ppo)
+        streams = [dataclasses.replace(data, **{f: None if getattr(data, f) is None else getattr(data, f)[k][None]
+                                                for f in ("obs", "action", "reward", "next_obs", "reflected")})
+                   for k in range(task["seeds"])]
     rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
-        task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log)]
+        task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log, behaviour=behaviour,
+        reward=reward, stream=streams[k], name=task["critic"])]
     write_csv(d / "learned.csv", rows)
     top = max(r["budget"] for r in rows)
     final = {c: [r[c] for r in rows if r["budget"] == top] for c in ("J", "J_ratio", "regret")}
     summary = {"run": dataclasses.asdict(Run(task["problem"], task["critic"], task["env"])), "seeds": task["seeds"],
                "final": final, "reference": ref.method, "J_star": ref.J_star, "J_ref": ref.J_ref,
-               "wall_seconds": time.perf_counter() - t0}
+               "behaviour": behaviour, "reward": reward, "wall_seconds": time.perf_counter() - t0}
     write_json(d / "run.json", summary)
     return summary
 
@@ -632,7 +641,7 @@ def read_curves(d: Path) -> dict[str, np.ndarray]:
 def run_curves(out: Path, run: Run) -> dict[str, np.ndarray]:
     """The per-seed curves of one run of the grid (PPO's or the learner's)."""
     d = rungrid.run_dir(out, run)
-    return read_learned(d) if run.critic == LEARNER else read_curves(d)
+    return read_learned(d) if run.critic in LEARNERS else read_curves(d)
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -643,10 +652,9 @@ def _task(config: ControlConfig, run: Run, d: Path, verbose: bool) -> dict:
 
 
 def _report(summary: dict) -> str:
-    ratio = mean_interval(summary["final"]["J_ratio"])
     overhead = summary.get("evaluation_overhead")
     extra = f", evaluation overhead {100 * overhead:.0f} %" if overhead is not None else ""
-    return f"J/J* {ratio.format()}, regret {format_log(summary['final']['regret'])}{extra}"
+    return f"J/J* {format_ratio(summary['final']['J_ratio'])}, regret {format_log(summary['final']['regret'])}{extra}"
 
 
 def grid(config: ControlConfig) -> rungrid.Grid:
@@ -660,7 +668,7 @@ def grid(config: ControlConfig) -> rungrid.Grid:
 def check_memory(config: ControlConfig, run: Run) -> None:
     """Refuse (`studies.runtime.resources.ResourceError`, naming --seeds) a PPO run whose seeds would not fit in
     memory, before the grid writes or starts anything (the learner's fits are small)."""
-    if run.critic != LEARNER:
+    if run.critic not in LEARNERS:
         cfg = run_config(_task(config, run, Path("."), False))
         resources.check_ppo(cfg, envs_flag=False, what=run.key)
 

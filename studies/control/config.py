@@ -14,7 +14,18 @@ from rl import sde_env
 from studies.runtime.contract import check_names
 
 LEARNER = "model-based"
-"""The learner's name in the study's tables and figures."""
+"""The learner's name in the study's tables and figures: PD-plus-noise behaviour data, exact reward."""
+
+LEARNER_VARIANTS = {
+    LEARNER: ("pd", "exact"),
+    "model-based-ppo-data": ("ppo", "exact"),
+    "model-based-fitted-reward": ("pd", "fitted"),
+}
+"""The model-based learners, name → (behaviour, reward): the data from the registry's hand-tuned PD
+controller plus noise or PPO's own first N env steps (`studies.control.learned.ppo_stream`), the
+reward rate given exactly or fitted from the data (`studies.control.learned.fit_reward`)."""
+
+LEARNERS = tuple(LEARNER_VARIANTS)
 
 
 @dataclass(frozen=True)
@@ -22,12 +33,18 @@ class LearnerConfig:
     """The model-based learner.
 
     Fields:
-      budgets: N, environment steps of data per fit (each an independent collection).
+      budgets: N, environment steps of data per fit, nested: one stream per seed, budget N its first
+        N steps.
       behaviour_std: exploration noise of the behaviour policy, agent units (|a| ≤ 1 after clip).
       degree: total degree of the polynomial class (non-LQ problems).
       cells: FEM cells per axis of the policy iteration on the fitted model.
       tol: policy iteration's stopping tolerance (relative value change).
       max_iterations: policy iteration's most evaluations.
+      reward_degree: total degree in (s, u) of the fitted reward rate (model-based-fitted-reward).
+      variants: the learners run (names of :data:`LEARNER_VARIANTS`).
+      ppo_critic: the PPO run whose first N env steps feed model-based-ppo-data (same env, seed,
+        preset and overrides as the study's PPO runs; its first steps depend on the critic only
+        after PPO's first update).
     """
 
     budgets: tuple[int, ...] = (1_000, 4_000, 16_000)
@@ -36,6 +53,9 @@ class LearnerConfig:
     cells: int = 24
     tol: float = 1e-4
     max_iterations: int = 10
+    reward_degree: int = 4
+    variants: tuple[str, ...] = LEARNERS
+    ppo_critic: str = "td"
 
     def __post_init__(self):
         if not self.budgets:
@@ -45,7 +65,9 @@ class LearnerConfig:
                 raise ValueError(f"budgets must be integers >= 2 (env steps), got {n!r}")
         if not (math.isfinite(self.behaviour_std) and self.behaviour_std > 0):
             raise ValueError(f"behaviour_std must be finite and > 0, got {self.behaviour_std!r}")
-        for name, low in (("degree", 1), ("cells", 2), ("max_iterations", 1)):
+        check_names("variants", tuple(self.variants), LEARNERS)
+        check_names("ppo_critic", (self.ppo_critic,), rl_losses.critic_names())
+        for name, low in (("degree", 1), ("cells", 2), ("max_iterations", 1), ("reward_degree", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
@@ -120,7 +142,8 @@ class ControlConfig:
     """the model-based learner (studies.control.learned.LearnerConfig) run beside PPO on every problem
     and Δt, ``seeds`` seeds; None: PPO only"""
     threshold: float = 0.05
-    """the regret whose first crossing the summary reports (env steps to reach it)"""
+    """the regret the summary reports env steps to: the first evaluation after which the regret stays at or
+    below it to the end of the run (and, beside it, the first touch)"""
 
     @classmethod
     def quick(cls, **overrides) -> "ControlConfig":
@@ -158,7 +181,7 @@ class ControlConfig:
             raise ValueError(f"threshold must be a regret in (0, 1), got {self.threshold!r}")
 
     def runs(self) -> list["Run"]:
-        learners = (LEARNER,) if self.learner is not None else ()
+        learners = tuple(self.learner.variants) if self.learner is not None else ()
         return [Run(p, c, sde_env.env_name(p, dt)) for p in self.problems for dt in self.dts
                 for c in self.critics + learners]
 
@@ -187,5 +210,6 @@ BASELINE = "zero action"
 """J_ref of the normalised regret: the policy a ≡ 0 (no control), evaluated on the same box."""
 
 
-__all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "LEARNER", "LearnerConfig", "Run",
+__all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "LEARNER", "LEARNERS", "LEARNER_VARIANTS",
+           "LearnerConfig", "Run",
            "STUDY"]

@@ -21,8 +21,8 @@ from matplotlib.figure import Figure
 
 from hjb_toolkit.io import save_figure, write_text
 from rl import sde_env
-from studies.control.config import BASELINE, LEARNER
-from studies.control.tables import format_log
+from studies.control.config import BASELINE, LEARNERS
+from studies.control.tables import format_log, format_ratio
 from studies.runtime.contract import format_value
 from studies.runtime.rungrid import FINAL_FRACTION, mean_text, read_table
 from studies.runtime.stats import difference_interval
@@ -50,7 +50,7 @@ def _panel(ax, rows: Sequence[Mapping], env: str, critics: Sequence[str], colour
         x, centre, lo, hi = _series(rows, (env, critic), quantity)
         if not x.size:
             continue
-        learned = critic == LEARNER
+        learned = critic in LEARNERS
         ax.plot(x, centre, color=colours[critic], label=critic, **(dict(marker="o", ms=4) if learned else {}))
         ax.fill_between(x, lo, hi, color=colours[critic], alpha=0.2)
         if quantity == "regret" and not learned:
@@ -91,29 +91,52 @@ def _log_text(values) -> str:
     return format_log(np.asarray(values, float))
 
 
+def _learner_text(config) -> str:
+    if config.learner is None:
+        return ""
+    facts = {"model-based": "data from the registry's hand-tuned PD controller plus N(0, "
+                            f"{format_value(config.learner.behaviour_std)}²) exploration noise, the reward rate "
+                            "given exactly",
+             "model-based-ppo-data": f"data = PPO's own first N env steps (the {config.learner.ppo_critic} run's "
+                                     "rollouts, replayed with its keys), the reward rate given exactly",
+             "model-based-fitted-reward": "the PD-plus-noise data, the reward rate fitted from the data "
+                                          f"(polynomial of degree {config.learner.reward_degree} in (s, u))"}
+    return (f"Model-based learners (fit μ̂, D̂ from N env steps, solve the fitted HJB, run the feedback): budgets "
+            f"{', '.join(str(b) for b in config.learner.budgets)} env steps, nested (one data stream per seed, "
+            "budget N its first N steps); "
+            + "; ".join(f"{name}: {facts.get(name, name)}" for name in config.learner.variants if name in LEARNERS)
+            + ". ")
+
+
 def _intro(config) -> list[str]:
-    learner = (f"model-based: budgets {', '.join(str(b) for b in config.learner.budgets)} env steps of data per "
-               "fit. " if config.learner is not None else "")
     return ["# Model-free against model-based control (hjbtk study control)", "",
             f"{config.seeds} seeds per run; PPO: {config.timesteps} environment steps per seed, exact evaluation "
-            f"every {config.eval_every} PPO updates (FEM P1, {config.evaluation.cells} cells per axis); " + learner
+            f"every {config.eval_every} PPO updates (FEM P1, {config.evaluation.cells} cells per axis). "
+            + _learner_text(config)
             + "J* is the optimum of the problem the env poses (policy iteration on its box with its action "
             f"clipping); regret = (J* − J)/(J* − J_ref), J_ref the {BASELINE} policy (0 = optimal, 1 = no better "
             f"than no control). Final values: the last {int(100 * FINAL_FRACTION)} % of PPO's steps, the "
             "model-based learner's largest budget. Regrets, errors and gaps: geometric means with 95 % log-scale "
-            "intervals over seeds; J/J*: Student intervals; Δ vs td: Welch 95 % intervals.", ""]
+            "intervals over seeds; J/J*: 1 + the geometric mean of J/J* − 1 with its log-scale interval (J/J* ≥ 1, "
+            "and J/J* − 1 is the regret times a constant of the problem); Δ vs td: Welch 95 % intervals.", ""]
 
 
 def _threshold_section(config, hits: Sequence[Mapping]) -> list[str]:
     lines = [f"## Environment steps to reach a regret of {format_value(config.threshold)}", "",
-             "Median over seeds, percentile-bootstrap 95 % interval; '> budget': not reached within the run "
-             "(censored). PPO: its stochastic policy π_k and its mean action μ_k run deterministically.", "",
-             "| problem | env | learner | policy | steps (median) | 95 % interval | reached | per seed |",
-             "|---|---|---|---|---|---|---|---|"]
+             "Steps: the first evaluation after which the regret stays at or below the threshold at every later "
+             "evaluation to the end of the run; first touch: the first evaluation at or below it (the curve may "
+             "bounce back above). Median over seeds, percentile-bootstrap 95 % interval; '> budget': not reached "
+             "within the run (censored). PPO: its stochastic policy π_k and its mean action μ_k run "
+             "deterministically.", "",
+             "| problem | env | learner | policy | steps (median) | 95 % interval | reached | per seed | first touch "
+             "(median) | first touch per seed |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for h in hits:
-        policy = "learned feedback" if h["critic"] == LEARNER else ("π_k" if h["quantity"] == "regret" else "μ_k")
+        policy = "learned feedback" if h["critic"] in LEARNERS else ("π_k" if h["quantity"] == "regret" else "μ_k")
+        touch = h.get("first_touch_median", math.nan)
         lines.append(f"| {h['problem']} | {h['env']} | {h['critic']} | {policy} | {_steps(h['median'])} | "
-                     f"[{_steps(h['low'])}, {_steps(h['high'])}] | {h['reached']}/{h['seeds']} | {h['per_seed']} |")
+                     f"[{_steps(h['low'])}, {_steps(h['high'])}] | {h['reached']}/{h['seeds']} | {h['per_seed']} | "
+                     f"{_steps(touch)} | {h.get('first_touch_per_seed', '')} |")
     return lines
 
 
@@ -142,11 +165,11 @@ def _delta(s: Mapping, td: Mapping | None, column: str) -> str:
 
 def _final_line(run: tuple, s: Mapping, td: Mapping | None, info: Mapping) -> str:
     problem, env, critic = run
-    if critic == LEARNER:
-        return (f"| {problem} | {env} | {critic} | {mean_text(s['J_ratio'])} | {_log_text(s['regret'])} | "
+    if critic in LEARNERS:
+        return (f"| {problem} | {env} | {critic} | {format_ratio(s['J_ratio'])} | {_log_text(s['regret'])} | "
                 "— | — | — | — | — | — | — | — | — | — |")
     overhead = float(info.get("evaluation_overhead", math.nan))
-    cells = [mean_text(s["J_ratio"]), _log_text(s["regret"]), _log_text(s["regret_mean"]),
+    cells = [format_ratio(s["J_ratio"]), _log_text(s["regret"]), _log_text(s["regret_mean"]),
              format_value(float(info.get("exploration_regret", math.nan)), 3)]
     cells += [_log_text(s[c]) for c in ("critic_relative_onpolicy", "critic_centred_onpolicy", "critic_h1_onpolicy",
                                         "action_gap")]

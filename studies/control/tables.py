@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from studies.control.config import LEARNER, Run
+from studies.control.config import LEARNERS, Run
 from studies.runtime.contract import format_value
 from studies.runtime.stats import mean_interval
 
@@ -50,11 +50,40 @@ def format_log(values) -> str:
 
 
 def steps_to_threshold(x: np.ndarray, regret: np.ndarray, threshold: float) -> np.ndarray:
-    """Per seed (rows of ``regret``, (seeds, P) at env steps ``x``): the first x whose regret is
-    ≤ ``threshold``; inf where it never is (censored at the budget)."""
+    """Per seed (rows of ``regret``, (seeds, P) at env steps ``x``): the first x after which the
+    regret stays ≤ ``threshold`` at every later evaluation to the end of the run; inf where the last
+    evaluation is above it (censored at the budget). A NaN evaluation counts as above."""
+    above = ~(np.asarray(regret, float) <= threshold)  # NaN → above
+    p = above.shape[1]
+    # index of the last evaluation above the threshold, −1 if none: the curve stays below from the next one
+    last = np.where(above.any(axis=1), p - 1 - np.argmax(above[:, ::-1], axis=1), -1)
+    xs = np.asarray(x, float)
+    return np.where(last < p - 1, xs[np.minimum(last + 1, p - 1)], np.inf)
+
+
+def first_touch(x: np.ndarray, regret: np.ndarray, threshold: float) -> np.ndarray:
+    """Per seed: the first x whose regret is ≤ ``threshold`` (it may bounce back above later); inf
+    where it never is."""
     hit = np.asarray(regret) <= threshold
     first = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
     return np.where(first >= 0, np.asarray(x, float)[np.maximum(first, 0)], np.inf)
+
+
+def ratio_interval(values, level: float = 0.95) -> tuple[float, float, float]:
+    """J/J* and a 95 % interval that respects its bound J/J* ≥ 1: the Student interval of
+    log(J/J* − 1) over seeds, mapped back, 1 + :func:`log_interval` of the excess. The excess
+    J/J* − 1 = regret·(J_ref/J* − 1) is the normalised regret times a constant of the problem, so
+    this is the regret's own log-scale interval on the ratio's axis; the centre is 1 + the
+    geometric mean of the excess (an excess within mesh error of 0 is floored at LOG_FLOOR)."""
+    c, lo, hi = log_interval(np.asarray(values, float) - 1.0, level)
+    return 1.0 + c, 1.0 + lo, 1.0 + hi
+
+
+def format_ratio(values) -> str:
+    """J/J* [95 % interval] (:func:`ratio_interval`), 5 significant digits."""
+    c, lo, hi = ratio_interval(values)
+    return f"{format_value(c, 5)} [{format_value(lo, 5)}, {format_value(hi, 5)}]" if math.isfinite(lo) else \
+        format_value(c, 5)
 
 
 def median_interval(values: np.ndarray, level: float = 0.95, resamples: int = 2000, seed: int = 0) -> tuple:
@@ -79,7 +108,8 @@ def _ids(r: Run) -> dict:
 
 def curve_rows(r: Run, curves: dict[str, np.ndarray]) -> list[dict]:
     """``curves.csv`` rows of one run: per quantity and x, the seeds' centre and 95 % interval
-    (J_ratio, dt_gap: Student; the rest: geometric, log scale) and how many seeds were finite."""
+    (J_ratio: :func:`ratio_interval`, ≥ 1; dt_gap: Student; the rest: geometric, log scale) and how
+    many seeds were finite."""
     rows = []
     for name in CURVE_COLUMNS:
         if name not in curves:
@@ -87,7 +117,9 @@ def curve_rows(r: Run, curves: dict[str, np.ndarray]) -> list[dict]:
         for i, x in enumerate(curves["x"]):
             col = curves[name][:, i]
             col = col[np.isfinite(col)]
-            if name in ("J_ratio", "dt_gap"):
+            if name == "J_ratio":
+                centre, lo, hi = ratio_interval(col)
+            elif name == "dt_gap":
                 iv = mean_interval(col) if col.size > 1 else None
                 centre, lo, hi = (iv.mean, iv.low, iv.high) if iv else (float(np.mean(col)) if col.size else
                                                                         math.nan, math.nan, math.nan)
@@ -107,14 +139,20 @@ def final_rows(r: Run, summary: dict) -> list[dict]:
 
 def threshold_rows(r: Run, curves: dict[str, np.ndarray], threshold: float) -> list[dict]:
     """``steps_to_threshold.csv`` rows of one run: π_k's (and PPO's μ_k's) env steps to the regret
-    ``threshold``, median over seeds with its bootstrap interval."""
+    ``threshold`` — the first evaluation after which it stays at or below it (:func:`steps_to_threshold`),
+    median over seeds with its bootstrap interval — and beside it the first touch (:func:`first_touch`)."""
     rows = []
-    for which in (("regret",) if r.critic == LEARNER else ("regret", "regret_mean")):
+    for which in (("regret",) if r.critic in LEARNERS else ("regret", "regret_mean")):
         steps = steps_to_threshold(curves["x"], curves[which], threshold)
+        touch = first_touch(curves["x"], curves[which], threshold)
         med, lo, hi = median_interval(steps)
+        t_med, t_lo, t_hi = median_interval(touch)
         rows.append({**_ids(r), "quantity": which, "threshold": threshold, "median": med, "low": lo, "high": hi,
                      "reached": int(np.isfinite(steps).sum()), "seeds": int(steps.size),
-                     "per_seed": " ".join(steps_text(v) for v in steps)})
+                     "per_seed": " ".join(steps_text(v) for v in steps),
+                     "first_touch_median": t_med, "first_touch_low": t_lo, "first_touch_high": t_hi,
+                     "first_touch_reached": int(np.isfinite(touch).sum()),
+                     "first_touch_per_seed": " ".join(steps_text(v) for v in touch)})
     return rows
 
 
@@ -147,6 +185,7 @@ def headline(tables) -> dict[str, float]:
     return out
 
 
-__all__ = ["CURVE_COLUMNS", "curve_rows", "FINAL_COLUMNS", "final_rows", "format_log", "headline",
+__all__ = ["CURVE_COLUMNS", "curve_rows", "FINAL_COLUMNS", "final_rows", "first_touch", "format_log", "format_ratio",
+           "headline", "ratio_interval",
            "HEADLINE_QUANTITIES", "info_row", "LOG_FLOOR", "log_interval", "median_interval", "steps_text",
            "steps_to_threshold", "threshold_rows"]

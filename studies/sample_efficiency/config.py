@@ -169,9 +169,12 @@ class SampleEfficiencyConfig:
     """Degree of the polynomial class of the model-based methods (drift and diffusion)."""
     ridge: float = 0.0
     """Ridge of the least-squares solves (rl.least_squares)."""
-    identify_walls: str = "unmirror"
-    """The model-based methods' wall treatment (hjb_toolkit.identify: "unmirror" mirrors reflected end points
-    back and keeps every row; "drop" drops reflected and near-wall rows, the treatment before issue 29)."""
+    identify_walls: str = "split"
+    """The model-based methods' wall treatment (hjb_toolkit.identify): "split" (default) keeps every row and
+    counts each reflected step half as observed, half mirrored back (the reflection principle's posterior
+    for a path monitored continuously: these data are 10 substeps per step); "unmirror" mirrors every
+    reflected end point back (exact on single Euler steps; measured worse here: README, walls); "drop"
+    drops reflected and near-wall rows (the treatment before issue 29)."""
     mask_reflected: bool = False
     """Drop the transitions reflected at a wall from PhiBE-1/2 and the dTD losses' increment terms (off by
     default: rl.least_squares measured that masking worsens their fixed points; LSTD's and TD's bootstrap

@@ -182,7 +182,7 @@ def markdown(tables: Mapping[str, Sequence[Mapping]], settings: Mapping | None =
     headline = make_headline(tables) if headline is None else headline
     lines = ["# Sample efficiency: networks, least squares with features, and learning the model", ""]
     lines += _setup_lines(tables, settings)
-    lines += ["## Headline: the winner per problem and Δt at the largest N", "",
+    lines += ["## Headline: the winner per problem and Δt at the largest N (relative L² error on the whole box)", "",
               *[f"- **{k}**: {v}" for k, v in headline.items()], ""]
     lines += _PREDICTIONS
     for prob in dict.fromkeys(r["problem"] for r in summary):
@@ -203,8 +203,10 @@ def _setup_lines(tables: Mapping[str, Sequence[Mapping]], settings: dict) -> lis
         "the drift and diffusion and solving the fitted HJB by FEM (model-based)? "
         f"Data: seed k gives N/{steps} paths of {steps} Euler–Maruyama steps started uniformly in the box, "
         "the same transitions for every method of a cell (ds-dTD also gets a second successor of each "
-        "state). Error: relative L² error against the exact V^π on the evaluation grid (every metric — "
-        "centred, H¹, training-weighted — is in results.csv and summary.csv); geometric mean over "
+        "state). Error: relative L² error against the exact V^π (P2 FEM on the box, for every problem) on "
+        "the uniform grid of the WHOLE box — the headline's and the winners' region; the inner half of the box "
+        "is beside it in every table (`*_inner`, `*_train_inner`; every metric — centred, H¹, "
+        "training-weighted — is in results.csv and summary.csv); geometric mean over "
         f"{seeds} seeds with a 95 % t-interval on the log scale in brackets.", ""]
     if settings:
         lines += _settings_lines(settings)
@@ -222,7 +224,8 @@ def _settings_lines(settings: dict) -> list[str]:
     nets = settings.get("network_problems") or ()
     return [f"Settings: features of degree {settings.get('feature_degree_1d')} (1-D) / "
             f"{settings.get('feature_degree_2d')} (2-D); model class polynomials of degree "
-            f"{settings.get('identify_degree')} (and linear-Gaussian for LQ problems); masked reflected rows: "
+            f"{settings.get('identify_degree')} (and linear-Gaussian for LQ problems), walls "
+            f"{settings.get('identify_walls', 'drop')!r} (hjb_toolkit.identify); masked reflected rows: "
             f"{settings.get('mask_reflected')}; ridge {settings.get('ridge')}; networks "
             f"{', '.join(settings.get('network_methods') or ())} on {', '.join(nets) or 'none'} at Δt "
             f"{', '.join(f'{d:g}' for d in settings.get('network_dts') or ())}, MLP "
@@ -245,11 +248,17 @@ _PREDICTIONS = [
 
 def _problem_lines(tables: Mapping[str, Sequence[Mapping]], prob: str) -> list[str]:
     """The section of one problem: its figure, winners, N-slopes, Δt-slopes and best Δt."""
-    ws = sorted(_rows(tables, "winners", prob), key=lambda w: (-w["dt"], w["n_transitions"]))
+    inner = {(r["method"], r["dt"], r["n_transitions"]): r.get("relative_inner_gmean", math.nan)
+             for r in _rows(tables, "summary", prob)}
+    ws = [dict(w, inner=inner.get((w["winner"], w["dt"], w["n_transitions"]), math.nan),
+               runner_up_inner=inner.get((w["runner_up"], w["dt"], w["n_transitions"]), math.nan))
+          for w in sorted(_rows(tables, "winners", prob), key=lambda w: (-w["dt"], w["n_transitions"]))]
     return [f"## {prob}", "", f"![error vs N](error_vs_n_{problems.file_label(prob)}.png)", "",
-            *_table("Winner per Δt and N (ratio = runner-up/winner, 95 % interval; best of each family):",
-                    "| Δt | N | winner | error | runner-up | ratio | resolved | best per family |",
-                    "|---:|---:|---|---:|---|---:|---|---|", ws, _winner_row),
+            *_table("Winner per Δt and N on the whole box (ratio = runner-up/winner, 95 % interval; best of each "
+                    "family), and the same two methods' errors on the inner half of the box:",
+                    "| Δt | N | winner | error (box) | runner-up | ratio | resolved | best per family | winner, "
+                    "runner-up (inner half) |",
+                    "|---:|---:|---|---:|---|---:|---|---|---|", ws, _winner_row),
             *_table("Slope of log error on log N (predicted −½ where sampling dominates):",
                     "| method | Δt | N range | slope [95 %] | verdict | error at min N → max N |",
                     "|---|---:|---|---:|---|---|", _rows(tables, "n_slopes", prob), _n_slope_row),
@@ -278,7 +287,7 @@ def _rows(tables: Mapping[str, Sequence[Mapping]], name: str, prob: str) -> list
 def _winner_row(w: Mapping) -> str:
     return (f"| {w['dt']:g} | {_n(w['n_transitions'])} | {w['winner']} | {_g(w['error'])} | {w['runner_up']} | "
             f"{_ci(w['ratio'], w['ratio_low'], w['ratio_high'])} | {'yes' if w['resolved'] else 'no'} | "
-            f"{w['best_per_family']} |")
+            f"{w['best_per_family']} | {_g(w.get('inner', math.nan))}, {_g(w.get('runner_up_inner', math.nan))} |")
 
 
 def _n_slope_row(r: Mapping) -> str:

@@ -206,9 +206,64 @@ def test_steps_to_threshold_and_its_interval():
     x = np.array([10, 20, 30, 40])
     regret = np.array([[0.5, 0.04, 0.2, 0.01], [0.5, 0.3, 0.2, 0.1], [0.04, 0.01, 0.0, 0.0]])
     steps = control.steps_to_threshold(x, regret, 0.05)
-    assert steps.tolist() == [20.0, math.inf, 10.0]
+    assert steps.tolist() == [40.0, math.inf, 10.0]  # seed 0 touches at 20, bounces to 0.2, stays from 40
     med, lo, hi = control.median_interval(steps)
-    assert med == 20.0 and lo == 10.0 and hi == math.inf
+    assert med == 40.0 and lo == 10.0 and hi == math.inf
+
+
+def test_stays_below_threshold_on_a_bouncing_curve():
+    # The issue's td seed 2: it touched 0.046 at 20 480 steps and finished at 0.19. A curve that bounces
+    # twice below the threshold, and one that touches and ends above (censored), and one at exactly
+    # the threshold (≤ counts) from its second point; a NaN evaluation counts as above.
+    from studies.control.tables import first_touch, steps_to_threshold
+    x = 20_480 * np.arange(1, 9)
+    regret = np.array([[0.3, 0.046, 0.12, 0.03, 0.07, 0.04, 0.02, 0.01],
+                       [0.3, 0.046, 0.08, 0.06, 0.1, 0.15, 0.17, 0.19],
+                       [0.2, 0.05, 0.05, 0.01, 0.0, 0.02, 0.05, 0.03],
+                       [0.2, 0.01, np.nan, 0.01, 0.01, 0.01, 0.01, 0.01]])
+    stays = steps_to_threshold(x, regret, 0.05)
+    touch = first_touch(x, regret, 0.05)
+    assert stays.tolist() == [x[5], math.inf, x[1], x[3]]
+    assert touch.tolist() == [x[1], x[1], x[1], x[1]]
+    assert np.all(touch <= stays)
+
+
+def test_ratio_interval_respects_the_bound():
+    # Student intervals of J/J* itself went below 1 on seeds like these (mean 1.02, sd 0.03): the
+    # log-scale interval of J/J* − 1 stays above 1 and contains the geometric-mean centre.
+    from studies.control.tables import ratio_interval
+    from studies.runtime.stats import mean_interval
+    values = [1.001, 1.004, 1.06, 1.002, 1.03]
+    c, lo, hi = ratio_interval(values)
+    assert 1.0 < lo < c < hi
+    assert mean_interval(values).low < 1.0 < lo  # the old interval crossed the bound on these values
+
+
+def test_learner_budgets_are_nested_prefixes_of_one_stream(monkeypatch):
+    # Every budget's fit sees the first N steps of ONE stream per seed: the smaller budget's rows are
+    # a prefix of the larger's (the budgets were independent collections before issue 29).
+    from studies.control import learned
+    seen = []
+    real_fit = learned.fit
+
+    def recording_fit(env, tr, degree):
+        seen.append(jax.tree.map(np.asarray, (tr.obs, tr.action, tr.next_obs)))
+        return real_fit(env, tr, degree)
+
+    monkeypatch.setattr(learned, "fit", recording_fit)
+    ref = control.reference("lq2d", (0, 32), 16)
+    env = rl_envs.make_env("sde:lq2d")
+    s0 = control.initial_states(env, 0, 32)
+    rows = learned.learning_curve("sde:lq2d", ref, s0, 16, learned.LearnerConfig(budgets=(1500, 300), cells=8),
+                                  seed=0)
+    assert [r["x"] for r in rows] == [300, 1500] and len(seen) == 2
+    for small, large in zip(seen[0], seen[1]):
+        assert small.shape[0] == 300 and large.shape[0] == 1500
+        np.testing.assert_array_equal(small, large[:300])
+    # within an episode, consecutive rows of the stream are consecutive steps of a path
+    T = env.episode_length
+    assert T < 1500
+    np.testing.assert_array_equal(seen[1][0][1:T, 0], seen[1][2][:T - 1, 0])
     c, lo, hi = control.log_interval([0.1, 0.2, 0.4, -1e-9])  # ≤ 0 floored, the band stays positive
     assert 0 < lo < c < hi
 

@@ -13,8 +13,10 @@ from studies import sample_efficiency as S
 from studies.sample_efficiency import render as R
 from studies.value_error import COLUMNS
 
+from studies.sample_efficiency.config import SCORE_COLUMNS
+
 RESULT_COLUMNS = ("problem", "method", "family", "order", "dt", "n_transitions", "n_paths", "steps_per_path", "seed",
-                  *COLUMNS, "seconds")
+                  *SCORE_COLUMNS, "seconds")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +46,7 @@ def test_tables_have_the_stated_columns(tiny):
     summary = result.tables["summary"]
     assert len(summary) == 4 * 2 + 1
     for row in summary:
-        for col in COLUMNS:
+        for col in SCORE_COLUMNS:  # both regions, whole box and inner half
             assert row[f"{col}_low"] <= row[f"{col}_gmean"] <= row[f"{col}_high"]
     for name in ("config.json", "results.csv", "summary.csv", "n_slopes.csv", "tradeoff.csv", "winners.csv",
                  "summary.md", "error_vs_n_ou1d.png", "error_vs_n_ou1d.pdf"):
@@ -78,6 +80,31 @@ def test_render_from_tables_alone(tiny, tmp_path):
     assert (tmp_path / "summary.md").is_file() and (tmp_path / "error_vs_n_ou1d.png") in figures
     text = (tmp_path / "summary.md").read_text()
     assert "Headline" in text and "ou1d Δt=0.01" in text
+
+
+def test_both_regions_are_scored_against_the_box_value_for_every_problem(tiny):
+    # ou1d is LQ: its reference is now the P2 FEM value on the box like every problem's (the data are
+    # reflected), so the whole-box and inner-half errors are different numbers of one truth.
+    from studies.sample_efficiency.compute import INNER_FRACTION, reference_of
+    config, _, result, _, _ = tiny
+    ref = reference_of(config, "ou1d")
+    assert ref.method.startswith("fem") and ref.region == problems.get("ou1d").domain
+    assert INNER_FRACTION == 0.5
+    rows = result.tables["results"]
+    assert any(r["relative_grid"] != r["relative_inner"] for r in rows)
+
+
+def test_state_sample_is_uniform_over_the_times_of_a_path():
+    # 1000 paths × 10 steps with obs = the step index: a stride of ⌈10000/400⌉ = 25 would see only
+    # t ∈ {0, 5}; a uniform random subset sees every t, each about 40 times (binomial sd ≈ 6; the
+    # bound 15..65 is four sd either side).
+    from hjb_toolkit.simulate import Transitions
+    from studies.sample_efficiency.compute import _state_sample
+    obs = np.broadcast_to(np.arange(10.0)[None, :, None], (1000, 10, 1))
+    tr = Transitions(obs=obs, action=np.zeros((1000, 10, 0)), reward=np.zeros((1000, 10)), next_obs=obs)
+    counts = np.bincount(_state_sample(tr, 400, seed=0)[:, 0].astype(int), minlength=10)
+    assert counts.sum() == 400 and np.all((counts >= 15) & (counts <= 65)), counts
+    assert _state_sample(tr, 20_000).shape == (10_000, 1)  # fewer states than asked: all of them
 
 
 def test_cells_see_the_same_transitions_as_fit_value():
