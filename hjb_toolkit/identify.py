@@ -560,6 +560,62 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
                            n_unmirrored=int(n_unmirrored))
 
 
+DEGREE_CHOICES = tuple(range(1, 7))
+"""The degrees :func:`select_degree` tries by default."""
+
+
+def _paths_slice(transitions: Transitions, start: int, stop: int) -> Transitions:
+    """Paths [start, stop) of ``transitions`` (the second successor, if any, left out)."""
+    cut = lambda x: None if x is None else np.asarray(x)[start:stop]  # noqa: E731
+    return Transitions(obs=cut(transitions.obs), action=cut(transitions.action), reward=cut(transitions.reward),
+                       next_obs=cut(transitions.next_obs), reflected=cut(transitions.reflected), dt=transitions.dt)
+
+
+def select_degree(transitions: Transitions, *, degrees=DEGREE_CHOICES, holdout: float = 0.2, order: int = 1,
+                  **fit_options) -> tuple[int, dict[int, float]]:
+    """The polynomial degree with the smallest held-out error of the drift target.
+
+    The paths are split (the last ``holdout`` share held out, whole paths, so held-out rows are
+    independent of the fit's); each degree is fitted (:func:`fit_drift_diffusion`, ``order`` and
+    ``fit_options``) on the rest and scored by the mean of ‖y − μ̂(s)‖² over the held-out rows, y the
+    order's drift target (Δ₁/Δt, or (4Δ₁ − Δ₂)/(2Δt)) with the fit's wall treatment (reflected end
+    points mirrored back for "unmirror"/"split"; the rows a "drop" fit would drop are not scored).
+    E‖y − μ̂‖² = E‖y − μ‖² + E‖μ − μ̂‖²: the first term, the increments' noise, is the same for every
+    degree, so the ranking is by the fitted drift's error on the data's state distribution. The
+    diffusion takes the same degree. A degree the data cannot support (rank deficient) is skipped.
+    Returns (the degree, {degree: held-out mean squared error})."""
+    p = np.asarray(transitions.obs).shape[0]
+    cut = int(round(p * (1.0 - holdout)))
+    if not (0.0 < holdout < 1.0) or cut < 1 or cut >= p:
+        raise ValueError(f"select_degree needs at least 2 paths and holdout in (0, 1), got {p} paths, {holdout!r}")
+    train, test = _paths_slice(transitions, 0, cut), _paths_slice(transitions, cut, p)
+    step = float(transitions.dt if fit_options.get("dt") is None else fit_options["dt"])
+    domain = fit_options.get("domain")
+    walls = fit_options.get("walls", "unmirror")
+    free = None
+    if walls != "drop" and isinstance(domain, Box) and test.reflected is not None:
+        free, _ = _unmirrored(test, domain, step)
+    s, _, d1, d2, refl = _rows(test, order, walls == "drop", free)
+    y = d1 / step if order == 1 else (4.0 * d1 - d2) / (2.0 * step)
+    use = ~refl if walls == "drop" else np.ones(refl.shape, bool)
+    scores: dict[int, float] = {}
+    for degree in degrees:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                model = fit_drift_diffusion(train, model_class="polynomial", degree=int(degree), order=order,
+                                            **fit_options)
+        except ValueError:
+            continue
+        mu = model.drift(s[use]) if model.action_dim == 0 else None
+        if mu is None:
+            raise ValueError("select_degree scores state-only fits: pass use_actions=False")
+        scores[int(degree)] = float(np.mean(np.sum((y[use] - np.asarray(mu)) ** 2, axis=-1)))
+    if not scores:
+        raise ValueError(f"no degree in {tuple(degrees)} could be fitted on {cut} paths")
+    return min(scores, key=scores.get), scores
+
+
 def _unmirrored(transitions: Transitions, domain: Box, step: float) -> tuple[np.ndarray, np.ndarray, int]:
     """The free increments of every step (reflected end points mirrored back, :func:`unmirror`,
     reach per coordinate 4·√(d̄_iΔt), d̄_i the mean of Δ₁,i²/Δt over all rows), the rows'
@@ -1077,7 +1133,7 @@ def coefficient_errors(model: IdentifiedModel, true_drift: Callable, true_diffus
                 diffusion_raw=rel(model.raw_diffusion(p, a).reshape(p.shape[0], n * n), d))
 
 
-__all__ = ["ClippingReport", "IdentifiedModel", "MODEL_CLASSES", "NEURAL_DIFFUSIONS", "NeuralModel", "ORDERS",
-           "check_polynomial_memory", "clipping_report", "coefficient_errors", "fit_drift_diffusion",
+__all__ = ["ClippingReport", "DEGREE_CHOICES", "IdentifiedModel", "MODEL_CLASSES", "NEURAL_DIFFUSIONS", "NeuralModel",
+           "ORDERS", "SPLIT_WEIGHT", "WALLS", "check_polynomial_memory", "select_degree", "unmirror", "clipping_report", "coefficient_errors", "fit_drift_diffusion",
            "fit_linear_gaussian", "fit_neural_drift", "linear_gaussian_lq", "model_from_coefficients",
            "monomial_exponents", "n_monomials", "polynomial_fit_bytes", "project_on_class"]

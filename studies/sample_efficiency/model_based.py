@@ -37,7 +37,7 @@ import numpy as np
 
 from hjb_toolkit.domain import Box
 from hjb_toolkit.errors import finite_difference_gradient
-from hjb_toolkit.identify import IdentifiedModel, coefficient_errors, fit_drift_diffusion
+from hjb_toolkit.identify import IdentifiedModel, coefficient_errors, fit_drift_diffusion, select_degree
 from hjb_toolkit.simulate import Transitions, simulate
 from pde_solvers import solve_fem
 from pde_solvers.solution import ValueSolution
@@ -116,9 +116,11 @@ def simulate_transitions(problem, dt: float, n_paths: int, n_steps: int, seed: i
 
 
 def evaluate_model_based(ref: Reference, dt: float, *, n_paths: int, n_steps: int, seed: int = 0,
-                         model_class: str = "polynomial", degree: int = 2, order: int = 1, cells=None,
+                         model_class: str = "polynomial", degree: int | str = 2, order: int = 1, cells=None,
                          fem_order: int = 2) -> dict:
-    """Simulate, fit, solve and score one model-based evaluation; returns a JSON-ready record
+    """Simulate, fit, solve and score one model-based evaluation (``degree="auto"``: chosen from the
+    data by :func:`hjb_toolkit.identify.select_degree`, ``degree`` and ``degree_scores`` in the
+    record); returns a JSON-ready record
     (the metrics of :func:`model_based_metrics`, the fitted model's summary, timings) and the
     solution under ``"solution"`` (not JSON)."""
     problem = ref.problem
@@ -126,13 +128,19 @@ def evaluate_model_based(ref: Reference, dt: float, *, n_paths: int, n_steps: in
         cells = 400 if problem.dim == 1 else max(8, int(round(40000 ** (1 / problem.dim))))
     t0 = time.perf_counter()
     data = simulate_transitions(problem, dt, n_paths, n_steps, seed)
+    scores = None
+    if degree == "auto" and model_class == "polynomial":  # identify.select_degree: held-out drift error
+        degree, scores = select_degree(data, order=order, domain=problem.domain, use_actions=False)
+    elif degree == "auto":  # the linear-Gaussian class has no degree
+        degree = 1
     t1 = time.perf_counter()
     solution, model = model_based_value(problem, data, model_class=model_class, degree=degree, order=order,
                                         cells=cells, fem_order=fem_order)
     t2 = time.perf_counter()
     metrics = model_based_metrics(solution, model, ref, training_states(data, seed=seed))
     fit = model.summary()
-    return dict(metrics=metrics, model=fit, n_transitions=n_paths * n_steps, cells=list(solution.cells),
+    return dict(metrics=metrics, model=fit, degree=int(degree), degree_scores=scores, n_transitions=n_paths * n_steps,
+                cells=list(solution.cells),
                 fem_order=fem_order, seconds=dict(simulate=t1 - t0, fit_and_solve=t2 - t1,
                                                   fem=solution.seconds["total"]),
                 solution=solution)

@@ -92,12 +92,41 @@ def test_evaluate_model_based_end_to_end(tmp_path, capsys):
     assert "relative L2 error" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("flags,message", [(["--degree", "12"], "--degree must be an integer in 0..8"),
-                                           (["--order", "3"], "--order must be 1 or 2")])
+@pytest.mark.parametrize("flags,message", [(["--degree", "12"], "--degree must be auto or an integer in 0..8"),
+                                           (["--degree", "two"], "--degree must be auto or an integer in 0..8"),
+                                           (["--order", "3"], "--order must be 1 or 2"),
+                                           (["--transitions", "150"], "--transitions must be a positive multiple"),
+                                           (["--transitions", "1000", "--paths", "10"],
+                                            "give --paths or --transitions, not both")])
 def test_evaluate_model_based_bad_degree_or_order_exits_2(tmp_path, capsys, flags, message):
     code = main(["evaluate", "ou1d", "--method", "model-based", "--dt", "0.01", "--out", str(tmp_path / "x"), *flags])
     err = capsys.readouterr().err.strip()
     assert code == 2 and message in err and len(err.splitlines()) == 1
+
+
+def test_evaluate_model_based_chooses_the_degree_and_takes_transitions(tmp_path, capsys):
+    # --transitions N (= N/100 paths of the fit's 100 steps) and the default --degree auto: the chosen
+    # degree is printed and recorded with its held-out scores (one per degree 1..6 the data support).
+    out = tmp_path / "auto"
+    assert main(["evaluate", "doublewell1d", "--method", "model-based", "--dt", "0.01", "--transitions", "20000",
+                 "--out", str(out)]) == 0
+    rec = json.loads((out / "evaluation.json").read_text())
+    printed = capsys.readouterr().out
+    assert rec["n_transitions"] == 20000 and rec["degree_chosen"] is True
+    assert f"degree {rec['degree']} chosen from the data" in printed
+    assert set(rec["degree_scores"]) <= {str(d) for d in range(1, 7)} and str(rec["degree"]) in rec["degree_scores"]
+    assert rec["degree_scores"][str(rec["degree"])] == min(rec["degree_scores"].values())
+
+
+def test_select_degree_finds_the_cubic_drift_of_the_double_well():
+    # doublewell1d's μ̄ is a cubic: with 10⁵ rows the held-out drift error of degree 1 and 2 exceeds
+    # the cubic's by far more than the noise (each held-out score is a mean of 2·10⁴ rows of
+    # variance ≈ D/Δt; the misfit of a line to s − s³ on [−2, 2] is O(1) per row), so the choice is ≥ 3.
+    from hjb_toolkit.identify import select_degree
+    problem = problems.get("doublewell1d")
+    data = simulate_transitions(problem, 0.01, 2000, 50, seed=0)
+    degree, scores = select_degree(data, domain=problem.domain, use_actions=False)
+    assert degree >= 3 and scores[1] > scores[3] and scores[2] > scores[3], scores
 
 
 def test_evaluate_model_free_still_needs_a_loss(tmp_path, capsys):

@@ -1,9 +1,13 @@
 """``hjbtk evaluate``: learn V^π of a registered problem with one critic loss and measure it.
 
 ``--method model-based`` instead fits the SDE from the same kind of transitions (paths started
-uniformly in the box, ``--paths`` × FitConfig.n_steps, Δt) on ``--model-class``/``--degree``/
-``--order`` and solves the fitted HJB by FEM (studies.sample_efficiency.model_based); evaluation.json then carries
-the same error fields plus the coefficient errors, the clipping report and the dropped rows.
+uniformly in the box, ``--paths`` × FitConfig.n_steps, or ``--transitions`` N in all, at Δt) on
+``--model-class``/``--degree``/``--order`` and solves the fitted HJB by FEM
+(studies.sample_efficiency.model_based); ``--degree auto`` (the default) chooses the polynomial
+degree from the data (hjb_toolkit.identify.select_degree: the smallest held-out error of the drift
+target over degrees 1–6, the last 20 % of the paths held out) and prints it. evaluation.json then
+carries the same error fields plus the coefficient errors, the clipping report, the rows kept at
+the walls and the degree's held-out scores.
 
 Any registered loss (rl.losses.LOSSES) can be chosen; what it needs besides transitions (the
 previous state, a second successor, the model's μ̄ and D) is simulated with it
@@ -46,8 +50,9 @@ def register(subparsers) -> None:
                         "solve its HJB by FEM (studies.sample_efficiency.model_based)")
     p.add_argument("--model-class", choices=MODEL_CLASSES, default="polynomial",
                    help="model-based: the class of the fitted drift and diffusion (default polynomial)")
-    p.add_argument("--degree", type=int, default=2, help="model-based: total degree of the polynomial class, "
-                                                         f"{DEGREES[0]}..{DEGREES[-1]} (default 2)")
+    p.add_argument("--degree", default="auto", help="model-based: total degree of the polynomial class, "
+                                                     f"{DEGREES[0]}..{DEGREES[-1]}, or auto (default): chosen from "
+                                                     "the data by held-out increments (printed)")
     p.add_argument("--order", type=int, default=1, help="model-based: order of the estimator in Δt, 1 or 2")
     p.add_argument("--loss", default=None, choices=L.loss_names(),
                    help="critic loss: " + "; ".join(f"{n}: {s.summary}" for n, s in L.LOSSES.items()))
@@ -57,6 +62,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the data and the network (default 0)")
     p.add_argument("--updates", type=int, default=None, help="Adam updates (default: rl.evaluation.FitConfig)")
     p.add_argument("--paths", type=int, default=None, help="simulated paths (default: FitConfig)")
+    p.add_argument("--transitions", type=int, default=None,
+                   help="simulated transitions N in all (a multiple of the fit's steps per path, "
+                        f"{FitConfig().n_steps}); instead of --paths")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=run)
 
@@ -84,7 +92,34 @@ def _check_memory(args, spec, config: FitConfig) -> None:
                           flag="--paths", what=f"{config.n_paths} paths x {config.n_steps} steps of transitions")
 
 
+def _paths(args) -> int | None:
+    """--paths, or --transitions / steps per path (one of the two, or neither: FitConfig's default)."""
+    n_steps = FitConfig().n_steps
+    if args.transitions is None:
+        return args.paths
+    if args.paths is not None:
+        raise ValueError("give --paths or --transitions, not both")
+    if isinstance(args.transitions, bool) or args.transitions < n_steps or args.transitions % n_steps:
+        raise ValueError(f"--transitions must be a positive multiple of {n_steps} (the fit's steps per path), "
+                         f"got {args.transitions}")
+    return args.transitions // n_steps
+
+
+def _degree(text):
+    """--degree: "auto" or an integer in DEGREES."""
+    if text == "auto":
+        return "auto"
+    try:
+        value = int(text)
+    except (TypeError, ValueError):
+        value = None
+    if value is None or value not in DEGREES:
+        raise ValueError(f"--degree must be auto or an integer in {DEGREES[0]}..{DEGREES[-1]}, got {text!r}")
+    return value
+
+
 def run(args) -> int:
+    args.paths = _paths(args)
     if args.method == "model-based":
         return run_model_based(args)
     if args.loss is None:
@@ -130,8 +165,7 @@ def run(args) -> int:
 def run_model_based(args) -> int:
     """``--method model-based``: simulate as fit_value does, fit, solve by FEM, score; writes the same
     error fields as the model-free method plus the coefficient errors, clipping and dropped rows."""
-    if args.degree not in DEGREES:
-        raise ValueError(f"--degree must be an integer in {DEGREES[0]}..{DEGREES[-1]}, got {args.degree}")
+    degree = _degree(args.degree)
     if args.order not in ORDERS:
         raise ValueError(f"--order must be 1 or 2, got {args.order}")
     if args.loss is not None or args.beta is not None or args.updates is not None:
@@ -144,19 +178,25 @@ def run_model_based(args) -> int:
     t0 = time.perf_counter()
     ref = reference(spec, 1.0, REFERENCE_CELLS, 401 if spec.dim == 1 else max(2, int(round(40000 ** (1 / spec.dim)))))
     rec = evaluate_model_based(ref, args.dt, n_paths=config.n_paths, n_steps=config.n_steps, seed=args.seed,
-                               model_class=args.model_class, degree=args.degree, order=args.order)
+                               model_class=args.model_class, degree=degree, order=args.order)
+    chosen = rec["degree"]
+    if degree == "auto" and args.model_class == "polynomial":
+        scores = ", ".join(f"{d}: {v:.4g}" for d, v in rec["degree_scores"].items())
+        print(f"degree {chosen} chosen from the data (held-out mean squared drift-target error by degree: {scores})")
     errors = {k: v for k, v in rec["metrics"].items() if k != "coefficients"}
     rel, centred = errors["relative_grid"], errors["centred_grid"]
     out = Path(args.out)
-    label = f"model-based ({args.model_class}, degree {args.degree}, order {args.order})"
+    label = f"model-based ({args.model_class}, degree {chosen}, order {args.order})"
     figures = plot_value({f"exact ({ref.method})": ref.exact, label: rec["solution"]}, ref.region, out / "value",
                          title=f"{args.problem}: {label}, Δt={args.dt:g}, rel. L² error {rel:.3g}")
     model = rec["model"]
-    record = dict(problem=args.problem, method="model-based", model_class=args.model_class, degree=args.degree,
+    record = dict(problem=args.problem, method="model-based", model_class=args.model_class, degree=chosen,
+                  degree_chosen=degree == "auto", degree_scores=rec["degree_scores"],
                   order=args.order, dt=args.dt, seed=args.seed, relative_l2_error=rel, centred_l2_error=centred,
                   errors=errors, coefficient_errors=rec["metrics"]["coefficients"], clipping=model["clipping"],
                   n_rows_used=model["n_rows_used"], n_dropped=model["n_dropped"],
                   n_reflected_dropped=model["n_reflected_dropped"], wall_margin=model["wall_margin"],
+                  walls=model["walls"], n_unmirrored=model["n_unmirrored"],
                   model=model, exact_method=ref.method, n_transitions=rec["n_transitions"], cells=rec["cells"],
                   fem_order=rec["fem_order"], timings=rec["seconds"], seconds=time.perf_counter() - t0,
                   figures=[str(f) for f in figures])
@@ -166,5 +206,5 @@ def run_model_based(args) -> int:
           f"{centred:.4g}, H1 {errors['h1_grid']:.4g} on the grid (training-weighted: {errors['relative_train']:.4g}, "
           f"{errors['centred_train']:.4g}, {errors['h1_train']:.4g}) against the {ref.method}; coefficient errors "
           f"drift {c['drift']:.3g}, diffusion {c['diffusion']:.3g}; {model['n_dropped']} of {model['n_rows_total']} "
-          f"rows dropped; D clipped on {model['clipping']['fraction']:.1%} of the box; wrote {out / 'evaluation.json'}")
+          f"rows dropped, {model['n_unmirrored']} mirrored back at the walls; D clipped on {model['clipping']['fraction']:.1%} of the box; wrote {out / 'evaluation.json'}")
     return 0
