@@ -382,7 +382,7 @@ def _near_wall(s: np.ndarray, domain: Domain | None, margin: float | None) -> np
     return np.any((s - lo < margin) | (hi - s < margin), axis=-1)
 
 
-WALLS = ("unmirror", "split", "drop")
+WALLS = ("unmirror", "split", "bridge", "drop")
 
 #: The weight of the mirrored-back end point of a flagged step under walls="split": the reflection
 #: principle's posterior for a continuously monitored path with negligible local drift (of the paths
@@ -489,14 +489,23 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
         raise ValueError(f"wall_margin must be 'auto', None or a finite number >= 0, got {wall_margin!r}")
     _check_choice("walls", walls, WALLS)
     n_unmirrored, weight = 0, None
-    if walls != "drop" and isinstance(domain, Box) and transitions.reflected is not None:
+    if walls in ("unmirror", "split") and isinstance(domain, Box) and transitions.reflected is not None:
         free, changed = _unmirrored(transitions, domain, step)
         n_unmirrored = int(changed.sum())
         drop_reflected, wall_margin = False, None
     else:
         free = None
     s, act, d1, d2, refl = _rows(transitions, order, drop_reflected, free)
-    if free is not None and walls == "split":
+    if walls == "bridge" and isinstance(domain, Box):
+        observed = np.asarray(transitions.next_obs, np.float64) - np.asarray(transitions.obs, np.float64)
+        mirrored, q = _bridge(np.asarray(transitions.obs, np.float64), observed, domain, step)
+        n_unmirrored = int(np.sum(q > 0.5))
+        s, act, d1, d2, weight = _split_rows(np.asarray(transitions.obs, np.float64),
+                                             np.asarray(transitions.action, np.float64), observed, mirrored, q > 0,
+                                             order, q)
+        refl = np.zeros(s.shape[:2], bool)
+        drop_reflected, wall_margin = False, None
+    elif free is not None and walls == "split":
         observed = np.asarray(transitions.next_obs, np.float64) - np.asarray(transitions.obs, np.float64)
         s, act, d1, d2, weight = _split_rows(np.asarray(transitions.obs, np.float64),
                                              np.asarray(transitions.action, np.float64), observed, free, changed,
@@ -630,6 +639,25 @@ def _unmirrored(transitions: Transitions, domain: Box, step: float) -> tuple[np.
     return new_end - s, changed
 
 
+def _bridge(s: np.ndarray, observed: np.ndarray, domain: Box, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """walls="bridge": per row, the increment mirrored back across the wall nearest its end point in
+    the coordinate most likely to have crossed, and that posterior q = 1/(1 + exp(2ab/(d̄_iΔt))), a and
+    b the start's and the end point's distances to that wall (a Gaussian step of variance d̄_iΔt,
+    no local drift: the free end at −b against +b). Needs no reflection marks."""
+    lo, hi = np.asarray(domain.lower, np.float64), np.asarray(domain.upper, np.float64)
+    end = s + observed
+    d_bar = np.maximum(np.mean(observed.reshape(-1, s.shape[-1]) ** 2, axis=0) / step, 1e-300)
+    wall = np.where((end - lo) <= (hi - end), lo, hi)
+    a, b = np.abs(s - wall), np.abs(end - wall)
+    q_all = 1.0 / (1.0 + np.exp(np.minimum(2.0 * a * b / (d_bar * step), 700.0)))
+    i = np.argmax(q_all, axis=-1)[..., None]
+    q = np.take_along_axis(q_all, i, axis=-1)[..., 0]
+    q = np.where(q > 1e-12, q, 0.0)
+    onehot = np.arange(s.shape[-1]) == i
+    mirrored = np.where(onehot, 2.0 * wall - end, end) - s
+    return mirrored, q
+
+
 def _split_rows(s, act, observed, free, changed, order: int, q: float):
     """walls="split": every flagged step stands for two weighted rows, its observed increment
     (weight 1 − q) and its mirrored-back one (weight q); unflagged steps one row of weight 1 (the
@@ -637,7 +665,7 @@ def _split_rows(s, act, observed, free, changed, order: int, q: float):
     targets under the posterior q (first AND second moments, so μ̂ and D̂ alike). Order 2 combines
     the two steps' choices (four copies, weights multiplied). The copies sit along the time axis, so
     the standard errors still cluster by path. Returns s, actions, Δ₁, Δ₂ (or None), weights."""
-    wb = np.where(changed, q, 0.0)
+    wb = np.where(changed, q, 0.0)  # q: a number, or per row (walls="bridge")
     wa = 1.0 - wb
     if order == 1:
         return (np.concatenate([s, s], axis=1), np.concatenate([act, act], axis=1),

@@ -169,12 +169,13 @@ class SampleEfficiencyConfig:
     """Degree of the polynomial class of the model-based methods (drift and diffusion)."""
     ridge: float = 0.0
     """Ridge of the least-squares solves (rl.least_squares)."""
-    identify_walls: str = "split"
-    """The model-based methods' wall treatment (hjb_toolkit.identify): "split" (default) keeps every row and
-    counts each reflected step half as observed, half mirrored back (the reflection principle's posterior
-    for a path monitored continuously: these data are 10 substeps per step); "unmirror" mirrors every
-    reflected end point back (exact on single Euler steps; measured worse here: README, walls); "drop"
-    drops reflected and near-wall rows (the treatment before issue 29)."""
+    identify_walls: str = "bridge"
+    """The model-based methods' wall treatment (hjb_toolkit.identify): "bridge" (default) keeps every row and
+    counts each as observed and as mirrored back across the nearest wall, weighted by the posterior that a
+    Gaussian step crossed (no reflection marks needed); "split" (flagged rows half and half), "unmirror"
+    (every flagged end point mirrored back: exact on single Euler steps, these data are 10 substeps per
+    step) and "drop" (reflected and near-wall rows dropped, the treatment before issue 29) are measured
+    against it in docs/results/sample-efficiency/README.md."""
     mask_reflected: bool = False
     """Drop the transitions reflected at a wall from PhiBE-1/2 and the dTD losses' increment terms (off by
     default: rl.least_squares measured that masking worsens their fixed points; LSTD's and TD's bootstrap

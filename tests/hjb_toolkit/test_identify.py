@@ -140,6 +140,23 @@ def test_unmirror_returns_the_free_euler_end_point():
     assert changed.tolist() == [True, True, False, True]
 
 
+def test_bridge_weights_are_the_gaussian_posterior_of_a_crossing():
+    # walls="bridge": a row's end point at distance b from the nearest wall, its start at distance a,
+    # a Gaussian step of variance d̄Δt (d̄ the mean of Δ²/Δt): the free end was across (−b) rather
+    # than inside (+b) with posterior 1/(1 + exp(2ab/(d̄Δt))). Two rows, Δ = 0.05 each, Δt = 0.01:
+    # d̄Δt = 0.0025. Row 0 (0.9 → 0.95 by the wall at 1): q = 1/(1 + e⁴), mirrored increment 0.15;
+    # row 1 (0 → 0.05, a = 1, b = 0.95): q = 0 to round-off. The split rows carry weights 1 − q and q.
+    from hjb_toolkit.identify import _bridge, _split_rows
+    s = np.array([[[0.9], [0.0]]])
+    observed = np.array([[[0.05], [0.05]]])
+    mirrored, q = _bridge(s, observed, Box([-1.0], [1.0]), 0.01)
+    np.testing.assert_allclose(q, [[1.0 / (1.0 + np.exp(4.0)), 0.0]], rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(mirrored[0, 0], [0.15], rtol=1e-12)
+    rows = _split_rows(s, np.zeros((1, 2, 0)), observed, mirrored, q > 0, 1, q)
+    np.testing.assert_allclose(rows[4], [[1 - q[0, 0], 1.0, q[0, 0], 0.0]], rtol=1e-12)
+    np.testing.assert_allclose(rows[2][0, :, 0], [0.05, 0.05, 0.15, 0.05 - 0.05 + mirrored[0, 1, 0]], rtol=1e-12)
+
+
 @pytest.mark.parametrize("name,model_class,degree", [CASES[0]] + [pytest.param(*c, marks=pytest.mark.slow)
                                                                   for c in CASES[1:]])
 def test_coefficient_errors_shrink_like_one_over_root_n(name, model_class, degree):
