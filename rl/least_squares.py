@@ -49,11 +49,24 @@ what turns the Galerkin system of the strong form into the weak (Neumann) one; a
 from within ≈ √Δt of a wall is biased just as much the other way (a truncated Gaussian), so
 dropping the reflected ones does not remove the wall's O(1) contribution and adds an O(√Δt) one.
 
+Order of PhiBE-2 and the action hold: its O(Δt²) bias needs the SAME action over both increments
+of a triple. On data whose actions are held for k ≥ 2 steps (``Transitions.hold``, sample-and-hold,
+the convention of PhiBE's authors) the rows are the hold-aligned, non-overlapping triples
+t = 0, k, 2k, … (:func:`phibe2_starts`). On the toolkit's default data (actions resampled every
+step, overlapping triples) phibe2 is only FIRST order: the action noise of the second step is
+independent of the first's, so 2Δ₁Δ₁ᵀ − ½Δ₂Δ₂ᵀ keeps BΣ_aBᵀΔt² of it, an O(Δt) bias of the
+diffusion (and of the drift where μ is nonlinear in a). Measured on the exact expected system of a
+1-D linear SDE sampled exactly (A = −0.5, B = 1, K = 0.5, σ = 0.5, Σ_a = 0.25, γ = 1; relative
+error of θ against V^π over Δt = 0.2 … 0.025, tests/rl/test_phibe_hold.py): fitted slope 0.96 on
+resampled actions (0.051 → 0.0069), 1.94 on hold-2 triples (0.012 → 0.00022); phibe1 1.01.
+
 Caveat on PhiBE-2 with this toolkit's data: its O(Δt²) bias holds for transitions of the SDE
 itself. The simulator's transitions are Euler–Maruyama steps of the same Δt, whose one-step
 moments are E[Δ₁] = μ̄Δt exactly and E[Δ₁Δ₁ᵀ] = DΔt + μ̄μ̄ᵀΔt²; then the two-step combination gives
 μ̂₂ = μ̄ − ½Δt(∇μ̄)μ̄ + …, an O(Δt) bias that PhiBE-1's μ̂₁ = μ̄ does not have (measured on
 doublewell1d at Δt = 0.1: PhiBE-2's fixed point is further from V^π than PhiBE-1's).
+The exact sampler of linear SDEs (``hjb_toolkit.simulate``, ``scheme="exact"``) has the true
+transition law instead, on which PhiBE-2's second order is observable (above).
 """
 
 from __future__ import annotations
@@ -151,12 +164,33 @@ def check_method(method: str) -> str:
 # Rows from transitions
 
 
+def phibe2_starts(n_steps: int, hold: int = 1) -> np.ndarray:
+    """The start times t of phibe2's two-step triples (s_t, s_{t+1}, s_{t+2}) on paths of
+    ``n_steps`` transitions.
+
+    - ``hold = 1`` (the action resampled every step): every t = 0 … T − 2 (overlapping triples).
+    - ``hold = k ≥ 2`` (sample-and-hold, ``Transitions.hold``): t = 0, k, 2k, … with t + 2 ≤ T,
+      hold-aligned and non-overlapping (PhiBE's authors' convention): both increments of a triple
+      then carry the SAME action a_t, which is what the two-step combination 2Δ₁ − ½Δ₂ needs to
+      cancel the O(Δt) term of the law of the held-action SDE. Overlapping rows would mix triples
+      whose second step runs under a new action.
+    """
+    n_steps, hold = int(n_steps), int(hold)
+    if hold < 1:
+        raise ValueError(f"hold must be an integer >= 1, got {hold}")
+    if hold == 1:
+        return np.arange(max(n_steps - 1, 0))
+    return np.arange(0, max(n_steps - 1, 0), hold)
+
+
+
 def transition_rows(method: str, transitions: Transitions, *, mask_reflected: bool = False
                     ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The rows ``method`` uses, as float64 NumPy arrays with leading dimension R, and the clean
     mask (R,) (1.0 where no increment of the row was reflected, or everywhere when not masking).
 
-    Rows are path-major. ``phibe2`` and ``iv-dtd`` use t = 0 … T − 2 (resp. 1 … T − 1) and need
+    Rows are path-major. ``phibe2`` uses the triples of :func:`phibe2_starts` (t = 0 … T − 2, or
+    t = 0, k, 2k, … on data whose actions are held for k steps), ``iv-dtd`` t = 1 … T − 1; both need
     T ≥ 2; ``ds-dtd`` needs the branched successor.
     """
     check_method(method)
@@ -178,10 +212,12 @@ def transition_rows(method: str, transitions: Transitions, *, mask_reflected: bo
         if obs.shape[1] < 2:
             raise ValueError(f"method {method!r} needs paths of at least 2 steps, got n_steps={obs.shape[1]}")
         if method == "phibe2":
-            rows = {"obs": obs[:, :-1], "next_obs": nxt[:, :-1], "next_obs_2step": nxt[:, 1:], "reward": rew[:, :-1]}
+            t0 = phibe2_starts(obs.shape[1], int(getattr(transitions, "hold", 1) or 1))
+            rows = {"obs": obs[:, t0], "next_obs": nxt[:, t0], "next_obs_2step": nxt[:, t0 + 1], "reward": rew[:, t0]}
+            dirty = refl[:, t0] | refl[:, t0 + 1]
         else:
             rows = {"prev_obs": obs[:, :-1], "obs": obs[:, 1:], "next_obs": nxt[:, 1:], "reward": rew[:, 1:]}
-        dirty = refl[:, :-1] | refl[:, 1:]
+            dirty = refl[:, :-1] | refl[:, 1:]
     else:
         if transitions.next_obs2 is None:
             raise ValueError("method 'ds-dtd' needs a second, independent successor of every state: "
@@ -330,5 +366,5 @@ def solve(method: str, transitions: Transitions, features, *, discount_rate: flo
                            discount_rate=float(discount_rate), ridge=float(ridge))
 
 
-__all__ = ["LeastSquaresFit", "METHODS", "ROW_KEYS", "check_method", "solve", "solve_system", "transition_rows",
+__all__ = ["LeastSquaresFit", "METHODS", "ROW_KEYS", "check_method", "phibe2_starts", "solve", "solve_system", "transition_rows",
            "value_grad_trace_count", "weighted_system"]

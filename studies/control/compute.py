@@ -36,7 +36,9 @@ PPO trains on an ``sde:<problem>`` environment (`rl.sde_env`); after every chunk
 The critic estimates the discrete value Σ_k γ_d^k r_k with r = ρΔt, which approximates V^π in
 continuous units to O(Δt): the two are compared directly.
 
-Beside PPO, the model-based learner (`studies.control.learned`) fits the controlled SDE from N env
+Beside PPO, Optimal-PhiBE (`studies.control.phibe_learner`, model-free policy iteration with PhiBE
+evaluation and a quadratic Q-function, from the same budgets) and the model-based learner
+(`studies.control.learned`) learn from N env steps; the model-based one fits the controlled SDE from N env
 steps, solves the fitted HJB by policy iteration and is evaluated exactly on the true problem:
 regret against env steps on the same axes.
 
@@ -79,7 +81,7 @@ from rl import envs as rl_envs
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, LEARNER_VARIANTS, LEARNERS, STUDY,
+from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, LEARNER_VARIANTS, LEARNERS, OPTIMAL_PHIBE, STUDY,
                                     ControlConfig, EvaluationConfig, LearnerConfig, Run)
 from studies.control.tables import (curve_rows, final_rows, format_log, format_ratio, headline, info_row, log_interval,
                                     median_interval, steps_text, steps_to_threshold, threshold_rows)
@@ -562,7 +564,7 @@ def run_config(task: dict):
 
 def run_one(task: dict) -> dict:
     """Train one run (its seeds vmapped) with the exact evaluation after every chunk, or run the
-    model-based learner (critic :data:`LEARNER`); a module-level function for Ray. Resumes from a
+    learner (critic in :data:`LEARNERS`); a module-level function for Ray. Resumes from a
     checkpoint in ``task["dir"]``; writes ``run.json`` last, which marks the run finished."""
     if task["critic"] in LEARNERS:
         return run_learner(task)
@@ -593,16 +595,18 @@ def run_one(task: dict) -> dict:
 
 
 def run_learner(task: dict) -> dict:
-    """A model-based learner (``task["critic"]``, one of :data:`LEARNER_VARIANTS`) on one env,
-    ``seeds`` seeds: ``learned.csv`` (a row per seed and budget) and ``run.json`` (final = the
-    largest budget's values per seed)."""
-    from studies.control import learned as control_learned  # fits through hjb_toolkit.identify
+    """A learner of :data:`LEARNERS` (the model-based one, or Optimal-PhiBE) on one env, ``seeds`` seeds:
+    ``learned.csv`` (a row per seed and budget) and ``run.json`` (final = the largest budget's values per seed)."""
+    if task["critic"] == OPTIMAL_PHIBE:
+        from studies.control import phibe_learner as control_learned
+    else:
+        from studies.control import learned as control_learned  # fits through hjb_toolkit.identify
 
     d = Path(task["dir"])
     d.mkdir(parents=True, exist_ok=True)
     evaluation = EvaluationConfig(**task["evaluation"])
     learner = LearnerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in task["learner"].items()})
-    behaviour, reward = LEARNER_VARIANTS[task["critic"]]
+    behaviour, reward = LEARNER_VARIANTS.get(task["critic"], ("pd", "phibe"))  # Optimal-PhiBE: its own data
     t0 = time.perf_counter()
     env = rl_envs.make_env(task["env"])
     ref = reference(env.problem, (evaluation.seed, evaluation.initial_states), evaluation.reference_cells)
@@ -615,9 +619,13 @@ def run_learner(task: dict) -> dict:
         streams = [dataclasses.replace(data, **{f: None if getattr(data, f) is None else getattr(data, f)[k][None]
                                                 for f in ("obs", "action", "reward", "next_obs", "reflected")})
                    for k in range(task["seeds"])]
-    rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
-        task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log, behaviour=behaviour,
-        reward=reward, stream=streams[k], name=task["critic"])]
+    if task["critic"] == OPTIMAL_PHIBE:
+        rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
+            task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log)]
+    else:
+        rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
+            task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log, behaviour=behaviour,
+            reward=reward, stream=streams[k], name=task["critic"])]
     write_csv(d / "learned.csv", rows)
     top = max(r["budget"] for r in rows)
     final = {c: [r[c] for r in rows if r["budget"] == top] for c in ("J", "J_ratio", "regret")}

@@ -25,7 +25,12 @@ LEARNER_VARIANTS = {
 controller plus noise or PPO's own first N env steps (`studies.control.learned.ppo_stream`), the
 reward rate given exactly or fitted from the data (`studies.control.learned.fit_reward`)."""
 
-LEARNERS = tuple(LEARNER_VARIANTS)
+OPTIMAL_PHIBE = "optimal-phibe"
+"""Optimal-PhiBE's name in the tables (`studies.control.phibe_learner`): model-free policy iteration
+from the same budgets of env steps as the model-based learner."""
+
+LEARNERS = tuple(LEARNER_VARIANTS) + (OPTIMAL_PHIBE,)
+"""The learners fitted from budgets of env steps (not PPO runs): rows of ``learned.csv``."""
 
 
 @dataclass(frozen=True)
@@ -139,8 +144,8 @@ class ControlConfig:
     overrides: tuple[tuple[str, object], ...] = field(default_factory=tuple)
     """extra PPOConfig fields for every run, (name, value) pairs (hashable)"""
     learner: LearnerConfig | None = field(default_factory=LearnerConfig)
-    """the model-based learner (studies.control.learned.LearnerConfig) run beside PPO on every problem
-    and Δt, ``seeds`` seeds; None: PPO only"""
+    """the model-based learner (studies.control.learned.LearnerConfig) and Optimal-PhiBE (its budgets)
+    run beside PPO on every problem and Δt, ``seeds`` seeds; None: PPO only"""
     threshold: float = 0.05
     """the regret the summary reports env steps to: the first evaluation after which the regret stays at or
     below it to the end of the run (and, beside it, the first touch)"""
@@ -211,5 +216,5 @@ BASELINE = "zero action"
 
 
 __all__ = ["BASELINE", "ControlConfig", "DEFAULT_CRITICS", "EvaluationConfig", "LEARNER", "LEARNERS", "LEARNER_VARIANTS",
-           "LearnerConfig", "Run",
+           "LearnerConfig", "OPTIMAL_PHIBE", "Run",
            "STUDY"]
