@@ -1,6 +1,6 @@
 """System identification: fit the drift μ̂ and the diffusion D̂ of an SDE from its transitions.
 
-Model-based learning from samples (DESIGN.md §4.2): the same transitions a model-free critic
+Model-based learning from samples (docs/DESIGN.md §4.2): the same transitions a model-free critic
 learns from are used to estimate the SDE, whose fixed-policy HJB the ground-truth solvers then
 solve (the composition "fit, then solve" lives in ``studies.model_based``; this module imports no
 solver).
@@ -45,7 +45,7 @@ Model classes (least squares on stated features):
   (monomials, graded order, :func:`monomial_exponents`);
 * ``"linear-gaussian"``: μ̂(s, a) = A s + B a + c and a constant D̂ (the LQ problems' class).
 
-In d dimensions (DESIGN.md §4.3):
+In d dimensions (docs/DESIGN.md §4.2):
 
 * :func:`fit_linear_gaussian`: the LQ class itself, μ̂ = Âs + B̂a (d(d + k) drift coefficients,
   no intercept) and a constant D̂ (d(d + 1)/2), by normal equations and the residuals' second
@@ -57,21 +57,37 @@ In d dimensions (DESIGN.md §4.3):
 * :func:`fit_neural_drift`: an MLP μ̂(s, a) (flax + optax) fitted to Δs/Δt, with a constant D̂
   or an MLP Cholesky factor L̂(s, a), D̂ = L̂L̂ᵀ, fitted to the centred second moments.
 
-Walls: a reflected step's increment is not an SDE increment (DESIGN.md §4.2). By default the rows
-whose step was reflected (both steps for order 2) are dropped, and how many is reported. That
-alone does NOT remove the wall bias: it is selection on the response. A step from within
-≈ √(DΔt) of a wall that would have crossed it is dropped, one that stayed is kept, so the kept
-increments near a wall are biased away from it, by ≈ σ/√Δt per row over a layer of width
-≈ σ√Δt: an O(1) bias of the coefficients that does not vanish as Δt → 0 (measured on statediff1d,
-degree 3, Δt = 0.01, 10⁶ rows: the cubic drift coefficient comes out −3.5 for a true 0, 67
-standard errors off, with or without dropping the reflected rows). Selection on the REGRESSOR is
-harmless for a class that contains the truth, so with a ``domain`` the fit also drops every row
-whose state s_t lies within ``wall_margin`` of a wall; the default ("auto") is
-4·√(order·d̄·Δt), d̄ the largest diagonal entry of the mean of Δ₁Δ₁ᵀ/Δt over the rows, which
-leaves a crossing probability of about Φ(−4) ≈ 3·10⁻⁵ per kept row (the same statediff1d fit with
-a margin of 4√(0.75Δt) = 0.35: every coefficient within 1.1 standard errors of the truth). The
-margin costs rows: at the defaults, 2.6 % on ou1d, 12 % on lq2d and 26 % on statediff1d (Δt = 0.01,
-paths started uniformly in the box).
+Walls: a reflected step's increment is not an SDE increment (docs/DESIGN.md §4.2). The default
+treatment (``walls="unmirror"``) keeps every row: for a row whose step was reflected, each
+coordinate whose start lies within reach of a wall (4·√(d̄_iΔt), d̄_i the diagonal of the mean of
+Δ₁Δ₁ᵀ/Δt) has its observed end point mirrored back across the wall nearer that end point,
+s′ ↦ 2w − s′. For a single Euler–Maruyama step this is exactly the free Euler end point the
+reflection folded (one fold unless a step is longer than the box), so the increments are free
+Euler increments, with no selection on the response and no row lost. In a corner a coordinate
+that did not cross can be mirrored too.
+
+On data from the continuous process (a path monitored at many substeps, or measured), a flagged
+step's path may have touched the wall and come back: by the reflection principle (zero local
+drift), of the paths that touched and end at distance d from the wall, half have their free end
+across and half inside. ``walls="split"`` uses that posterior: each flagged row counts as two
+rows, observed and mirrored back, of weight ½ each (the least squares then fits the conditional
+mean of the first and second moments). Measured on the sample-efficiency data (10 substeps per
+step; docs/results/sample-efficiency/README.md, "walls"): "split" is as good as dropping where
+dropping works and far better where it does not (statediff1d at Δt = 0.1: value error ≈ 0.03
+against 1.05–1.45), while "unmirror" is 1.5–3× worse than dropping at Δt ≤ 0.01 on these data.
+
+The older treatment (``walls="drop"``) drops the rows whose step was reflected (both steps for
+order 2) and every row whose state lies within ``wall_margin`` of a wall, and warns once per fit
+with the fraction dropped. Dropping only the reflected rows does NOT remove the wall bias: it
+is selection on the response. A step from within ≈ √(DΔt) of a wall that would have crossed it
+is dropped, one that stayed is kept, so the kept increments near a wall are biased away from
+it, by ≈ σ/√Δt per row over a layer of width ≈ σ√Δt: an O(1) bias of the coefficients that does
+not vanish as Δt → 0 (measured on statediff1d, degree 3, Δt = 0.01, 10⁶ rows: the cubic drift
+coefficient comes out −3.5 for a true 0, 67 standard errors off, with or without dropping the
+reflected rows). Selection on the REGRESSOR is harmless for a class that contains the truth, so
+the margin ("auto": 4·√(order·d̄·Δt), d̄ the largest diagonal entry of the mean of Δ₁Δ₁ᵀ/Δt)
+removes the bias there, at a price: at Δt = 0.1 it drops up to 82–87 % of the rows and the fit
+is then an extrapolation over the box (statediff1d at Δt = 0.1 keeps |s| < 0.18).
 
 Uncertainty: standard errors from the cluster-robust sandwich, clustered by path,
 Cov(β̂) = (XᵀX)⁻¹ [Σ_paths (X_pᵀe_p)(X_pᵀe_p)ᵀ] (XᵀX)⁻¹. The residuals are heteroscedastic
@@ -195,6 +211,8 @@ class IdentifiedModel:
       wall_margin: the distance from the walls within which rows were dropped (0: none).
       clip_floor: the eigenvalue floor of :meth:`diffusion`.
       clipping: the :class:`ClippingReport` on the check box.
+      walls: the wall treatment ("unmirror", "drop"; module docstring).
+      n_unmirrored: rows whose end point(s) were mirrored back across a wall ("unmirror").
     """
 
     model_class: str
@@ -216,6 +234,8 @@ class IdentifiedModel:
     wall_margin: float
     clip_floor: float
     clipping: ClippingReport = field(repr=False)
+    walls: str = "drop"
+    n_unmirrored: int = 0
 
     # --- evaluation --------------------------------------------------------------------------
     def _inputs(self, s, a):
@@ -286,6 +306,7 @@ class IdentifiedModel:
                     state_dim=self.state_dim, action_dim=self.action_dim,
                     n_rows_total=self.n_rows_total, n_rows_used=self.n_rows_used, n_dropped=self.n_dropped,
                     n_reflected_dropped=self.n_reflected_dropped, wall_margin=self.wall_margin,
+                    walls=self.walls, n_unmirrored=self.n_unmirrored,
                     drift_exponents=self.drift_exponents.tolist(), drift_coef=self.drift_coef.tolist(),
                     drift_se=self.drift_se.tolist(), diffusion_exponents=self.diffusion_exponents.tolist(),
                     diffusion_coef=self.diffusion_coef.tolist(), diffusion_se=self.diffusion_se.tolist(),
@@ -330,9 +351,10 @@ def _check_choice(name, value, valid):
         raise ValueError(f"{name} must be one of {', '.join(map(str, valid))}, got {value!r}")
 
 
-def _rows(transitions: Transitions, order: int, drop_reflected: bool):
+def _rows(transitions: Transitions, order: int, drop_reflected: bool, free: np.ndarray | None = None):
     """Per-row arrays in the (P, T') layout of the paths: states, actions, Δ₁, Δ₂ (order 2), and
-    the reflected mark of the row (either step for order 2)."""
+    the reflected mark of the row (either step for order 2). ``free``: the (P, T, n) free increments
+    of :func:`_unmirrored` in place of the observed ones (then Δ₂ = Δ₁(t) + Δ₁(t+1), no marks)."""
     s = np.asarray(transitions.obs, np.float64)
     nxt = np.asarray(transitions.next_obs, np.float64)
     act = np.asarray(transitions.action, np.float64)
@@ -340,12 +362,14 @@ def _rows(transitions: Transitions, order: int, drop_reflected: bool):
         raise ValueError(f"transitions must have leading shape (n_paths, n_steps), got obs shape {s.shape}")
     refl = (np.zeros(s.shape[:2], bool) if transitions.reflected is None
             else np.asarray(transitions.reflected, bool))
-    d1 = nxt - s
+    d1 = nxt - s if free is None else free
+    if free is not None:
+        refl = np.zeros_like(refl)
     if order == 1:
         return s, act, d1, None, refl
     if s.shape[1] < 2:
         raise ValueError("order 2 needs paths of at least 2 steps (two consecutive steps per row)")
-    d2 = nxt[:, 1:] - s[:, :-1]
+    d2 = nxt[:, 1:] - s[:, :-1] if free is None else free[:, :-1] + free[:, 1:]
     return s[:, :-1], act[:, :-1], d1[:, :-1], d2, refl[:, :-1] | refl[:, 1:]
 
 
@@ -356,6 +380,39 @@ def _near_wall(s: np.ndarray, domain: Domain | None, margin: float | None) -> np
         raise ValueError("wall_margin needs the domain (a Box) whose walls it measures from")
     lo, hi = np.asarray(domain.lower), np.asarray(domain.upper)
     return np.any((s - lo < margin) | (hi - s < margin), axis=-1)
+
+
+WALLS = ("unmirror", "split", "bridge", "drop")
+
+#: The weight of the mirrored-back end point of a flagged step under walls="split": the reflection
+#: principle's posterior for a continuously monitored path with negligible local drift (of the paths
+#: that touched the wall and end at distance d from it, half have their free end across, half inside).
+SPLIT_WEIGHT = 0.5
+"""The wall treatments of :func:`fit_drift_diffusion` (module docstring)."""
+
+
+def unmirror(start: np.ndarray, end: np.ndarray, reflected: np.ndarray, lower, upper, reach) -> tuple:
+    """End points of reflected steps mirrored back across the wall they were folded at.
+
+    For a row with ``reflected`` set, each coordinate i whose start lies within ``reach[i]`` of its
+    nearer wall w (the wall nearer to the observed end point) gets end_i ↦ 2w − end_i: the
+    inverse of one mirror fold, which for a single Euler step returns the free Euler end point.
+    start, end (..., n), reflected (...) → (the new end points, the (...) mask of rows changed)."""
+    lo, hi = np.asarray(lower, np.float64), np.asarray(upper, np.float64)
+    reach = np.broadcast_to(np.asarray(reach, np.float64), lo.shape)
+    near_lo = (end - lo) <= (hi - end)
+    wall = np.where(near_lo, lo, hi)
+    within = np.abs(start - wall) < reach
+    flip = np.asarray(reflected, bool)[..., None] & within
+    return np.where(flip, 2.0 * wall - end, end), flip.any(axis=-1)
+
+
+def _warn_dropped(dropped: int, total: int, margin: float) -> None:
+    """One warning per fit: the share of rows the "drop" treatment discarded."""
+    if dropped:
+        warnings.warn(f"identification dropped {dropped} of {total} rows ({100.0 * dropped / total:.1f} %) at the "
+                      f"walls (reflected steps and a wall margin of {margin:.3g}); walls='unmirror' keeps them",
+                      stacklevel=3)
 
 
 def _least_squares(x: np.ndarray, y: np.ndarray, w: np.ndarray):
@@ -385,7 +442,7 @@ def _least_squares(x: np.ndarray, y: np.ndarray, w: np.ndarray):
 def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynomial", degree: int = 2,
                         order: int = 1, drop_reflected: bool = True, clip_floor: float | None = None,
                         use_actions: bool = True, dt: float | None = None, domain: Domain | None = None,
-                        wall_margin: float | str | None = "auto") -> IdentifiedModel:
+                        wall_margin: float | str | None = "auto", walls: str = "unmirror") -> IdentifiedModel:
     """Least-squares μ̂ and D̂ from transitions (module docstring for the estimators).
 
     Args:
@@ -403,9 +460,16 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
       dt: Δt, when ``transitions.dt`` is 0 (transitions from ``make_kernel``).
       domain: the Box of the problem: the check box of the clipping report and the walls of
         ``wall_margin`` (default: the bounding box of the states used, and no margin).
-      wall_margin: with a Box ``domain``, drop also every row whose state lies within this distance
-        of a wall (state units); "auto" (default): 4·√(order·d̄·Δt) (module docstring); None or 0:
-        no margin. A number needs ``domain``; "auto" without a Box domain is no margin.
+      wall_margin: ``walls="drop"`` only: with a Box ``domain``, drop also every row whose state lies
+        within this distance of a wall (state units); "auto" (default): 4·√(order·d̄·Δt) (module
+        docstring); None or 0: no margin. A number needs ``domain``; "auto" without a Box domain
+        is no margin.
+      walls: "unmirror" (default, with a Box ``domain`` and reflection marks: reflected end points
+        are mirrored back across the wall and every row is kept; exact on single Euler steps),
+        "split" (each reflected row half observed, half mirrored back: for data from the
+        continuous process, e.g. substeps), ``drop_reflected`` and ``wall_margin`` then unused; or
+        "drop" (drop reflected and near-wall rows; one warning with the fraction dropped). Without
+        a Box domain or marks, "unmirror" and "split" change nothing.
 
     Returns:
       An :class:`IdentifiedModel`.
@@ -423,8 +487,31 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     if wall_margin is not None and wall_margin != "auto" and not (
             isinstance(wall_margin, (int, float, np.floating)) and math.isfinite(wall_margin) and wall_margin >= 0):
         raise ValueError(f"wall_margin must be 'auto', None or a finite number >= 0, got {wall_margin!r}")
-    s, act, d1, d2, refl = _rows(transitions, order, drop_reflected)
-    if wall_margin == "auto" and not isinstance(domain, Box) and refl.any():
+    _check_choice("walls", walls, WALLS)
+    n_unmirrored, weight = 0, None
+    if walls in ("unmirror", "split") and isinstance(domain, Box) and transitions.reflected is not None:
+        free, changed = _unmirrored(transitions, domain, step)
+        n_unmirrored = int(changed.sum())
+        drop_reflected, wall_margin = False, None
+    else:
+        free = None
+    s, act, d1, d2, refl = _rows(transitions, order, drop_reflected, free)
+    if walls == "bridge" and isinstance(domain, Box):
+        observed = np.asarray(transitions.next_obs, np.float64) - np.asarray(transitions.obs, np.float64)
+        mirrored, q = _bridge(np.asarray(transitions.obs, np.float64), observed, domain, step)
+        n_unmirrored = int(np.sum(q > 0.5))
+        s, act, d1, d2, weight = _split_rows(np.asarray(transitions.obs, np.float64),
+                                             np.asarray(transitions.action, np.float64), observed, mirrored, q > 0,
+                                             order, q)
+        refl = np.zeros(s.shape[:2], bool)
+        drop_reflected, wall_margin = False, None
+    elif free is not None and walls == "split":
+        observed = np.asarray(transitions.next_obs, np.float64) - np.asarray(transitions.obs, np.float64)
+        s, act, d1, d2, weight = _split_rows(np.asarray(transitions.obs, np.float64),
+                                             np.asarray(transitions.action, np.float64), observed, free, changed,
+                                             order, SPLIT_WEIGHT)
+        refl = np.zeros(s.shape[:2], bool)
+    if walls == "drop" and wall_margin == "auto" and not isinstance(domain, Box) and refl.any():
         warnings.warn(f"{int(refl.sum())} steps were reflected at a wall, but no domain was given: the rows near "
                       "the walls bias the fit even with the reflected ones dropped; pass domain= (the Box) for "
                       "the wall margin (hjb_toolkit.identify module docstring)", stacklevel=2)
@@ -441,9 +528,10 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     keep = ~(drop_refl | _near_wall(s, domain, wall_margin))
     if keep.sum() == 0:
         raise ValueError("no rows left after dropping the reflected and near-wall steps")
+    _warn_dropped(int(keep.size - keep.sum()), int(keep.size), float(wall_margin or 0.0))
     if model_class == "polynomial":
         check_polynomial_memory(keep.size, s.shape[0], n, k, int(degree))
-    w = keep.astype(np.float64)
+    w = keep.astype(np.float64) if weight is None else weight
     if model_class == "polynomial":
         e_mu = e_d = monomial_exponents(n + k, int(degree))
     else:
@@ -466,7 +554,7 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     else:
         z = (4.0 * centred(d1, step) - centred(d2, 2.0 * step)) / (2.0 * step)
     d_coef, d_se, _ = _least_squares(_features(x_in, e_d), z, w)
-    n_total = int(keep.size)
+    n_total = int(keep.size) if weight is None else int(round(weight.sum()))
     lo, hi = _check_box(x_in[keep], domain, n)
     grid = _check_grid(Box(lo, hi))
     lam = np.linalg.eigvalsh(_symmetric(grid, e_d, d_coef, n))
@@ -474,10 +562,123 @@ def fit_drift_diffusion(transitions: Transitions, *, model_class: str = "polynom
     return IdentifiedModel(model_class=model_class, degree=int(degree) if model_class == "polynomial" else 1,
                            order=int(order), state_dim=n, action_dim=k, dt=step, drift_exponents=e_mu,
                            diffusion_exponents=e_d, drift_coef=mu_coef, drift_se=mu_se, diffusion_coef=d_coef,
-                           diffusion_se=d_se, n_rows_total=n_total, n_rows_used=int(keep.sum()),
-                           n_dropped=n_total - int(keep.sum()), n_reflected_dropped=int(drop_refl.sum()),
+                           diffusion_se=d_se, n_rows_total=n_total, n_rows_used=int(round(w.sum())),
+                           n_dropped=n_total - int(round(w.sum())), n_reflected_dropped=int(drop_refl.sum()),
                            wall_margin=float(wall_margin or 0.0), clip_floor=floor,
-                           clipping=clipping_report(grid, lam[:, 0], floor, lo, hi))
+                           clipping=clipping_report(grid, lam[:, 0], floor, lo, hi), walls=walls,
+                           n_unmirrored=int(n_unmirrored))
+
+
+DEGREE_CHOICES = tuple(range(1, 7))
+"""The degrees :func:`select_degree` tries by default."""
+
+
+def _paths_slice(transitions: Transitions, start: int, stop: int) -> Transitions:
+    """Paths [start, stop) of ``transitions`` (the second successor, if any, left out)."""
+    cut = lambda x: None if x is None else np.asarray(x)[start:stop]  # noqa: E731
+    return Transitions(obs=cut(transitions.obs), action=cut(transitions.action), reward=cut(transitions.reward),
+                       next_obs=cut(transitions.next_obs), reflected=cut(transitions.reflected), dt=transitions.dt)
+
+
+def select_degree(transitions: Transitions, *, degrees=DEGREE_CHOICES, holdout: float = 0.2, order: int = 1,
+                  **fit_options) -> tuple[int, dict[int, float]]:
+    """The polynomial degree with the smallest held-out error of the drift target.
+
+    The paths are split (the last ``holdout`` share held out, whole paths, so held-out rows are
+    independent of the fit's); each degree is fitted (:func:`fit_drift_diffusion`, ``order`` and
+    ``fit_options``) on the rest and scored by the mean of ‖y − μ̂(s)‖² over the held-out rows, y the
+    order's drift target (Δ₁/Δt, or (4Δ₁ − Δ₂)/(2Δt)) with the fit's wall treatment (reflected end
+    points mirrored back for "unmirror"/"split"; the rows a "drop" fit would drop are not scored).
+    E‖y − μ̂‖² = E‖y − μ‖² + E‖μ − μ̂‖²: the first term, the increments' noise, is the same for every
+    degree, so the ranking is by the fitted drift's error on the data's state distribution. The
+    diffusion takes the same degree. A degree the data cannot support (rank deficient) is skipped.
+    Returns (the degree, {degree: held-out mean squared error})."""
+    p = np.asarray(transitions.obs).shape[0]
+    cut = int(round(p * (1.0 - holdout)))
+    if not (0.0 < holdout < 1.0) or cut < 1 or cut >= p:
+        raise ValueError(f"select_degree needs at least 2 paths and holdout in (0, 1), got {p} paths, {holdout!r}")
+    train, test = _paths_slice(transitions, 0, cut), _paths_slice(transitions, cut, p)
+    step = float(transitions.dt if fit_options.get("dt") is None else fit_options["dt"])
+    domain = fit_options.get("domain")
+    walls = fit_options.get("walls", "unmirror")
+    free = None
+    if walls != "drop" and isinstance(domain, Box) and test.reflected is not None:
+        free, _ = _unmirrored(test, domain, step)
+    s, _, d1, d2, refl = _rows(test, order, walls == "drop", free)
+    y = d1 / step if order == 1 else (4.0 * d1 - d2) / (2.0 * step)
+    use = ~refl if walls == "drop" else np.ones(refl.shape, bool)
+    scores: dict[int, float] = {}
+    for degree in degrees:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                model = fit_drift_diffusion(train, model_class="polynomial", degree=int(degree), order=order,
+                                            **fit_options)
+        except ValueError:
+            continue
+        mu = model.drift(s[use]) if model.action_dim == 0 else None
+        if mu is None:
+            raise ValueError("select_degree scores state-only fits: pass use_actions=False")
+        scores[int(degree)] = float(np.mean(np.sum((y[use] - np.asarray(mu)) ** 2, axis=-1)))
+    if not scores:
+        raise ValueError(f"no degree in {tuple(degrees)} could be fitted on {cut} paths")
+    return min(scores, key=scores.get), scores
+
+
+def _unmirrored(transitions: Transitions, domain: Box, step: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """The free increments of every step (reflected end points mirrored back, :func:`unmirror`,
+    reach per coordinate 4·√(d̄_iΔt), d̄_i the mean of Δ₁,i²/Δt over all rows), the rows'
+    reflection marks cleared, and how many rows changed."""
+    s = np.asarray(transitions.obs, np.float64)
+    nxt = np.asarray(transitions.next_obs, np.float64)
+    if s.ndim != 3:
+        raise ValueError(f"transitions must have leading shape (n_paths, n_steps), got obs shape {s.shape}")
+    refl = np.asarray(transitions.reflected, bool)
+    d_bar = np.mean((nxt - s).reshape(-1, s.shape[-1]) ** 2, axis=0) / step
+    new_end, changed = unmirror(s, nxt, refl, domain.lower, domain.upper, 4.0 * np.sqrt(d_bar * step))
+    return new_end - s, changed
+
+
+def _bridge(s: np.ndarray, observed: np.ndarray, domain: Box, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """walls="bridge": per row, the increment mirrored back across the wall nearest its end point in
+    the coordinate most likely to have crossed, and that posterior q = 1/(1 + exp(2ab/(d̄_iΔt))), a and
+    b the start's and the end point's distances to that wall (a Gaussian step of variance d̄_iΔt,
+    no local drift: the free end at −b against +b). Needs no reflection marks."""
+    lo, hi = np.asarray(domain.lower, np.float64), np.asarray(domain.upper, np.float64)
+    end = s + observed
+    d_bar = np.maximum(np.mean(observed.reshape(-1, s.shape[-1]) ** 2, axis=0) / step, 1e-300)
+    wall = np.where((end - lo) <= (hi - end), lo, hi)
+    a, b = np.abs(s - wall), np.abs(end - wall)
+    q_all = 1.0 / (1.0 + np.exp(np.minimum(2.0 * a * b / (d_bar * step), 700.0)))
+    i = np.argmax(q_all, axis=-1)[..., None]
+    q = np.take_along_axis(q_all, i, axis=-1)[..., 0]
+    q = np.where(q > 1e-12, q, 0.0)
+    onehot = np.arange(s.shape[-1]) == i
+    mirrored = np.where(onehot, 2.0 * wall - end, end) - s
+    return mirrored, q
+
+
+def _split_rows(s, act, observed, free, changed, order: int, q: float):
+    """walls="split": every flagged step stands for two weighted rows, its observed increment
+    (weight 1 − q) and its mirrored-back one (weight q); unflagged steps one row of weight 1 (the
+    second copy weight 0). Least squares with these weights uses the conditional mean of each row's
+    targets under the posterior q (first AND second moments, so μ̂ and D̂ alike). Order 2 combines
+    the two steps' choices (four copies, weights multiplied). The copies sit along the time axis, so
+    the standard errors still cluster by path. Returns s, actions, Δ₁, Δ₂ (or None), weights."""
+    wb = np.where(changed, q, 0.0)  # q: a number, or per row (walls="bridge")
+    wa = 1.0 - wb
+    if order == 1:
+        return (np.concatenate([s, s], axis=1), np.concatenate([act, act], axis=1),
+                np.concatenate([observed, free], axis=1), None, np.concatenate([wa, wb], axis=1))
+    inc, wts = (observed, free), (wa, wb)
+    d1s, d2s, ws = [], [], []
+    for i in (0, 1):
+        for j in (0, 1):
+            d1s.append(inc[i][:, :-1])
+            d2s.append(inc[i][:, :-1] + inc[j][:, 1:])
+            ws.append(wts[i][:, :-1] * wts[j][:, 1:])
+    return (np.concatenate([s[:, :-1]] * 4, axis=1), np.concatenate([act[:, :-1]] * 4, axis=1),
+            np.concatenate(d1s, axis=1), np.concatenate(d2s, axis=1), np.concatenate(ws, axis=1))
 
 
 def _check_grid(box: Box) -> np.ndarray:
@@ -960,7 +1161,7 @@ def coefficient_errors(model: IdentifiedModel, true_drift: Callable, true_diffus
                 diffusion_raw=rel(model.raw_diffusion(p, a).reshape(p.shape[0], n * n), d))
 
 
-__all__ = ["ClippingReport", "IdentifiedModel", "MODEL_CLASSES", "NEURAL_DIFFUSIONS", "NeuralModel", "ORDERS",
-           "check_polynomial_memory", "clipping_report", "coefficient_errors", "fit_drift_diffusion",
+__all__ = ["ClippingReport", "DEGREE_CHOICES", "IdentifiedModel", "MODEL_CLASSES", "NEURAL_DIFFUSIONS", "NeuralModel",
+           "ORDERS", "SPLIT_WEIGHT", "WALLS", "check_polynomial_memory", "select_degree", "unmirror", "clipping_report", "coefficient_errors", "fit_drift_diffusion",
            "fit_linear_gaussian", "fit_neural_drift", "linear_gaussian_lq", "model_from_coefficients",
            "monomial_exponents", "n_monomials", "polynomial_fit_bytes", "project_on_class"]

@@ -81,14 +81,13 @@ from rl import envs as rl_envs
 from rl import networks as nets
 from rl import sde_env, train_loop
 from rl.presets import from_preset
-from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNERS, OPTIMAL_PHIBE, STUDY, ControlConfig, EvaluationConfig,
-                                    LearnerConfig, Run)
-from studies.control.tables import (curve_rows, final_rows, format_log, headline, info_row, log_interval,
+from studies.control.config import (BASELINE, DEFAULT_CRITICS, LEARNER, LEARNER_VARIANTS, LEARNERS, OPTIMAL_PHIBE, STUDY,
+                                    ControlConfig, EvaluationConfig, LearnerConfig, Run)
+from studies.control.tables import (curve_rows, final_rows, format_log, format_ratio, headline, info_row, log_interval,
                                     median_interval, steps_text, steps_to_threshold, threshold_rows)
 from studies.runtime import resources, rungrid
 from studies.runtime.contract import Progress, Render, StudyResult
 from studies.runtime.rungrid import FINAL_FRACTION
-from studies.runtime.stats import mean_interval
 
 
 # ----------------------------------------------------------------------------- the reference
@@ -607,19 +606,32 @@ def run_learner(task: dict) -> dict:
     d.mkdir(parents=True, exist_ok=True)
     evaluation = EvaluationConfig(**task["evaluation"])
     learner = LearnerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in task["learner"].items()})
+    behaviour, reward = LEARNER_VARIANTS.get(task["critic"], ("pd", "phibe"))  # Optimal-PhiBE: its own data
     t0 = time.perf_counter()
     env = rl_envs.make_env(task["env"])
     ref = reference(env.problem, (evaluation.seed, evaluation.initial_states), evaluation.reference_cells)
     s0 = initial_states(env, evaluation.seed, evaluation.initial_states)
     log = print if task.get("progress", True) else None
-    rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
-        task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log)]
+    streams = [None] * task["seeds"]
+    if behaviour == "ppo":
+        ppo = dict(task, critic=learner.ppo_critic, overrides=[tuple(kv) for kv in task["overrides"]])
+        data = control_learned.ppo_stream(task["env"], task["seeds"], int(max(learner.budgets)), ppo)
+        streams = [dataclasses.replace(data, **{f: None if getattr(data, f) is None else getattr(data, f)[k][None]
+                                                for f in ("obs", "action", "reward", "next_obs", "reflected")})
+                   for k in range(task["seeds"])]
+    if task["critic"] == OPTIMAL_PHIBE:
+        rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
+            task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log)]
+    else:
+        rows = [row for k in range(task["seeds"]) for row in control_learned.learning_curve(
+            task["env"], ref, s0, evaluation.reference_cells, learner, k, progress=log, behaviour=behaviour,
+            reward=reward, stream=streams[k], name=task["critic"])]
     write_csv(d / "learned.csv", rows)
     top = max(r["budget"] for r in rows)
     final = {c: [r[c] for r in rows if r["budget"] == top] for c in ("J", "J_ratio", "regret")}
     summary = {"run": dataclasses.asdict(Run(task["problem"], task["critic"], task["env"])), "seeds": task["seeds"],
                "final": final, "reference": ref.method, "J_star": ref.J_star, "J_ref": ref.J_ref,
-               "wall_seconds": time.perf_counter() - t0}
+               "behaviour": behaviour, "reward": reward, "wall_seconds": time.perf_counter() - t0}
     write_json(d / "run.json", summary)
     return summary
 
@@ -648,10 +660,9 @@ def _task(config: ControlConfig, run: Run, d: Path, verbose: bool) -> dict:
 
 
 def _report(summary: dict) -> str:
-    ratio = mean_interval(summary["final"]["J_ratio"])
     overhead = summary.get("evaluation_overhead")
     extra = f", evaluation overhead {100 * overhead:.0f} %" if overhead is not None else ""
-    return f"J/J* {ratio.format()}, regret {format_log(summary['final']['regret'])}{extra}"
+    return f"J/J* {format_ratio(summary['final']['J_ratio'])}, regret {format_log(summary['final']['regret'])}{extra}"
 
 
 def grid(config: ControlConfig) -> rungrid.Grid:
