@@ -13,7 +13,7 @@ from hjb_toolkit.lq import LinearQuadraticProblem
 from hjb_toolkit.sde import GaussianPolicy
 from hjb_toolkit.simulate import exact_lq_step, make_kernel, simulate
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py: not module-level x64)
 
 A = np.array([[0.0, 1.0], [-1.0, -0.2]])
 B = np.array([[0.0], [1.0]])

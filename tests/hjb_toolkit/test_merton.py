@@ -11,7 +11,7 @@ from scipy.optimize import minimize_scalar
 from hjb_toolkit import problems
 from hjb_toolkit.merton import MertonProblem
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py: not module-level x64)
 
 MARKET = MertonProblem()  # the authors' market: r = 0.02, μ = 0.08, σ = 0.2, η = 0.5, β = 0.2
 

@@ -20,7 +20,7 @@ from hjb_toolkit.simulate import Transitions, exact_lq_step
 from rl import least_squares as ls
 from rl.expected import polynomial_features
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py: not module-level x64)
 
 FEATURES = polynomial_features(RealSpace(1), 2)  # 1, s, s²
 

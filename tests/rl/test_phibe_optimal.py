@@ -21,7 +21,7 @@ from rl import least_squares as ls
 from rl import optimal_phibe as op
 from rl.expected import polynomial_features
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py: not module-level x64)
 
 REF = json.loads((Path(__file__).parents[1] / "data" / "optimal_phibe_lqr1d.json").read_text())
 DT, BETA = 2.0, 0.01

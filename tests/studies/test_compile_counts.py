@@ -28,7 +28,7 @@ from jax import monitoring
 from hjb_toolkit import problems
 from hjb_toolkit.simulate import Transitions
 
-jax.config.update("jax_enable_x64", True)
+pytestmark = pytest.mark.usefixtures("float64")  # float64 for this module only (conftest.py: not module-level x64)
 
 LOWERING = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 
