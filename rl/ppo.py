@@ -592,6 +592,57 @@ def update(ts: TrainState, _=None, *, env, actor: nets.Actor, critic: nets.Criti
     return new_ts, metrics
 
 
+def critic_objective(critic_params, normalizer: nets.NormalizerState | None, minibatch: dict, *,
+                     critic: nets.Critic, critic_loss: Callable, hparams: dict) -> tuple[jax.Array, dict]:
+    """The critic's part of :func:`ppo_loss` on one minibatch, alone: c_vf·critic_loss, with the batch
+    of :func:`critic_batch` and V = critic(normalise(s)) (:func:`value_function`), exactly the term
+    PPO adds to its surrogate. Its gradient with respect to the critic's parameters is the one PPO's
+    joint loss gives them (the surrogate and the entropy do not depend on the critic).
+
+    Returns (c_vf·value_loss, {"value_loss": value_loss})."""
+    value_loss, _ = critic_loss(value_function(critic, normalizer), critic_params, critic_batch(minibatch),
+                                hparams=hparams)
+    return hparams["vf_coef"] * value_loss, {"value_loss": value_loss}
+
+
+def critic_update(critic_params, opt_state, traj: dict, key: jax.Array, *, critic: nets.Critic,
+                  critic_loss: Callable, tx: optax.GradientTransformation, config: PPOConfig,
+                  hparams: dict | None = None,
+                  normalizer: nets.NormalizerState | None = None) -> tuple[tuple, dict]:
+    """One PPO update of the critic alone, on a given rollout of a FIXED policy (the policy-evaluation
+    half of :func:`update`, same steps, same order):
+
+    1. V(s_t), V(s′_t) under the current critic (:func:`value_function` of the raw observations);
+    2. the GAE return A_t + V(s_t) (:func:`gae`, γ_d and γ_d·λ of ``hparams``), and, for
+       ``dtd_target_values="rollout"``, the rollout's V̄ of the dTD target state;
+    3. ``num_epochs`` passes of :func:`sgd_epoch` over shuffled minibatches of ``minibatch_size``,
+       each step one ``tx`` step on ∇ c_vf·critic_loss (:func:`critic_objective`).
+
+    Args:
+        traj: time-major (num_steps, num_envs, ...) arrays obs, final_obs, reward, terminated, done
+            (and prev_obs, prev_successor for a critic that needs them), as :func:`rollout` returns.
+        key: the SGD shuffling key of this update.
+
+    :func:`update` does not call this (PPO's programs are unchanged): it is the same composition of
+    the same pure functions without the actor. Returns ((critic_params, opt_state), metrics averaged
+    over the update's minibatches)."""
+    cfg = config
+    hp = hyperparameters(cfg) if hparams is None else hparams
+    traj = dict(traj)
+    values = critic.apply(critic_params, nets.normalize(normalizer, traj["obs"]))
+    next_values = critic.apply(critic_params, nets.normalize(normalizer, traj["final_obs"]))
+    _, traj["return"] = gae(traj["reward"], values, next_values, traj["terminated"], traj["done"],
+                            hp["discount"], None, discount_lambda=hp["discount_lambda"])
+    if cfg.dtd_target_values == "rollout":
+        traj["bootstrap_value"] = next_values if cfg.dtd_target_state == "next" else values
+    flat = {k: v.reshape((cfg.batch_size,) + v.shape[2:]) for k, v in traj.items() if k != "episode_return"}
+    loss_fn = functools.partial(critic_objective, critic=critic, critic_loss=critic_loss, hparams=hp)
+    epoch = functools.partial(sgd_epoch, batch=flat, loss_fn=loss_fn, tx=tx, normalizer=normalizer, config=cfg)
+    (critic_params, opt_state), metrics = jax.lax.scan(epoch, (critic_params, opt_state),
+                                                       jax.random.split(key, cfg.num_epochs))
+    return (critic_params, opt_state), jax.tree.map(jnp.mean, metrics)
+
+
 def optimizer(config: PPOConfig, hparams: dict | None = None) -> optax.GradientTransformation:
     """Global-norm clipping, then Adam (eps 1e-5), its step size annealed linearly to 0 if anneal_lr.
 
