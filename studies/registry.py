@@ -64,6 +64,7 @@ STUDIES: dict[str, Study] = {s.name: s for s in (
     Study("sample-efficiency", "sample_efficiency", "SampleEfficiencyConfig", quick_seconds=600),
     Study("tune", "tune", "TuneConfig", quick_seconds=300),
     Study("dimension", "dimension", "DimensionConfig", quick_seconds=900),
+    Study("fixed-policy", "fixed_policy", "FixedPolicyConfig", quick_seconds=900),
 )}
 """Every study, in the order of the demo and the README."""
 

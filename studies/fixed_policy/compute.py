@@ -120,9 +120,8 @@ def reference(config: FixedPolicyConfig, env: str, out: Path) -> dict:
 # ----------------------------------------------------------------------------- data
 
 @functools.lru_cache(maxsize=8)
-def _lq_rollout_fn(d: int, eta: float, dt: float, num_envs: int, num_steps: int):
-    params = sde.ChainParams(sde.base_lq(d), eta, dt)
-    return jax.jit(jax.vmap(lambda k: sde.rollout(params, k, num_envs, num_steps)))
+def _lq_rollout_fn(num_envs: int, num_steps: int):
+    return jax.jit(jax.vmap(lambda p, k: sde.rollout(p, k, num_envs, num_steps), in_axes=(None, 0)))
 
 
 def transitions(config: FixedPolicyConfig, env: str, j: int) -> dict:
@@ -137,7 +136,8 @@ def _transitions(config: FixedPolicyConfig, env: str, j: int) -> dict:
     eta = float(config.noises[j])
     if d is not None:
         with jax.enable_x64(False):
-            return _lq_rollout_fn(d, eta, config.lq_dt, config.num_envs, config.steps_per_env)(keys)
+            params = sde.ChainParams.make(sde.base_lq(d), eta, config.lq_dt)
+            return _lq_rollout_fn(config.num_envs, config.steps_per_env)(params, keys)
     from studies.fixed_policy.brax_policy import load_policy, rollouts
 
     policy = load_policy(policy_map(config.policies)[env])
@@ -147,11 +147,14 @@ def _transitions(config: FixedPolicyConfig, env: str, j: int) -> dict:
 # ----------------------------------------------------------------------------- one cell
 
 def errors(values: np.ndarray, exact: np.ndarray, se: np.ndarray | None) -> dict:
-    """relative L² and RMSE of V̂ (m,) against the reference (m,); with Monte-Carlo s.e. (m,), the
-    floor RMS(s.e.) and the RMSE beyond it."""
+    """relative L² and RMSE of V̂ (m,) against the reference (m,), and the centred relative error
+    ‖(V̂ − V) − mean(V̂ − V)‖/‖V − mean V‖ (the shape of V, its level removed: on lq:d the level is
+    most of ‖V‖); with Monte-Carlo s.e. (m,), the floor RMS(s.e.) and the RMSE beyond it."""
     v, ref = np.asarray(values, np.float64), np.asarray(exact, np.float64)
     mse = float(np.mean((v - ref) ** 2))
-    out = {"relative_error": float(np.linalg.norm(v - ref) / np.linalg.norm(ref)), "rmse": math.sqrt(mse),
+    diff = v - ref
+    out = {"relative_error": float(np.linalg.norm(diff) / np.linalg.norm(ref)), "rmse": math.sqrt(mse),
+           "relative_error_centred": float(np.linalg.norm(diff - diff.mean()) / np.linalg.norm(ref - ref.mean())),
            "value_rms": float(np.sqrt(np.mean(ref ** 2)))}
     if se is not None:
         floor2 = float(np.mean(np.asarray(se, np.float64) ** 2))
@@ -213,9 +216,17 @@ def _run_cell(item: dict) -> int:
 # ----------------------------------------------------------------------------- the grid
 
 def plan(config: FixedPolicyConfig) -> list[tuple[str, str, str]]:
-    """(env, critic, settings) of every cell, env by env (the cheapest envs first: lq by d, then Brax)."""
+    """(env, critic, settings) of every cell, the headline's first: td and β-dTD at its own settings
+    on every env (lq by d, then Brax), then the other β critics at their own settings, then every β
+    critic at TD's settings, so that a run stopped early has whole comparisons."""
     envs = sorted(config.envs, key=lambda e: (lq_dim(e) is None, lq_dim(e) or 0, e))
-    return [(env, c, s) for env in envs for c, s in config.variants()]
+    variants = config.variants()
+
+    def tier(v):
+        critic, settings = v
+        return 0 if critic == "td" or (critic == "beta-dtd" and settings == "own") else 1 if settings == "own" else 2
+
+    return [(env, c, s) for t in (0, 1, 2) for env in envs for c, s in variants if tier((c, s)) == t]
 
 
 def settings_record(config: FixedPolicyConfig) -> dict:

@@ -76,9 +76,11 @@ class FixedPolicyConfig:
 
     Default (the committed run, docs/results/fixed-policy/README.md): lq:d=11, 17, 27 and hopper;
     the four critics at their own Table-3 settings and at TD's; noise 0, 0.01, 0.05, 0.1; 10 seeds;
-    every fit sees 64 envs × 256 steps = 16,384 transitions of π (one set per env, noise and seed,
-    shared by every critic: paired), with 64-64 networks instead of Table 3's 256-256 (sized to about
-    30 minutes on 2 cores; the larger runs: ``hjbtk study fixed-policy --plan``).
+    every fit sees 64 envs × 128 steps = 8,192 transitions of π (one set per env, noise and seed,
+    shared by every critic: paired), cut into updates of the preset's num_steps (hopper's column: 4
+    updates), with 64-64 critics instead of Table 3's 256-256; hopper's V_MC at 16 states × 16
+    rollouts × 460 steps. Sized to the shared 2-core machine it ran on (about an hour there, most of it
+    compilation and hopper's simulation); the larger runs: ``hjbtk study fixed-policy --plan``.
     """
 
     envs: tuple[str, ...] = ("lq:d=11", "lq:d=17", "lq:d=27", "hopper")
@@ -95,7 +97,7 @@ class FixedPolicyConfig:
     """Base seed of every key (data, initialisation, held-out states, Monte Carlo)."""
     num_envs: int = 64
     """Parallel environments per seed (Table 3: 64)."""
-    steps_per_env: int = 256
+    steps_per_env: int = 128
     """Environment steps per env per fit: num_envs·steps_per_env transitions, cut into updates of the preset's num_steps."""
     hidden_sizes: tuple[int, ...] = (64, 64)
     """Hidden widths of the critic MLP (Table 3: 256 256; tanh)."""
@@ -103,7 +105,7 @@ class FixedPolicyConfig:
     """Δt of the lq:d envs (γ = 1, so γ_d = e^{-γΔt} ≈ 0.990, Table 3's 0.99)."""
     held_out: int = 1000
     """lq:d envs: held-out states from the policy's stationary law at each noise level (the rollout distribution)."""
-    mc_states: int = 32
+    mc_states: int = 16
     """Brax envs: held-out states, snapshots of π's own rollouts (uniform over the first mc_warmup steps of episodes)."""
     mc_rollouts: int = 16
     """Brax envs: R Monte-Carlo rollouts per held-out state."""

@@ -40,6 +40,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from hjb_toolkit import highdim
 from hjb_toolkit.lq import LinearQuadraticProblem
@@ -84,19 +85,29 @@ def stationary_states(lq_eta: LinearQuadraticProblem, m: int, seed: int) -> np.n
     return highdim.gaussian_states(lq_eta.stationary_cov(), m, seed)
 
 
+@struct.dataclass
 class ChainParams:
-    """The float32 arrays one chain step needs (A, B, K, σ, chol Σ_a, Q, R, chol Σ_η, ης, Δt)."""
+    """The float32 arrays one chain step needs (a pytree, so that one compiled rollout serves every
+    noise level): A, B, K, σ, chol Σ_a, Q, R, chol Σ_η, the kick ης, and Δt (static)."""
 
-    def __init__(self, lq: LinearQuadraticProblem, eta: float, dt: float):
+    A: jax.Array
+    B: jax.Array
+    K: jax.Array
+    sigma: jax.Array
+    chol_a: jax.Array
+    Q: jax.Array
+    R: jax.Array
+    chol_stat: jax.Array
+    kick: jax.Array
+    dt: float = struct.field(pytree_node=False)
+
+    @classmethod
+    def make(cls, lq: LinearQuadraticProblem, eta: float, dt: float) -> "ChainParams":
         lq_eta = noisy_lq(lq, eta, dt)
         f32 = lambda x: jnp.asarray(np.asarray(x, np.float64), jnp.float32)  # noqa: E731
-        self.A, self.B, self.K, self.sigma = f32(lq.A), f32(lq.B), f32(lq.K), f32(lq.sigma)
-        self.chol_a = f32(np.linalg.cholesky(lq.action_cov))
-        self.Q, self.R = f32(lq.Q), f32(lq.R)
-        self.chol_stat = f32(np.linalg.cholesky(lq_eta.stationary_cov()))
-        self.kick = float(eta) * noise_scale(lq)
-        self.dt = float(dt)
-        self.dim, self.action_dim = lq.dim, lq.action_dim
+        return cls(A=f32(lq.A), B=f32(lq.B), K=f32(lq.K), sigma=f32(lq.sigma), chol_a=f32(np.linalg.cholesky(lq.action_cov)),
+                   Q=f32(lq.Q), R=f32(lq.R), chol_stat=f32(np.linalg.cholesky(lq_eta.stationary_cov())),
+                   kick=f32(float(eta) * noise_scale(lq)), dt=float(dt))
 
 
 def rollout(p: ChainParams, key: jax.Array, num_envs: int, num_steps: int,
@@ -105,13 +116,14 @@ def rollout(p: ChainParams, key: jax.Array, num_envs: int, num_steps: int,
     rl.ppo.rollout's format: obs, final_obs (= s′, no auto-reset in between), reward, terminated
     (always 0), done (1 at a truncation: the next obs is a fresh stationary draw)."""
     k0, kscan = jax.random.split(key)
-    s0 = jax.random.normal(k0, (num_envs, p.dim)) @ p.chol_stat.T
+    dim, action_dim = p.A.shape[0], p.B.shape[1]
+    s0 = jax.random.normal(k0, (num_envs, dim)) @ p.chol_stat.T
     sqdt = math.sqrt(p.dt)
 
     def step(carry, k):
         s, t = carry
         ka, kw, kn, kr = jax.random.split(k, 4)
-        a = -s @ p.K.T + jax.random.normal(ka, (num_envs, p.action_dim)) @ p.chol_a.T
+        a = -s @ p.K.T + jax.random.normal(ka, (num_envs, action_dim)) @ p.chol_a.T
         r = -(jnp.einsum("ei,ij,ej->e", s, p.Q, s) + jnp.einsum("ei,ij,ej->e", a, p.R, a)) * p.dt
         s_next = (s + (s @ p.A.T + a @ p.B.T) * p.dt + sqdt * jax.random.normal(kw, s.shape) @ p.sigma.T
                   + p.kick * jax.random.normal(kn, s.shape))

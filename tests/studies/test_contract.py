@@ -56,7 +56,7 @@ def _same_rows(a, b, rtol: float = 0.0, skip=()) -> list:
 
 def test_the_registry_holds_every_study_package():
     packages = {p.name for p in STUDIES_DIR.iterdir() if (p / "render.py").is_file()}
-    assert packages == {s.package for s in STUDIES.values()} and len(packages) == 7
+    assert packages == {s.package for s in STUDIES.values()} and len(packages) == 8
 
 
 @pytest.mark.parametrize("name", NAMES)
