@@ -207,6 +207,9 @@ def _run_cell(item: dict) -> int:
     config = FixedPolicyConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in item["config"].items()})
     out = Path(item["out"])
     env, critic, settings = item["cell"]
+    cells = outdir.Cells(out)
+    if [env, critic, settings] in cells:  # finished meanwhile (another process on the same grid)
+        return len(cells.read([env, critic, settings]))
     ref = reference(config, env, out)
     rows = cell_rows(config, env, critic, settings, ref, log=print if item.get("verbose") else None)
     outdir.Cells(out).write([env, critic, settings], rows)
@@ -216,17 +219,20 @@ def _run_cell(item: dict) -> int:
 # ----------------------------------------------------------------------------- the grid
 
 def plan(config: FixedPolicyConfig) -> list[tuple[str, str, str]]:
-    """(env, critic, settings) of every cell, the headline's first: td and β-dTD at its own settings
-    on every env (lq by d, then Brax), then the other β critics at their own settings, then every β
-    critic at TD's settings, so that a run stopped early has whole comparisons."""
-    envs = sorted(config.envs, key=lambda e: (lq_dim(e) is None, lq_dim(e) or 0, e))
+    """(env, critic, settings) of every cell: the lq:d envs first, then the Brax envs (the costly
+    simulation); within each group the headline's first: td and β-dTD at its own settings on every
+    env, then the other β critics at their own settings, then every β critic at TD's settings, so
+    that a run stopped early has whole comparisons."""
     variants = config.variants()
 
     def tier(v):
         critic, settings = v
         return 0 if critic == "td" or (critic == "beta-dtd" and settings == "own") else 1 if settings == "own" else 2
 
-    return [(env, c, s) for t in (0, 1, 2) for env in envs for c, s in variants if tier((c, s)) == t]
+    lq = sorted((e for e in config.envs if lq_dim(e) is not None), key=lq_dim)
+    brax = sorted(e for e in config.envs if lq_dim(e) is None)
+    return [(env, c, s) for group in (lq, brax) for t in (0, 1, 2) for env in group for c, s in variants
+            if tier((c, s)) == t]
 
 
 def settings_record(config: FixedPolicyConfig) -> dict:

@@ -82,7 +82,7 @@ def _summary_md(tables, out: Path, settings: dict) -> None:
                            "verdict"])
     lines += ["", "## Every paired comparison", ""]
     lines += _table(paired, ["env", "noise", "critic", "settings", "ratio", "ratio_low", "ratio_high",
-                             "rmse_ratio", "p", "p_holm", "verdict"])
+                             "rmse_ratio", "centred_ratio", "p", "p_holm", "verdict"])
     lines += ["", "## Errors (geometric mean over seeds)", ""]
     lines += _table(tables.get("summary", []), ["env", "noise", "critic", "settings", "seeds", "relative_error_gmean",
                                                 "relative_error_low", "relative_error_high", "rmse_mean",

@@ -10,7 +10,9 @@
   (``studies.runtime.stats.paired_log_ratio_interval``) at the Bonferroni level of the family, the
   raw p-value and Holm's adjusted one (``holm``) over the FAMILY: every comparison of the same env
   (β critics × settings × noise levels, on the relative error). ``verdict``: "β closer" / "TD
-  closer" where Holm's p ≤ 0.05, else "not distinguished";
+  closer" where Holm's p ≤ 0.05, else "not distinguished". Beside it, the same paired ratio (Bonferroni
+  interval, not Holm-tested) of the RMSE and of the centred relative error (the shape of V, its level
+  removed);
 - ``power``: per env, the seeds a paired test needs (``seeds_for_power``) to detect a 10 % ratio
   at the family's Bonferroni level with power 0.8, from the median SD of the log-ratios;
 - ``reference``: per (env, noise), what V^π is (exact or Monte Carlo, its floor).
@@ -62,6 +64,16 @@ def family_name(env: str) -> str:
     return f"{env}: every β critic × settings × noise vs td (relative L2 error)"
 
 
+def _ratio_or_nan(pairs, family_size: int):
+    """paired_log_ratio_interval of the finite positive pairs, or NaNs where fewer than 2 are."""
+    from studies.runtime.stats import Interval, paired_log_ratio_interval
+
+    ok = [(a, b) for a, b in pairs if np.isfinite(a) and np.isfinite(b) and a > 0 and b > 0]
+    if len(ok) < 2:
+        return Interval(math.nan, math.nan, math.nan, len(ok))
+    return paired_log_ratio_interval(*zip(*ok), family_size=family_size)
+
+
 def paired_rows(rows) -> list[dict]:
     """The paired β-critic-vs-td comparisons (module doc), Holm-corrected within each env."""
     from studies.runtime.stats import holm, paired_log_ratio_interval
@@ -77,16 +89,19 @@ def paired_rows(rows) -> list[dict]:
         by_seed = {r["seed"]: r for r in ref}
         pairs = [(r["relative_error"], by_seed[r["seed"]]["relative_error"]) for r in rs if r["seed"] in by_seed]
         pairs_rmse = [(r["rmse"], by_seed[r["seed"]]["rmse"]) for r in rs if r["seed"] in by_seed]
+        pairs_centred = [(r.get("relative_error_centred", math.nan),
+                          by_seed[r["seed"]].get("relative_error_centred", math.nan)) for r in rs if r["seed"] in by_seed]
         comparisons.append(dict(env=env, noise=noise, critic=critic, settings=settings, pairs=pairs,
-                                pairs_rmse=pairs_rmse))
+                                pairs_rmse=pairs_rmse, pairs_centred=pairs_centred))
     out = []
     for env in dict.fromkeys(c["env"] for c in comparisons):
         fam = [c for c in comparisons if c["env"] == env]
         m = len(fam)
         ivs = [paired_log_ratio_interval(*zip(*c["pairs"]), family_size=m) for c in fam]
         rmse_ivs = [paired_log_ratio_interval(*zip(*c["pairs_rmse"]), family_size=m) for c in fam]
+        centred_ivs = [_ratio_or_nan(c["pairs_centred"], m) for c in fam]
         adjusted = holm([iv.p for iv in ivs])
-        for c, iv, riv, ph in zip(fam, ivs, rmse_ivs, adjusted):
+        for c, iv, riv, civ, ph in zip(fam, ivs, rmse_ivs, centred_ivs, adjusted):
             a, b = (np.array(x, np.float64) for x in zip(*c["pairs"]))
             sd = float(np.nanstd(np.log(a) - np.log(b), ddof=1)) if len(a) > 1 else math.nan
             if ph <= ALPHA:
@@ -97,6 +112,7 @@ def paired_rows(rows) -> list[dict]:
                             ratio=iv.mean, ratio_low=iv.low, ratio_high=iv.high, interval_level=iv.level,
                             p=iv.p, p_holm=float(ph), family=family_name(env), family_size=m,
                             log_ratio_sd=sd, rmse_ratio=riv.mean, rmse_ratio_low=riv.low, rmse_ratio_high=riv.high,
+                            centred_ratio=civ.mean, centred_ratio_low=civ.low, centred_ratio_high=civ.high,
                             verdict=verdict))
     return out
 

@@ -107,7 +107,7 @@ def _rows(ratios: dict, seeds: int = 10, noise=(0.0, 0.1)):
             for k in range(seeds):
                 e = float(base[k] * ratio * (wiggle if np.isscalar(wiggle) else wiggle[k]))
                 rows.append(dict(env="lq:d=3", noise=eta, critic=critic, settings=settings, seed=k,
-                                 relative_error=e, rmse=3 * e))
+                                 relative_error=e, rmse=3 * e, relative_error_centred=2 * e))
     return rows
 
 
@@ -120,7 +120,7 @@ def test_paired_columns_and_holm_over_the_env_family():
     assert len(paired) == 4
     for r in paired.values():
         for col in ("ratio", "ratio_low", "ratio_high", "p", "p_holm", "family", "family_size", "verdict",
-                    "rmse_ratio", "interval_level"):
+                    "rmse_ratio", "centred_ratio", "interval_level"):
             assert col in r
         assert r["family_size"] == 4 and r["p_holm"] >= r["p"] - 1e-15
         assert r["interval_level"] == pytest.approx(1 - 0.05 / 4)
