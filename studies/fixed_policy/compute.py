@@ -221,17 +221,19 @@ def _run_cell(item: dict) -> int:
 def plan(config: FixedPolicyConfig) -> list[tuple[str, str, str]]:
     """(env, critic, settings) of every cell: the lq:d envs first, then the Brax envs (the costly
     simulation); within each group the headline's first: td and β-dTD at its own settings on every
-    env, then the other β critics at their own settings, then every β critic at TD's settings, so
-    that a run stopped early has whole comparisons."""
+    env, then β-dTD at TD's settings (the loss without its tuning), then the other β critics at their
+    own settings, then at TD's, so that a run stopped early has whole comparisons."""
     variants = config.variants()
 
     def tier(v):
         critic, settings = v
-        return 0 if critic == "td" or (critic == "beta-dtd" and settings == "own") else 1 if settings == "own" else 2
+        if critic in ("td", "beta-dtd"):
+            return 0 if critic == "td" or settings == "own" else 1
+        return 2 if settings == "own" else 3
 
     lq = sorted((e for e in config.envs if lq_dim(e) is not None), key=lq_dim)
     brax = sorted(e for e in config.envs if lq_dim(e) is None)
-    return [(env, c, s) for group in (lq, brax) for t in (0, 1, 2) for env in group for c, s in variants
+    return [(env, c, s) for group in (lq, brax) for t in (0, 1, 2, 3) for env in group for c, s in variants
             if tier((c, s)) == t]
 
 
@@ -280,6 +282,9 @@ def run(config: FixedPolicyConfig, out: str | Path, *, progress: Progress | bool
         rows = collect(out, grid)
         refs = {env: cells.read([env, "reference"]) for env in config.envs if [env, "reference"] in cells}
         tables = make_tables(rows, reference_rows(config, refs), config)
+        missing = [c for c in grid if list(c) not in cells]
+        tables["coverage"] = [dict(planned=len(grid), finished=len(grid) - len(missing),
+                                   missing="; ".join("/".join(c) for c in missing))]
         for name, tab in tables.items():
             io.write_csv(out / f"{name}.csv", tab)
         seconds = time.perf_counter() - t_start

@@ -72,7 +72,11 @@ def _summary_md(tables, out: Path, settings: dict) -> None:
     lines = ["# Critics at a fixed policy (hjbtk study fixed-policy)", ""]
     lines += [f"- {k}: {format_value(v)}" for k, v in headline(tables).items()]
     lines += ["", f"{settings.get('computed')} cells computed, {settings.get('skipped')} finished earlier, "
-                  f"{format_value(settings.get('seconds'), 3)} s.", ""]
+                  f"{format_value(settings.get('seconds'), 3)} s."]
+    for c in tables.get("coverage", []):
+        lines.append(f"Cells finished: {c['finished']} of {c['planned']}" +
+                     (f"; not run: {c['missing']}." if c["missing"] else "."))
+    lines.append("")
     lines += ["## Verdict per env and noise: β-dTD (own Table-3 settings) against TD", "",
               "Ratio of geometric means of the relative L2 error (β-dTD / TD) over paired seeds; the interval is "
               f"the paired t interval on the log-ratios at the Bonferroni level of the family; the verdict uses "
