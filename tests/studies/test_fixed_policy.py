@@ -198,3 +198,33 @@ def test_a_tiny_run_end_to_end_resumes(tmp_path):
     again = run(cfg, tmp_path)
     assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("cells/*")} == cells
     assert again.tables["results"] == result.tables["results"]
+
+
+def test_critic_objective_is_the_critic_term_of_ppo_loss():
+    """rl.ppo.critic_objective's gradient w.r.t. the critic's parameters equals that of PPO's joint
+    loss (the surrogate and the entropy do not touch the critic): the fits use PPO's own critic term.
+    Float32 networks: 1e-5 relative covers the different summation order of the two programs."""
+    import jax
+    import jax.numpy as jnp
+
+    from rl import networks as nets
+    from rl import ppo
+
+    cfg = ppo.PPOConfig(env="hopper", critic="beta-dtd", beta=0.5, num_envs=2, num_steps=4, minibatch_size=8,
+                        hidden_sizes=(8, 8))
+    actor, critic = nets.Actor(2, (8, 8), "tanh"), nets.Critic((8, 8), "tanh")
+    k = jax.random.split(jax.random.PRNGKey(0), 8)
+    n, b = 3, 8
+    params = {"actor": actor.init(k[0], jnp.zeros((n,))), "critic": critic.init(k[1], jnp.zeros((n,)))}
+    mb = {"obs": jax.random.normal(k[2], (b, n)), "final_obs": jax.random.normal(k[3], (b, n)),
+          "action": jax.random.normal(k[4], (b, 2)), "logp": -jnp.ones((b,)), "advantage": jax.random.normal(k[5], (b,)),
+          "return": jax.random.normal(k[6], (b,)), "reward": jax.random.normal(k[7], (b,)),
+          "terminated": jnp.zeros((b,)), "done": jnp.zeros((b,)).at[3].set(1.0)}
+    loss = ppo.critic_loss_fn(cfg)
+    hp = ppo.hyperparameters(cfg)
+    joint = jax.grad(lambda p: ppo.ppo_loss(p, None, mb, actor=actor, critic=critic, critic_loss=loss, config=cfg,
+                                            hparams=hp)[0])(params)["critic"]
+    alone = jax.grad(lambda c: ppo.critic_objective(c, None, mb, critic=critic, critic_loss=loss, hparams=hp)[0])(
+        params["critic"])
+    for a, j in zip(jax.tree.leaves(alone), jax.tree.leaves(joint)):
+        assert np.allclose(np.asarray(a), np.asarray(j), rtol=1e-5, atol=1e-7)
