@@ -160,4 +160,30 @@ def headline(tables) -> dict:
     return out
 
 
-__all__ = ["ALPHA", "EFFECT", "family_name", "headline", "make_tables", "paired_rows", "power_rows", "summary_rows"]
+def headline_sentence(tables) -> str:
+    """The demo's headline: per env, at the largest noise, the β-dTD/TD ratio of relative L² errors to
+    V^π (geometric mean over paired seeds) at β-dTD's own Table-3 settings and at TD's, with the
+    Holm-corrected interval of the first and the verdicts (module doc of ``paired_rows``)."""
+    paired = [r for r in tables.get("paired", ()) if r["critic"] == "beta-dtd"]
+    if not paired:
+        return f"No paired comparison is finished ({len(tables.get('results', ()))} result rows)."
+    parts = []
+    for env in dict.fromkeys(r["env"] for r in paired):
+        rows = [r for r in paired if r["env"] == env]
+        noise = max(r["noise"] for r in rows)
+        at = {r["settings"]: r for r in rows if r["noise"] == noise}
+        text = f"{env} at η = {noise:g}"
+        if "own" in at:
+            o = at["own"]
+            text += (f" is {o['ratio']:.3g} [{o['ratio_low']:.3g}, {o['ratio_high']:.3g}] at β-dTD's own settings "
+                     f"({o['verdict']})")
+        if "td" in at:
+            t = at["td"]
+            text += f"{' and' if 'own' in at else ' is'} {t['ratio']:.3g} at TD's settings ({t['verdict']})"
+        parts.append(text)
+    n = max(int(r["pairs"]) for r in paired)
+    return (f"The ratio of β-dTD's critic error to TD's at a fixed policy ({n} paired seeds, Holm-corrected "
+            f"intervals) {'; '.join(parts)}.")
+
+
+__all__ = ["ALPHA", "EFFECT", "family_name", "headline", "headline_sentence", "make_tables", "paired_rows", "power_rows", "summary_rows"]

@@ -73,6 +73,9 @@ def _golden_tables(name: str) -> dict[str, list[dict]]:
         return {"runs": _csv(GOLDEN / "locomotion" / "runs.csv")}
     if name == "tune":
         return {"trials": _csv(GOLDEN / "tune" / "trials_fevals.csv")}
+    if name == "fixed-policy":  # its committed default run (no golden quick tables)
+        run = Path(__file__).parents[2] / "docs" / "results" / "fixed-policy" / "run"
+        return {"paired": _csv(run / "paired.csv"), "results": _csv(run / "results.csv")}
     raise KeyError(name)
 
 
