@@ -3,8 +3,9 @@ Reading a study's tidy CSVs with pandas
 =======================================
 
 Every study writes tidy tables: one row per measurement, one column per variable. Here we read
-the committed sample-efficiency run (``docs/results/sample-efficiency/``: model-free against
-model-based on the same transitions), check one number against what its README reports, and draw
+the committed sample-efficiency run of 2026-12-18 (``docs/results/sample-efficiency/superseded-2026-12-18/``,
+complete; the issue-29 rerun in the folder above it is partial: model-free against model-based on
+the same transitions), check one number against what its README reports, and draw
 our own figure from the table.
 """
 
@@ -26,7 +27,7 @@ def repository_root() -> Path:
     return next(p for p in (here, *here.parents) if (p / "pyproject.toml").is_file())
 
 
-results = repository_root() / "docs" / "results" / "sample-efficiency"
+results = repository_root() / "docs" / "results" / "sample-efficiency" / "superseded-2026-12-18"
 summary = pd.read_csv(results / "summary.csv")
 print(summary.shape)
 print(summary[["problem", "method", "dt", "n_transitions", "relative_grid_gmean"]].head())
@@ -61,7 +62,7 @@ for method, rows in ou.groupby("method"):
     ax.plot(rows.n_transitions, rows.relative_grid_gmean, marker="o", label=method)
     ax.fill_between(rows.n_transitions, rows.relative_grid_low, rows.relative_grid_high, alpha=0.15)
 ax.set(xscale="log", yscale="log", xlabel="transitions N", ylabel="relative L² error on the grid",
-       title="ou1d, Δt = 0.01 (docs/results/sample-efficiency)")
+       title="ou1d, Δt = 0.01 (docs/results/sample-efficiency, 2026-12-18)")
 ax.legend(fontsize=7, ncol=2)
 fig.tight_layout()
 plt.show()

@@ -95,9 +95,13 @@ errors = {"TD (MLP)": relative_error(td.value(grid)),
 # 4. The model-based learner on the same transitions
 # --------------------------------------------------
 # Fit μ̂ and D̂ as quadratic polynomials (the class contains the truth), then solve the fitted
-# HJB with the known reward rate by the same FEM.
+# HJB with the known reward rate by the same FEM. The rows whose step met a wall are kept with the
+# sample-efficiency study's treatment, ``walls="bridge"`` (each counted observed and mirrored back,
+# weighted by the Gaussian probability that the step crossed: hjb_toolkit.identify). Measured on
+# these data (model-based error): bridge 0.023, drop 0.047, the library's default unmirror 0.053,
+# split 0.19; LSTD 0.053.
 with jax.enable_x64(True):
-    model = fit_drift_diffusion(data, degree=2, use_actions=False, domain=problem.domain)
+    model = fit_drift_diffusion(data, degree=2, use_actions=False, domain=problem.domain, walls="bridge")
     gamma = problem.discount_rate
     fitted = model.fixed_policy_problem(problem.reward_rate, gamma, problem.domain)
     learned = solve_fem(fitted, 24, order=2)
@@ -107,8 +111,8 @@ for name, e in errors.items():
 
 # %%
 # The checks. Measured when this example was written (deterministic given the seeds): TD 0.171
-# (an MLP after only 1500 updates), LSTD 0.053, model-based 0.047 (its drift fit is 6 % off in L²
-# at this N; the error falls to 0.037 at 2·10⁶ transitions). The bounds are 1.5 times those, and
+# (an MLP after only 1500 updates), LSTD 0.053, model-based 0.047 with near-wall rows dropped (its
+# drift fit is 6 % off in L² at this N) and 0.023 with walls="bridge". The bounds are 1.5 times those, and
 # the model-based learner, whose class holds the truth, must beat both model-free critics here.
 assert errors["TD (MLP)"] < 0.26 and errors["LSTD (degree 6)"] < 0.08, errors
 best_model_free = min(errors["TD (MLP)"], errors["LSTD (degree 6)"])
