@@ -44,7 +44,7 @@ source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
 # docs/results/*/runs hold the raw per-run outputs (their own README-less folders); the site links the
 # results' README.md pages, and summary.md files are the studies' own reports, linked from them.
-exclude_patterns = ["_build", "results/**/runs/**", "results/**/cells/**", "results/**/summary.md",
+exclude_patterns = ["_build", "results/**/superseded-*/**", "results/**/runs/**", "results/**/cells/**", "results/**/summary.md",
                     "results/halfcheetah-ant/ant/**", "results/halfcheetah-ant/halfcheetah/**",
                     "results/halfcheetah-ant/halfcheetah-beta-*/**", "gallery/*.ipynb",
                     "gallery/*.py", "gallery/*.zip", "gallery/*.md5", "gallery/*.json"]
