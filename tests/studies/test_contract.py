@@ -144,29 +144,44 @@ def ray_executor():
         yield ex
 
 
-def _local_and_ray(name: str, config, tmp_path, ray_executor):
+def _local_and_ray(name: str, config, tmp_path, ray_executor) -> tuple[dict, dict]:
+    """Run ``config`` locally and through Ray; return both results' tables (row lists per table name)."""
     assert ray_executor.kind == "ray"  # the second run really goes through Ray, not a local fallback
     study = STUDIES[name]
     local = study.run(config, tmp_path / "local")
     ray = study.run(config, tmp_path / "ray", executor=ray_executor)
-    assert sorted(local.tables) == sorted(ray.tables)
-    assert sum(map(len, local.tables.values())) > 0  # something is compared (a tiny grid may leave one table empty)
-    for table in local.tables:
-        assert len(local.tables[table]) == len(ray.tables[table]), table
-        bad = _same_rows(local.tables[table], ray.tables[table], rtol=FLOAT32_RTOL[name], skip=TIMING)
-        assert not bad, (table, bad[:5])
     assert local.headline.keys() == ray.headline.keys()
+    return local.tables, ray.tables
+
+
+def _differences(name: str, local: dict, ray: dict) -> list:
+    """What differs between the local and the Ray tables (empty: the same), timing columns skipped."""
+    if sorted(local) != sorted(ray):
+        return [("tables", sorted(local), sorted(ray))]
+    if sum(map(len, local.values())) == 0:  # something is compared (a tiny grid may leave one table empty)
+        return [("nothing compared", name)]
+    out = []
+    for table in local:
+        if len(local[table]) != len(ray[table]):
+            out.append((table, "rows", len(local[table]), len(ray[table])))
+            continue
+        bad = _same_rows(local[table], ray[table], rtol=FLOAT32_RTOL[name], skip=TIMING)
+        if bad:
+            out.append((table, bad[:5]))
+    return out
 
 
 @pytest.mark.parametrize("name", list(FLOAT32_RTOL))
 def test_local_and_ray_give_the_same_tables(name, tmp_path, ray_executor):
-    _local_and_ray(name, _tiny(name), tmp_path, ray_executor)
+    local, ray = _local_and_ray(name, _tiny(name), tmp_path, ray_executor)
+    assert _differences(name, local, ray) == []
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(FLOAT32_RTOL))
 def test_local_and_ray_give_the_same_tables_for_the_quick_presets(name, tmp_path, ray_executor):
-    _local_and_ray(name, STUDIES[name].quick(), tmp_path, ray_executor)
+    local, ray = _local_and_ray(name, STUDIES[name].quick(), tmp_path, ray_executor)
+    assert _differences(name, local, ray) == []
 
 
 # ----------------------------------------------------------------------------- a rerun resumes
