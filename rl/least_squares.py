@@ -285,30 +285,34 @@ def _chunk_fn(method: str, features):
         return phi, first + 0.5 * second
 
     def row(r, gamma, dt, discount):
+        """(pairs, b_r): A_r = Σ outer(u, v) over the (u, v) of ``pairs`` (one pair, two for ds-dtd)."""
         s = r["obs"]
         if method == "lstd":
             phi, phi_next = features.fn(s), features.fn(r["next_obs"])
-            return jnp.outer(phi, phi - discount * phi_next) / dt, phi * r["reward"] / dt
+            return ((phi, (phi - discount * phi_next) / dt),), phi * r["reward"] / dt
         phi, g1 = phi_and_g(s, r["next_obs"] - s)
         psi1 = gamma * phi - g1 / dt
         rho = r["reward"] / dt
         if method == "phibe1":
-            return jnp.outer(phi, psi1), phi * rho
+            return ((phi, psi1),), phi * rho
         if method == "phibe2":
             _, g2 = phi_and_g(s, r["next_obs_2step"] - s)
-            return jnp.outer(phi, gamma * phi - (2.0 * g1 - 0.5 * g2) / dt), phi * rho
+            return ((phi, gamma * phi - (2.0 * g1 - 0.5 * g2) / dt),), phi * rho
         if method == "iv-dtd":
             _, g_prev = phi_and_g(s, s - r["prev_obs"])
             psi_prev = gamma * phi - g_prev / dt
-            return jnp.outer(psi_prev, psi1), psi_prev * rho
+            return ((psi_prev, psi1),), psi_prev * rho
         _, g2 = phi_and_g(s, r["next_obs2"] - s)
         psi2 = gamma * phi - g2 / dt
-        return (0.5 * (jnp.outer(psi1, psi2) + jnp.outer(psi2, psi1)),
+        return (((0.5 * psi1, psi2), (0.5 * psi2, psi1)),
                 0.5 * (psi1 * r["reward2"] + psi2 * r["reward"]) / dt)
 
     def chunk(rows, w, gamma, dt, discount):
-        a, b = jax.vmap(row, in_axes=(0, None, None, None))(rows, gamma, dt, discount)
-        return jnp.einsum("r,rpq->pq", w, a), jnp.einsum("r,rp->p", w, b)
+        # Σ_r w_r·outer(u_r, v_r) = Uᵀ·diag(w)·V: one matrix product per pair (a GEMM, O(R·p) memory)
+        # rather than R outer products of p² each (issue 32: 2 s → well under 1 s per d = 10 fit)
+        pairs, b = jax.vmap(row, in_axes=(0, None, None, None))(rows, gamma, dt, discount)
+        a = sum((w[:, None] * u).T @ v for u, v in pairs)
+        return a, w @ b
 
     return jax.jit(chunk)
 

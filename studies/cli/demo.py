@@ -22,11 +22,21 @@ each study's headline as a sentence with its numbers (the study's ``headline_sen
 its ``tables`` module, of the tables its ``run`` returned: the demo parses no file), then each summary
 (tables and figures, linked from their sub-folders). Every part is resumable: rerunning the demo
 into the same folder skips what is finished.
+
+The parts are independent, so they run in ``jobs`` worker processes at once (default: one per usable
+core, at most :data:`MAX_JOBS`; ``--jobs 1`` runs them in this process, in order). Most of a part's
+time is XLA compilation, which is single-threaded: two parts side by side on 2 cores take about the
+wall time of the longer chain (issue 32: the demo's 391 s in one process, measured quiet). The longest
+parts start first (:attr:`Part.cost`); the report keeps the parts' own order.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
+import multiprocessing
+import os
 import platform
 import re
 import sys
@@ -57,6 +67,13 @@ locomotion 204 s for three critics, dimension 130 s for three seeds): two critic
 #: 43.0 s CPU as PNG and PDF, 22.1 s as PNG only, fonts cached, load ≈ 15).
 FIGURE_FORMATS = ("png",)
 
+MAX_JOBS = 6
+"""The most worker processes the demo starts (one per part)."""
+
+PART_PEAK_BYTES = 3 << 30
+"""A bound on one part's peak resident memory (measured: see BENCHMARKS.md, "Demo time"), against
+which ``jobs`` is checked before any worker starts."""
+
 
 def _demote(markdown: str, prefix: str) -> str:
     """Shift headings down two levels and make relative links point into ``prefix``/."""
@@ -78,18 +95,28 @@ class Part:
     run: Callable[[Path, Progress], StudyResult]
     figure: str
     sentence: Callable[[StudyResult], str] | None = None
+    cost: float = 0.0
+    """CPU seconds the part took (measured, quiet machine, empty cache): the longest start first."""
+
+
+def _run_quick(name: str, changes: dict, folder: Path, log: Progress) -> StudyResult:
+    study = STUDIES[name]
+    return study.run(study.quick(**changes), folder, progress=log)
 
 
 def _quick_run(name: str, **changes) -> Callable[[Path, Progress], StudyResult]:
     """``run(folder, progress)`` of the registered study ``name`` (`studies.registry.STUDIES`) on its
-    ``quick()`` preset (with ``changes``)."""
-    study = STUDIES[name]
-    return lambda d, log: study.run(study.quick(**changes), d, progress=log)
+    ``quick()`` preset (with ``changes``); picklable, for the worker processes."""
+    return functools.partial(_run_quick, name, changes)
+
+
+def _headline_sentence(name: str, result: StudyResult) -> str:
+    return STUDIES[name].module.headline_sentence(result.tables)
 
 
 def _sentence(name: str) -> Callable[[StudyResult], str]:
     """The registered study ``name``'s headline sentence of a result (``headline_sentence(tables)``)."""
-    return lambda result: STUDIES[name].module.headline_sentence(result.tables)
+    return functools.partial(_headline_sentence, name)
 
 
 def parts() -> tuple[Part, ...]:
@@ -97,18 +124,20 @@ def parts() -> tuple[Part, ...]:
     shortened)."""
     return (
         Part("convergence", "Model-based: does ∂V/∂t = TV − V converge at the paper's rate?", "convergence",
-             _quick_run("convergence"), "rates_vs_gamma.png", _sentence("convergence")),
+             _quick_run("convergence"), "rates_vs_gamma.png", _sentence("convergence"), 71),
         Part("value_error", "Model-free vs exact: what do TD and dTD learn?", "value_error",
-             _quick_run("value-error"), "value_ou1d.png", _sentence("value-error")),
+             _quick_run("value-error"), "value_ou1d.png", _sentence("value-error"), 69),
         Part("control", "Model-free against model-based control: PPO where the optimum is known", "control",
-             _quick_run("control"), "figure_lq2d.png", _sentence("control")),
+             _quick_run("control"), "figure_lq2d.png", _sentence("control"), 76),
         Part("locomotion", "Locomotion: PPO with TD and β-dTD critics", "locomotion",
-             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS, critics=LOCOMOTION_CRITICS), "figure1.png", _sentence("locomotion")),
+             _quick_run("locomotion", timesteps=LOCOMOTION_STEPS, critics=LOCOMOTION_CRITICS), "figure1.png", _sentence("locomotion"),
+             146),
         Part("sample_efficiency", "Same samples: learn V, fit features, or learn the SDE and solve its HJB?",
-             "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png", _sentence("sample-efficiency")),
+             "sample_efficiency", _quick_run("sample-efficiency"), "error_vs_n_ou1d.png", _sentence("sample-efficiency"),
+             70),
         Part("dimension", "Where dimension decides: model-free against model-based in d = 2 and 10", "dimension",
              _quick_run("dimension", network_methods=(), network_problems=(), seeds=DIMENSION_SEEDS), "error_vs_d_lq.png",
-             _sentence("dimension")),
+             _sentence("dimension"), 64),
     )
 
 
@@ -125,56 +154,153 @@ def _one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text.splitlines()[0]}" if text else type(e).__name__
 
 
-def run_demo(out: str | Path = "demo", *, progress: bool = True) -> DemoResult:
+def usable_cores() -> int:
+    """CPUs this process may run on (its affinity where the OS says, else ``os.cpu_count()``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def default_jobs(n_parts: int) -> int:
+    """One worker per usable core, at most :data:`MAX_JOBS`, ``n_parts`` and what the available
+    memory holds at :data:`PART_PEAK_BYTES` each."""
+    from hjb_toolkit.checks import available_memory
+
+    return max(1, min(MAX_JOBS, n_parts, usable_cores(), available_memory() // PART_PEAK_BYTES))
+
+
+def check_jobs(jobs, n_parts: int) -> int:
+    """``jobs`` as an int in [1, MAX_JOBS], and within the memory this machine has now (one line
+    naming ``--jobs`` and the valid range otherwise: ValueError, exit status 2)."""
+    from hjb_toolkit.checks import available_memory
+
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or not 1 <= jobs <= MAX_JOBS:
+        raise ValueError(f"--jobs must be an integer in [1, {MAX_JOBS}] (worker processes), got {jobs!r}")
+    jobs = min(jobs, n_parts)
+    free = available_memory()
+    if jobs > 1 and jobs * PART_PEAK_BYTES > free:
+        fits = max(1, int(free // PART_PEAK_BYTES))
+        raise ValueError(f"--jobs {jobs} needs about {jobs * PART_PEAK_BYTES / 2**30:.0f} GiB "
+                         f"({PART_PEAK_BYTES / 2**30:.0f} GiB per part) and {free / 2**30:.1f} GiB is available: "
+                         f"use --jobs {fits} or fewer")
+    return jobs
+
+
+def run_demo(out: str | Path = "demo", *, progress: bool = True, jobs: int | None = None) -> DemoResult:
     """Run the quick studies into ``out`` and write ``out/report.md``.
 
-    A part that raises is reported in ``report.md`` (which part, and why) and the demo goes on
-    with the next; ``DemoResult.failures`` lists them, so that the caller can exit non-zero.
+    ``jobs`` worker processes run the parts (None: :func:`default_jobs`; 1: in this process, in
+    order). A part that raises is reported in ``report.md`` (which part, and why) and the demo goes
+    on with the others; ``DemoResult.failures`` lists them, so that the caller can exit non-zero.
     """
+    all_parts = parts()
+    jobs = check_jobs(default_jobs(len(all_parts)) if jobs is None else jobs, len(all_parts))
     with outdir.claim(out, STUDY, {"locomotion_steps": LOCOMOTION_STEPS, "locomotion_critics": list(LOCOMOTION_CRITICS),
                                   "dimension_seeds": DIMENSION_SEEDS}) as out:
-        return _demo(out, progress)
+        return _demo(out, progress, all_parts, jobs)
 
 
-def _demo(out: Path, progress: bool) -> DemoResult:
+@dataclasses.dataclass
+class _Outcome:
+    """One part's run: its result or its failure (one line), wall and CPU seconds."""
+
+    result: StudyResult | None
+    failure: str | None
+    wall: float
+    cpu: float
+
+
+def _run_part(part: Part, out: Path, log: Progress) -> _Outcome:
+    """Run one part into ``out/<folder>``: a part that raises is a failure, not an exception."""
+    t, c = time.perf_counter(), time.process_time()
+    result, failure = None, None
+    try:
+        with figure_formats(FIGURE_FORMATS):
+            result = part.run(out / part.folder, log)
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:  # the demo reports a failed part and runs the others
+        failure = _one_line(e)
+        log(f"!! {part.key} failed: {failure}")
+    outcome = _Outcome(result, failure, time.perf_counter() - t, time.process_time() - c)
+    log(f"-- {part.key}: {outcome.wall:.0f} s wall, {outcome.cpu:.0f} s CPU (user + sys, all threads)")
+    return outcome
+
+
+def _worker(part: Part, out: str, progress: bool) -> _Outcome:
+    """A worker process's part (pickled: its ``run`` a module-level function or a partial of one),
+    its progress lines prefixed with its key."""
+    from studies.cli.main import _enable_compilation_cache
+
+    _enable_compilation_cache()
+    log: Progress = (lambda *a: print(f"[{part.key}]", *a, flush=True)) if progress else (lambda *_: None)
+    return _run_part(part, Path(out), log)
+
+
+def _run_parallel(out: Path, all_parts, jobs: int, progress: bool, log: Progress) -> dict[str, _Outcome]:
+    """Every part in ``jobs`` spawned worker processes, the most costly first."""
+    outcomes: dict[str, _Outcome] = {}
+    order = sorted(all_parts, key=lambda p: -p.cost)
+    log(f"running {len(order)} parts in {jobs} worker processes (longest first: {', '.join(p.key for p in order)}); "
+        f"each part's lines are prefixed with its name")
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = {pool.submit(_worker, p, str(out), progress): p for p in order}
+        for future in concurrent.futures.as_completed(futures):
+            part = futures[future]
+            try:
+                outcomes[part.key] = future.result()
+            except Exception as e:  # the worker itself died (killed, out of memory): the part failed
+                outcomes[part.key] = _Outcome(None, f"its worker process ended ({_one_line(e)})", float("nan"),
+                                              float("nan"))
+                log(f"!! {part.key} failed: {outcomes[part.key].failure}")
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    return outcomes
+
+
+def _demo(out: Path, progress: bool, all_parts=None, jobs: int = 1) -> DemoResult:
     log: Progress = print if progress else (lambda *_: None)
-    seconds: dict[str, float] = {}
-    cpu: dict[str, float] = {}
-    failures: dict[str, str] = {}
-    results: dict[str, StudyResult] = {}
-    all_parts = parts()
-    for n, part in enumerate(all_parts, 1):
-        log(f"== {n}/{len(all_parts)} {part.title} ==")
-        t, c = time.perf_counter(), time.process_time()
-        try:
-            with figure_formats(FIGURE_FORMATS):
-                results[part.key] = part.run(out / part.folder, log)
-        except KeyboardInterrupt:
-            raise
-        except Exception as e:  # the demo reports a failed part and runs the others
-            failures[part.key] = _one_line(e)
-            log(f"!! {part.key} failed: {failures[part.key]}")
-        seconds[part.key], cpu[part.key] = time.perf_counter() - t, time.process_time() - c
-        log(f"-- {part.key}: {seconds[part.key]:.0f} s wall, {cpu[part.key]:.0f} s CPU (user + sys, all threads)")
-    total = sum(seconds.values())
-    lines = _report(out, all_parts, results, failures, seconds, cpu)
+    all_parts = parts() if all_parts is None else all_parts
+    t0 = time.perf_counter()
+    if jobs > 1:
+        outcomes = _run_parallel(out, all_parts, jobs, progress, log)
+    else:
+        outcomes = {}
+        for n, part in enumerate(all_parts, 1):
+            log(f"== {n}/{len(all_parts)} {part.title} ==")
+            outcomes[part.key] = _run_part(part, out, log)
+    elapsed = time.perf_counter() - t0
+    ordered = [p.key for p in all_parts if p.key in outcomes]
+    results = {k: outcomes[k].result for k in ordered if outcomes[k].result is not None}
+    failures = {k: outcomes[k].failure for k in ordered if outcomes[k].failure is not None}
+    seconds = {k: outcomes[k].wall for k in ordered}
+    cpu = {k: outcomes[k].cpu for k in ordered}
+    lines = _report(out, all_parts, results, failures, seconds, cpu, elapsed=elapsed, jobs=jobs)
     path = out / "report.md"
     write_text(path, "\n".join(lines))
-    log(f"wrote {path} ({total:.0f} s)" + (f"; failed: {', '.join(failures)}" if failures else ""))
+    log(f"wrote {path} ({elapsed:.0f} s wall in all, {jobs} worker process{'es' if jobs > 1 else ''})"
+        + (f"; failed: {', '.join(failures)}" if failures else ""))
     return DemoResult(path, failures)
 
 
 def _report(out: Path, all_parts, results: dict[str, StudyResult], failures: dict[str, str],
-            seconds: dict[str, float], cpu: dict[str, float] | None = None) -> list[str]:
-    """report.md's lines: what ran and how long (wall, and CPU where given), the figures, each study's
-    headline, then its summary."""
+            seconds: dict[str, float], cpu: dict[str, float] | None = None, *, elapsed: float | None = None,
+            jobs: int = 1) -> list[str]:
+    """report.md's lines: what ran and how long (wall, and CPU where given; ``elapsed`` the demo's own
+    wall time, the parts' sum when None), the figures, each study's headline, then its summary."""
     ran = [p for p in all_parts if p.key in results]
     cpu = cpu or {}
+    elapsed = sum(seconds.values()) if elapsed is None else elapsed
+    how = "one process" if jobs == 1 else f"{jobs} worker processes at once"
     per_part = ", ".join(f"{k} {v:.0f} s" + (f" ({cpu[k]:.0f} s CPU)" if k in cpu else "") for k, v in seconds.items())
     lines = ["# hjb-toolkit demo report", "",
              "Model-based ground truth and model-free learning on the same problems, on a small default "
-             f"(quick presets). Total {sum(seconds.values()):.0f} s on {platform.processor() or platform.machine()} "
-             f"({per_part}).", ""]
+             f"(quick presets). Total {elapsed:.0f} s wall on {platform.processor() or platform.machine()}, {how} "
+             f"(per part: {per_part}).", ""]
     if failures:
         lines += ["**Some parts failed** (run `hjbtk doctor` to check the installation):", "",
                   *[f"- `{k}`: {why}" for k, why in failures.items()], ""]

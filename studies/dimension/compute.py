@@ -109,16 +109,19 @@ def simulate_cell(family: str, d: int, dt: float, n: int, steps: int, seed: int,
 
 # ----------------------------------------------------------------------------- the methods
 
-#: Bytes of the per-row (rows, p, p) outer products rl.least_squares.weighted_system forms in one
-#: call: the rows are handed to it in slices of at most this size (weighted_system's own chunk is 2¹⁶
-#: rows, 28 GB at d = 20); every slice has the same length (zero weights pad the last) so that it
-#: compiles once per (method, d).
+#: Bytes of the per-row vectors rl.least_squares.weighted_system forms in one call (φ, its two
+#: directional derivatives, the factors u, v and b of each row: at most :data:`ROW_VECTORS` vectors
+#: of p floats; the system itself is one GEMM per call since issue 32, not (rows, p, p) outer
+#: products): the rows are handed to it in slices of at most this size; every slice has the same
+#: length (zero weights pad the last) so that it compiles once per (method, d).
 SLICE_BYTES = 1 << 28
+ROW_VECTORS = 16
 
 
 def slice_rows(d: int) -> int:
-    """Rows per weighted_system call at dimension d (:data:`SLICE_BYTES` / (8p²), at least 1)."""
-    return max(1, min(1 << 16, SLICE_BYTES // (8 * quadratic_features(d) ** 2)))
+    """Rows per weighted_system call at dimension d (:data:`SLICE_BYTES` / (8·p·ROW_VECTORS), at most
+    2¹⁶, weighted_system's own chunk; at least 1)."""
+    return max(1, min(1 << 16, SLICE_BYTES // (8 * quadratic_features(d) * ROW_VECTORS)))
 
 
 def _least_squares(name, d, tr, config, states, discount_rate):

@@ -63,7 +63,7 @@ def quadratic_features(d: int) -> int:
 
 def feature_work(n: int, d: int) -> float:
     """Floating-point work of one least-squares system with quadratic features from n rows: n·p²
-    (the outer products that build the p × p matrix; the features' own jets are O(n·p·d))."""
+    (the matrix product Uᵀ·diag(w)·V that builds the p × p matrix; the features' own jets are O(n·p·d))."""
     return float(n) * quadratic_features(d) ** 2
 
 

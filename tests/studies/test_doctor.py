@@ -1,6 +1,7 @@
 """The install's health: the lock pins what is installed, `hjbtk doctor`, environment failures as one
 line, the demo's partial report, and quiet starts."""
 
+import contextlib
 import subprocess
 import sys
 from pathlib import Path
@@ -120,25 +121,55 @@ def test_debug_keeps_the_traceback(broken_brax, tmp_path, monkeypatch):
         main(["train", "--env", "hopper", "--critic", "td", "--timesteps", "2048", "--out", str(tmp_path / "run")])
 
 
-def test_demo_writes_its_report_when_a_part_fails(monkeypatch, tmp_path, capsys):
+def _good_part(folder: Path, log):
     from studies.runtime.contract import StudyResult
 
-    def good(folder: Path, log) -> StudyResult:
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / "summary.md").write_text("# Good\n\nall fine\n")
-        return StudyResult("good", folder, headline={"answer": 42, "error": 0.0123456}, summary=folder / "summary.md")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "summary.md").write_text("# Good\n\nall fine\n")
+    log("the good part ran")
+    return StudyResult("good", folder, headline={"answer": 42, "error": 0.0123456}, summary=folder / "summary.md")
 
-    def bad(folder, log):
-        raise AttributeError(BROKEN_MUJOCO)
 
-    parts = (demo.Part("good", "A part that runs", "good", good, "x.png"),
-             demo.Part("bad", "A part that fails", "bad", bad, "y.png"))
-    monkeypatch.setattr(demo, "parts", lambda: parts)
-    assert main(["demo", "--out", str(tmp_path / "demo")]) == 1
+def _bad_part(folder, log):
+    raise AttributeError(BROKEN_MUJOCO)
+
+
+# module-level functions, so that the parts pickle into the demo's worker processes
+_PARTS = (demo.Part("good", "A part that runs", "good", _good_part, "x.png"),
+          demo.Part("bad", "A part that fails", "bad", _bad_part, "y.png", cost=1.0))
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_demo_writes_its_report_when_a_part_fails(monkeypatch, tmp_path, capfd, jobs):
+    monkeypatch.setattr(demo, "parts", lambda: _PARTS)
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--jobs", jobs]) == 1
     report = (tmp_path / "demo" / "report.md").read_text()
     assert "all fine" in report and "- **good** — answer: 42; error: 0.01235." in report
     assert "This part failed: AttributeError" in report and "geom_solmix" in report
-    assert "'bad' failed" in capsys.readouterr().err
+    # the report keeps the parts' order whichever finished first, and says how they ran
+    assert report.index("## 1. A part that runs") < report.index("## 2. A part that fails")
+    assert ("one process" if jobs == "1" else "2 worker processes at once") in report
+    out, err = capfd.readouterr()
+    assert "'bad' failed" in err
+    # in workers each part's progress lines carry its name
+    assert ("[good] the good part ran" if jobs == "2" else "the good part ran") in out
+
+
+@pytest.mark.parametrize("jobs", ["0", "7", "x"])
+def test_demo_refuses_a_bad_jobs_count_in_one_line(tmp_path, capsys, jobs):
+    with pytest.raises(SystemExit) if jobs == "x" else contextlib.nullcontext():
+        code = main(["demo", "--out", str(tmp_path / "demo"), "--jobs", jobs])
+        assert code == 2
+    err = capsys.readouterr().err
+    assert "--jobs" in err and len(err.strip().splitlines()) <= 2 and "Traceback" not in err
+    assert not (tmp_path / "demo").exists()
+
+
+def test_demo_refuses_more_jobs_than_memory_holds(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("HJBTK_MEMORY_LIMIT", str(demo.PART_PEAK_BYTES * 2.5))
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--jobs", "3"]) == 2
+    assert "use --jobs 2 or fewer" in capsys.readouterr().err
+    assert demo.default_jobs(6) <= 2
 
 
 def test_quiet_start_silences_exactly_the_known_messages():
