@@ -25,9 +25,9 @@ into the same folder skips what is finished.
 
 The parts are independent, so they run in ``jobs`` worker processes at once (default: one per usable
 core, at most :data:`MAX_JOBS`; ``--jobs 1`` runs them in this process, in order). Most of a part's
-time is XLA compilation, which is single-threaded: two parts side by side on 2 cores take about the
-wall time of the longer chain (issue 32: the demo's 391 s in one process, measured quiet). The longest
-parts start first (:attr:`Part.cost`); the report keeps the parts' own order.
+time is XLA compilation and tracing, which are single-threaded, so two parts side by side use both
+cores (issue 32, measured quiet from an empty cache: 161 s with 2 workers against 296 s in one
+process). The longest parts start first (:attr:`Part.cost`); the report keeps the parts' own order.
 """
 
 from __future__ import annotations
@@ -37,7 +37,6 @@ import dataclasses
 import functools
 import multiprocessing
 import os
-import platform
 import re
 import sys
 import time
@@ -228,13 +227,37 @@ def _run_part(part: Part, out: Path, log: Progress) -> _Outcome:
     return outcome
 
 
+class _Prefixed:
+    """A text stream that writes ``prefix`` at the start of every line to ``stream`` (a worker's
+    stdout and stderr: every line of a part, its studies' own prints included, names the part)."""
+
+    def __init__(self, stream, prefix: str):
+        self._stream, self._prefix, self._at_start = stream, prefix, True
+
+    def write(self, text: str) -> int:
+        for piece in text.splitlines(keepends=True):
+            if self._at_start:
+                self._stream.write(self._prefix)
+            self._stream.write(piece)
+            self._at_start = piece.endswith("\n")
+        self._stream.flush()
+        return len(text)
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+    def __getattr__(self, name):  # isatty, fileno, encoding, ...: the stream's own
+        return getattr(self._stream, name)
+
+
 def _worker(part: Part, out: str, progress: bool) -> _Outcome:
     """A worker process's part (pickled: its ``run`` a module-level function or a partial of one),
-    its progress lines prefixed with its key."""
+    every line it prints prefixed with its key."""
     from studies.cli.main import _enable_compilation_cache
 
+    sys.stdout, sys.stderr = _Prefixed(sys.stdout, f"[{part.key}] "), _Prefixed(sys.stderr, f"[{part.key}] ")
     _enable_compilation_cache()
-    log: Progress = (lambda *a: print(f"[{part.key}]", *a, flush=True)) if progress else (lambda *_: None)
+    log: Progress = print if progress else (lambda *_: None)
     return _run_part(part, Path(out), log)
 
 
@@ -296,10 +319,11 @@ def _report(out: Path, all_parts, results: dict[str, StudyResult], failures: dic
     cpu = cpu or {}
     elapsed = sum(seconds.values()) if elapsed is None else elapsed
     how = "one process" if jobs == 1 else f"{jobs} worker processes at once"
+    from rl.results import cpu_name
     per_part = ", ".join(f"{k} {v:.0f} s" + (f" ({cpu[k]:.0f} s CPU)" if k in cpu else "") for k, v in seconds.items())
     lines = ["# hjb-toolkit demo report", "",
              "Model-based ground truth and model-free learning on the same problems, on a small default "
-             f"(quick presets). Total {elapsed:.0f} s wall on {platform.processor() or platform.machine()}, {how} "
+             f"(quick presets). Total {elapsed:.0f} s wall on {cpu_name()}, {how}, load average {os.getloadavg()[0]:.1f} at the end "
              f"(per part: {per_part}).", ""]
     if failures:
         lines += ["**Some parts failed** (run `hjbtk doctor` to check the installation):", "",
