@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import functools
 import os
 import platform
 import statistics
@@ -35,17 +36,14 @@ import _report  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-from rl.least_squares import _chunk_fn  # noqa: E402
+from rl.least_squares import _chunk_fn, phi_and_generator  # noqa: E402
 from studies.dimension.fits import quadratic_feature_map  # noqa: E402
 
 
 def _outer_form(method: str, features):
     """The pre-issue-32 chunk: per-row outer products, then the weighted sum (the reference)."""
 
-    def phi_and_g(s, d):
-        inner = lambda x: jax.jvp(features.fn, (x,), (d,))  # noqa: E731
-        (phi, first), (_, second) = jax.jvp(inner, (s,), (d,))
-        return phi, first + 0.5 * second
+    phi_and_g = functools.partial(phi_and_generator, features)
 
     def row(r, gamma, dt, discount):
         s = r["obs"]

@@ -273,16 +273,19 @@ def weighted_system(method: str, rows: Mapping[str, np.ndarray], weights: np.nda
     return A, b
 
 
+def phi_and_generator(features, s, d):
+    """(φ(s), Gφ(s; d)) (p,) each, Gφ = ∇φ·d + ½dᵀ∇²φ d: nested jvp along d (d a constant), as
+    rl.losses._dtd_row."""
+    inner = lambda x: jax.jvp(features.fn, (x,), (d,))  # noqa: E731
+    (phi, first), (_, second) = jax.jvp(inner, (s,), (d,))
+    return phi, first + 0.5 * second
+
+
 @functools.lru_cache(maxsize=32)
 def _chunk_fn(method: str, features):
     """The jitted ``(rows, weights, γ, Δt, γ_d) -> (A, b)`` of one chunk (cached per method and
     features; γ, Δt traced)."""
-
-    def phi_and_g(s, d):
-        """(φ(s), Gφ(s; d)) (p,) each: nested jvp along d (d a constant), as rl.losses._dtd_row."""
-        inner = lambda x: jax.jvp(features.fn, (x,), (d,))  # noqa: E731
-        (phi, first), (_, second) = jax.jvp(inner, (s,), (d,))
-        return phi, first + 0.5 * second
+    phi_and_g = functools.partial(phi_and_generator, features)
 
     def row(r, gamma, dt, discount):
         """(pairs, b_r): A_r = Σ outer(u, v) over the (u, v) of ``pairs`` (one pair, two for ds-dtd)."""
