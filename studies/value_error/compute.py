@@ -27,7 +27,10 @@ Sweeps (each at the reference values of the others): Δt (10⁻¹ … 10⁻³), 
 the dTD family's gradient signal-to-noise ratio per sample falls like Δt (against √Δt for TD),
 so compare losses at equal counts. Every cell is ``seeds`` independent seeds, vmapped in one
 jitted program; errors are summarised by their geometric mean with a 95 % t-interval computed on
-the log scale (so it stays positive), dTD-vs-TD differences by Welch intervals (studies.runtime.stats).
+the log scale (so it stays positive). Seed k of every loss is fitted from PRNGKey(k) (same initial
+states, transitions, network initialisation and minibatches), so dTD-vs-TD comparisons are paired:
+ratios of geometric means with paired log-ratio intervals, Holm-corrected over the summary's family
+(:func:`studies.value_error.tables.td_comparisons`, studies.runtime.stats).
 
 Measured against predicted (issue 11, item 4): every cell is also PREDICTED by the exact
 expected-dynamics analyser (:func:`rl.expected.analyse`): the fixed point of the same loss's

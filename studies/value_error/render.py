@@ -8,11 +8,13 @@ with the prediction, predicted and comparison) and writes
 - ``value_<problem>``: the exact V and each loss's seed-0 fit at the reference cell (the values table);
 - ``predicted_vs_dt_<problem>``: measured errors (points, intervals) over the predicted ones (lines);
 - ``summary.md``: the setup, the findings, measured against predicted, the per-sweep tables and
-  where a dTD variant beats TD (Welch intervals of the per-seed errors).
+  where a dTD variant beats TD: paired log-ratios of the per-seed errors (variant / TD), Holm over the
+  table's family (:func:`studies.value_error.tables.td_comparisons`).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -24,9 +26,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from hjb_toolkit import Box, io, problems  # noqa: E402
 from studies.runtime.contract import format_value  # noqa: E402
-from studies.runtime.stats import difference_interval  # noqa: E402
 from studies.value_error.config import AGREEMENT_VERDICTS  # noqa: E402
-from studies.value_error.tables import label  # noqa: E402
+from studies.value_error.tables import ALPHA, PAIRING, label, td_comparisons  # noqa: E402
 
 #: Significant digits of the numbers in summary.md.
 DIGITS = 3
@@ -77,6 +78,43 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: Path, config, *, second
             figures += comparison_figure(rows, prob, config, out)
     io.write_text(out / "summary.md", markdown(config, tables, seconds))
     return figures
+
+
+# ----------------------------------------------------------------------------- a finished folder
+
+def read_tables(out: str | Path) -> dict[str, list[dict]]:
+    """The tables of a finished study folder, those it has (its CSVs, values parsed)."""
+    from studies.runtime.rungrid import read_table
+
+    names = ("results", "summary", "values", "predicted", "comparison")
+    return {n: read_table(Path(out) / f"{n}.csv") for n in names if (Path(out) / f"{n}.csv").is_file()}
+
+
+def read_config(out: str | Path):
+    """The :class:`~studies.value_error.config.ValueErrorConfig` of a study folder's config.json."""
+    import json
+
+    from rl.evaluation import FitConfig
+    from studies.value_error.config import ValueErrorConfig
+
+    settings = json.loads((Path(out) / "config.json").read_text())
+    settings.pop("study", None)
+    tuples = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}  # noqa: E731
+    return ValueErrorConfig(fit=FitConfig(**tuples(settings.pop("fit"))), **tuples(settings))
+
+
+def rerender_summary(out: str | Path) -> Path:
+    """Write ``out/summary.md`` again from the folder's CSVs and config.json, with this code: nothing is fitted
+    and no figure is drawn (a committed folder keeps no per-group records, so a rerun would fit it again). The
+    total time is the one the previous summary.md states (NaN without one)."""
+    import re
+
+    out = Path(out)
+    old = (out / "summary.md").read_text() if (out / "summary.md").is_file() else ""
+    found = re.search(r"Total (\S+) s\.", old)
+    seconds = float(found.group(1)) if found else float("nan")
+    io.write_text(out / "summary.md", markdown(read_config(out), read_tables(out), seconds))
+    return out / "summary.md"
 
 
 # ----------------------------------------------------------------------------- figures
@@ -232,33 +270,47 @@ def _setting(r) -> tuple:
     return (r["problem"], r["loss"], r["beta"], r["dt"], r["noise"], r["n_paths"])
 
 
-def _seed_errors(rows, problem, loss, beta, dt, noise, n_paths) -> list[float]:
-    return [x["relative_grid"] for x in rows if _setting(x) == (problem, loss, beta, dt, noise, n_paths)]
+def _p(p: float) -> str:
+    return "—" if not math.isfinite(p) else format_value(float(p), 2)
+
+
+def family_text(comparisons) -> str:
+    """The family of the variant-against-TD comparisons in words: how many, of which variants and settings."""
+    variants = list(dict.fromkeys(label(c) for c in comparisons))
+    settings = list(dict.fromkeys((c["problem"], c["dt"], c["noise"], c["n_paths"]) for c in comparisons))
+    problems_ = list(dict.fromkeys(c["problem"] for c in comparisons))
+    return (f"{len(comparisons)} comparisons: {len(variants)} variants ({', '.join(variants)}) against TD at "
+            f"{len(settings)} settings of {', '.join(problems_)} (every setting of the sweeps with a TD fit, each once; "
+            "the β sweep has no TD)")
 
 
 def beats_td_markdown(summary, rows) -> list[str]:
-    """Where does a dTD variant beat TD? Welch intervals of the difference per setting (each once)."""
-    lines = ["## Where does a dTD variant beat TD?", "",
-             "Difference of mean relative L² error on the grid (variant − TD), 95 % Welch interval; "
-             "'better' / 'worse' when the interval excludes 0, else 'no difference resolved'.", "",
-             "| problem | sweep | setting | variant | variant − TD | verdict |", "|---|---|---|---|---:|---|"]
-    tally = {"better": 0, "worse": 0, "no difference resolved": 0}
-    seen = set()
-    for r in summary:
-        if r["loss"] == "td" or r["sweep"] == "beta" or _setting(r) in seen:
-            continue
-        seen.add(_setting(r))
-        td = _seed_errors(rows, r["problem"], "td", "", *_setting(r)[3:])
-        if not td:
-            continue
-        d = difference_interval(_seed_errors(rows, *_setting(r)), td)
-        verdict = "better" if d.high < 0 else "worse" if d.low > 0 else "no difference resolved"
-        tally[verdict] += 1
-        setting = f"Δt={r['dt']:g}, noise={r['noise']:g}, transitions={r['n_transitions']}"
-        lines.append(f"| {r['problem']} | {r['sweep']} | {setting} | {label(r)} | {_interval(d.mean, d.low, d.high)} "
-                     f"| {verdict} |")
-    return lines + ["", f"Verdicts over all compared cells: {tally['better']} better, {tally['worse']} worse, "
-                    f"{tally['no difference resolved']} not resolved.", ""]
+    """Where does a dTD variant beat TD? The paired log-ratio per setting (each once), Holm over the
+    table's family (:func:`studies.value_error.tables.td_comparisons`)."""
+    comparisons = td_comparisons(summary, rows)
+    lines = ["## Where does a dTD variant beat TD?", ""]
+    if not comparisons:
+        return lines + ["No setting has both a TD fit and a variant's.", ""]
+    m = comparisons[0]["family"]
+    lines += [f"Ratio of geometric means of the relative L² error on the grid, variant / TD (below 1: the variant "
+              f"is closer to V^π), paired by seed: {PAIRING}. Interval: the paired t interval of the log-ratios, "
+              f"mapped back by exp, at the Bonferroni level 1 − {ALPHA:g}/{m} of the family; p_Holm: the paired "
+              f"t-test's p-value, Holm-adjusted over the family. The family: the {family_text(comparisons)}. "
+              f"'better' / 'worse' when p_Holm < {ALPHA:g} (family-wise), else 'no difference resolved' (Holm's later "
+              "steps are less strict than Bonferroni, so a Holm-significant ratio may have an interval that "
+              "touches 1).", "",
+              "| problem | sweep | setting | variant | seeds | variant / TD | p | p_Holm | verdict |",
+              "|---|---|---|---|---:|---:|---:|---:|---|"]
+    tally = {"better": 0, "worse": 0, "no difference resolved": 0, "fewer than 2 seeds": 0}
+    for c in comparisons:
+        tally[c["verdict"]] += 1
+        setting = f"Δt={c['dt']:g}, noise={c['noise']:g}, transitions={c['n_transitions']}"
+        lines.append(f"| {c['problem']} | {c['sweep']} | {setting} | {label(c)} | {c['pairs']} | "
+                     f"{_interval(c['ratio'], c['low'], c['high'])} | {_p(c['p'])} | {_p(c['p_holm'])} | "
+                     f"{c['verdict']} |")
+    counts = ", ".join(f"{n} {v}" if v != "no difference resolved" else f"{n} not resolved"
+                       for v, n in tally.items() if n or v != "fewer than 2 seeds")
+    return lines + ["", f"Verdicts over the family of {m}: {counts}.", ""]
 
 
 _COMPARISON_INTRO = (
@@ -328,5 +380,5 @@ def sentence(r) -> str:
             f"{unstable}).")
 
 
-__all__ = ["COMPARED", "comparison_figure", "comparison_markdown", "findings", "markdown", "render", "sweep_figure",
-           "sweep_table", "value_figure"]
+__all__ = ["COMPARED", "beats_td_markdown", "comparison_figure", "comparison_markdown", "family_text", "findings", "markdown",
+           "read_config", "read_tables", "render", "rerender_summary", "sweep_figure", "sweep_table", "value_figure"]

@@ -9,7 +9,7 @@ import numpy as np
 
 from studies.runtime.contract import format_value, listing
 from studies.runtime.figures import value_points
-from studies.runtime.stats import log_interval
+from studies.runtime.stats import holm, log_interval, paired_log_ratio_interval
 from studies.runtime.values import COLUMNS
 from studies.value_error.config import ValueErrorConfig, beta_of, cell_key
 
@@ -30,6 +30,73 @@ def summarise(cells: list[dict], rows: list[dict]) -> list[dict]:
             i = log_interval([r[col] for r in rs])
             row.update({f"{col}_gmean": i.mean, f"{col}_low": i.low, f"{col}_high": i.high})
         out.append(row)
+    return out
+
+
+#: Family-wise level of the variant-against-TD comparisons (:func:`td_comparisons`).
+ALPHA = 0.05
+
+#: The metric the variant-against-TD comparisons are made on.
+COMPARED_METRIC = "relative_grid"
+
+PAIRING = ("seed k of every loss is fitted from the same key, PRNGKey(k) (rl.evaluation.fit_grid): the same "
+           "initial states, the same simulated transitions (a loss that draws a second successor draws it from "
+           "its own fold of the key and leaves the first stream unchanged, hjb_toolkit.simulate.make_kernel), "
+           "the same network initialisation and the same minibatch indices; so the seeds are paired")
+"""Why the comparisons are paired (stated in summary.md)."""
+
+
+def _setting_of(r) -> tuple:
+    return (r["problem"], r["loss"], r["beta"] if r["beta"] not in ("", None) else "", r["dt"], r["noise"],
+            r["n_paths"])
+
+
+def _by_seed(rows, metric: str) -> dict[tuple, dict[int, float]]:
+    """{setting: {seed: metric}} of the per-seed rows."""
+    out: dict[tuple, dict[int, float]] = {}
+    for r in rows:
+        out.setdefault(_setting_of(r), {})[int(r["seed"])] = float(r[metric])
+    return out
+
+
+def td_comparisons(summary, rows, metric: str = COMPARED_METRIC, alpha: float = ALPHA) -> list[dict]:
+    """Every variant against TD at the same setting (problem, Δt, noise, paths; each setting once; the β
+    sweep has no TD), as the ratio of geometric means of ``metric`` over seeds paired by seed
+    (:data:`PAIRING`): exp(mean_k log(e_k^variant / e_k^TD)), with the paired t interval on the
+    log-ratios (`studies.runtime.stats.paired_log_ratio_interval`).
+
+    The FAMILY is every comparison returned (m of them): the intervals are at Bonferroni's level
+    1 − α/m, so they hold together with probability ≥ 1 − α; ``p`` is the paired t-test's raw p-value
+    and ``p_holm`` Holm's adjusted one over the family. ``verdict``: "better" (p_holm < α and ratio < 1),
+    "worse" (p_holm < α, ratio > 1), "no difference resolved", or "fewer than 2 seeds". Seeds missing
+    from either side, or with a non-finite or non-positive error (no logarithm), are left out of that
+    pair (``pairs``: the seeds used)."""
+    errors = _by_seed(rows, metric)
+    chosen, seen = [], set()
+    for r in summary:
+        s = _setting_of(r)
+        if r["loss"] == "td" or r["sweep"] == "beta" or s in seen:
+            continue
+        seen.add(s)
+        td = errors.get((s[0], "td", "", *s[3:]))
+        if td:
+            chosen.append((r, s, td))
+    m = len(chosen)
+    out = []
+    for r, s, td in chosen:
+        mine = errors.get(s, {})
+        seeds = sorted(k for k in set(mine) & set(td)
+                       if all(math.isfinite(v) and v > 0 for v in (mine[k], td[k])))
+        iv = paired_log_ratio_interval([mine[k] for k in seeds], [td[k] for k in seeds], 1 - alpha, family_size=m)
+        out.append(dict(problem=r["problem"], sweep=r["sweep"], loss=r["loss"], beta=s[2], dt=r["dt"],
+                        noise=r["noise"], n_paths=r["n_paths"], n_transitions=r["n_transitions"], metric=metric,
+                        pairs=iv.n, ratio=iv.effect, low=iv.low, high=iv.high, level=iv.level, p=iv.p,
+                        family=m))
+    for row, q in zip(out, holm([row["p"] for row in out])):
+        row["p_holm"] = float(q)
+        row["verdict"] = ("fewer than 2 seeds" if row["pairs"] < 2 else
+                          "no difference resolved" if not q < alpha else
+                          "better" if row["ratio"] < 1 else "worse")
     return out
 
 
@@ -130,4 +197,5 @@ def compare(summary: list[dict], predicted: list[dict]) -> list[dict]:
     return out
 
 
-__all__ = ["compare", "disagreement", "headline", "headline_sentence", "label", "summarise", "value_table"]
+__all__ = ["ALPHA", "COMPARED_METRIC", "PAIRING", "compare", "disagreement", "headline", "headline_sentence", "label",
+           "summarise", "td_comparisons", "value_table"]
