@@ -48,8 +48,9 @@ regret against env steps on the same axes.
 ``curves.csv`` against environment steps, per-seed ``final.csv``, ``steps_to_threshold.csv`` — the
 env steps each learner needs to reach a regret of ``threshold``, median over seeds, bootstrap
 interval, censored at the budget —, ``run_info.csv`` and ``references.csv``); figures of regret,
-critic error and action gap on log axes with log-scale bands and a summary with Welch intervals of
-each critic against TD, drawn from the tables by `studies.control.render`. ``hjbtk train --env sde:P`` records the same columns through
+critic error and action gap on log axes with log-scale bands and a summary that compares each critic
+with TD seed by seed (seed k of every critic shares seed k's keys: paired log-ratios of the regret and
+the critic error, Holm over the summary's family), drawn from the tables by `studies.control.render`. ``hjbtk train --env sde:P`` records the same columns through
 :class:`PeriodicEvaluation` (``--exact-every K``). Measured numbers live in the committed results
 (docs/results/control/), not here.
 """

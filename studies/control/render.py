@@ -6,8 +6,9 @@
 - ``figure_<problem>``: rows :data:`CURVES` (regret, critic error, action gap; log axes), columns
   Δt: PPO critics (π_k solid, their mean action μ_k dotted in the regret row) and the model-based
   learner (markers), geometric means with 95 % log-scale bands over seeds (``curves.csv``);
-- ``summary.md``: the env steps to the regret threshold, the final values with Welch differences
-  against TD (from the per-seed ``final.csv``) and the references.
+- ``summary.md``: the env steps to the regret threshold, the final values with each PPO critic
+  against TD seed by seed (paired log-ratios of the regret and the critic error, Holm over the table's
+  family: :func:`td_comparisons`, from the per-seed ``final.csv``) and the references.
 """
 
 from __future__ import annotations
@@ -25,13 +26,23 @@ from studies.control.config import BASELINE, LEARNERS
 from studies.control.tables import format_log, format_ratio
 from studies.runtime.contract import format_value
 from studies.runtime.rungrid import FINAL_FRACTION, mean_text, read_table
-from studies.runtime.stats import difference_interval
+from studies.runtime.stats import holm, paired_difference_interval, paired_log_ratio_interval
 
 TABLES = ("curves", "final", "steps_to_threshold", "run_info", "references")
 CURVES = (("regret", "regret (J* − J(π_k))/(J* − J_ref)"),
           ("critic_relative_onpolicy", "critic relative error vs V^{π_k} (on-policy)"),
           ("action_gap", "‖μ_k − a*‖ (on-policy RMS)"))
 """The quantities of the figures' rows: non-negative, drawn on log axes."""
+
+ALPHA = 0.05
+"""Family-wise level of the critics' comparisons with td (:func:`td_comparisons`)."""
+COMPARED = (("regret", "regret π_k"), ("critic_relative_onpolicy", "critic rel. err"))
+"""The final values compared with td (``final.csv`` columns, positive: compared as log-ratios)."""
+PAIRING = ("seed k of every PPO critic shares seed k's keys with td's seed k (rl.ppo: fold_in(PRNGKey(seed), k) "
+           "with the study's one seed; the sde preset differs between critics only in the critic loss and its β): "
+           "the same actor and critic initialisation, the same initial env states and the same action-noise keys, "
+           "and the same evaluation keys; so the seeds are paired")
+"""Why the comparisons with td are paired (stated in summary.md)."""
 
 
 def read_tables(out: str | Path) -> dict[str, list[dict]]:
@@ -118,7 +129,8 @@ def _intro(config) -> list[str]:
             f"than no control). Final values: the last {int(100 * FINAL_FRACTION)} % of PPO's steps, the "
             "model-based learner's largest budget. Regrets, errors and gaps: geometric means with 95 % log-scale "
             "intervals over seeds; J/J*: 1 + the geometric mean of J/J* − 1 with its log-scale interval (J/J* ≥ 1, "
-            "and J/J* − 1 is the regret times a constant of the problem); Δ vs td: Welch 95 % intervals.", ""]
+            "and J/J* − 1 is the regret times a constant of the problem); ÷ td: each critic against td, paired by seed "
+            "and Holm-corrected (the paragraph under the final values says how).", ""]
 
 
 def _threshold_section(config, hits: Sequence[Mapping]) -> list[str]:
@@ -155,15 +167,66 @@ def _signed(v: float) -> str:
     return ("+" if v >= 0 else "") + format_value(float(v), 3)
 
 
-def _delta(s: Mapping, td: Mapping | None, column: str) -> str:
-    """The Welch interval of the run's per-seed ``column`` minus TD's ("—" without a TD run)."""
-    if td is None:
+def _by_seed(final: Sequence[Mapping]) -> dict[tuple, dict[int, Mapping]]:
+    """{(problem, env, critic): {seed: row}} of ``final.csv``."""
+    out: dict[tuple, dict[int, Mapping]] = {}
+    for r in final:
+        out.setdefault((r["problem"], r["env"], r["critic"]), {})[int(r["seed"])] = r
+    return out
+
+
+def _pairs(mine: Mapping[int, Mapping], td: Mapping[int, Mapping], column: str) -> tuple[list[float], list[float]]:
+    """The finite values of ``column`` of the seeds both runs have, paired by seed."""
+    x, y = [], []
+    for k in sorted(set(mine) & set(td)):
+        a, b = float(mine[k][column]), float(td[k][column])
+        if math.isfinite(a) and math.isfinite(b):
+            x.append(a)
+            y.append(b)
+    return x, y
+
+
+def td_comparisons(final: Sequence[Mapping], alpha: float = ALPHA) -> list[dict]:
+    """Every PPO critic's run against td's on the same env, for each quantity of :data:`COMPARED`, seeds paired
+    by seed (:data:`PAIRING`). A positive quantity: the ratio of geometric means over seeds,
+    exp(mean_k log(x_k / td_k)), with the paired t interval of the log-ratios (``kind`` "ratio"); a quantity
+    with a value ≤ 0 among the pairs (no logarithm): the paired difference mean_k(x_k − td_k) with its t
+    interval (``kind`` "difference").
+
+    The FAMILY is every comparison returned (m): intervals at Bonferroni's level 1 − α/m, ``p`` the paired
+    t-test's raw p-value, ``p_holm`` Holm's adjusted one over the family. A run with fewer than 2 seeds paired
+    with td's is not compared (and not in the family)."""
+    runs = _by_seed(final)
+    chosen = [(run, column) for run in runs if run[2] != "td" and run[2] not in LEARNERS
+              and (run[0], run[1], "td") in runs for column, _ in COMPARED
+              if len(_pairs(runs[run], runs[(run[0], run[1], "td")], column)[0]) >= 2]
+    m = len(chosen)
+    out = []
+    for run, column in chosen:
+        x, y = _pairs(runs[run], runs[(run[0], run[1], "td")], column)
+        positive = min(x + y) > 0
+        iv = (paired_log_ratio_interval if positive else paired_difference_interval)(x, y, 1 - alpha, family_size=m)
+        out.append({"problem": run[0], "env": run[1], "critic": run[2], "quantity": column,
+                    "kind": "ratio" if positive else "difference", "pairs": iv.n, "effect": iv.effect,
+                    "low": iv.low, "high": iv.high, "level": iv.level, "p": iv.p, "family": m})
+    for row, q in zip(out, holm([row["p"] for row in out])):
+        row["p_holm"] = float(q)
+    return out
+
+
+def _comparison_text(c: Mapping | None) -> str:
+    """``ratio [low, high], p_Holm`` (a difference: ``Δ ...``), "—" without a comparison."""
+    if c is None:
         return "—"
-    d = difference_interval(s[column], td[column])
-    return f"{_signed(d.mean)} [{_signed(d.low)}, {_signed(d.high)}]"
+    p = "—" if not math.isfinite(c["p_holm"]) else format_value(c["p_holm"], 2)
+    if c["kind"] == "ratio":
+        body = f"{format_value(c['effect'], 3)} [{format_value(c['low'], 3)}, {format_value(c['high'], 3)}]"
+    else:
+        body = f"Δ {_signed(c['effect'])} [{_signed(c['low'])}, {_signed(c['high'])}]"
+    return f"{body}, p_Holm {p}"
 
 
-def _final_line(run: tuple, s: Mapping, td: Mapping | None, info: Mapping) -> str:
+def _final_line(run: tuple, s: Mapping, compared: Mapping, info: Mapping) -> str:
     problem, env, critic = run
     if critic in LEARNERS:
         return (f"| {problem} | {env} | {critic} | {format_ratio(s['J_ratio'])} | {_log_text(s['regret'])} | "
@@ -174,21 +237,44 @@ def _final_line(run: tuple, s: Mapping, td: Mapping | None, info: Mapping) -> st
     cells += [_log_text(s[c]) for c in ("critic_relative_onpolicy", "critic_centred_onpolicy", "critic_h1_onpolicy",
                                         "action_gap")]
     cells += [mean_text(s["dt_gap"]), f"{format_value(round(100 * overhead)) if math.isfinite(overhead) else 'nan'} %"]
-    cells += [_delta(s, td, c) for c in ("J_ratio", "critic_relative_onpolicy")]
+    cells += [_comparison_text(compared.get((run, c))) for c, _ in COMPARED]
     return f"| {problem} | {env} | {critic} | " + " | ".join(cells) + " |"
+
+
+def _comparison_note(comparisons: Sequence[Mapping]) -> list[str]:
+    """How the ÷ td columns are made, their family, and which comparisons Holm keeps."""
+    if not comparisons:
+        return []
+    m = comparisons[0]["family"]
+    critics = list(dict.fromkeys(c["critic"] for c in comparisons))
+    envs = list(dict.fromkeys(c["env"] for c in comparisons))
+    names = dict(COMPARED)
+    kept = [c for c in comparisons if c["p_holm"] < ALPHA]
+    lines = ["", f"÷ td: each PPO critic against td on the same env, paired by seed: {PAIRING}. Ratio of geometric "
+             "means over seeds, critic / td (below 1: lower than td's), with the paired t interval of the "
+             "log-ratios mapped back by exp (the regret ratio is also that of J/J* − 1: the same constant of the "
+             "problem scales both); a quantity with a value ≤ 0 among the pairs is a paired difference instead "
+             f"(Δ). Intervals at the Bonferroni level 1 − {ALPHA:g}/{m}, p-values Holm-adjusted over the family: "
+             f"the {m} comparisons of this table ({len(critics)} critics ({', '.join(critics)}) × {len(envs)} envs "
+             f"× {{{', '.join(names[q] for q in dict.fromkeys(c['quantity'] for c in comparisons))}}}, where td "
+             f"and the critic both have seeds). p_Holm < {ALPHA:g} (family-wise) in {len(kept)} of {m}"
+             + (": " + "; ".join(f"{c['critic']} on {c['env']}, {names[c['quantity']]} {_comparison_text(c)}"
+                                 for c in kept) if kept else "") + "."]
+    return lines
 
 
 def _final_section(tables: Mapping) -> list[str]:
     lines = ["", "## Final values", "",
              "| problem | env | learner | J/J* | regret π_k | regret μ_k | exploration regret | critic rel. err "
-             "(on-policy) | centred | H¹ | action gap | (J_env − J)/|J| | eval. overhead | Δ J/J* vs td | "
-             "Δ rel. err vs td |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "(on-policy) | centred | H¹ | action gap | (J_env − J)/|J| | eval. overhead | regret π_k ÷ td | "
+             "rel. err ÷ td |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     per_seed = _per_seed(tables["final"])
+    comparisons = td_comparisons(tables["final"])
+    compared = {((c["problem"], c["env"], c["critic"]), c["quantity"]): c for c in comparisons}
     info = {(r["problem"], r["env"], r["critic"]): r for r in tables.get("run_info", ())}
     for run, s in per_seed.items():
-        td = per_seed.get((run[0], run[1], "td")) if run[2] != "td" else None
-        lines.append(_final_line(run, s, td, info.get(run, {})))
-    return lines
+        lines.append(_final_line(run, s, compared, info.get(run, {})))
+    return lines + _comparison_note(comparisons)
 
 
 def _reference_section(tables: Mapping) -> list[str]:
@@ -225,4 +311,5 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config, *, 
     return figures
 
 
-__all__ = ["CURVES", "TABLES", "figure", "markdown", "read_tables", "render"]
+__all__ = ["ALPHA", "COMPARED", "CURVES", "PAIRING", "TABLES", "figure", "markdown", "read_tables", "render",
+           "td_comparisons"]
