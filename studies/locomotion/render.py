@@ -24,6 +24,7 @@ from matplotlib.figure import Figure
 from hjb_toolkit.io import save_figure, write_text
 from rl import losses as rl_losses
 from studies.locomotion.config import ABLATIONS, POWER_EFFECTS, Run, paper_elsewhere
+from studies.locomotion.tables import paired_power_rows
 from studies.runtime.contract import format_value
 from studies.runtime.rungrid import FINAL_FRACTION, mean_text, read_table
 from studies.runtime.stats import holm, paired_difference_interval, performance_profile
@@ -283,11 +284,12 @@ def _bootstrap(r: Mapping, k: str) -> str:
     return f"{format_value(r[k], 3)} [{format_value(r[k + '_low'], 3)}, {format_value(r[k + '_high'], 3)}]"
 
 
-def _power_lines(power: Sequence[Mapping]) -> list[str]:
+def _power_lines(power: Sequence[Mapping], paired: Sequence[Mapping] = ()) -> list[str]:
     lines = ["", "### Power: seeds per critic to detect a difference in AUC", "",
              "From the measured seed spread (AUC standard deviation pooled over the cell's critics), the seeds "
              "per critic that a two-sided two-sample t-test at α = 0.05 needs to detect an AUC difference of "
-             "the given fraction of TD's mean AUC with 80 % power.", "",
+             "the given fraction of TD's mean AUC with 80 % power: what a design with independent seeds "
+             "needs (this grid's seeds are paired: the table after this one).", "",
              "| env | noise | TD mean AUC | pooled sd | "
              + " | ".join(f"seeds for {format_value(round(100 * e))}%" for e in POWER_EFFECTS) + " |",
              "|---|---|---|---|" + "---|" * len(POWER_EFFECTS)]
@@ -297,11 +299,34 @@ def _power_lines(power: Sequence[Mapping]) -> list[str]:
         lines.append(f"| {env} | {_noise(noise)} | {format_value(float(first['td_mean_auc']), 4)} | "
                      f"{format_value(float(first['pooled_sd_auc']), 3)} | "
                      + " | ".join(str(cell[e]["seeds_needed"]) if e in cell else "—" for e in POWER_EFFECTS) + " |")
+    return lines + _paired_power_lines(paired)
+
+
+def _paired_power_lines(paired: Sequence[Mapping]) -> list[str]:
+    """The paired design's power table (:func:`studies.locomotion.tables.paired_power_rows`)."""
+    if not paired:
+        return []
+    lines = ["", "Paired, as this grid runs them: seed k of every critic shares seed k's keys with TD's seed k, so a "
+             "critic is compared with TD seed by seed. From the spread of the paired log-ratios "
+             "log(AUC_critic,k / AUC_TD,k), pooled over the cell's critics, the seeds (pairs) that a two-sided "
+             "paired t-test at α = 0.05 needs to detect an AUC ratio of 1 + the given fraction with 80 % power "
+             "(scale 'difference': an AUC ≤ 0 in the cell, so paired differences against the fraction of TD's "
+             "mean AUC). The sd comes from few pairs per critic and is itself uncertain.", "",
+             "| env | noise | scale | paired sd | critics × pairs | "
+             + " | ".join(f"pairs for {format_value(round(100 * e))}%" for e in POWER_EFFECTS) + " |",
+             "|---|---|---|---|---|" + "---|" * len(POWER_EFFECTS)]
+    for env, noise in sorted({(r["env"], float(r["noise"])) for r in paired}):
+        cell = {float(r["effect"]): r for r in paired if (r["env"], float(r["noise"])) == (env, noise)}
+        first = next(iter(cell.values()))
+        lines.append(f"| {env} | {_noise(noise)} | {first['scale']} | {format_value(float(first['paired_sd']), 3)} | "
+                     f"{first['critics_paired']} × {first['pairs_per_critic']} | "
+                     + " | ".join(str(cell[e]["pairs_needed"]) if e in cell else "—" for e in POWER_EFFECTS) + " |")
     return lines
 
 
-def aggregates_markdown(rows: Sequence[Mapping], power: Sequence[Mapping]) -> str:
-    """The aggregates section of summary.md, from ``aggregates.csv`` and ``power.csv`` alone."""
+def aggregates_markdown(rows: Sequence[Mapping], power: Sequence[Mapping], paired: Sequence[Mapping] = ()) -> str:
+    """The aggregates section of summary.md, from ``aggregates.csv`` and ``power.csv`` (and the paired power rows,
+    :func:`studies.locomotion.tables.paired_power_rows` of ``runs.csv``)."""
     if not rows:
         return ""
     lines = ["", "## Aggregates over seeds (rliable estimators)", "",
@@ -316,7 +341,7 @@ def aggregates_markdown(rows: Sequence[Mapping], power: Sequence[Mapping]) -> st
         p = "—" if r["critic"] == "td" else _bootstrap(r, "p_improvement")
         lines.append(f"| {r['env']} | {_noise(r['noise'])} | {r['critic']} | {r['quantity']} | {_bootstrap(r, 'iqm')} | "
                      f"{_bootstrap(r, 'mean')} | {p} |")
-    return "\n".join(lines + (_power_lines(power) if power else [])) + "\n"
+    return "\n".join(lines + (_power_lines(power, paired) if power else [])) + "\n"
 
 
 def accuracy_markdown(rows: Sequence[Mapping]) -> str:
@@ -388,7 +413,7 @@ def render(tables: Mapping[str, Sequence[Mapping]], out: str | Path, config, *, 
     if tables.get("critic_accuracy"):
         figures += figure_accuracy(tables.get("accuracy_curves", ()), out / "critic_accuracy")
     text = (summary_markdown(config, runs, done, ablations)
-            + aggregates_markdown(tables.get("aggregates", ()), tables.get("power", ()))
+            + aggregates_markdown(tables.get("aggregates", ()), tables.get("power", ()), paired_power_rows(runs, done))
             + accuracy_markdown(tables.get("critic_accuracy", ())))
     write_text(out / "summary.md", text)
     return figures

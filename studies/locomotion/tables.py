@@ -10,7 +10,7 @@ import numpy as np
 from studies.locomotion.config import POWER_EFFECTS, Run
 from studies.runtime.contract import format_value, listing
 from studies.runtime.stats import (iqm_interval, mean_over_runs, probability_of_improvement_interval,
-                                   seeds_for_power, stratified_bootstrap)
+                                   seeds_for_paired_power, seeds_for_power, stratified_bootstrap)
 
 
 def run_fields(run: Run) -> dict:
@@ -66,6 +66,43 @@ def power_rows(runs: list[Run], done: dict) -> list[dict]:
     return rows
 
 
+def paired_power_rows(runs: list[Run], done: dict) -> list[dict]:
+    """The power rows for the grid's own, paired design: seed k of every run shares seed k's keys (one
+    ``--seed``), so a critic is compared with TD seed by seed. Per (env, noise) with a TD run and at least
+    one other paper-variant critic with ≥ 2 seeds: the standard deviation of the paired log-ratios
+    log(AUC_critic,k / AUC_TD,k), pooled over the cell's critics (each centred on its own mean; degrees of
+    freedom Σ(n_c − 1)), and the pairs a two-sided paired t-test at α = 0.05 needs to detect a ratio of
+    1 + effect (log(1 + effect) on the log scale) with 80 % power, for each effect in POWER_EFFECTS
+    (studies.runtime.stats.seeds_for_paired_power). Where an AUC of the cell is ≤ 0 (no logarithm):
+    the paired differences' sd and a difference of effect·|TD mean AUC| (``scale`` "difference").
+    Pairs are seeds 0..n−1 of both runs (the per-seed lists are in seed order). One row per
+    (env, noise, effect)."""
+    rows = []
+    main = [c for c in runs if c.is_paper and "auc" in done.get(c.key, {})]
+    for env, noise in sorted({(c.env, c.noise) for c in main}):
+        cell = [c for c in main if (c.env, c.noise) == (env, noise)]
+        td = next((c for c in cell if c.critic == "td"), None)
+        if td is None:
+            continue
+        base = np.asarray(done[td.key]["auc"], float)
+        others = [np.asarray(done[c.key]["auc"], float) for c in cell if c is not td]
+        pairs = [(a[:n], base[:n]) for a in others for n in [min(a.size, base.size)] if n >= 2]
+        if not pairs:
+            continue
+        positive = all(np.all(a > 0) and np.all(b > 0) for a, b in pairs)
+        diffs = [np.log(a) - np.log(b) if positive else a - b for a, b in pairs]
+        dof = sum(d.size - 1 for d in diffs)
+        sd = float(np.sqrt(sum(((d - d.mean()) ** 2).sum() for d in diffs) / dof))
+        td_mean = float(np.mean(base))
+        for effect in POWER_EFFECTS:
+            target = np.log1p(effect) if positive else effect * abs(td_mean)
+            n = seeds_for_paired_power(sd, target) if sd > 0 else 2
+            rows.append({"env": env, "noise": noise, "scale": "log-ratio" if positive else "difference",
+                         "paired_sd": sd, "critics_paired": len(pairs), "pairs_per_critic": min(d.size for d in diffs),
+                         "effect": effect, "pairs_needed": n})
+    return rows
+
+
 AGGREGATE_COLUMNS = ("env", "noise", "critic", "quantity", "seeds", "iqm", "iqm_low", "iqm_high", "mean", "mean_low",
                      "mean_high", "p_improvement", "p_improvement_low", "p_improvement_high")
 """The columns of ``aggregates.csv``."""
@@ -105,4 +142,5 @@ def aggregate_rows(runs: list[Run], done: dict) -> list[dict]:
     return rows
 
 
-__all__ = ["AGGREGATE_COLUMNS", "aggregate_rows", "headline", "headline_sentence", "power_rows", "run_fields"]
+__all__ = ["AGGREGATE_COLUMNS", "aggregate_rows", "headline", "headline_sentence", "paired_power_rows", "power_rows",
+           "run_fields"]

@@ -386,3 +386,37 @@ def seeds_for_power(sd: float, difference: float, *, power: float = 0.8, alpha: 
         else:
             lo = mid + 1
     return hi
+
+
+def seeds_for_paired_power(sd: float, difference: float, *, power: float = 0.8, alpha: float = 0.05,
+                           max_seeds: int = 100_000) -> int:
+    """Pairs (seeds, each run under both methods with shared keys) that a two-sided paired t-test at level
+    ``alpha`` needs to detect a true mean difference ``difference`` with probability ``power``, when the
+    paired differences have standard deviation ``sd`` (on the log scale: the log-ratios' sd, and
+    difference = log of the ratio): the smallest n ≥ 2 with P(|T| > t_{1−α/2, n−1}) ≥ power, T noncentral
+    t with n − 1 degrees of freedom and noncentrality difference/(sd/√n). Seeds sharing their keys cancel
+    the seed-to-seed spread both methods share, so ``sd`` is usually far below the per-arm sd that
+    :func:`seeds_for_power` takes. Returns ``max_seeds + 1`` when even that many do not suffice."""
+    if not (sd > 0 and np.isfinite(sd)):
+        raise ValueError(f"sd must be finite and > 0, got {sd!r}")
+    if not 0 < power < 1 or not 0 < alpha < 1:
+        raise ValueError(f"power and alpha must lie in (0, 1), got {power!r}, {alpha!r}")
+    effect = abs(float(difference)) / sd
+
+    def achieved(n: int) -> float:
+        crit = _st.t.ppf(1 - alpha / 2, n - 1)
+        nc = effect * np.sqrt(n)
+        return float(_st.nct.sf(crit, n - 1, nc) + _st.nct.cdf(-crit, n - 1, nc))
+
+    if effect == 0 or achieved(max_seeds) < power:
+        return max_seeds + 1
+    lo, hi = 2, 2
+    while achieved(hi) < power:
+        lo, hi = hi, hi * 2
+    while lo < hi:  # smallest n in [lo, hi] with enough power (power grows with n)
+        mid = (lo + hi) // 2
+        if achieved(mid) >= power:
+            hi = mid
+        else:
+            lo = mid + 1
+    return hi
