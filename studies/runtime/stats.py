@@ -388,6 +388,22 @@ def seeds_for_power(sd: float, difference: float, *, power: float = 0.8, alpha: 
     return hi
 
 
+def _t_test_power(crit: float, dof: int, nc: float) -> float:
+    """P(|T| > crit) for T noncentral t (``dof``, noncentrality ``nc``). scipy's noncentral t returns NaN
+    for a large noncentrality at few degrees of freedom (nc ≈ 12 at 3 dof); there the probability is
+    integrated directly: T = (Z + nc)/S with S = √(χ²_dof/dof), so
+    P = ∫ [Φ̄(crit·s − nc) + Φ(−crit·s − nc)] f_S(s) ds, f_S(s) = √dof · chi_dof.pdf(√dof · s)."""
+    p = float(_st.nct.sf(crit, dof, nc) + _st.nct.cdf(-crit, dof, nc))
+    if math.isfinite(p):
+        return p
+    from scipy.integrate import quad
+
+    r = math.sqrt(dof)
+    value, _ = quad(lambda s: (_st.norm.sf(crit * s - nc) + _st.norm.cdf(-crit * s - nc)) * r * _st.chi.pdf(r * s, dof),
+                    0.0, np.inf, limit=200)
+    return float(value)
+
+
 def seeds_for_paired_power(sd: float, difference: float, *, power: float = 0.8, alpha: float = 0.05,
                            max_seeds: int = 100_000) -> int:
     """Pairs (seeds, each run under both methods with shared keys) that a two-sided paired t-test at level
@@ -404,9 +420,7 @@ def seeds_for_paired_power(sd: float, difference: float, *, power: float = 0.8, 
     effect = abs(float(difference)) / sd
 
     def achieved(n: int) -> float:
-        crit = _st.t.ppf(1 - alpha / 2, n - 1)
-        nc = effect * np.sqrt(n)
-        return float(_st.nct.sf(crit, n - 1, nc) + _st.nct.cdf(-crit, n - 1, nc))
+        return _t_test_power(_st.t.ppf(1 - alpha / 2, n - 1), n - 1, effect * np.sqrt(n))
 
     if effect == 0 or achieved(max_seeds) < power:
         return max_seeds + 1

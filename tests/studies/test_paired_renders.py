@@ -135,3 +135,58 @@ def test_control_falls_back_to_a_paired_difference_for_a_quantity_that_is_not_po
     got = out["regret"]
     assert (got["effect"], got["low"], got["high"], got["p"]) == pytest.approx((want.mean, want.low, want.high, want.p))
     assert render._comparison_text(got).startswith("Δ +0.01 [")
+
+
+def test_seeds_for_paired_power_matches_the_paired_t_test_by_simulation():
+    """The returned n reaches 80 % power in a simulated paired t-test and n − 1 does not; the textbook
+    values (Cohen's d = 0.5 → 34 pairs, d = 1 → 10) as a cross-check."""
+    from scipy import stats as st
+
+    from studies.runtime.stats import seeds_for_paired_power, seeds_for_power
+
+    assert seeds_for_paired_power(1.0, 0.5) == 34 and seeds_for_paired_power(1.0, 1.0) == 10
+    rng = np.random.default_rng(1)
+    reps = 40_000  # Monte-Carlo s.e. of a power near 0.8: sqrt(0.16/40000) = 0.002
+
+    def simulated(k, sd, difference):
+        d = difference + sd * rng.standard_normal((reps, k))
+        t = d.mean(axis=1) / (d.std(axis=1, ddof=1) / np.sqrt(k))
+        return float(np.mean(np.abs(t) > st.t.ppf(0.975, k - 1)))
+
+    # a moderate effect (n = 16), and a huge one where scipy's noncentral t gives NaN (nc ≈ 12 at 3 dof)
+    # and the power is integrated instead (n = 3)
+    for sd, difference in ((0.2, 0.15), (0.0158, math.log(1.1))):
+        n = seeds_for_paired_power(sd, difference)
+        # 0.01 = 5 Monte-Carlo s.e.: the exact power at n and n − 1 sits on either side of 0.8 by more
+        assert simulated(n, sd, difference) >= 0.8 - 0.01 and simulated(n - 1, sd, difference) < 0.8 + 0.01, (sd, n)
+    # pairing that cancels a shared seed effect needs fewer seeds than two independent arms of the same spread
+    assert seeds_for_paired_power(0.2, 0.15) < seeds_for_power(0.2 * 3, 0.15)
+
+
+def test_locomotion_paired_power_uses_the_spread_of_the_paired_log_ratios():
+    from studies import locomotion
+    from studies.locomotion import render as locomotion_render
+    from studies.locomotion.tables import paired_power_rows
+    from studies.runtime.stats import seeds_for_paired_power
+
+    td = locomotion.Run("hopper", 0.0, "td")
+    beta = locomotion.Run("hopper", 0.0, "beta-dtd")
+    iv = locomotion.Run("hopper", 0.0, "beta-iv-dtd")
+    # a large seed effect shared by all three (AUC 500…2000) and small per-critic deviations
+    base = np.array([500.0, 1000.0, 2000.0])
+    done = {td.key: {"auc": base.tolist()}, beta.key: {"auc": (1.1 * base * [1.02, 0.98, 1.0]).tolist()},
+            iv.key: {"auc": (0.9 * base * [0.99, 1.0, 1.01]).tolist()}}
+    rows = paired_power_rows([td, beta, iv], done)
+    assert [r["effect"] for r in rows] == list(locomotion.POWER_EFFECTS)
+    la = np.log([1.02, 0.98, 1.0])
+    lb = np.log([0.99, 1.0, 1.01])
+    sd = np.sqrt((((la - la.mean()) ** 2).sum() + ((lb - lb.mean()) ** 2).sum()) / 4)  # pooled, 2 + 2 dof
+    assert rows[0]["paired_sd"] == pytest.approx(sd, rel=1e-12) and rows[0]["scale"] == "log-ratio"
+    assert [r["pairs_needed"] for r in rows] == [seeds_for_paired_power(sd, math.log(1 + e))
+                                                 for e in locomotion.POWER_EFFECTS]
+    assert rows[0]["pairs_needed"] < locomotion.power_rows([td, beta, iv], done)[0]["seeds_needed"]
+    text = "\n".join(locomotion_render._paired_power_lines(rows))
+    assert f"| hopper | 0 | log-ratio | {format(sd, '.3g')} | 2 × 3 | {rows[0]['pairs_needed']} |" in text
+    # an AUC <= 0 has no logarithm: the paired differences instead
+    done[td.key]["auc"] = [-5.0, 10.0, 20.0]
+    assert {r["scale"] for r in paired_power_rows([td, beta, iv], done)} == {"difference"}
