@@ -386,3 +386,51 @@ def seeds_for_power(sd: float, difference: float, *, power: float = 0.8, alpha: 
         else:
             lo = mid + 1
     return hi
+
+
+def _t_test_power(crit: float, dof: int, nc: float) -> float:
+    """P(|T| > crit) for T noncentral t (``dof``, noncentrality ``nc``). scipy's noncentral t returns NaN
+    for a large noncentrality at few degrees of freedom (nc ≈ 12 at 3 dof); there the probability is
+    integrated directly: T = (Z + nc)/S with S = √(χ²_dof/dof), so
+    P = ∫ [Φ̄(crit·s − nc) + Φ(−crit·s − nc)] f_S(s) ds, f_S(s) = √dof · chi_dof.pdf(√dof · s)."""
+    p = float(_st.nct.sf(crit, dof, nc) + _st.nct.cdf(-crit, dof, nc))
+    if math.isfinite(p):
+        return p
+    from scipy.integrate import quad
+
+    r = math.sqrt(dof)
+    value, _ = quad(lambda s: (_st.norm.sf(crit * s - nc) + _st.norm.cdf(-crit * s - nc)) * r * _st.chi.pdf(r * s, dof),
+                    0.0, np.inf, limit=200)
+    return float(value)
+
+
+def seeds_for_paired_power(sd: float, difference: float, *, power: float = 0.8, alpha: float = 0.05,
+                           max_seeds: int = 100_000) -> int:
+    """Pairs (seeds, each run under both methods with shared keys) that a two-sided paired t-test at level
+    ``alpha`` needs to detect a true mean difference ``difference`` with probability ``power``, when the
+    paired differences have standard deviation ``sd`` (on the log scale: the log-ratios' sd, and
+    difference = log of the ratio): the smallest n ≥ 2 with P(|T| > t_{1−α/2, n−1}) ≥ power, T noncentral
+    t with n − 1 degrees of freedom and noncentrality difference/(sd/√n). Seeds sharing their keys cancel
+    the seed-to-seed spread both methods share, so ``sd`` is usually far below the per-arm sd that
+    :func:`seeds_for_power` takes. Returns ``max_seeds + 1`` when even that many do not suffice."""
+    if not (sd > 0 and np.isfinite(sd)):
+        raise ValueError(f"sd must be finite and > 0, got {sd!r}")
+    if not 0 < power < 1 or not 0 < alpha < 1:
+        raise ValueError(f"power and alpha must lie in (0, 1), got {power!r}, {alpha!r}")
+    effect = abs(float(difference)) / sd
+
+    def achieved(n: int) -> float:
+        return _t_test_power(_st.t.ppf(1 - alpha / 2, n - 1), n - 1, effect * np.sqrt(n))
+
+    if effect == 0 or achieved(max_seeds) < power:
+        return max_seeds + 1
+    lo, hi = 2, 2
+    while achieved(hi) < power:
+        lo, hi = hi, hi * 2
+    while lo < hi:  # smallest n in [lo, hi] with enough power (power grows with n)
+        mid = (lo + hi) // 2
+        if achieved(mid) >= power:
+            hi = mid
+        else:
+            lo = mid + 1
+    return hi
