@@ -108,6 +108,7 @@ All coefficients are float64; the jnp functions are evaluated under ``jax.enable
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import warnings
@@ -279,6 +280,27 @@ class IdentifiedModel:
                                f" degree {self.degree}, order {self.order}")
         return FixedPolicyProblem(domain, lambda s: drift(s), lambda s: diffusion(s), reward_rate, discount_rate,
                                   name=label, description=desc)
+
+    def structure(self) -> tuple:
+        """Everything that fixes this model's functions but its coefficient values (class, degree,
+        dimensions, exponents): fits with equal structures differ only in ``drift_coef``,
+        ``diffusion_coef`` and ``clip_floor``, so one compiled program can serve them all
+        (:meth:`with_coefficients`)."""
+        return (self.model_class, self.degree, self.state_dim, self.action_dim,
+                self.drift_exponents.tobytes(), self.drift_exponents.shape,
+                self.diffusion_exponents.tobytes(), self.diffusion_exponents.shape)
+
+    def coefficients(self) -> dict:
+        """The values :meth:`with_coefficients` takes: ``drift``, ``diffusion`` (float64 arrays) and
+        ``floor`` (the eigenvalue floor)."""
+        return {"drift": np.asarray(self.drift_coef, np.float64), "diffusion": np.asarray(self.diffusion_coef, np.float64),
+                "floor": np.float64(self.clip_floor)}
+
+    def with_coefficients(self, coefficients: dict) -> "IdentifiedModel":
+        """This model with :meth:`coefficients` replaced (arrays or tracers: a compiled program's
+        arguments); the standard errors and the reports are this model's."""
+        return dataclasses.replace(self, drift_coef=coefficients["drift"], diffusion_coef=coefficients["diffusion"],
+                                   clip_floor=coefficients["floor"])
 
     def controlled_sde(self, reward_rate: Callable) -> ControlledSDE:
         """The fitted :class:`ControlledSDE`: μ̂(s, a), σ̂(s, a) = chol D̂(s, a) (clipped) and the KNOWN

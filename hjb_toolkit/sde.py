@@ -334,5 +334,29 @@ class ControlledSDE:
                                   description=description)
 
 
-__all__ = ["ActionStructure", "ControlledSDE", "GaussianPolicy", "LinearGaussianPolicy", "Policy",
+class ParametricSDE(ControlledSDE):
+    """One member of a family of controlled SDEs: the SDE ``family(params)``.
+
+    ``params`` is a pytree of arrays (e.g. a fitted model's coefficients) and ``key`` a hashable that
+    names the family: everything that fixes ``family`` but the values of ``params`` (a model's class,
+    exponents and dimensions, the reward's kind). Two members with equal keys must be the same
+    family. A solver that compiles (``pde_solvers.optimal.policy_iteration``) traces ``params`` as an
+    argument of its programs and keeps them per key, so that the members of one family — the models
+    fitted from more and more data — share one compilation instead of compiling their coefficients
+    as constants each time. Otherwise it is the ControlledSDE ``family(params)``.
+    """
+
+    def __init__(self, family: Callable[[object], ControlledSDE], params, key):
+        try:
+            hash(key)
+        except TypeError:
+            raise TypeError(f"key must be hashable (it names the family), got {type(key).__name__}") from None
+        member = family(params)
+        if not isinstance(member, ControlledSDE):
+            raise TypeError(f"family(params) must return a ControlledSDE, got {type(member).__name__}")
+        super().__init__(member.drift, member.diffusion, member.reward_rate)
+        self.family, self.params, self.key = family, params, key
+
+
+__all__ = ["ActionStructure", "ControlledSDE", "GaussianPolicy", "LinearGaussianPolicy", "ParametricSDE", "Policy",
            "default_quadrature_order", "gauss_hermite"]

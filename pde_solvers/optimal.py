@@ -33,6 +33,7 @@ with like against a stochastic learner.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -43,6 +44,7 @@ import numpy as np
 from jax.scipy.ndimage import map_coordinates
 
 from hjb_toolkit import Box, Coefficients, ControlledSDE, FixedPolicyProblem, GaussianPolicy, check_discount_rate
+from hjb_toolkit.sde import ParametricSDE
 from pde_solvers.fem import solve_fem
 from pde_solvers.solution import ValueSolution, check_cells
 
@@ -138,26 +140,61 @@ class _FeedbackProblem(FixedPolicyProblem):
         return c
 
 
+def _family(sde: ControlledSDE):
+    """(key, family, params) of ``sde``: a :class:`~hjb_toolkit.sde.ParametricSDE`'s own, else
+    (None, params ↦ sde, ()) — a family of one member, whose programs are not kept."""
+    if isinstance(sde, ParametricSDE):
+        return sde.key, sde.family, sde.params
+    return None, (lambda _params: sde), ()
+
+
+#: Compiled programs of parametric SDE families, per (kind, family key, grid): every member of a
+#: family (e.g. each model fitted from more data) runs them with its own params as arguments.
+_PROGRAMS: dict[tuple, Callable] = {}
+
+
+def _kept(kind: str, key, grid_key: tuple, build: Callable[[], Callable]) -> Callable:
+    """``build()``, kept per (kind, key, grid_key) when the family has a key (issue 32: the control
+    learner compiled 18 programs per fit before)."""
+    if key is None:
+        return build()
+    full = (kind, key, grid_key)
+    if full not in _PROGRAMS:
+        _PROGRAMS[full] = build()
+    return _PROGRAMS[full]
+
+
+def _axes_key(axes) -> tuple:
+    return tuple((float(a[0]), float(a[1] - a[0]), len(a)) for a in axes)
+
+
 def _make_feedback_coefficients(sde: ControlledSDE, axes):
-    """fast(table (k, *nodes), points (m, n)) -> (μ̄, D, div D, ρ̄) of the table's feedback, jitted."""
+    """fast(table (k, *nodes), points (m, n)) -> (μ̄, D, div D, ρ̄) of the table's feedback, jitted
+    (for a ParametricSDE, one program per family: its params are an argument)."""
+    key, family, params = _family(sde)
     lower = jnp.asarray([a[0] for a in axes])
     step = jnp.asarray([a[1] - a[0] for a in axes])
 
-    def fast(table, points):
-        def a(s):
-            return _table_value(lower, step, table, s)
+    def build():
+        def fast(params, table, points):
+            member = family(params)
 
-        def diffusion(s):
-            sig = sde.diffusion(s, a(s))
-            return sig @ sig.T
+            def a(s):
+                return _table_value(lower, step, table, s)
 
-        def one(s):
-            jac = jax.jacfwd(diffusion)(s)
-            return sde.drift(s, a(s)), diffusion(s), jnp.einsum("iji->j", jac), sde.reward_rate(s, a(s))
+            def diffusion(s):
+                sig = member.diffusion(s, a(s))
+                return sig @ sig.T
 
-        return jax.vmap(one)(points)
+            def one(s):
+                jac = jax.jacfwd(diffusion)(s)
+                return member.drift(s, a(s)), diffusion(s), jnp.einsum("iji->j", jac), member.reward_rate(s, a(s))
 
-    return jax.jit(fast)
+            return jax.vmap(one)(points)
+
+        return jax.jit(fast)
+
+    return functools.partial(_kept("feedback", key, _axes_key(axes), build), params)
 
 
 def feedback_evaluator(sde: ControlledSDE, domain: Box, discount_rate: float, axes: tuple[np.ndarray, ...],
@@ -215,32 +252,44 @@ def _hamiltonian(sde: ControlledSDE):
 
 def _make_improve(sde: ControlledSDE, candidates: np.ndarray, lower: np.ndarray, upper: np.ndarray,
                   newton_steps: int):
-    h = _hamiltonian(sde)
+    """improve(nodes, ∇V, ∇²V) -> (actions, accepted), jitted (for a ParametricSDE, one program per
+    family and search grid: its params are an argument)."""
+    key, family, params = _family(sde)
     cand = jnp.asarray(candidates)
     lo, hi = jnp.asarray(lower), jnp.asarray(upper)
-    grad_a, hess_a = jax.grad(h, argnums=1), jax.hessian(h, argnums=1)
 
-    def one(s, p, hess):
-        values = jax.vmap(lambda a: h(s, a, p, hess))(cand)
-        a = cand[jnp.argmax(values)]
-        best = jnp.max(values)
+    def build():
+        def improve(params, nodes, grads, hessians):
+            h = _hamiltonian(family(params))
+            grad_a, hess_a = jax.grad(h, argnums=1), jax.hessian(h, argnums=1)
 
-        def newton(carry, _):
-            a, best, accepted = carry
-            g, hh = grad_a(s, a, p, hess), hess_a(s, a, p, hess)
-            # ascent direction: −H⁻¹g where H is negative definite; otherwise a gradient step
-            k = g.shape[0]
-            concave = jnp.all(jnp.linalg.eigvalsh(hh) < 0)
-            step = jnp.where(concave, -jnp.linalg.solve(hh - 1e-12 * jnp.eye(k), g), 0.0 * g)
-            trial = jnp.clip(a + step, lo, hi)
-            value = h(s, trial, p, hess)
-            better = value > best
-            return (jnp.where(better, trial, a), jnp.maximum(value, best), accepted | better), None
+            def one(s, p, hess):
+                values = jax.vmap(lambda a: h(s, a, p, hess))(cand)
+                a = cand[jnp.argmax(values)]
+                best = jnp.max(values)
 
-        (a, best, accepted), _ = jax.lax.scan(newton, (a, best, False), None, length=newton_steps)
-        return a, accepted
+                def newton(carry, _):
+                    a, best, accepted = carry
+                    g, hh = grad_a(s, a, p, hess), hess_a(s, a, p, hess)
+                    # ascent direction: −H⁻¹g where H is negative definite; otherwise a gradient step
+                    k = g.shape[0]
+                    concave = jnp.all(jnp.linalg.eigvalsh(hh) < 0)
+                    step = jnp.where(concave, -jnp.linalg.solve(hh - 1e-12 * jnp.eye(k), g), 0.0 * g)
+                    trial = jnp.clip(a + step, lo, hi)
+                    value = h(s, trial, p, hess)
+                    better = value > best
+                    return (jnp.where(better, trial, a), jnp.maximum(value, best), accepted | better), None
 
-    return jax.jit(jax.vmap(one))
+                (a, best, accepted), _ = jax.lax.scan(newton, (a, best, False), None, length=newton_steps)
+                return a, accepted
+
+            return jax.vmap(one)(nodes, grads, hessians)
+
+        return jax.jit(improve)
+
+    grid_key = (np.asarray(candidates, np.float64).tobytes(), np.asarray(candidates).shape,
+                np.asarray(lower, np.float64).tobytes(), np.asarray(upper, np.float64).tobytes(), int(newton_steps))
+    return functools.partial(_kept("improve", key, grid_key, build), params)
 
 
 def _candidates(lower: np.ndarray, upper: np.ndarray, search_points: int) -> np.ndarray:

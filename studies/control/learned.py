@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hjb_toolkit import GaussianPolicy
+from hjb_toolkit.sde import ParametricSDE
 from hjb_toolkit.simulate import Transitions, make_kernel
 from pde_solvers import policy_iteration
 from pde_solvers.optimal import feedback_evaluator
@@ -142,10 +143,22 @@ def ppo_stream(env_name: str, seeds: int, n_steps: int, preset_task: dict):
                        reflected=flat["reflected"], dt=base.dt)
 
 
-def fit_reward(transitions: Transitions, degree: int):
+@dataclasses.dataclass(frozen=True)
+class FittedReward:
+    """ρ̂(s, u) = ψ(s, u)·coef, ψ the monomials ``exponents`` (q, n + k) in (s, u): a jnp function
+    (s, u) → scalar; ``coef`` may be a tracer (a compiled program's argument)."""
+
+    exponents: np.ndarray
+    coef: object
+
+    def __call__(self, s, a):
+        z = jnp.concatenate([jnp.atleast_1d(s), jnp.atleast_1d(a)])
+        return jnp.dot(jnp.prod(z[None, :] ** jnp.asarray(self.exponents), axis=-1), self.coef)
+
+
+def fit_reward(transitions: Transitions, degree: int) -> FittedReward:
     """ρ̂(s, u) = ψ(s, u)·c: least squares of r/Δt on the monomials ψ of total degree ``degree`` in
-    (s, u) (the env's r = ρ(s, u)Δt exactly, so a ρ in the class is recovered to round-off); a jnp
-    function (s, u) → scalar."""
+    (s, u) (the env's r = ρ(s, u)Δt exactly, so a ρ in the class is recovered to round-off)."""
     from hjb_toolkit.identify import monomial_exponents
 
     s = np.asarray(transitions.obs, np.float64).reshape(-1, transitions.obs.shape[-1])
@@ -154,14 +167,26 @@ def fit_reward(transitions: Transitions, degree: int):
     exps = monomial_exponents(x.shape[1], int(degree))
     phi = np.prod(x[:, None, :] ** exps[None], axis=-1)
     y = np.asarray(transitions.reward, np.float64).reshape(-1) / float(transitions.dt)
-    coef = np.linalg.lstsq(phi, y, rcond=None)[0]
-    e, c = jnp.asarray(exps), jnp.asarray(coef)
+    return FittedReward(exps, np.linalg.lstsq(phi, y, rcond=None)[0])
 
-    def reward_rate(s, a):
-        z = jnp.concatenate([jnp.atleast_1d(s), jnp.atleast_1d(a)])
-        return jnp.dot(jnp.prod(z[None, :] ** e, axis=-1), c)
 
-    return reward_rate
+def learner_sde(env: sde_env.SDEEnv, model, reward_rate: FittedReward | None = None) -> ParametricSDE:
+    """The fitted controlled SDE in agent units, μ̂, σ̂ of ``model`` and ρ̂ = ``reward_rate`` (None:
+    the env's exact ρ), as a member of the family of every fit of the same structure on this env
+    (:class:`hjb_toolkit.sde.ParametricSDE`): policy iteration then compiles once per structure,
+    not once per fit (issue 32; before, 18 compiles and ≈ 35 s of a pendulum fit's 40 s)."""
+    exact = env.sde.reward_rate
+    fitted = reward_rate is not None
+    exponents = reward_rate.exponents if fitted else None
+
+    def family(params):
+        rho = FittedReward(exponents, params["reward"]) if fitted else exact
+        return sde_env.action_sde(model.with_coefficients(params["model"]).controlled_sde(rho), env.action_scale)
+
+    key = ("control-learner", env.problem, float(env.action_scale), model.structure(),
+           None if not fitted else (exponents.tobytes(), exponents.shape))
+    params = {"model": model.coefficients(), "reward": np.asarray(reward_rate.coef, np.float64) if fitted else ()}
+    return ParametricSDE(family, params, key)
 
 
 def fit(env: sde_env.SDEEnv, transitions, degree: int):
@@ -177,8 +202,7 @@ def fit(env: sde_env.SDEEnv, transitions, degree: int):
 def learned_feedback(env: sde_env.SDEEnv, model, config: LearnerConfig, reward_rate=None):
     """Policy iteration on the fitted model in agent units: the PolicyIterationResult of π̂;
     ``reward_rate`` (s, u): the fitted ρ̂ (None: the env's exact ρ)."""
-    fitted = sde_env.action_sde(model.controlled_sde(env.sde.reward_rate if reward_rate is None else reward_rate),
-                                env.action_scale)
+    fitted = learner_sde(env, model, reward_rate)
     k = env.action_size
     start = behaviour_policy(env, config.behaviour_std)
     first = GaussianPolicy(mean_fn=start.mean, std_fn=lambda s: jnp.zeros((k,)) + 0.0 * s[0])
@@ -224,5 +248,5 @@ def learning_curve(env_name: str, reference, s0: np.ndarray, reference_cells: in
     return rows
 
 
-__all__ = ["LEARNER", "LearnerConfig", "behaviour_policy", "budget_prefix", "collect", "fit", "fit_reward",
-           "learned_feedback", "learning_curve", "ppo_stream"]
+__all__ = ["FittedReward", "LEARNER", "LearnerConfig", "behaviour_policy", "budget_prefix", "collect", "fit",
+           "fit_reward", "learned_feedback", "learner_sde", "learning_curve", "ppo_stream"]

@@ -75,9 +75,7 @@ def _coefficient_program(template: IdentifiedModel, reward_rate):
 
 def _structure(model: IdentifiedModel) -> tuple:
     """What fixes the compiled coefficient program of a fit: everything but its coefficient values."""
-    return (model.model_class, model.degree, model.state_dim, model.action_dim,
-            model.drift_exponents.tobytes(), model.drift_exponents.shape,
-            model.diffusion_exponents.tobytes(), model.diffusion_exponents.shape)
+    return model.structure()
 
 
 _TEMPLATES: dict[tuple, IdentifiedModel] = {}

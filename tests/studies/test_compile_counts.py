@@ -129,3 +129,59 @@ def test_least_squares_value_grad_compiles_once_per_feature_map_and_shape():
     assert (two_fits[0], new_shape[0]) == (1, 1)
     assert LS.value_grad_trace_count() - traces == 2  # one trace per compile, none per fit
     assert not np.allclose(ga, gb)  # two fits' θ went through the one program
+
+
+def test_control_learner_policy_iteration_compiles_once_per_structure():
+    """studies.control.learned: the fitted SDE is a ParametricSDE, so policy iteration on a second fit
+    of the same structure (other data, other coefficients) compiles nothing; before issue 32 each fit
+    compiled 18 programs (its coefficients baked into the closures). The result equals policy
+    iteration on the plain closure SDE of the same fit. The coefficients of a feedback agree to 1e-12
+    (float64, the same maths: XLA fuses the traced and the constant forms differently, round-off δ).
+    The policy iteration's actions and values agree to 1e-5 relative: a maximiser of H computed with
+    round-off δ is fixed only to √(δ/|∂²H/∂a²|) (≈ 1e-8·scale), and the next evaluation, of a feedback
+    that is not optimal for its own value, moves with it to first order (measured: 1.6e-7 and
+    2.8e-7 relative at most)."""
+    import dataclasses as dc
+
+    import jax.numpy as jnp
+
+    from pde_solvers import policy_iteration
+    from rl import envs as rl_envs
+    from rl import sde_env
+    from studies.control import learned
+    from studies.control.config import LearnerConfig
+
+    env = rl_envs.make_env("sde:pendulum")
+    config = LearnerConfig(cells=6, max_iterations=2, tol=1e-12)
+    stream = learned.collect(env, learned.behaviour_policy(env, config.behaviour_std), 3000, jax.random.PRNGKey(0))
+    fits = [learned.fit(env, learned.budget_prefix(stream, n), config.degree) for n in (1000, 3000)]
+    reward = learned.fit_reward(learned.budget_prefix(stream, 1000), 2)
+    with compiles() as first:
+        learned.learned_feedback(env, fits[0], config)
+    with compiles() as second:
+        result = learned.learned_feedback(env, fits[1], config)
+    with compiles() as fitted_first:
+        learned.learned_feedback(env, fits[0], config, reward)
+    with compiles() as fitted_second:
+        learned.learned_feedback(env, fits[1], config, dc.replace(reward, coef=reward.coef * 1.01))
+    assert first[0] >= 2 and second[0] == 0, (first[0], second[0])
+    assert fitted_first[0] >= 2 and fitted_second[0] == 0, (fitted_first[0], fitted_second[0])
+
+    # the same policy iteration on the closure form of the second fit (no ParametricSDE)
+    plain = sde_env.action_sde(fits[1].controlled_sde(env.sde.reward_rate), env.action_scale)
+    start = learned.behaviour_policy(env, config.behaviour_std)
+    axes = [np.linspace(lo, hi, config.cells + 1) for lo, hi in zip(env.domain.lower, env.domain.upper)]
+    nodes = np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], axis=-1)
+    table = np.asarray(jax.vmap(start.mean)(jnp.asarray(nodes))).reshape(tuple(len(a) for a in axes) + (1,))
+    reference = policy_iteration(plain, start, env.domain, env.discount_rate, config.cells, action_bounds=(-1.0, 1.0),
+                                 tol=config.tol, max_iterations=config.max_iterations, initial_actions=table)
+    np.testing.assert_allclose(result.actions, reference.actions, rtol=0, atol=1e-5)
+    v, v_ref = result.value(nodes), reference.value(nodes)
+    np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-5 * np.max(np.abs(v_ref)))
+    # the coefficient programs themselves, on the same table and points: round-off
+    from pde_solvers.optimal import _make_feedback_coefficients
+
+    moved = np.moveaxis(np.asarray(result.actions), -1, 0)
+    for a, b in zip(_make_feedback_coefficients(learned.learner_sde(env, fits[1]), axes)(moved, nodes),
+                    _make_feedback_coefficients(plain, axes)(moved, nodes)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(np.max(np.abs(b))))
