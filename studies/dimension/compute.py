@@ -386,6 +386,8 @@ def run(config: DimensionConfig, out: str | Path, *, progress: Progress | bool |
         if not compute:
             tables["missing"] = [dict(missing_cells=missing)]
             io.write_csv(out / "missing.csv", tables["missing"])
+        elif (out / "missing.csv").exists():  # a --tables-only render of a partial grid, now finished
+            (out / "missing.csv").unlink()
         figures = render(tables, out, config, seconds=seconds, computed=computed, skipped=skipped) if render else []
         log(f"{computed} cells computed, {skipped} finished earlier; {seconds:.0f} s; wrote {out}")
         return StudyResult(study=STUDY, out=out, tables=tables, figures=figures, headline=headline(tables),

@@ -143,11 +143,11 @@ def _summary_md(tables, out: Path, settings: dict) -> Path:
                      f"{_f(r['model_free_error'])} | {r['best_model_based']} | {_f(r['model_based_error'])} | "
                      f"{_f(r['ratio_based_over_free'])} [{_f(r['ratio_low'])}, {_f(r['ratio_high'])}] | "
                      f"{_f(r['holm_p'])} | {r['crossover_d'] if r['crossover_d'] != '' else 'none'} |")
-    lines += ["", f"## N to reach {TARGET_ERROR:.0%} (N*: log-log interpolation on the grid)", "",
+    lines += ["", f"## N to reach {TARGET_ERROR:.0%} (N*: log-log interpolation on the grid; ≤: reached at its smallest N)", "",
               "| family | d | Δt | method | reached | N* | smallest error |", "|---|---|---|---|---|---|---|"]
     for r in tables.get("n_to_target", []):
         lines.append(f"| {r['problem']} | {r['d']} | {r['dt']:g} | {r['method']} | {r['reached']} | "
-                     f"{_f(r['n_star'])} | {_f(r['smallest_error'])} |")
+                     f"{'≤ ' if r.get('at_smallest_n') else ''}{_f(r['n_star'])} | {_f(r['smallest_error'])} |")
     lines += ["", "## Cost per fit (wall seconds and peak resident MB above the method's start, medians)", "",
               "| family | d | method | fits | median s | max s | median peak MB | refused cells |",
               "|---|---|---|---|---|---|---|---|"]

@@ -6,7 +6,8 @@
   and peak memory, the seeds that failed and the first reason;
 - ``n_to_target``: per (family, d, Δt, method): the N at which the error reaches
   :data:`~studies.dimension.config.TARGET_ERROR` (5 %): the smallest grid N whose geometric mean is
-  below it, and N* interpolated log-log between the grid points around the crossing (NaN where the
+  below it, and N* interpolated log-log between the grid points around the crossing (≤ the smallest
+  N, ``at_smallest_n``, where the first grid point is below it already; NaN where the
   error never reaches 5 % on the grid: ``reached`` False);
 - ``cost``: per (family, d, method): median seconds and peak MB over the cells of that d;
 - ``winners``: per (family, d, Δt, N): the method of smallest geometric-mean error, the runner-up, the
@@ -101,14 +102,13 @@ def n_to_target(summary, target: float = TARGET_ERROR) -> list[dict]:
         n_star = math.nan
         if first is not None:
             j = rs.index(first)
-            if j == 0:
-                n_star = float(first["n_transitions"]) if len(rs) == 1 else _interp(rs[0], rs[1], target)
-                n_star = min(n_star, float(first["n_transitions"]))
-            else:
-                n_star = _interp(rs[j - 1], first, target)
+            # reached at the smallest N of the grid: N* ≤ that N, not an extrapolation below the grid
+            # (a flat error curve extrapolates to any N, e.g. 6e-17 on lq d = 50 at Δt = 0.1)
+            n_star = float(first["n_transitions"]) if j == 0 else _interp(rs[j - 1], first, target)
         out.append(dict(problem=prob, d=d, dt=dt, method=m, family=METHODS[m].family, target=target,
                         reached=first is not None, n_grid=first["n_transitions"] if first else math.nan,
-                        n_star=n_star, smallest_error=min(r["error"] for r in rs)))
+                        n_star=n_star, at_smallest_n=first is not None and rs.index(first) == 0,
+                        smallest_error=min(r["error"] for r in rs)))
     return out
 
 
