@@ -33,7 +33,6 @@ from jax import monitoring  # noqa: E402
 
 import _report  # noqa: E402
 
-from pde_solvers import policy_iteration  # noqa: E402
 from rl import envs as rl_envs  # noqa: E402
 from rl import sde_env  # noqa: E402
 from studies.control import learned  # noqa: E402
@@ -59,20 +58,8 @@ def _compiles():
 
 def _closure_feedback(env, model, config):
     """learned.learned_feedback with the fitted SDE in closure form (the code before issue 32)."""
-    import jax.numpy as jnp
-
-    from hjb_toolkit import GaussianPolicy
-
-    fitted = sde_env.action_sde(model.controlled_sde(env.sde.reward_rate), env.action_scale)
-    start = learned.behaviour_policy(env, config.behaviour_std)
-    k = env.action_size
-    first = GaussianPolicy(mean_fn=start.mean, std_fn=lambda s: jnp.zeros((k,)) + 0.0 * s[0])
-    axes = [np.linspace(lo, hi, config.cells + 1) for lo, hi in zip(env.domain.lower, env.domain.upper)]
-    nodes = np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], axis=-1)
-    with jax.enable_x64(True):
-        table = np.asarray(jax.vmap(start.mean)(jnp.asarray(nodes))).reshape(tuple(len(a) for a in axes) + (k,))
-    return policy_iteration(fitted, first, env.domain, env.discount_rate, config.cells, action_bounds=(-1.0, 1.0),
-                            tol=config.tol, max_iterations=config.max_iterations, initial_actions=table)
+    plain = sde_env.action_sde(model.controlled_sde(env.sde.reward_rate), env.action_scale)
+    return learned.learned_feedback(env, model, config, fitted=plain)
 
 
 def main(argv=None) -> int:

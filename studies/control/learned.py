@@ -199,10 +199,11 @@ def fit(env: sde_env.SDEEnv, transitions, degree: int):
                                walls="unmirror")
 
 
-def learned_feedback(env: sde_env.SDEEnv, model, config: LearnerConfig, reward_rate=None):
+def learned_feedback(env: sde_env.SDEEnv, model, config: LearnerConfig, reward_rate=None, *, fitted=None):
     """Policy iteration on the fitted model in agent units: the PolicyIterationResult of π̂;
-    ``reward_rate`` (s, u): the fitted ρ̂ (None: the env's exact ρ)."""
-    fitted = learner_sde(env, model, reward_rate)
+    ``reward_rate`` (s, u): the fitted ρ̂ (None: the env's exact ρ). ``fitted``: the SDE to solve in
+    place of :func:`learner_sde`'s (e.g. the same fit in closure form, as a reference)."""
+    fitted = learner_sde(env, model, reward_rate) if fitted is None else fitted
     k = env.action_size
     start = behaviour_policy(env, config.behaviour_std)
     first = GaussianPolicy(mean_fn=start.mean, std_fn=lambda s: jnp.zeros((k,)) + 0.0 * s[0])

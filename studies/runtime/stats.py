@@ -374,12 +374,18 @@ def seeds_for_power(sd: float, difference: float, *, power: float = 0.8, alpha: 
         nc = effect * np.sqrt(n / 2)
         return float(_st.nct.sf(crit, dof, nc) + _st.nct.cdf(-crit, dof, nc))
 
+    return _smallest_n(achieved, effect, power, max_seeds)
+
+
+def _smallest_n(achieved, effect: float, power: float, max_seeds: int) -> int:
+    """The smallest n ≥ 2 with ``achieved(n) ≥ power`` (power grows with n), ``max_seeds + 1`` when
+    even ``max_seeds`` do not reach it or the effect is 0."""
     if effect == 0 or achieved(max_seeds) < power:
         return max_seeds + 1
     lo, hi = 2, 2
     while achieved(hi) < power:
         lo, hi = hi, hi * 2
-    while lo < hi:  # smallest n in [lo, hi] with enough power (power grows with n)
+    while lo < hi:  # bisection on [lo, hi]
         mid = (lo + hi) // 2
         if achieved(mid) >= power:
             hi = mid
@@ -422,15 +428,4 @@ def seeds_for_paired_power(sd: float, difference: float, *, power: float = 0.8, 
     def achieved(n: int) -> float:
         return _t_test_power(_st.t.ppf(1 - alpha / 2, n - 1), n - 1, effect * np.sqrt(n))
 
-    if effect == 0 or achieved(max_seeds) < power:
-        return max_seeds + 1
-    lo, hi = 2, 2
-    while achieved(hi) < power:
-        lo, hi = hi, hi * 2
-    while lo < hi:  # smallest n in [lo, hi] with enough power (power grows with n)
-        mid = (lo + hi) // 2
-        if achieved(mid) >= power:
-            hi = mid
-        else:
-            lo = mid + 1
-    return hi
+    return _smallest_n(achieved, effect, power, max_seeds)

@@ -143,9 +143,6 @@ def test_control_learner_policy_iteration_compiles_once_per_structure():
     2.8e-7 relative at most)."""
     import dataclasses as dc
 
-    import jax.numpy as jnp
-
-    from pde_solvers import policy_iteration
     from rl import envs as rl_envs
     from rl import sde_env
     from studies.control import learned
@@ -169,12 +166,9 @@ def test_control_learner_policy_iteration_compiles_once_per_structure():
 
     # the same policy iteration on the closure form of the second fit (no ParametricSDE)
     plain = sde_env.action_sde(fits[1].controlled_sde(env.sde.reward_rate), env.action_scale)
-    start = learned.behaviour_policy(env, config.behaviour_std)
+    reference = learned.learned_feedback(env, fits[1], config, fitted=plain)
     axes = [np.linspace(lo, hi, config.cells + 1) for lo, hi in zip(env.domain.lower, env.domain.upper)]
     nodes = np.stack([m.ravel() for m in np.meshgrid(*axes, indexing="ij")], axis=-1)
-    table = np.asarray(jax.vmap(start.mean)(jnp.asarray(nodes))).reshape(tuple(len(a) for a in axes) + (1,))
-    reference = policy_iteration(plain, start, env.domain, env.discount_rate, config.cells, action_bounds=(-1.0, 1.0),
-                                 tol=config.tol, max_iterations=config.max_iterations, initial_actions=table)
     np.testing.assert_allclose(result.actions, reference.actions, rtol=0, atol=1e-5)
     v, v_ref = result.value(nodes), reference.value(nodes)
     np.testing.assert_allclose(v, v_ref, rtol=1e-5, atol=1e-5 * np.max(np.abs(v_ref)))
