@@ -255,7 +255,9 @@ def _worker(part: Part, out: str, progress: bool) -> _Outcome:
     every line it prints prefixed with its key."""
     from studies.cli.main import _enable_compilation_cache
 
-    sys.stdout, sys.stderr = _Prefixed(sys.stdout, f"[{part.key}] "), _Prefixed(sys.stderr, f"[{part.key}] ")
+    # a worker runs several parts one after the other: prefix the process's own streams, not the last part's
+    own_out, own_err = (s._stream if isinstance(s, _Prefixed) else s for s in (sys.stdout, sys.stderr))
+    sys.stdout, sys.stderr = _Prefixed(own_out, f"[{part.key}] "), _Prefixed(own_err, f"[{part.key}] ")
     _enable_compilation_cache()
     log: Progress = print if progress else (lambda *_: None)
     return _run_part(part, Path(out), log)

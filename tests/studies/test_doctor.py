@@ -151,8 +151,9 @@ def test_demo_writes_its_report_when_a_part_fails(monkeypatch, tmp_path, capfd, 
     assert ("one process" if jobs == "1" else "2 worker processes at once") in report
     out, err = capfd.readouterr()
     assert "'bad' failed" in err
-    # in workers each part's progress lines carry its name
+    # in workers each part's progress lines carry its name, once (a worker may run several parts)
     assert ("[good] the good part ran" if jobs == "2" else "the good part ran") in out
+    assert "] [" not in out
 
 
 @pytest.mark.parametrize("jobs", ["0", "7", "x"])
@@ -204,3 +205,14 @@ def test_accelerator_line_names_gpus_or_says_cpu_only():
     assert line.ok and not line.warn and "NVIDIA H100" in line.detail and "80 GiB" in line.detail
     cpu = doctor.accelerator_line([SimpleNamespace(platform="cpu", id=0, device_kind="cpu")])
     assert cpu.ok and "cpu only" in cpu.detail
+
+
+def test_a_worker_running_two_parts_prefixes_each_line_once(tmp_path, capsys, monkeypatch):
+    # the worker's own streams are wrapped anew per part, not the previous part's wrapper again
+    monkeypatch.setattr(sys, "stdout", sys.stdout)
+    monkeypatch.setattr(sys, "stderr", sys.stderr)
+    good2 = demo.Part("again", "Another part", "again", _good_part, "x.png")
+    for part in (_PARTS[0], good2):
+        assert demo._worker(part, str(tmp_path), True).failure is None
+    out = capsys.readouterr().out
+    assert "[good] the good part ran" in out and "[again] the good part ran" in out and "] [" not in out
