@@ -211,6 +211,9 @@ def test_a_worker_running_two_parts_prefixes_each_line_once(tmp_path, capsys, mo
     # the worker's own streams are wrapped anew per part, not the previous part's wrapper again
     monkeypatch.setattr(sys, "stdout", sys.stdout)
     monkeypatch.setattr(sys, "stderr", sys.stderr)
+    import studies.cli.main as cli_main
+
+    monkeypatch.setattr(cli_main, "_enable_compilation_cache", lambda: None)  # leave this process's JAX config alone
     good2 = demo.Part("again", "Another part", "again", _good_part, "x.png")
     for part in (_PARTS[0], good2):
         assert demo._worker(part, str(tmp_path), True).failure is None
