@@ -135,6 +135,14 @@ def reflect(x: jax.Array, lower: jax.Array, upper: jax.Array) -> jax.Array:
     return lower + jnp.where(y > width, 2.0 * width - y, y)
 
 
+def _reflect_flagged(x: jax.Array, lower, upper) -> tuple[jax.Array, jax.Array]:
+    """(x reflected into the box, whether each row (paths, n) left it); no walls (``lower`` None):
+    (x, all False)."""
+    if lower is None:
+        return x, jnp.zeros(x.shape[0], bool)
+    return reflect(x, lower, upper), jnp.any((x < lower) | (x > upper), axis=-1)
+
+
 def _check_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise TypeError(f"{name} must be an integer >= 1, got {value!r}")
@@ -309,9 +317,7 @@ def _held_kernel(model, n_steps, policy, domain, substeps, hold, exact):
         h = dt / substeps
 
         def walls(x):
-            if not bounded:
-                return x, jnp.zeros(x.shape[0], bool)
-            return reflect(x, lo, hi), jnp.any((x < lo) | (x > hi), axis=-1)
+            return _reflect_flagged(x, lo, hi)
 
         def advance(k, s, a):
             if exact:
@@ -417,10 +423,8 @@ def make_kernel(model, n_steps: int, *, policy=None, domain: Domain | None = Non
 
         h = dt / substeps
 
-        def walls(s_next):
-            if not bounded:
-                return s_next, jnp.zeros(s_next.shape[0], bool)
-            return reflect(s_next, lo, hi), jnp.any((s_next < lo) | (s_next > hi), axis=-1)
+        def walls(x):
+            return _reflect_flagged(x, lo, hi)
 
         def successor(k, s):
             a, r, s_next = jax.vmap(step, in_axes=(0, 0, None, None))(jax.random.split(k, s.shape[0]), s, h, noise)

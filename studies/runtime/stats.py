@@ -362,11 +362,7 @@ def seeds_for_power(sd: float, difference: float, *, power: float = 0.8, alpha: 
     P(|T| > t_{1−α/2, 2n−2}) ≥ power, T noncentral t with 2n − 2 degrees of freedom and
     noncentrality difference/(sd·√(2/n)). Returns ``max_seeds + 1`` when even that many do not
     suffice (e.g. difference 0)."""
-    if not (sd > 0 and np.isfinite(sd)):
-        raise ValueError(f"sd must be finite and > 0, got {sd!r}")
-    if not 0 < power < 1 or not 0 < alpha < 1:
-        raise ValueError(f"power and alpha must lie in (0, 1), got {power!r}, {alpha!r}")
-    effect = abs(float(difference)) / sd
+    effect = _standardised_effect(sd, difference, power, alpha)
 
     def achieved(n: int) -> float:
         dof = 2 * n - 2
@@ -375,6 +371,15 @@ def seeds_for_power(sd: float, difference: float, *, power: float = 0.8, alpha: 
         return float(_st.nct.sf(crit, dof, nc) + _st.nct.cdf(-crit, dof, nc))
 
     return _smallest_n(achieved, effect, power, max_seeds)
+
+
+def _standardised_effect(sd: float, difference: float, power: float, alpha: float) -> float:
+    """|difference|/sd, after checking sd > 0 finite and power, alpha in (0, 1) (one-line ValueErrors)."""
+    if not (sd > 0 and np.isfinite(sd)):
+        raise ValueError(f"sd must be finite and > 0, got {sd!r}")
+    if not 0 < power < 1 or not 0 < alpha < 1:
+        raise ValueError(f"power and alpha must lie in (0, 1), got {power!r}, {alpha!r}")
+    return abs(float(difference)) / sd
 
 
 def _smallest_n(achieved, effect: float, power: float, max_seeds: int) -> int:
@@ -419,11 +424,7 @@ def seeds_for_paired_power(sd: float, difference: float, *, power: float = 0.8, 
     t with n − 1 degrees of freedom and noncentrality difference/(sd/√n). Seeds sharing their keys cancel
     the seed-to-seed spread both methods share, so ``sd`` is usually far below the per-arm sd that
     :func:`seeds_for_power` takes. Returns ``max_seeds + 1`` when even that many do not suffice."""
-    if not (sd > 0 and np.isfinite(sd)):
-        raise ValueError(f"sd must be finite and > 0, got {sd!r}")
-    if not 0 < power < 1 or not 0 < alpha < 1:
-        raise ValueError(f"power and alpha must lie in (0, 1), got {power!r}, {alpha!r}")
-    effect = abs(float(difference)) / sd
+    effect = _standardised_effect(sd, difference, power, alpha)
 
     def achieved(n: int) -> float:
         return _t_test_power(_st.t.ppf(1 - alpha / 2, n - 1), n - 1, effect * np.sqrt(n))

@@ -35,7 +35,6 @@ its arguments: the second fit of the same shapes compiles nothing
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import time
@@ -60,22 +59,17 @@ _COEFF_POINTS = 4096  # check points of the coefficient errors (a tensor grid of
 
 @functools.lru_cache(maxsize=32)
 def _coefficient_program(template: IdentifiedModel, reward_rate):
-    """The jitted ``(drift_coef, diffusion_coef, clip_floor, points (m, n)) -> (μ̂, D̂, div D̂, ρ̄)`` of
-    every model with ``template``'s structure (the key of :func:`_structure`): FixedPolicyProblem's
-    pointwise coefficients (div D̂ by forward-mode Jacobian) of μ̂ = φᵀ·drift_coef and D̂ = clip(D̂_raw)
-    with D̂_raw's upper triangle ψᵀ·diffusion_coef, the coefficients traced, not baked in."""
+    """The jitted ``(coefficients, points (m, n)) -> (μ̂, D̂, div D̂, ρ̄)`` of every model with
+    ``template``'s structure (:meth:`IdentifiedModel.structure`), ``coefficients`` as
+    :meth:`IdentifiedModel.coefficients` gives them: FixedPolicyProblem's pointwise coefficients (div D̂
+    by forward-mode Jacobian) of μ̂ = φᵀ·drift_coef and D̂ = clip(D̂_raw) with D̂_raw's upper triangle
+    ψᵀ·diffusion_coef, the coefficients traced, not baked in."""
 
-    def coefficients(drift_coef, diffusion_coef, clip_floor, points):
-        model = dataclasses.replace(template, drift_coef=drift_coef, diffusion_coef=diffusion_coef,
-                                    clip_floor=clip_floor)
+    def coefficients(values, points):
+        model = template.with_coefficients(values)
         return jax.vmap(_pointwise(model.drift, model.diffusion, reward_rate))(points)
 
     return jax.jit(coefficients)
-
-
-def _structure(model: IdentifiedModel) -> tuple:
-    """What fixes the compiled coefficient program of a fit: everything but its coefficient values."""
-    return model.structure()
 
 
 _TEMPLATES: dict[tuple, IdentifiedModel] = {}
@@ -88,10 +82,8 @@ class _FittedProblem(FixedPolicyProblem):
     base class's."""
 
     def __init__(self, model: IdentifiedModel, reward_rate, discount_rate: float, domain, name: str):
-        template = _TEMPLATES.setdefault(_structure(model), model)
-        self._shared = functools.partial(_coefficient_program(template, reward_rate),
-                                         np.asarray(model.drift_coef, np.float64),
-                                         np.asarray(model.diffusion_coef, np.float64), float(model.clip_floor))
+        template = _TEMPLATES.setdefault(model.structure(), model)
+        self._shared = functools.partial(_coefficient_program(template, reward_rate), model.coefficients())
         if model.action_dim:  # as IdentifiedModel.fixed_policy_problem
             raise ValueError("model-based evaluation needs a model fitted on states only (use_actions=False)")
         if domain.dim != model.state_dim:
